@@ -1,0 +1,3 @@
+"""DAP-Pose trainer: data, model, losses, training, evaluation and export."""
+
+__version__ = "0.1.0"

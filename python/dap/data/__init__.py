@@ -1,0 +1,1 @@
+"""Data: KITTI-layout loader, semi-real / synthetic sensor generator, training windows."""

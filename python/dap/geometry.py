@@ -1,0 +1,157 @@
+"""Pose maths shared by data, losses, evaluation and export (DESIGN.md sections 2, 3, 5).
+
+Conventions
+- Euler angles: R = Rz(rz) @ Ry(ry) @ Rx(rx); inverse rx = atan2(R21, R22),
+  ry = atan2(-R20, sqrt(R00^2 + R10^2)), rz = atan2(R10, R00).
+- Poses are 4x4 homogeneous matrices; T_world_k maps camera-k coordinates to the world
+  (KITTI: camera 0 of frame 0). The relative pose of pair k is inv(T_world_k) @ T_world_(k+1).
+- IMU body frame: x forward, y left, z up. Camera frame: x right, y down, z forward.
+  The camera-from-IMU rotation is x_cam = -y_imu, y_cam = -z_imu, z_cam = x_imu
+  (KITTI's extrinsic up to small angles), with no lever arm: the two frames share an origin.
+- GNSS: KITTI devkit Mercator projection with scale = cos(lat0) and er = 6378137 m.
+
+Every function accepts numpy arrays; the Euler functions also accept torch tensors (so the
+losses can reuse them under autograd).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+EARTH_RADIUS_M = 6378137.0
+
+# p_cam = R_CAM_IMU @ p_imu
+R_CAM_IMU = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
+
+
+def _backend(x: Any):
+    """numpy for arrays and scalars, torch for tensors."""
+    if isinstance(x, np.ndarray) or np.isscalar(x):
+        return np
+    import torch
+
+    if isinstance(x, torch.Tensor):
+        return torch
+    raise TypeError(f"expected numpy array or torch tensor, got {type(x).__name__}")
+
+
+def euler_to_matrix(euler: Any) -> Any:
+    """(..., 3) angles (rx, ry, rz) in radians -> (..., 3, 3) rotation Rz @ Ry @ Rx."""
+    xp = _backend(euler)
+    rx, ry, rz = euler[..., 0], euler[..., 1], euler[..., 2]
+    cx, sx = xp.cos(rx), xp.sin(rx)
+    cy, sy = xp.cos(ry), xp.sin(ry)
+    cz, sz = xp.cos(rz), xp.sin(rz)
+    rows = [
+        [cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx],
+        [sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx],
+        [-sy, cy * sx, cy * cx],
+    ]
+    return xp.stack([xp.stack(r, -1) for r in rows], -2)
+
+
+def matrix_to_euler(rot: Any) -> Any:
+    """(..., 3, 3) rotation -> (..., 3) angles (rx, ry, rz), the inverse of euler_to_matrix."""
+    xp = _backend(rot)
+    atan2 = np.arctan2 if xp is np else xp.atan2
+    rx = atan2(rot[..., 2, 1], rot[..., 2, 2])
+    ry = atan2(-rot[..., 2, 0], xp.sqrt(rot[..., 0, 0] ** 2 + rot[..., 1, 0] ** 2))
+    rz = atan2(rot[..., 1, 0], rot[..., 0, 0])
+    return xp.stack([rx, ry, rz], -1)
+
+
+def make_pose(rot: np.ndarray, trans: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotation and (..., 3) translation -> (..., 4, 4) homogeneous pose."""
+    shape = rot.shape[:-2]
+    pose = np.zeros(shape + (4, 4), dtype=np.float64)
+    pose[..., :3, :3] = rot
+    pose[..., :3, 3] = trans
+    pose[..., 3, 3] = 1.0
+    return pose
+
+
+def invert_pose(pose: np.ndarray) -> np.ndarray:
+    """Inverse of rigid (..., 4, 4) poses, without a general matrix inverse."""
+    rot_t = np.swapaxes(pose[..., :3, :3], -1, -2)
+    trans = -np.einsum("...ij,...j->...i", rot_t, pose[..., :3, 3])
+    return make_pose(rot_t, trans)
+
+
+def relative_poses(poses_world: np.ndarray) -> np.ndarray:
+    """(F, 4, 4) absolute poses -> (F-1, 4, 4) relative poses inv(T_k) @ T_(k+1)."""
+    return invert_pose(poses_world[:-1]) @ poses_world[1:]
+
+
+def compose_poses(relative: np.ndarray, start: np.ndarray | None = None) -> np.ndarray:
+    """(N, 4, 4) relative poses -> (N+1, 4, 4) absolute poses starting at `start` (identity)."""
+    out = np.empty((relative.shape[0] + 1, 4, 4), dtype=np.float64)
+    out[0] = np.eye(4) if start is None else start
+    for k in range(relative.shape[0]):
+        out[k + 1] = out[k] @ relative[k]
+    return out
+
+
+def euler_trans_to_pose(euler: np.ndarray, trans: np.ndarray) -> np.ndarray:
+    """(..., 3) Euler angles and (..., 3) translations -> (..., 4, 4) poses."""
+    return make_pose(euler_to_matrix(np.asarray(euler, dtype=np.float64)), np.asarray(trans, dtype=np.float64))
+
+
+def poses_from_kitti_rows(rows: np.ndarray) -> np.ndarray:
+    """(F, 12) row-major 3x4 matrices (KITTI poses file) -> (F, 4, 4)."""
+    rows = np.asarray(rows, dtype=np.float64).reshape(-1, 3, 4)
+    out = np.zeros((rows.shape[0], 4, 4))
+    out[:, :3, :] = rows
+    out[:, 3, 3] = 1.0
+    return out
+
+
+def poses_to_kitti_rows(poses: np.ndarray) -> np.ndarray:
+    """(F, 4, 4) -> (F, 12) rows for a KITTI poses file."""
+    return np.asarray(poses)[:, :3, :].reshape(-1, 12)
+
+
+def rotation_angle(rot: np.ndarray) -> np.ndarray:
+    """Rotation angle (radians) of (..., 3, 3) matrices, as the KITTI devkit computes it."""
+    trace = np.trace(rot, axis1=-2, axis2=-1)
+    return np.arccos(np.clip(0.5 * (trace - 1.0), -1.0, 1.0))
+
+
+def matrix_to_quaternion(rot: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotation -> (..., 4) unit quaternion (qx, qy, qz, qw), qw >= 0 (TUM order)."""
+    from scipy.spatial.transform import Rotation
+
+    flat = np.asarray(rot, dtype=np.float64).reshape(-1, 3, 3)
+    quat = Rotation.from_matrix(flat).as_quat()
+    quat[quat[:, 3] < 0] *= -1.0
+    return quat.reshape(np.shape(rot)[:-2] + (4,))
+
+
+def mercator_scale(lat0_deg: float) -> float:
+    """KITTI devkit: scale = cos(lat0)."""
+    return math.cos(math.radians(lat0_deg))
+
+
+def latlon_to_mercator(lat_deg: np.ndarray, lon_deg: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """KITTI devkit latlonToMercator: degrees -> metres (east, north)."""
+    mx = scale * np.radians(lon_deg) * EARTH_RADIUS_M
+    my = scale * EARTH_RADIUS_M * np.log(np.tan(np.radians(90.0 + lat_deg) / 2.0))
+    return mx, my
+
+
+def mercator_to_latlon(mx: np.ndarray, my: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """Inverse of latlon_to_mercator: metres -> degrees (lat, lon)."""
+    lon = np.degrees(mx / (scale * EARTH_RADIUS_M))
+    lat = 2.0 * np.degrees(np.arctan(np.exp(my / (scale * EARTH_RADIUS_M)))) - 90.0
+    return lat, lon
+
+
+def gnss_to_enu(lat_lon_alt: np.ndarray) -> np.ndarray:
+    """(F, 3) lat lon alt fixes -> (F, 3) metres east, north, up relative to the first fix."""
+    lla = np.asarray(lat_lon_alt, dtype=np.float64)
+    scale = mercator_scale(float(lla[0, 0]))
+    mx, my = latlon_to_mercator(lla[:, 0], lla[:, 1], scale)
+    enu = np.stack([mx, my, lla[:, 2]], -1)
+    return enu - enu[0]
