@@ -1,0 +1,207 @@
+"""Evaluate a checkpoint: `python -m dap.evaluate --checkpoint RUN/best.pt --data DIR`.
+
+Protocol (DESIGN.md section 7): stride-1 causal sliding windows over whole sequences; the
+first window contributes its N poses, every later window only its newest pair. The
+relative poses are composed into a trajectory and scored with the KITTI devkit metrics.
+The DTA shift accuracy is the share of pairs whose estimated shift is within one IMU
+sample of the injected delay.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+from tqdm import tqdm
+
+from dap import geometry
+from dap.data.kitti import KittiSequence, load_sequence
+from dap.data.windows import WindowDataset
+from dap.metrics import kitti_errors, plot_trajectory, shift_accuracy, write_kitti_poses, write_tum_poses
+
+
+def window_dataset_for(seq: KittiSequence, cfg: dict[str, Any], delay: int = 0) -> WindowDataset:
+    """Stride-1 windows over a whole sequence with a fixed IMU delay (in samples)."""
+    return WindowDataset(
+        [seq],
+        seq_len=cfg["seq_len"],
+        imu_per_frame=cfg["imu_per_frame"],
+        offset_min=cfg["offset_min"],
+        offset_max=cfg["offset_max"],
+        height=cfg["image_height"],
+        width=cfg["image_width"],
+        stride=1,
+        delay=delay,
+    )
+
+
+@torch.inference_mode()
+def predict_sequence(
+    model: torch.nn.Module,
+    seq: KittiSequence,
+    cfg: dict[str, Any],
+    delay: int = 0,
+    batch_size: int = 16,
+    device: str = "cpu",
+    progress: bool = True,
+) -> dict[str, np.ndarray]:
+    """Run the sliding-window protocol; return per-pair relative poses and shift estimates.
+
+    Returns `relative` (F-1, 6) network outputs, `shift_v`/`shift_g` (F-1,) estimated shifts
+    in samples (NaN where the branch has none), `true_shift` (F-1,), `poses` (F, 4, 4).
+    """
+    model.eval()
+    dataset = window_dataset_for(seq, cfg, delay)
+    loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=0)
+    n_pairs = cfg["seq_len"] - 1
+    outputs: list[np.ndarray] = []
+    shifts: dict[str, list[np.ndarray]] = {"shift_v": [], "shift_g": []}
+    for batch in tqdm(loader, desc=f"eval {seq.name}", disable=not progress, leave=False):
+        out = model(
+            batch["images"].to(device),
+            batch["imu"].to(device),
+            batch["gnss"].to(device),
+            imu_valid=batch["imu_valid"].to(device),
+        )
+        outputs.append(out["pose"].float().cpu().numpy())
+        for key in shifts:
+            if key in out and out[key] is not None:
+                shifts[key].append(out[key].cpu().numpy())
+    pose_windows = np.concatenate(outputs)  # (W, N, 6)
+    # First window: all N pairs; every later window: only its newest pair.
+    relative = np.concatenate([pose_windows[0], pose_windows[1:, -1]])
+    result: dict[str, np.ndarray] = {"relative": relative}
+    for key, parts in shifts.items():
+        if parts:
+            windows = np.concatenate(parts)
+            idx = np.concatenate([windows[0], windows[1:, -1]]).astype(np.float64)
+            result[key] = idx + cfg["offset_min"]
+        else:
+            result[key] = np.full(len(relative), np.nan)
+    result["true_shift"] = np.full(len(relative), float(delay))
+    rel_poses = geometry.euler_trans_to_pose(relative[:, :3], relative[:, 3:])
+    result["poses"] = geometry.compose_poses(rel_poses, start=seq.poses[0])
+    assert len(relative) == len(seq.poses) - 1 == (len(pose_windows) + n_pairs - 1)
+    return result
+
+
+def evaluate_sequences(
+    model: torch.nn.Module,
+    sequences: list[KittiSequence],
+    cfg: dict[str, Any],
+    delay: int = 0,
+    out_dir: Path | None = None,
+    device: str = "cpu",
+    progress: bool = True,
+    tag: str = "",
+) -> dict[str, Any]:
+    """Metrics per sequence and averaged; writes poses and plots under out_dir when given."""
+    per_seq: dict[str, dict[str, float]] = {}
+    for seq in sequences:
+        pred = predict_sequence(model, seq, cfg, delay=delay, device=device, progress=progress)
+        errors = kitti_errors(seq.poses, pred["poses"])
+        row = {"t_rel": float(errors["t_rel"]), "r_rel": float(errors["r_rel"]), "frames": len(seq.poses)}
+        for key in ("shift_v", "shift_g"):
+            if not np.all(np.isnan(pred[key])):
+                row[f"{key}_acc"] = float(shift_accuracy(pred[key], pred["true_shift"], tol=1))
+                row[f"{key}_median"] = float(np.median(pred[key]))
+        per_seq[seq.name] = row
+        if out_dir is not None:
+            out_dir.mkdir(parents=True, exist_ok=True)
+            stem = f"{seq.name}{tag}"
+            write_kitti_poses(out_dir / f"{stem}.txt", pred["poses"])
+            write_tum_poses(out_dir / f"{stem}_tum.txt", seq.times, pred["poses"])
+            plot_trajectory(
+                out_dir / f"{stem}.png",
+                seq.poses,
+                pred["poses"],
+                title=f"seq {seq.name}{tag}: t_rel {row['t_rel']:.2f} %, r_rel {row['r_rel']:.2f} deg/100m",
+            )
+    summary = {
+        "delay_samples": delay,
+        "sequences": per_seq,
+        "mean_t_rel": float(np.mean([r["t_rel"] for r in per_seq.values()])),
+        "mean_r_rel": float(np.mean([r["r_rel"] for r in per_seq.values()])),
+    }
+    return summary
+
+
+def constant_velocity_errors(sequences: list[KittiSequence], train_mean_motion: np.ndarray) -> dict[str, float]:
+    """Baseline with no sensors: every relative pose is the mean training-set motion."""
+    t_rel, r_rel = [], []
+    for seq in sequences:
+        rel = np.repeat(train_mean_motion[None], len(seq.poses) - 1, axis=0)
+        poses = geometry.compose_poses(geometry.euler_trans_to_pose(rel[:, :3], rel[:, 3:]), start=seq.poses[0])
+        err = kitti_errors(seq.poses, poses)
+        t_rel.append(err["t_rel"])
+        r_rel.append(err["r_rel"])
+    return {"mean_t_rel": float(np.mean(t_rel)), "mean_r_rel": float(np.mean(r_rel))}
+
+
+def mean_motion(sequences: list[KittiSequence]) -> np.ndarray:
+    """Mean relative pose (Euler angles + translation) over the given sequences."""
+    rel = np.concatenate([geometry.relative_poses(s.poses) for s in sequences])
+    euler = geometry.matrix_to_euler(rel[:, :3, :3])
+    return np.concatenate([euler.mean(0), rel[:, :3, 3].mean(0)])
+
+
+def format_summary(summary: dict[str, Any]) -> str:
+    lines = [f"IMU delay {summary['delay_samples']} samples"]
+    for name, row in summary["sequences"].items():
+        extra = "".join(
+            f"  {k} {row[k]:.3f}" for k in ("shift_v_acc", "shift_g_acc") if k in row and not math.isnan(row[k])
+        )
+        lines.append(f"  seq {name}: t_rel {row['t_rel']:7.3f} %  r_rel {row['r_rel']:7.3f} deg/100m{extra}")
+    lines.append(f"  mean:   t_rel {summary['mean_t_rel']:7.3f} %  r_rel {summary['mean_r_rel']:7.3f} deg/100m")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from dap.train import load_checkpoint_model
+
+    parser = argparse.ArgumentParser(prog="python -m dap.evaluate", description=__doc__.split("\n")[0])
+    parser.add_argument("--checkpoint", required=True, type=Path, help="a .pt checkpoint written by dap.train")
+    parser.add_argument("--data", required=True, type=Path, help="KITTI-layout data root")
+    parser.add_argument("--sequences", nargs="+", default=None, help="sequences to evaluate (default: the run's test split)")
+    parser.add_argument("--imu-delay", nargs="+", type=float, default=[0.0], help="IMU delays in seconds, e.g. 0 0.1 0.2")
+    parser.add_argument("--out", type=Path, default=None, help="output folder (default: next to the checkpoint)")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--quiet", action="store_true")
+    args = parser.parse_args(argv)
+
+    model, cfg, run_info = load_checkpoint_model(args.checkpoint, device=args.device)
+    names = args.sequences or run_info.get("test_sequences")
+    if not names:
+        parser.error("no --sequences given and the checkpoint records no test split")
+    sequences = [load_sequence(args.data, name) for name in names]
+    out_dir = args.out or args.checkpoint.parent / "eval"
+    imu_rate = cfg["imu_per_frame"] * 10.0  # IMU samples per second at 10 Hz camera
+    results = []
+    for delay_s in args.imu_delay:
+        delay = int(round(delay_s * imu_rate))
+        if not cfg["offset_min"] <= delay <= cfg["offset_max"]:
+            parser.error(f"--imu-delay {delay_s} s = {delay} samples is outside the model's shift range")
+        start = time.time()
+        summary = evaluate_sequences(
+            model, sequences, cfg, delay=delay, out_dir=out_dir, device=args.device,
+            progress=not args.quiet, tag=f"_delay{delay}",
+        )
+        summary["delay_seconds"] = delay_s
+        summary["seconds"] = time.time() - start
+        print(format_summary(summary))
+        results.append(summary)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "metrics.json").write_text(json.dumps(results, indent=2))
+    print(f"wrote {out_dir}/metrics.json, poses (KITTI + TUM) and trajectory plots")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
