@@ -1,0 +1,300 @@
+"""KITTI-layout loader (DESIGN.md section 5).
+
+Layout under a data root::
+
+    ROOT/sequences/XX/image_2/%06d.png   camera images (optional when require_images=False)
+    ROOT/sequences/XX/times.txt          one timestamp (s) per image, strictly increasing
+    ROOT/poses/XX.txt                    one row-major 3x4 pose per image (12 numbers)
+    ROOT/imus/XX.mat                     MATLAB v5, key `imu_data_interp`,
+                                         ((frames-1)*10+1, 6) = ax ay az wx wy wz, 100 Hz
+    ROOT/gnss/XX.txt                     optional: `lat lon alt` per image, `nan nan nan`
+                                         marks an outage
+
+The loader reads the real KITTI odometry files as they are (e.g. the ground truth, times
+and IMU in ../shared/kitti, which has no images) and validates everything it reads: a bad
+file raises `KittiFormatError` naming the file and, where it applies, the 1-based line or
+row of the first offending value, so a broken data set fails at load time, not mid-epoch.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from dap import geometry
+
+IMU_KEY = "imu_data_interp"
+IMU_CHANNELS = ("ax", "ay", "az", "wx", "wy", "wz")
+IMU_PER_FRAME = 10  # 100 Hz IMU, 10 Hz camera (DESIGN.md section 2)
+
+
+class KittiFormatError(ValueError):
+    """A file of a KITTI-layout data set is missing or malformed."""
+
+
+@dataclass
+class KittiSequence:
+    """One loaded sequence. Arrays are float64; frame i of every array is image i."""
+
+    name: str
+    root: Path
+    times: np.ndarray  # (F,) seconds
+    poses: np.ndarray  # (F, 4, 4) T_world_i, world = camera 0 of frame 0
+    imu: np.ndarray | None  # (M, 6) with M = (F-1)*10+1, or None when absent and allowed
+    gnss_lla: np.ndarray | None  # (F, 3) lat lon alt, NaN rows are outages; None when absent
+    image_paths: list[Path] = field(default_factory=list)  # empty when images are absent
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.times.shape[0])
+
+    @property
+    def has_images(self) -> bool:
+        return len(self.image_paths) > 0
+
+
+# ---------------------------------------------------------------------------------------
+# paths
+
+
+def sequence_dir(root: Path | str, name: str) -> Path:
+    return Path(root) / "sequences" / name
+
+
+def times_path(root: Path | str, name: str) -> Path:
+    return sequence_dir(root, name) / "times.txt"
+
+
+def image_dir(root: Path | str, name: str) -> Path:
+    return sequence_dir(root, name) / "image_2"
+
+
+def poses_path(root: Path | str, name: str) -> Path:
+    return Path(root) / "poses" / f"{name}.txt"
+
+
+def imu_path(root: Path | str, name: str) -> Path:
+    return Path(root) / "imus" / f"{name}.mat"
+
+
+def gnss_path(root: Path | str, name: str) -> Path:
+    return Path(root) / "gnss" / f"{name}.txt"
+
+
+def list_sequences(root: Path | str) -> list[str]:
+    """Sorted names of the sequences under ROOT/sequences that have a times.txt."""
+    seq_root = Path(root) / "sequences"
+    if not seq_root.is_dir():
+        raise KittiFormatError(f"{seq_root}: no sequences directory in data root {root}")
+    return sorted(p.name for p in seq_root.iterdir() if (p / "times.txt").is_file())
+
+
+# ---------------------------------------------------------------------------------------
+# text tables
+
+
+def _require_file(path: Path, what: str) -> None:
+    if not path.is_file():
+        raise KittiFormatError(f"{path}: missing {what} file")
+
+
+def _read_table(path: Path, columns: int, what: str, allow_nan_rows: bool = False) -> np.ndarray:
+    """Whitespace-separated numbers, `columns` per line -> (lines, columns) float64.
+
+    Trailing blank lines are tolerated (editors add them); a blank line inside the file
+    is an error because it would silently shift every later frame. With allow_nan_rows a
+    line that is entirely NaN is accepted (a GNSS outage); any other non-finite value is an
+    error naming the 1-based line.
+    """
+    _require_file(path, what)
+    lines = path.read_text().splitlines()
+    while lines and not lines[-1].strip():
+        lines.pop()
+    if not lines:
+        raise KittiFormatError(f"{path}: empty {what} file")
+    out = np.empty((len(lines), columns), dtype=np.float64)
+    for i, line in enumerate(lines):
+        fields = line.split()
+        if len(fields) != columns:
+            raise KittiFormatError(
+                f"{path}:{i + 1}: expected {columns} numbers, found {len(fields)}"
+            )
+        try:
+            out[i] = [float(x) for x in fields]
+        except ValueError:
+            raise KittiFormatError(f"{path}:{i + 1}: not a number in {line.strip()!r}") from None
+        finite = np.isfinite(out[i])
+        if not finite.all() and not (allow_nan_rows and np.isnan(out[i]).all()):
+            raise KittiFormatError(f"{path}:{i + 1}: non-finite value in {line.strip()!r}")
+    return out
+
+
+def read_times(path: Path) -> np.ndarray:
+    times = _read_table(path, 1, "times")[:, 0]
+    steps = np.diff(times)
+    bad = np.flatnonzero(steps <= 0)
+    if bad.size:
+        i = int(bad[0]) + 1  # 0-based index of the line that fails to increase
+        raise KittiFormatError(
+            f"{path}:{i + 1}: times must be strictly increasing "
+            f"({float(times[i])} after {float(times[i - 1])} on line {i})"
+        )
+    return times
+
+
+def read_poses(path: Path) -> np.ndarray:
+    return geometry.poses_from_kitti_rows(_read_table(path, 12, "poses"))
+
+
+def read_gnss(path: Path) -> np.ndarray:
+    return _read_table(path, 3, "gnss", allow_nan_rows=True)
+
+
+def read_imu(path: Path) -> np.ndarray:
+    """MATLAB v5 file with key `imu_data_interp` -> (M, 6) float64, all finite."""
+    from scipy.io import loadmat
+
+    _require_file(path, "IMU")
+    try:
+        mat = loadmat(str(path))
+    except Exception as exc:  # scipy raises several types for corrupt files
+        raise KittiFormatError(f"{path}: not a readable MATLAB file ({exc})") from exc
+    if IMU_KEY not in mat:
+        keys = sorted(k for k in mat if not k.startswith("__"))
+        raise KittiFormatError(f"{path}: key {IMU_KEY!r} not found; keys found: {keys}")
+    imu = np.asarray(mat[IMU_KEY])
+    if imu.ndim != 2 or imu.shape[1] != len(IMU_CHANNELS):
+        raise KittiFormatError(f"{path}: {IMU_KEY} has shape {imu.shape}, expected (M, 6)")
+    if not np.issubdtype(imu.dtype, np.number):
+        raise KittiFormatError(f"{path}: {IMU_KEY} has dtype {imu.dtype}, expected float")
+    imu = imu.astype(np.float64, copy=False)
+    bad = np.argwhere(~np.isfinite(imu))
+    if bad.size:
+        row, col = (int(v) for v in bad[0])
+        raise KittiFormatError(
+            f"{path}: non-finite IMU value {float(imu[row, col])} at row {row + 1} "
+            f"(channel {IMU_CHANNELS[col]}), {len(bad)} bad value(s) in total"
+        )
+    return imu
+
+
+# ---------------------------------------------------------------------------------------
+# images
+
+
+def _image_paths(root: Path | str, name: str, frames: int, require_images: bool) -> list[Path]:
+    """Paths of image_2/%06d.png for frames 0..F-1.
+
+    When the image directory is absent and images are not required, returns []. When it is
+    present it must be complete: exactly one image per frame.
+    """
+    directory = image_dir(root, name)
+    if not directory.is_dir():
+        if require_images:
+            raise KittiFormatError(
+                f"{directory}: missing image directory (pass require_images=False to load without images)"
+            )
+        return []
+    paths = [directory / f"{i:06d}.png" for i in range(frames)]
+    for path in paths:
+        if not path.is_file():
+            raise KittiFormatError(f"{path}: missing image (sequence has {frames} frames)")
+    found = sum(1 for _ in directory.glob("*.png"))
+    if found != frames:
+        raise KittiFormatError(
+            f"{directory}: {found} images but {frames} frames in times.txt / poses"
+        )
+    return paths
+
+
+def load_image(path: Path | str, height: int, width: int) -> np.ndarray:
+    """Read an image -> uint8 (height, width, 3) RGB.
+
+    When the stored size differs it is resized with cv2.INTER_AREA. This is the trainer's
+    resize: a runtime that feeds the exported model raw camera frames must resize the same
+    way (OpenCV INTER_AREA, to (width, height)) to see the pixels the model was trained on.
+    """
+    path = Path(path)
+    try:
+        raw = np.fromfile(path, dtype=np.uint8)
+    except OSError as exc:
+        raise KittiFormatError(f"{path}: cannot read image ({exc})") from exc
+    bgr = cv2.imdecode(raw, cv2.IMREAD_COLOR) if raw.size else None
+    if bgr is None:
+        raise KittiFormatError(f"{path}: not a decodable image")
+    if bgr.shape[:2] != (height, width):
+        bgr = cv2.resize(bgr, (width, height), interpolation=cv2.INTER_AREA)
+    return np.ascontiguousarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+
+
+# ---------------------------------------------------------------------------------------
+# sequences
+
+
+def _check_frames(path: Path, what: str, count: int, frames: int, times: Path) -> None:
+    if count != frames:
+        raise KittiFormatError(f"{path}: {count} {what} but {frames} frames in {times}")
+
+
+def load_sequence(
+    root: Path | str,
+    name: str,
+    require_images: bool = True,
+    require_imu: bool = True,
+) -> KittiSequence:
+    """Load and validate one sequence. GNSS is loaded when ROOT/gnss/XX.txt exists."""
+    root = Path(root)
+    t_path = times_path(root, name)
+    times = read_times(t_path)
+    frames = times.shape[0]
+
+    p_path = poses_path(root, name)
+    poses = read_poses(p_path)
+    _check_frames(p_path, "poses", poses.shape[0], frames, t_path)
+
+    i_path = imu_path(root, name)
+    imu = None
+    if require_imu and not i_path.is_file():
+        raise KittiFormatError(f"{i_path}: missing IMU file (pass require_imu=False to load without IMU)")
+    if i_path.is_file():
+        imu = read_imu(i_path)
+        expected = (frames - 1) * IMU_PER_FRAME + 1
+        if imu.shape[0] != expected:
+            raise KittiFormatError(
+                f"{i_path}: {imu.shape[0]} IMU rows, expected (frames-1)*10+1 = {expected} "
+                f"for {frames} frames"
+            )
+
+    g_path = gnss_path(root, name)
+    gnss = None
+    if g_path.is_file():
+        gnss = read_gnss(g_path)
+        _check_frames(g_path, "GNSS fixes", gnss.shape[0], frames, t_path)
+
+    images = _image_paths(root, name, frames, require_images)
+    return KittiSequence(name, root, times, poses, imu, gnss, images)
+
+
+def load_sequences(root: Path | str, names: list[str] | None = None, **kwargs) -> list[KittiSequence]:
+    """Load several sequences (all under ROOT/sequences when names is None)."""
+    names = list_sequences(root) if names is None else names
+    return [load_sequence(root, n, **kwargs) for n in names]
+
+
+def gnss_enu(seq: KittiSequence) -> np.ndarray | None:
+    """(F, 3) GNSS fixes in metres east, north, up; NaN rows at outages.
+
+    The Mercator origin (and its scale cos(lat0)) is the first valid fix of the sequence.
+    None when the sequence has no GNSS file; all NaN when every fix is an outage.
+    """
+    if seq.gnss_lla is None:
+        return None
+    enu = np.full(seq.gnss_lla.shape, math.nan)
+    valid = np.isfinite(seq.gnss_lla).all(axis=1)
+    if valid.any():
+        enu[valid] = geometry.gnss_to_enu(seq.gnss_lla[valid])
+    return enu
