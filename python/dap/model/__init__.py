@@ -1,0 +1,35 @@
+"""DAP-Pose model: one paper module per file (DESIGN.md section 3).
+
+    visual.VisualEncoder            FlowNetS convs over stacked frame pairs
+    inertial.InertialEncoder        1-D CNN over IMU windows
+    gnss.GnssEncoder                Linear + sin/cos PE + causal TransformerEncoder
+    dta.DeepTemporalAlignment       candidate-shift scoring and selection (dta_v, dta_g)
+    bcf.BiLevelCrossModalFusion     bi-level causal cross-modal attention
+    decoder.PoseDecoder             causal 1-D CNN -> (rx, ry, rz, tx, ty, tz)
+    dap_pose.DAPPose                the assembled model; count_parameters
+"""
+
+from .bcf import BiLevelCrossModalFusion
+from .dap_pose import DAPPose, count_parameters
+from .decoder import PoseDecoder
+from .dta import Alignment, DeepTemporalAlignment, cosine_similarity
+from .gnss import GnssEncoder, causal_mask, sinusoidal_position_encoding
+from .inertial import InertialEncoder
+from .visual import ConvBlock, VisualEncoder, visual_feature_map_size
+
+__all__ = [
+    "Alignment",
+    "BiLevelCrossModalFusion",
+    "ConvBlock",
+    "DAPPose",
+    "DeepTemporalAlignment",
+    "GnssEncoder",
+    "InertialEncoder",
+    "PoseDecoder",
+    "VisualEncoder",
+    "causal_mask",
+    "cosine_similarity",
+    "count_parameters",
+    "sinusoidal_position_encoding",
+    "visual_feature_map_size",
+]

@@ -1,0 +1,199 @@
+"""DAP-Pose: visual + inertial + GNSS encoders, two DTAs, BCF and a causal pose decoder.
+
+    images (B, S, 3, H, W) in [0, 1]   --pairs (k, k+1) on channels-->  visual   (B, N, D_V)
+    imu    (B, N, J, 11, 6)            --every candidate window-->      inertial (B, N, J, D_I)
+    gnss   (B, N, 4)                   --causal transformer-->          gnss     (B, N, D_G)
+    dta_v(visual, inertial)  -> align_v (B, N, D_I), sim_v (B, N, J), shift_v (B, N)
+    dta_g(gnss,   inertial)  -> align_g, sim_g, shift_g
+    bcf(visual, align_v, align_g, gnss) -> fused (B, N, fused_dim)
+    decoder(fused) -> pose (B, N, 6) = (rx, ry, rz, tx, ty, tz)
+
+Output dict (CONVENTIONS.md "Model outputs"): pose always; sim_v/sim_g raw cosine
+similarities and shift_v/shift_g argmax candidate indices (int64) when use_dta is on and
+the branch exists. sim_* are NOT masked: the alignment loss must ignore invalid
+candidates itself (imu_valid). shift_* are returned in training mode too (argmax of the
+masked logits, handy for metrics); in eval mode they are the selections actually used.
+
+Variants:
+- use_dta False: no dta_v / dta_g modules; both branches use the shift-0 candidate
+  (index -offset_min), and only that candidate is encoded. `imu` may then also be given
+  with J = 1 (just the shift-0 window).
+- modalities "VI" (Ours-VI): no gnss / dta_g modules; BCF's G branch takes the visual
+  features (through its own proj_g) and the dta_v-aligned inertial sequence; the gnss
+  argument is ignored and may be None.
+
+return_intermediates=True adds: visual, inertial ((B, N, J, D_I), or (B, N, 1, D_I) with
+use_dta off), gnss (VIG only), align_v, align_g (VIG only), fused. These are what the
+Rust parity suite and the stream runtime compare.
+
+Causality: pose of pair k depends only on frames <= k+1, imu[:, :k+1], gnss[:, :k+1]
+(all sequence attention masked, decoder left-padded, DTA per pair). BatchNorm in eval
+mode keeps that; in training mode batch statistics couple all samples, as usual.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+import torch
+from torch import nn
+
+from ..config import load_config, n_candidates, validate_config, zero_shift_index
+from .bcf import BiLevelCrossModalFusion
+from .decoder import PoseDecoder
+from .dta import Alignment, DeepTemporalAlignment
+from .gnss import GnssEncoder
+from .inertial import InertialEncoder
+from .visual import VisualEncoder
+
+
+class DAPPose(nn.Module):
+    def __init__(self, cfg: dict[str, Any]) -> None:
+        super().__init__()
+        validate_config(cfg)
+        self.config: dict[str, Any] = copy.deepcopy(cfg)
+        self.use_dta = bool(cfg["use_dta"])
+        self.modalities = str(cfg["modalities"])
+        self.has_gnss = self.modalities == "VIG"
+        self.num_candidates = n_candidates(cfg)
+        self.zero_index = zero_shift_index(cfg)
+
+        self.visual = VisualEncoder(cfg)
+        self.inertial = InertialEncoder(cfg)
+        d_v, d_i = self.visual.feature_dim, self.inertial.feature_dim
+        d_g = int(cfg["gnss"]["feature_dim"])
+        if self.has_gnss:
+            self.gnss = GnssEncoder(cfg)
+        if self.use_dta:
+            self.dta_v = DeepTemporalAlignment(d_v, d_i, cfg)
+            if self.has_gnss:
+                self.dta_g = DeepTemporalAlignment(d_g, d_i, cfg)
+        self.bcf = BiLevelCrossModalFusion(d_v, d_i, d_g, cfg)
+        self.decoder = PoseDecoder(self.bcf.fused_dim, cfg)
+
+    @classmethod
+    def from_config(cls, name_or_path: str) -> "DAPPose":
+        """DAPPose.from_config("tiny") or a path to a config JSON."""
+        return cls(load_config(name_or_path))
+
+    # --- stages, usable one by one (parity tests, stream runtime) ----------------------
+
+    def encode_visual(self, images: torch.Tensor) -> torch.Tensor:
+        """(B, S, 3, H, W) frames in [0, 1] -> (B, S-1, D_V); pair k = [frame k RGB, frame k+1 RGB]."""
+        if images.dim() != 5 or images.shape[2] != 3:
+            raise ValueError(f"images must be (B, S, 3, H, W), got {tuple(images.shape)}")
+        b, s = images.shape[:2]
+        pairs = torch.cat([images[:, :-1], images[:, 1:]], dim=2)  # (B, N, 6, H, W)
+        feats = self.visual(pairs.reshape(b * (s - 1), *pairs.shape[2:]))
+        return feats.reshape(b, s - 1, -1)
+
+    def encode_visual_pairs(self, pairs: torch.Tensor) -> torch.Tensor:
+        """(B, N, 6, H, W) pre-stacked pairs -> (B, N, D_V) (a stream encodes one new pair at a time)."""
+        b, n = pairs.shape[:2]
+        return self.visual(pairs.reshape(b * n, *pairs.shape[2:])).reshape(b, n, -1)
+
+    def encode_inertial(self, imu: torch.Tensor) -> torch.Tensor:
+        """(B, N, J, 11, 6) candidate windows -> (B, N, J, D_I)."""
+        if imu.dim() != 5:
+            raise ValueError(f"imu must be (B, N, J, L, 6), got {tuple(imu.shape)}")
+        return self.inertial(imu)
+
+    def encode_gnss(self, gnss: torch.Tensor) -> torch.Tensor:
+        """(B, N, 4) -> (B, N, D_G) (VIG only)."""
+        if not self.has_gnss:
+            raise RuntimeError("this model has no GNSS branch (modalities 'VI')")
+        return self.gnss(gnss)
+
+    def shift0_imu(self, imu: torch.Tensor) -> torch.Tensor:
+        """The shift-0 candidate windows (B, N, 1, L, 6) (imu with J candidates or J = 1)."""
+        j = imu.shape[2]
+        if j == 1:
+            return imu
+        if j != self.num_candidates:
+            raise ValueError(f"imu has {j} candidates, config expects {self.num_candidates} (or 1)")
+        return imu[:, :, self.zero_index:self.zero_index + 1]
+
+    def align(self, f_v: torch.Tensor, f_i: torch.Tensor, f_g: torch.Tensor | None,
+              imu_valid: torch.Tensor | None = None, mode: str | None = None) -> dict[str, torch.Tensor]:
+        """DTA on both branches: -> align_v, align_g, and (use_dta) sim_*, shift_*.
+
+        f_i is (B, N, J, D_I) with use_dta, else (B, N, 1, D_I). mode: see dta.py.
+        In the VI variant align_g is align_v (the second visual branch uses it).
+        """
+        out: dict[str, torch.Tensor] = {}
+        if not self.use_dta:
+            out["align_v"] = f_i[:, :, 0]
+            out["align_g"] = out["align_v"]
+            return out
+        if f_i.shape[2] != self.num_candidates:
+            raise ValueError(f"inertial features have {f_i.shape[2]} candidates, expected {self.num_candidates}")
+        av: Alignment = self.dta_v(f_v, f_i, imu_valid, mode)
+        out.update(align_v=av.aligned, sim_v=av.sim, shift_v=av.shift)
+        if self.has_gnss:
+            assert f_g is not None
+            ag: Alignment = self.dta_g(f_g, f_i, imu_valid, mode)
+            out.update(align_g=ag.aligned, sim_g=ag.sim, shift_g=ag.shift)
+        else:
+            out["align_g"] = av.aligned
+        return out
+
+    def fuse(self, f_v: torch.Tensor, align_v: torch.Tensor, align_g: torch.Tensor,
+             f_g: torch.Tensor | None) -> torch.Tensor:
+        """BCF -> (B, N, fused_dim). In the VI variant the G branch gets f_v."""
+        return self.bcf(f_v, align_v, align_g, f_g if self.has_gnss else f_v)
+
+    def decode(self, fused: torch.Tensor) -> torch.Tensor:
+        """(B, N, fused_dim) -> (B, N, 6)."""
+        return self.decoder(fused)
+
+    # --- the whole model ----------------------------------------------------------------
+
+    def forward(self, images: torch.Tensor, imu: torch.Tensor, gnss: torch.Tensor | None = None,
+                imu_valid: torch.Tensor | None = None, align_mode: str | None = None,
+                return_intermediates: bool = False) -> dict[str, torch.Tensor]:
+        """images (B, S, 3, H, W), imu (B, N, J, 11, 6), gnss (B, N, 4), imu_valid (B, N, J) bool.
+
+        align_mode: None = gumbel when training, hard argmax in eval; or "gumbel" |
+        "softmax" | "hard" explicitly.
+        """
+        f_v = self.encode_visual(images)
+        b, n = f_v.shape[:2]
+        if imu.shape[:2] != (b, n):
+            raise ValueError(f"imu leading dims {tuple(imu.shape[:2])} != (B, N) = {(b, n)}")
+        if self.use_dta:
+            f_i = self.encode_inertial(imu)
+        else:
+            f_i = self.encode_inertial(self.shift0_imu(imu))
+        f_g = None
+        if self.has_gnss:
+            if gnss is None:
+                raise ValueError("gnss is required for modalities 'VIG'")
+            if gnss.shape[:2] != (b, n):
+                raise ValueError(f"gnss leading dims {tuple(gnss.shape[:2])} != (B, N) = {(b, n)}")
+            f_g = self.encode_gnss(gnss)
+        if imu_valid is not None and self.use_dta:
+            imu_valid = imu_valid.to(torch.bool)
+            if imu_valid.shape != f_i.shape[:3]:
+                raise ValueError(f"imu_valid must be {tuple(f_i.shape[:3])}, got {tuple(imu_valid.shape)}")
+        al = self.align(f_v, f_i, f_g, imu_valid if self.use_dta else None, align_mode)
+        fused = self.fuse(f_v, al["align_v"], al["align_g"], f_g)
+        out: dict[str, torch.Tensor] = {"pose": self.decode(fused)}
+        for key in ("sim_v", "sim_g", "shift_v", "shift_g"):
+            if key in al:
+                out[key] = al[key]
+        if return_intermediates:
+            out["visual"] = f_v
+            out["inertial"] = f_i
+            if f_g is not None:
+                out["gnss"] = f_g
+            out["align_v"] = al["align_v"]
+            if self.has_gnss:
+                out["align_g"] = al["align_g"]
+            out["fused"] = fused
+        return out
+
+
+def count_parameters(model: nn.Module, trainable_only: bool = False) -> int:
+    """Number of parameters (buffers such as BN running stats not included)."""
+    return sum(p.numel() for p in model.parameters() if p.requires_grad or not trainable_only)

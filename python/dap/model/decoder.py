@@ -1,0 +1,45 @@
+"""Pose decoder: a lightweight causal 1-D CNN over the pair sequence (DESIGN.md 3).
+
+(B, N, fused_dim) -> (B, N, 6) = (rx, ry, rz, tx, ty, tz) per pair (Euler angles in
+radians, R = Rz Ry Rx; translation in metres, camera frame).
+
+    conv{i}: left-pad by kernel_size - 1 (zeros), Conv1d(kernel_size, no padding), LeakyReLU(0.1)
+    head:    Conv1d(kernel 1) -> 6
+
+Left padding only, so the output of pair k depends on pairs <= k (a stream runtime and
+an offline run agree). Weight names: decoder.conv1.*, decoder.conv2.*, ..., decoder.head.*.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .visual import LEAKY_SLOPE
+
+POSE_DIM = 6
+
+
+class PoseDecoder(nn.Module):
+    """(B, N, C) fused features -> (B, N, 6) relative poses, causal over N."""
+
+    def __init__(self, in_dim: int, cfg: dict[str, Any]) -> None:
+        super().__init__()
+        dcfg = cfg["decoder"]
+        self.kernel_size = int(dcfg["kernel_size"])
+        self.num_convs = len(dcfg["channels"])
+        c_in = in_dim
+        for i, c_out in enumerate(dcfg["channels"], start=1):
+            self.add_module(f"conv{i}", nn.Conv1d(c_in, int(c_out), self.kernel_size))
+            c_in = int(c_out)
+        self.act = nn.LeakyReLU(LEAKY_SLOPE)
+        self.head = nn.Conv1d(c_in, POSE_DIM, 1)
+
+    def forward(self, fused: torch.Tensor) -> torch.Tensor:
+        x = fused.transpose(1, 2)  # (B, C, N)
+        for i in range(1, self.num_convs + 1):
+            x = self.act(getattr(self, f"conv{i}")(F.pad(x, (self.kernel_size - 1, 0))))
+        return self.head(x).transpose(1, 2)

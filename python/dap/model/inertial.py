@@ -1,0 +1,61 @@
+"""Inertial encoder: 1-D CNN over one IMU window of R + 1 = 11 samples (DESIGN.md 3).
+
+Input (..., L, 6) with L = imu_per_frame + 1 samples of (ax ay az wx wy wz), any number
+of leading dims: DAP-Pose encodes all candidate windows of all pairs at once,
+(B, N, J, 11, 6) -> (B, N, J, feature_dim). Raw SI units go in; the BatchNorm after the
+first conv absorbs the scale difference between m/s^2 (gravity ~9.8) and rad/s.
+
+Blocks block1..blockK: Conv1d(k3, p1) -> BatchNorm1d -> LeakyReLU(0.1) -> Dropout, then
+flatten in C-order (channel-major: index c * L + t) and a Linear to feature_dim.
+Weight names: inertial.block1.conv.weight/bias, inertial.block1.bn.*, ..., inertial.fc.*.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import nn
+
+from .visual import BN_EPS, LEAKY_SLOPE
+
+
+class Conv1dBlock(nn.Module):
+    """Conv1d(k3, p1, with bias, as in VIFT/Visual-Selective-VIO) -> BN1d -> LeakyReLU -> Dropout."""
+
+    def __init__(self, c_in: int, c_out: int, dropout: float) -> None:
+        super().__init__()
+        self.conv = nn.Conv1d(c_in, c_out, kernel_size=3, padding=1)
+        self.bn = nn.BatchNorm1d(c_out, eps=BN_EPS)
+        self.act = nn.LeakyReLU(LEAKY_SLOPE)
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.drop(self.act(self.bn(self.conv(x))))
+
+
+class InertialEncoder(nn.Module):
+    """(..., L, 6) IMU windows -> (..., feature_dim)."""
+
+    def __init__(self, cfg: dict[str, Any]) -> None:
+        super().__init__()
+        icfg = cfg["inertial"]
+        self.window = int(cfg["imu_per_frame"]) + 1
+        self.feature_dim = int(icfg["feature_dim"])
+        c_in = 6
+        self.num_blocks = len(icfg["channels"])
+        for i, c_out in enumerate(icfg["channels"], start=1):
+            self.add_module(f"block{i}", Conv1dBlock(c_in, int(c_out), float(icfg["dropout"])))
+            c_in = int(c_out)
+        self.flat_dim = c_in * self.window
+        self.fc = nn.Linear(self.flat_dim, self.feature_dim)
+
+    def forward(self, imu: torch.Tensor) -> torch.Tensor:
+        if imu.shape[-2:] != (self.window, 6):
+            raise ValueError(f"inertial encoder expects (..., {self.window}, 6), got {tuple(imu.shape)}")
+        lead = imu.shape[:-2]
+        x = imu.reshape(-1, self.window, 6).transpose(1, 2)  # (B*, 6, L): channels first for Conv1d
+        for i in range(1, self.num_blocks + 1):
+            x = getattr(self, f"block{i}")(x)
+        out = self.fc(torch.flatten(x, 1))
+        return out.reshape(*lead, self.feature_dim)

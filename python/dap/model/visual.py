@@ -1,0 +1,91 @@
+"""Visual encoder: FlowNetS-style convolutions over two stacked frames (DESIGN.md 3).
+
+Input (B*, 6, H, W): frames k and k+1 stacked on channels, pixels in [0, 1]; the
+encoder subtracts 0.5 itself so every caller (trainer, ONNX, Rust) feeds to_tensor()
+images. Nine named conv blocks (conv1 .. conv6, FlowNetS names) each
+Conv2d(bias=False) -> BatchNorm2d -> LeakyReLU(0.1) -> Dropout, then a flatten in C-order
+(c, y, x) and a Linear to feature_dim.
+
+Weight names: visual.conv1.conv.weight, visual.conv1.bn.{weight,bias,running_mean,
+running_var,num_batches_tracked}, ..., visual.fc.{weight,bias}.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import nn
+
+# (name, kernel, stride) of the FlowNetS encoder; channel widths come from the config.
+VISUAL_LAYOUT: tuple[tuple[str, int, int], ...] = (
+    ("conv1", 7, 2),
+    ("conv2", 5, 2),
+    ("conv3", 5, 2),
+    ("conv3_1", 3, 1),
+    ("conv4", 3, 2),
+    ("conv4_1", 3, 1),
+    ("conv5", 3, 2),
+    ("conv5_1", 3, 1),
+    ("conv6", 3, 2),
+)
+
+BN_EPS = 1e-5  # nn.BatchNorm default; written down for the Rust side
+LEAKY_SLOPE = 0.1
+
+
+class ConvBlock(nn.Module):
+    """Conv2d (no bias: BN follows) -> BatchNorm2d -> LeakyReLU(0.1) -> Dropout."""
+
+    def __init__(self, c_in: int, c_out: int, kernel: int, stride: int, dropout: float) -> None:
+        super().__init__()
+        self.conv = nn.Conv2d(c_in, c_out, kernel, stride=stride, padding=(kernel - 1) // 2, bias=False)
+        self.bn = nn.BatchNorm2d(c_out, eps=BN_EPS)
+        self.act = nn.LeakyReLU(LEAKY_SLOPE)
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.drop(self.act(self.bn(self.conv(x))))
+
+
+def conv_out_size(size: int, kernel: int, stride: int) -> int:
+    """Output length of a conv with padding (kernel - 1) // 2 (floor division, as PyTorch)."""
+    pad = (kernel - 1) // 2
+    return (size + 2 * pad - kernel) // stride + 1
+
+
+def visual_feature_map_size(height: int, width: int) -> tuple[int, int]:
+    """Spatial size of conv6's output for an (H, W) input (paper 256x512 -> 4x8)."""
+    for _, k, s in VISUAL_LAYOUT:
+        height, width = conv_out_size(height, k, s), conv_out_size(width, k, s)
+    return height, width
+
+
+class VisualEncoder(nn.Module):
+    """(B*, 6, H, W) stacked frame pair in [0, 1] -> (B*, feature_dim)."""
+
+    def __init__(self, cfg: dict[str, Any]) -> None:
+        super().__init__()
+        vcfg = cfg["visual"]
+        channels: list[int] = list(vcfg["channels"])
+        assert len(channels) == len(VISUAL_LAYOUT), "visual.channels needs one width per conv"
+        self.image_height = int(cfg["image_height"])
+        self.image_width = int(cfg["image_width"])
+        self.feature_dim = int(vcfg["feature_dim"])
+        c_in = 6
+        for (name, k, s), c_out in zip(VISUAL_LAYOUT, channels):
+            # setattr keeps the FlowNetS names as direct children (visual.conv3_1...).
+            self.add_module(name, ConvBlock(c_in, c_out, k, s, float(vcfg["dropout"])))
+            c_in = c_out
+        fh, fw = visual_feature_map_size(self.image_height, self.image_width)
+        self.flat_dim = c_in * fh * fw
+        self.fc = nn.Linear(self.flat_dim, self.feature_dim)
+
+    def forward(self, pair: torch.Tensor) -> torch.Tensor:
+        if pair.shape[-3:] != (6, self.image_height, self.image_width):
+            raise ValueError(f"visual encoder expects (B, 6, {self.image_height}, {self.image_width}), "
+                             f"got {tuple(pair.shape)}")
+        x = pair - 0.5
+        for name, _, _ in VISUAL_LAYOUT:
+            x = getattr(self, name)(x)
+        return self.fc(torch.flatten(x, 1))
