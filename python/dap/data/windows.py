@@ -1,0 +1,371 @@
+"""Training / evaluation windows over KITTI-layout sequences (docs/CONVENTIONS.md).
+
+One item is a window of S = seq_len frames starting at frame f: the S images, N = S - 1
+frame pairs of ground truth and GNSS, and for every pair the J = offset_max - offset_min + 1
+candidate IMU windows that Deep Temporal Alignment chooses from.
+
+Delay model (DESIGN.md section 2): the IMU really measured samples 0..L-1; under a delay
+of d samples they carry stamps d..L-1+d. Candidate j of pair k covers stamps
+10(f+k)+j .. 10(f+k)+10+j, i.e. true samples 10(f+k)+j-d .. 10(f+k)+10+j-d. It is valid when
+all of those lie in 0..L-1; otherwise the sample index is clamped to that range (the nearest
+stamped sample is repeated, values stay finite) and `imu_valid` is False ("mask" edge
+policy). The positive candidate j = d is the undelayed window and always valid.
+
+A frame range (start, stop) turns a sequence into a sub-sequence of its own: windows,
+IMU samples and hence candidate validity all stay inside frames start..stop-1, so a
+train / validation split by frame range never lets a window (or a candidate) see data of
+the other side.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from dap import geometry
+from dap.data.kitti import KittiSequence, gnss_enu, load_image, load_sequence
+
+FrameRange = tuple[int, int | None]
+EDGE_POLICIES = ("mask",)
+
+
+def window_starts(
+    num_frames: int, seq_len: int = 11, stride: int = 1, start: int = 0, stop: int | None = None
+) -> np.ndarray:
+    """First frames of the windows of `seq_len` frames inside frames start..stop-1."""
+    if seq_len < 2:
+        raise ValueError(f"seq_len must be >= 2, got {seq_len}")
+    if stride < 1:
+        raise ValueError(f"stride must be >= 1, got {stride}")
+    stop = num_frames if stop is None else stop
+    return np.arange(start, stop - seq_len + 1, stride, dtype=np.int64)
+
+
+def eval_window_starts(num_frames: int, seq_len: int = 11) -> np.ndarray:
+    """Evaluation protocol (DESIGN.md section 7): stride 1 over the whole sequence.
+
+    The first window contributes its N poses, every later one its last pose, so these
+    starts cover every frame pair of the sequence exactly once.
+    """
+    return window_starts(num_frames, seq_len, stride=1)
+
+
+def split_frame_range(
+    num_frames: int, val_fraction: float = 0.1, min_frames: int = 0
+) -> tuple[FrameRange, FrameRange]:
+    """(train, val) frame ranges: the last max(ceil(val_fraction * F), min_frames) frames
+    are validation (min_frames = seq_len guarantees at least one validation window)."""
+    if not 0.0 < val_fraction < 1.0:
+        raise ValueError(f"val_fraction must be in (0, 1), got {val_fraction}")
+    val = min(max(math.ceil(val_fraction * num_frames), min_frames), num_frames)
+    cut = num_frames - val
+    return (0, cut), (cut, num_frames)
+
+
+@dataclass(frozen=True)
+class _Segment:
+    """Precomputed per-(sequence, frame range) arrays; frame indices are the sequence's."""
+
+    seq: KittiSequence
+    start: int
+    stop: int
+    starts: np.ndarray  # (W,) window first frames
+    imu: np.ndarray  # (L, 6) float64 true IMU samples of frames start..stop-1
+    gnss: np.ndarray  # (F-1, 4) float32 per pair of the whole sequence
+    gnss_valid: np.ndarray  # (F-1,) bool
+    rel_euler: np.ndarray  # (F-1, 3) float32
+    rel_trans: np.ndarray  # (F-1, 3) float32
+    rel_rot: np.ndarray  # (F-1, 3, 3) float32
+
+
+def _gnss_pairs(seq: KittiSequence) -> tuple[np.ndarray, np.ndarray]:
+    """(F-1, 4) (dx, dy, dz, norm) of consecutive ENU fixes and (F-1,) validity."""
+    pairs = seq.num_frames - 1
+    enu = gnss_enu(seq)
+    if enu is None:
+        return np.zeros((pairs, 4), np.float32), np.zeros(pairs, bool)
+    delta = enu[1:] - enu[:-1]
+    valid = np.isfinite(delta).all(axis=1)
+    feats = np.zeros((pairs, 4), np.float64)
+    feats[valid, :3] = delta[valid]
+    feats[valid, 3] = np.linalg.norm(delta[valid], axis=1)
+    return feats.astype(np.float32), valid
+
+
+class _ImageCache:
+    """Decoded uint8 (F, H, W, 3) frames of one sequence, filled lazily frame by frame."""
+
+    def __init__(self, paths: list[Path], height: int, width: int, keep: bool):
+        self.paths = paths
+        self.height = height
+        self.width = width
+        self.keep = keep
+        self.frames: np.ndarray | None = None
+        self.loaded: np.ndarray | None = None
+
+    def get(self, indices: np.ndarray) -> np.ndarray:
+        if not self.keep:
+            return np.stack([load_image(self.paths[i], self.height, self.width) for i in indices])
+        if self.frames is None:
+            self.frames = np.zeros((len(self.paths), self.height, self.width, 3), np.uint8)
+            self.loaded = np.zeros(len(self.paths), bool)
+        for i in indices:
+            if not self.loaded[i]:
+                self.frames[i] = load_image(self.paths[i], self.height, self.width)
+                self.loaded[i] = True
+        return self.frames[indices]
+
+
+class WindowDataset(Dataset):
+    """Windows of `seq_len` frames with candidate IMU windows, per docs/CONVENTIONS.md.
+
+    sequences: loaded KittiSequence objects, or pass root + names to load them here.
+    delay: fixed injected IMU delay d (samples; default 0). random_delay: draw d uniformly
+        from [offset_min, offset_max] per item, deterministically from (seed, epoch, index);
+        call set_epoch() each epoch for fresh draws.
+    frame_range: (start, stop) frames applied to every sequence, or {name: (start, stop)};
+        stop is exclusive, None = end of sequence; a mapping must name every sequence.
+    cache_images: keep decoded frames in memory (uint8, per sequence, filled lazily).
+        With DataLoader workers each worker fills its own copy; call preload_images()
+        before creating the loader to share one copy-on-write.
+    """
+
+    def __init__(
+        self,
+        sequences: Sequence[KittiSequence] | KittiSequence | None = None,
+        *,
+        root: Path | str | None = None,
+        names: Sequence[str] | None = None,
+        seq_len: int = 11,
+        imu_per_frame: int = 10,
+        offset_min: int = -25,
+        offset_max: int = 25,
+        height: int = 64,
+        width: int = 128,
+        stride: int = 1,
+        delay: int | None = None,
+        random_delay: bool = False,
+        seed: int = 0,
+        edge: str = "mask",
+        cache_images: bool = True,
+        frame_range: FrameRange | Mapping[str, FrameRange] | None = None,
+    ):
+        self.sequences = _resolve_sequences(sequences, root, names)
+        if offset_min > offset_max:
+            raise ValueError(f"offset_min {offset_min} > offset_max {offset_max}")
+        if edge not in EDGE_POLICIES:
+            raise ValueError(f"edge policy {edge!r} not supported; choose from {EDGE_POLICIES}")
+        if random_delay and delay is not None:
+            raise ValueError("give either a fixed delay or random_delay=True, not both")
+        self.fixed_delay = 0 if delay is None else int(delay)
+        if not random_delay and not offset_min <= self.fixed_delay <= offset_max:
+            raise ValueError(
+                f"delay {self.fixed_delay} outside the candidate shifts [{offset_min}, {offset_max}]"
+            )
+        self.seq_len = seq_len
+        self.imu_per_frame = imu_per_frame
+        self.offset_min = offset_min
+        self.offset_max = offset_max
+        self.height = height
+        self.width = width
+        self.stride = stride
+        self.random_delay = random_delay
+        self.seed = seed
+        self.epoch = 0
+        self.edge = edge
+
+        self.segments = [self._segment(s, _range_for(frame_range, s)) for s in self.sequences]
+        self._caches = [
+            _ImageCache(s.image_paths, height, width, cache_images) for s in self.sequences
+        ]
+        counts = np.array([len(seg.starts) for seg in self.segments], dtype=np.int64)
+        self._cum = np.concatenate([[0], np.cumsum(counts)])
+        if self._cum[-1] == 0:
+            raise ValueError(
+                f"no window of {seq_len} frames fits in sequences "
+                f"{[s.name for s in self.sequences]} with frame range {frame_range}"
+            )
+        # Stamp offsets of every (pair k, candidate j, sample r) relative to the window's
+        # first IMU sample: 10k + j + r. Per item only a scalar is added (vectorised gather).
+        pairs = seq_len - 1
+        k = np.arange(pairs)[:, None, None] * imu_per_frame
+        j = self.shifts[None, :, None]
+        r = np.arange(imu_per_frame + 1)[None, None, :]
+        self._stamp_offsets = (k + j + r).astype(np.int64)
+
+    # -- set-up ------------------------------------------------------------------------
+
+    @property
+    def shifts(self) -> np.ndarray:
+        """Candidate shifts j; candidate index i stands for j = offset_min + i."""
+        return np.arange(self.offset_min, self.offset_max + 1, dtype=np.int64)
+
+    def _segment(self, seq: KittiSequence, frame_range: FrameRange | None) -> _Segment:
+        if seq.imu is None:
+            raise ValueError(f"sequence {seq.name} has no IMU data; windows need IMU")
+        if not seq.has_images:
+            raise ValueError(f"sequence {seq.name} has no images; windows need images")
+        frames = seq.num_frames
+        start, stop = (0, frames) if frame_range is None else frame_range
+        stop = frames if stop is None else stop
+        if not 0 <= start < stop <= frames:
+            raise ValueError(f"frame range ({start}, {stop}) invalid for {seq.name} with {frames} frames")
+        expected = (frames - 1) * self.imu_per_frame + 1
+        if seq.imu.shape[0] != expected:
+            raise ValueError(
+                f"sequence {seq.name}: {seq.imu.shape[0]} IMU rows, expected {expected} "
+                f"for imu_per_frame={self.imu_per_frame}"
+            )
+        imu = seq.imu[start * self.imu_per_frame : (stop - 1) * self.imu_per_frame + 1]
+        rel = geometry.relative_poses(seq.poses)
+        gnss, gnss_valid = _gnss_pairs(seq)
+        return _Segment(
+            seq=seq,
+            start=start,
+            stop=stop,
+            starts=window_starts(frames, self.seq_len, self.stride, start, stop),
+            imu=imu,
+            gnss=gnss,
+            gnss_valid=gnss_valid,
+            rel_euler=geometry.matrix_to_euler(rel[:, :3, :3]).astype(np.float32),
+            rel_trans=rel[:, :3, 3].astype(np.float32),
+            rel_rot=rel[:, :3, :3].astype(np.float32),
+        )
+
+    def set_epoch(self, epoch: int) -> None:
+        """Select the random delays of this epoch (random_delay=True)."""
+        self.epoch = int(epoch)
+
+    def preload_images(self) -> None:
+        """Decode every frame into the cache now (e.g. before forking DataLoader workers)."""
+        for cache, seg in zip(self._caches, self.segments):
+            cache.get(np.arange(seg.start, seg.stop))
+
+    # -- items ---------------------------------------------------------------------------
+
+    def __len__(self) -> int:
+        return int(self._cum[-1])
+
+    def locate(self, index: int) -> tuple[int, int]:
+        """Dataset index -> (segment / sequence position, first frame of the window)."""
+        if index < 0:
+            index += len(self)
+        if not 0 <= index < len(self):
+            raise IndexError(f"window {index} out of range for {len(self)} windows")
+        s = int(np.searchsorted(self._cum, index, side="right")) - 1
+        return s, int(self.segments[s].starts[index - self._cum[s]])
+
+    def delay_for(self, index: int) -> int:
+        """Injected delay of item `index`: fixed, or drawn from (seed, epoch, index)."""
+        if not self.random_delay:
+            return self.fixed_delay
+        rng = np.random.default_rng([self.seed, self.epoch, index])
+        return int(rng.integers(self.offset_min, self.offset_max + 1))
+
+    def candidate_imu(self, segment: int, frame: int, delay: int) -> tuple[np.ndarray, np.ndarray]:
+        """(N, J, R+1, 6) float32 candidate windows and (N, J) validity under `delay`."""
+        seg = self.segments[segment]
+        first = (frame - seg.start) * self.imu_per_frame
+        true = self._stamp_offsets + (first - delay)  # true sample index of each stamp
+        last = seg.imu.shape[0] - 1
+        valid = (true[..., 0] >= 0) & (true[..., -1] <= last)
+        imu = seg.imu[np.clip(true, 0, last)]
+        return imu.astype(np.float32), valid
+
+    def __getitem__(self, index: int) -> dict:
+        s, f = self.locate(index)
+        if index < 0:
+            index += len(self)
+        seg = self.segments[s]
+        d = self.delay_for(index)
+        imu, imu_valid = self.candidate_imu(s, f, d)
+        frames = np.arange(f, f + self.seq_len)
+        images = self._caches[s].get(frames)  # (S, H, W, 3) uint8
+        images = images.transpose(0, 3, 1, 2).astype(np.float32) / 255.0
+        pairs = slice(f, f + self.seq_len - 1)
+        return {
+            "images": torch.from_numpy(np.ascontiguousarray(images)),
+            "imu": torch.from_numpy(imu),
+            "imu_valid": torch.from_numpy(imu_valid),
+            "gnss": torch.from_numpy(seg.gnss[pairs].copy()),
+            "gnss_valid": torch.from_numpy(seg.gnss_valid[pairs].copy()),
+            "rel_euler": torch.from_numpy(seg.rel_euler[pairs].copy()),
+            "rel_trans": torch.from_numpy(seg.rel_trans[pairs].copy()),
+            "rel_rot": torch.from_numpy(seg.rel_rot[pairs].copy()),
+            "shift_index": torch.full((self.seq_len - 1,), d - self.offset_min, dtype=torch.int64),
+            "delay": torch.tensor(d, dtype=torch.int64),
+            "frame_index": torch.tensor(f, dtype=torch.int64),
+            "sequence": seg.seq.name,
+        }
+
+
+def _resolve_sequences(
+    sequences: Sequence[KittiSequence] | KittiSequence | None,
+    root: Path | str | None,
+    names: Sequence[str] | None,
+) -> list[KittiSequence]:
+    if sequences is not None and (root is not None or names is not None):
+        raise ValueError("give either sequences or root + names, not both")
+    if sequences is None:
+        if root is None or names is None:
+            raise ValueError("give sequences, or root and names to load")
+        return [load_sequence(root, n) for n in names]
+    if isinstance(sequences, KittiSequence):
+        return [sequences]
+    out = list(sequences)
+    if not out:
+        raise ValueError("no sequences given")
+    return out
+
+
+def _range_for(
+    frame_range: FrameRange | Mapping[str, FrameRange] | None, seq: KittiSequence
+) -> FrameRange | None:
+    if frame_range is None:
+        return None
+    if isinstance(frame_range, Mapping):
+        # A sequence missing from the mapping is an error rather than "whole sequence":
+        # silently using all frames could put validation frames into training.
+        if seq.name not in frame_range:
+            raise ValueError(f"frame_range has no entry for sequence {seq.name}")
+        return frame_range[seq.name]
+    return frame_range
+
+
+def train_val_split(
+    sequences: Sequence[KittiSequence] | KittiSequence,
+    val_fraction: float = 0.1,
+    **dataset_kwargs,
+) -> tuple[WindowDataset, WindowDataset]:
+    """(train, val) datasets: the last val_fraction of each sequence's frames is validation.
+
+    Each sequence gives validation at least seq_len frames (one window) so that short
+    sequences are represented on both sides.
+
+    Both datasets are built from the same sequences with disjoint frame ranges, so no
+    window (nor any of its IMU candidates) crosses the split. dataset_kwargs go to both
+    WindowDatasets (delay, sizes, ...); pass e.g. random_delay only where wanted by
+    building the datasets yourself from split_frame_range().
+    """
+    seqs = [sequences] if isinstance(sequences, KittiSequence) else list(sequences)
+    names = [s.name for s in seqs]
+    if len(set(names)) != len(names):
+        raise ValueError(f"duplicate sequence names {names}: frame ranges are keyed by name")
+    train_ranges: dict[str, FrameRange] = {}
+    val_ranges: dict[str, FrameRange] = {}
+    if "frame_range" in dataset_kwargs:
+        raise ValueError("train_val_split sets frame_range itself")
+    seq_len = dataset_kwargs.get("seq_len", 11)
+    for seq in seqs:
+        train_ranges[seq.name], val_ranges[seq.name] = split_frame_range(
+            seq.num_frames, val_fraction, min_frames=seq_len
+        )
+    train = WindowDataset(seqs, frame_range=train_ranges, **dataset_kwargs)
+    val = WindowDataset(seqs, frame_range=val_ranges, **dataset_kwargs)
+    return train, val
