@@ -333,7 +333,7 @@ def test_total_loss_perfect_prediction_and_missing_heads():
     batch, _ = _batch(seed=3)
     pose = torch.cat([batch["rel_euler"], batch["rel_trans"]], -1).requires_grad_(True)
     loss, parts = total_loss({"pose": pose}, batch, DEFAULT_LOSS_CFG)
-    assert float(loss) == pytest.approx(0.0, abs=1e-5)
+    assert float(loss.detach()) == pytest.approx(0.0, abs=1e-5)
     assert float(parts["align"]) == 0.0 and "align_v" not in parts
     loss.backward()
     assert torch.isfinite(pose.grad).all()
