@@ -151,20 +151,24 @@ def test_vi_variant(tiny: dict) -> None:
     torch.testing.assert_close(out["pose"], out2["pose"], rtol=0, atol=0)
 
 
-def test_use_dta_off(tiny: dict) -> None:
-    cfg = copy_config(tiny, use_dta=False)
+@pytest.mark.parametrize("modalities", ["VIG", "VI"])
+def test_use_dta_off(tiny: dict, modalities: str) -> None:
+    cfg = copy_config(tiny, use_dta=False, modalities=modalities)
     model = eval_model(cfg)
     assert not any(k.startswith(("dta_v.", "dta_g.")) for k in model.state_dict())
     x = make_inputs(cfg)
     out = model(**x, return_intermediates=True)
-    assert set(out) == {"pose", "visual", "inertial", "gnss", "align_v", "align_g", "fused"}
+    if modalities == "VIG":
+        assert set(out) == {"pose", "visual", "inertial", "gnss", "align_v", "align_g", "fused"}
+        torch.testing.assert_close(out["align_g"], out["align_v"], rtol=0, atol=0)
+    else:
+        assert set(out) == {"pose", "visual", "inertial", "align_v", "fused"}
     assert out["pose"].shape == (2, 10, 6)
     assert out["inertial"].shape[2] == 1
     # Both branches use the shift-0 candidate, and J = 1 input (just that window) is the same.
     i0 = zero_shift_index(cfg)
     ref = model.encode_inertial(x["imu"][:, :, i0:i0 + 1])[:, :, 0]
     torch.testing.assert_close(out["align_v"], ref)
-    torch.testing.assert_close(out["align_g"], ref)
     out1 = model(x["images"], x["imu"][:, :, i0:i0 + 1], x["gnss"])
     torch.testing.assert_close(out1["pose"], out["pose"], rtol=0, atol=0)
     model.train()
