@@ -1,3 +1,14 @@
 //! DAP-Pose inference runtime (see ../shared/DESIGN.md, kept in sync with `python/dap`).
+//!
+//! Numeric core: [`tensor::Tensor`], the ops in [`ops`], weight loading in [`weights`];
+//! docs/RUNTIME.md describes them.
 
+pub mod error;
+pub mod ops;
 pub mod pose;
+pub mod tensor;
+pub mod weights;
+
+pub use error::{Error, Result};
+pub use tensor::Tensor;
+pub use weights::{Scope, WeightError, WeightProblem, Weights, WeightsReport};

@@ -1,0 +1,347 @@
+//! Convolutions as im2col + one `gemm` per image, with bias and activation fused into a
+//! single pass over the output.
+//!
+//! The visual encoder is ~all of the runtime's FLOPs, so this is the hot path: the column
+//! buffer is reused per thread (no allocation per call after the first), im2col fills it
+//! in parallel with slice copies instead of per-element bounds checks, and a 1x1/stride-1
+//! conv skips im2col entirely (its input already is the column matrix).
+
+use std::cell::RefCell;
+
+use rayon::prelude::*;
+
+use crate::error::{Error, Result};
+use crate::ops::activation::Activation;
+use crate::ops::matmul::{matmul_into, RhsLayout};
+use crate::ops::norm::BatchNorm;
+use crate::tensor::Tensor;
+use crate::weights::Scope;
+
+thread_local! {
+    /// Reused im2col buffer; it only grows, to the largest layer seen on this thread.
+    static COLS: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+}
+
+/// Minimum column-matrix size before im2col is split over rayon.
+const PAR_MIN_COLS: usize = 1 << 14;
+
+/// Geometry of a 2-D convolution (dilation 1, groups 1, zero padding).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ConvGeom {
+    pub kernel: [usize; 2],
+    pub stride: [usize; 2],
+    pub padding: [usize; 2],
+}
+
+impl ConvGeom {
+    /// Output (height, width) for an (h, w) input, as torch computes it.
+    pub fn output_hw(&self, h: usize, w: usize) -> Result<(usize, usize)> {
+        let out = |n: usize, k: usize, s: usize, p: usize| -> Option<usize> {
+            let padded = n + 2 * p;
+            if padded < k { None } else { Some((padded - k) / s + 1) }
+        };
+        match (
+            out(h, self.kernel[0], self.stride[0], self.padding[0]),
+            out(w, self.kernel[1], self.stride[1], self.padding[1]),
+        ) {
+            (Some(a), Some(b)) => Ok((a, b)),
+            _ => Err(Error::shape("conv", format!("input {h}x{w} is smaller than the kernel {:?} with padding {:?}", self.kernel, self.padding))),
+        }
+    }
+}
+
+/// Fills `cols` ((C*kh*kw), (ho*wo)) row-major from one image `x` (C, h, w); C is implied
+/// by the length of `cols`.
+fn im2col(x: &[f32], h: usize, w: usize, g: &ConvGeom, ho: usize, wo: usize, cols: &mut [f32]) {
+    let [kh, kw] = g.kernel;
+    let [sh, sw] = g.stride;
+    let [ph, pw] = g.padding;
+    let plane = ho * wo;
+    let fill_row = |r: usize, dst: &mut [f32]| {
+        let ch = r / (kh * kw);
+        let ki = (r / kw) % kh;
+        let kj = r % kw;
+        let src = &x[ch * h * w..(ch + 1) * h * w];
+        // Valid output columns: 0 <= ox*sw + kj - pw < w.
+        let ox_lo = if kj >= pw { 0 } else { (pw - kj).div_ceil(sw) };
+        let ox_hi = if w + pw > kj { ((w + pw - kj - 1) / sw + 1).min(wo) } else { 0 };
+        for (oy, drow) in dst.chunks_exact_mut(wo).enumerate() {
+            let iy = (oy * sh + ki) as isize - ph as isize;
+            if iy < 0 || iy >= h as isize || ox_lo >= ox_hi {
+                drow.fill(0.0);
+                continue;
+            }
+            let srow = &src[iy as usize * w..(iy as usize + 1) * w];
+            drow[..ox_lo].fill(0.0);
+            drow[ox_hi..].fill(0.0);
+            let ix0 = ox_lo * sw + kj - pw;
+            let mid = &mut drow[ox_lo..ox_hi];
+            if sw == 1 {
+                mid.copy_from_slice(&srow[ix0..ix0 + mid.len()]);
+            } else {
+                mid.iter_mut().zip(srow[ix0..].iter().step_by(sw)).for_each(|(d, s)| *d = *s);
+            }
+        }
+    };
+    if cols.len() >= PAR_MIN_COLS {
+        cols.par_chunks_exact_mut(plane).enumerate().for_each(|(r, dst)| fill_row(r, dst));
+    } else {
+        cols.chunks_exact_mut(plane).enumerate().for_each(|(r, dst)| fill_row(r, dst));
+    }
+}
+
+/// Adds the per-channel bias and applies the activation over a (cout, plane) output.
+fn bias_act(out: &mut [f32], plane: usize, bias: Option<&[f32]>, act: Activation) {
+    if bias.is_none() && act == Activation::Identity {
+        return;
+    }
+    let work = |(o, row): (usize, &mut [f32])| {
+        if let Some(b) = bias {
+            let bo = b[o];
+            row.iter_mut().for_each(|v| *v += bo);
+        }
+        act.apply_slice(row);
+    };
+    if out.len() >= PAR_MIN_COLS {
+        out.par_chunks_exact_mut(plane).enumerate().for_each(work);
+    } else {
+        out.chunks_exact_mut(plane).enumerate().for_each(work);
+    }
+}
+
+/// `nn.Conv2d` (groups 1, dilation 1, zero padding), optionally with a folded BatchNorm
+/// and a fused activation.
+#[derive(Clone, Debug)]
+pub struct Conv2d {
+    /// (cout, cin, kh, kw), torch layout; read by gemm as a (cout, cin*kh*kw) matrix.
+    weight: Tensor,
+    bias: Option<Vec<f32>>,
+    geom: ConvGeom,
+    activation: Activation,
+}
+
+impl Conv2d {
+    pub fn new(weight: Tensor, bias: Option<Vec<f32>>, stride: [usize; 2], padding: [usize; 2]) -> Result<Self> {
+        let s = weight.expect_rank("Conv2d::new", 4)?;
+        let (cout, kh, kw) = (s[0], s[2], s[3]);
+        if let Some(b) = &bias {
+            if b.len() != cout {
+                return Err(Error::shape("Conv2d::new", format!("bias {} for {cout} output channels", b.len())));
+            }
+        }
+        if stride.contains(&0) {
+            return Err(Error::invalid("Conv2d::new", "stride 0"));
+        }
+        if kh == 0 || kw == 0 {
+            return Err(Error::invalid("Conv2d::new", "empty kernel"));
+        }
+        Ok(Self { weight, bias, geom: ConvGeom { kernel: [kh, kw], stride, padding }, activation: Activation::Identity })
+    }
+
+    /// Reads `weight` (cout, cin, k, k) and, when `bias`, `bias` (cout,) from `scope`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn load(scope: &Scope, cin: usize, cout: usize, k: usize, stride: usize, padding: usize, bias: bool) -> Result<Self> {
+        let w = scope.get("weight", &[cout, cin, k, k]);
+        let b = if bias { Some(scope.get("bias", &[cout]).into_data()) } else { None };
+        Self::new(w, b, [stride, stride], [padding, padding])
+    }
+
+    /// The conv followed by `bn` as one conv (eval mode): what the runtime does at load.
+    pub fn fold_batch_norm(self, bn: &BatchNorm) -> Result<Self> {
+        let (weight, bias) = bn.fold(&self.weight, self.bias.as_deref())?;
+        Ok(Self { weight, bias: Some(bias), ..self })
+    }
+
+    /// Fuses `act` into the output pass.
+    pub fn with_activation(self, activation: Activation) -> Self {
+        Self { activation, ..self }
+    }
+
+    pub fn in_channels(&self) -> usize {
+        self.weight.shape()[1]
+    }
+    pub fn out_channels(&self) -> usize {
+        self.weight.shape()[0]
+    }
+    pub fn geom(&self) -> ConvGeom {
+        self.geom
+    }
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+    pub fn bias(&self) -> Option<&[f32]> {
+        self.bias.as_deref()
+    }
+
+    /// (B, cin, h, w) -> (B, cout, ho, wo); a rank-3 (cin, h, w) input gives rank 3.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let unbatched = x.rank() == 3;
+        let (b, c, h, w) = match *x.shape() {
+            [c, h, w] => (1, c, h, w),
+            [b, c, h, w] => (b, c, h, w),
+            _ => return Err(Error::shape("Conv2d", format!("input {:?}, expected (B, C, H, W)", x.shape()))),
+        };
+        if c != self.in_channels() {
+            return Err(Error::shape("Conv2d", format!("input {:?} has {c} channels, weight wants {}", x.shape(), self.in_channels())));
+        }
+        let (ho, wo) = self.geom.output_hw(h, w)?;
+        let cout = self.out_channels();
+        let k = c * self.geom.kernel[0] * self.geom.kernel[1];
+        let plane = ho * wo;
+        let mut out = vec![0.0f32; b * cout * plane];
+        let direct = self.geom.kernel == [1, 1] && self.geom.stride == [1, 1] && self.geom.padding == [0, 0];
+        for (img, dst) in x.data().chunks_exact(c * h * w).zip(out.chunks_exact_mut(cout * plane)) {
+            if direct {
+                matmul_into(self.weight.data(), img, dst, cout, k, plane, RhsLayout::RowMajor, false)?;
+            } else {
+                let mut run = |buf: &mut Vec<f32>| -> Result<()> {
+                    if buf.len() < k * plane {
+                        buf.resize(k * plane, 0.0);
+                    }
+                    let cols = &mut buf[..k * plane];
+                    im2col(img, h, w, &self.geom, ho, wo, cols);
+                    matmul_into(self.weight.data(), cols, dst, cout, k, plane, RhsLayout::RowMajor, false)
+                };
+                COLS.with(|cell| match cell.try_borrow_mut() {
+                    Ok(mut buf) => run(&mut buf),
+                    // Re-entered on this thread (a rayon worker that stole another conv
+                    // while waiting inside ours): use a private buffer instead.
+                    Err(_) => run(&mut Vec::new()),
+                })?;
+            }
+            bias_act(dst, plane, self.bias.as_deref(), self.activation);
+        }
+        let shape: Vec<usize> = if unbatched { vec![cout, ho, wo] } else { vec![b, cout, ho, wo] };
+        Tensor::new(out, &shape)
+    }
+}
+
+/// `nn.Conv1d` (groups 1, dilation 1, zero padding): a Conv2d over a height-1 image.
+#[derive(Clone, Debug)]
+pub struct Conv1d {
+    inner: Conv2d,
+}
+
+impl Conv1d {
+    /// `weight` is torch's (cout, cin, k).
+    pub fn new(weight: Tensor, bias: Option<Vec<f32>>, stride: usize, padding: usize) -> Result<Self> {
+        let s = weight.expect_rank("Conv1d::new", 3)?;
+        let shape = [s[0], s[1], 1, s[2]];
+        let w = weight.reshape(&shape)?;
+        Ok(Self { inner: Conv2d::new(w, bias, [1, stride], [0, padding])? })
+    }
+
+    pub fn load(scope: &Scope, cin: usize, cout: usize, k: usize, stride: usize, padding: usize, bias: bool) -> Result<Self> {
+        let w = scope.get("weight", &[cout, cin, k]);
+        let b = if bias { Some(scope.get("bias", &[cout]).into_data()) } else { None };
+        Self::new(w, b, stride, padding)
+    }
+
+    pub fn fold_batch_norm(self, bn: &BatchNorm) -> Result<Self> {
+        Ok(Self { inner: self.inner.fold_batch_norm(bn)? })
+    }
+
+    pub fn with_activation(self, activation: Activation) -> Self {
+        Self { inner: self.inner.with_activation(activation) }
+    }
+
+    pub fn in_channels(&self) -> usize {
+        self.inner.in_channels()
+    }
+    pub fn out_channels(&self) -> usize {
+        self.inner.out_channels()
+    }
+
+    /// Output length for input length `l`.
+    pub fn output_len(&self, l: usize) -> Result<usize> {
+        Ok(self.inner.geom.output_hw(1, l)?.1)
+    }
+
+    /// (B, cin, l) -> (B, cout, lo); a rank-2 (cin, l) input gives rank 2.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (b, c, l, unbatched) = match *x.shape() {
+            [c, l] => (1, c, l, true),
+            [b, c, l] => (b, c, l, false),
+            _ => return Err(Error::shape("Conv1d", format!("input {:?}, expected (B, C, L)", x.shape()))),
+        };
+        let y = self.inner.forward(&x.reshaped(&[b, c, 1, l])?)?;
+        let (cout, lo) = (y.shape()[1], y.shape()[3]);
+        if unbatched { y.reshape(&[cout, lo]) } else { y.reshape(&[b, cout, lo]) }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Direct 7-loop convolution as the reference.
+    fn naive(x: &Tensor, w: &Tensor, bias: Option<&[f32]>, s: [usize; 2], p: [usize; 2]) -> Tensor {
+        let (b, c, h, wd) = (x.shape()[0], x.shape()[1], x.shape()[2], x.shape()[3]);
+        let (co, kh, kw) = (w.shape()[0], w.shape()[2], w.shape()[3]);
+        let ho = (h + 2 * p[0] - kh) / s[0] + 1;
+        let wo = (wd + 2 * p[1] - kw) / s[1] + 1;
+        let mut out = Tensor::zeros(&[b, co, ho, wo]);
+        for n in 0..b {
+            for o in 0..co {
+                for y in 0..ho {
+                    for xx in 0..wo {
+                        let mut acc = bias.map_or(0.0, |b| b[o]);
+                        for ci in 0..c {
+                            for i in 0..kh {
+                                for j in 0..kw {
+                                    let iy = (y * s[0] + i) as isize - p[0] as isize;
+                                    let ix = (xx * s[1] + j) as isize - p[1] as isize;
+                                    if iy >= 0 && ix >= 0 && (iy as usize) < h && (ix as usize) < wd {
+                                        acc += x.data()[((n * c + ci) * h + iy as usize) * wd + ix as usize]
+                                            * w.data()[((o * c + ci) * kh + i) * kw + j];
+                                    }
+                                }
+                            }
+                        }
+                        out.data_mut()[((n * co + o) * ho + y) * wo + xx] = acc;
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    fn pseudo(shape: &[usize], seed: usize) -> Tensor {
+        Tensor::from_fn(shape, |i| (((i * 2654435761 + seed * 97) % 1000) as f32 / 500.0) - 1.0)
+    }
+
+    #[test]
+    fn conv2d_matches_naive_over_geometries() {
+        for &(k, s, p, h, w) in &[(3, 1, 1, 7, 9), (3, 2, 1, 8, 8), (5, 2, 2, 9, 11), (7, 2, 3, 10, 13), (1, 1, 0, 4, 5), (3, 3, 0, 10, 7), (5, 1, 4, 3, 3)] {
+            let x = pseudo(&[2, 3, h, w], 1);
+            let wt = pseudo(&[4, 3, k, k], 2);
+            let bias = vec![0.5, -0.25, 0.0, 1.0];
+            let conv = Conv2d::new(wt.clone(), Some(bias.clone()), [s, s], [p, p]).unwrap();
+            let got = conv.forward(&x).unwrap();
+            let want = naive(&x, &wt, Some(&bias), [s, s], [p, p]);
+            let d = got.max_abs_diff(&want).unwrap();
+            assert!(d < 1e-4, "k{k} s{s} p{p} {h}x{w}: {d}");
+        }
+    }
+
+    #[test]
+    fn conv_rejects_bad_inputs() {
+        let conv = Conv2d::new(Tensor::zeros(&[2, 3, 3, 3]), None, [1, 1], [0, 0]).unwrap();
+        assert!(conv.forward(&Tensor::zeros(&[1, 4, 5, 5])).is_err());
+        assert!(conv.forward(&Tensor::zeros(&[1, 3, 2, 5])).is_err());
+        assert!(conv.forward(&Tensor::zeros(&[3, 5])).is_err());
+        assert!(Conv2d::new(Tensor::zeros(&[2, 3, 3, 3]), Some(vec![0.0]), [1, 1], [0, 0]).is_err());
+        assert!(Conv2d::new(Tensor::zeros(&[2, 3, 3, 3]), None, [0, 1], [0, 0]).is_err());
+    }
+
+    #[test]
+    fn conv1d_is_height_one_conv2d() {
+        let x = pseudo(&[2, 3, 11], 3);
+        let w = pseudo(&[5, 3, 3], 4);
+        let c1 = Conv1d::new(w.clone(), None, 1, 1).unwrap();
+        let got = c1.forward(&x).unwrap();
+        let want = naive(&x.reshaped(&[2, 3, 1, 11]).unwrap(), &w.reshaped(&[5, 3, 1, 3]).unwrap(), None, [1, 1], [0, 1]);
+        assert_eq!(got.shape(), &[2, 5, 11]);
+        assert!(got.max_abs_diff(&want.reshape(&[2, 5, 11]).unwrap()).unwrap() < 1e-5);
+    }
+}

@@ -1,0 +1,566 @@
+//! Loading safetensors weights (DESIGN.md section 6) with precise, collected errors.
+//!
+//! A model is built from many hundred named tensors. Failing at the first bad name would
+//! make a user fix them one rebuild at a time, so module constructors draw tensors from a
+//! [`WeightsReport`], which records every missing, mis-shaped, mis-typed and (at
+//! [`WeightsReport::finish`]) unused tensor and reports them all together by name.
+
+use std::cell::RefCell;
+use std::collections::{BTreeSet, HashMap, HashSet};
+use std::fmt;
+use std::fs::File;
+use std::path::{Path, PathBuf};
+
+use memmap2::Mmap;
+use safetensors::tensor::{Dtype, Metadata, SafeTensorError, SafeTensors, TensorInfo};
+
+use crate::tensor::Tensor;
+
+/// Value of `__metadata__["format"]` in a DAP-Pose weights file.
+pub const FORMAT: &str = "dap-pose";
+/// Major format version this runtime reads (`__metadata__["version"]`, "1" or "1.x").
+pub const FORMAT_VERSION_MAJOR: u64 = 1;
+
+/// One thing wrong with one named tensor.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum WeightProblem {
+    /// The model needs `name` but the file lacks it.
+    Missing { name: String, expected: Vec<usize> },
+    /// The file has `name` with another shape.
+    WrongShape { name: String, expected: Vec<usize>, found: Vec<usize> },
+    /// The file has `name` in another dtype (the runtime reads F32 weights only).
+    WrongDtype { name: String, expected: String, found: String },
+    /// The file has `name` but the model never used it (a config/weights mismatch).
+    Unexpected { name: String, shape: Vec<usize> },
+}
+
+impl WeightProblem {
+    pub fn name(&self) -> &str {
+        match self {
+            WeightProblem::Missing { name, .. }
+            | WeightProblem::WrongShape { name, .. }
+            | WeightProblem::WrongDtype { name, .. }
+            | WeightProblem::Unexpected { name, .. } => name,
+        }
+    }
+}
+
+impl fmt::Display for WeightProblem {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            WeightProblem::Missing { name, expected } => write!(f, "missing: {name} (expected shape {expected:?})"),
+            WeightProblem::WrongShape { name, expected, found } => {
+                write!(f, "wrong shape: {name} is {found:?}, expected {expected:?}")
+            }
+            WeightProblem::WrongDtype { name, expected, found } => {
+                write!(f, "wrong dtype: {name} is {found}, expected {expected}")
+            }
+            WeightProblem::Unexpected { name, shape } => {
+                write!(f, "unexpected (not used by the model): {name} {shape:?}")
+            }
+        }
+    }
+}
+
+/// Why a weights file could not be opened or did not fit the model.
+#[derive(Debug)]
+pub enum WeightError {
+    /// The file could not be opened or mapped (not found, permissions, ...).
+    Io { path: PathBuf, source: std::io::Error },
+    /// Shorter than the 8-byte header length.
+    Truncated { path: PathBuf, len: u64 },
+    /// The declared header length runs past the end of the file (or exceeds safetensors' limit).
+    HeaderLength { path: PathBuf, header_len: u64, file_len: u64 },
+    /// The header is not valid UTF-8 JSON of the safetensors schema.
+    InvalidHeader { path: PathBuf, msg: String },
+    /// Tensor offsets/sizes disagree with the header or the file length (truncated data).
+    InvalidData { path: PathBuf, msg: String },
+    /// `__metadata__` missing, or `format`/`version`/`config` absent or wrong.
+    Metadata { path: PathBuf, msg: String },
+    /// Every per-tensor problem found while building a model, by name.
+    Problems { path: PathBuf, problems: Vec<WeightProblem> },
+}
+
+impl fmt::Display for WeightError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            WeightError::Io { path, source } => write!(f, "cannot read weights file {}: {source}", path.display()),
+            WeightError::Truncated { path, len } => write!(
+                f,
+                "weights file {} is truncated: {len} bytes, shorter than the 8-byte safetensors header length",
+                path.display()
+            ),
+            WeightError::HeaderLength { path, header_len, file_len } => write!(
+                f,
+                "weights file {}: header length {header_len} runs past the end of the file ({file_len} bytes); \
+                 truncated or not a safetensors file",
+                path.display()
+            ),
+            WeightError::InvalidHeader { path, msg } => {
+                write!(f, "weights file {}: invalid safetensors JSON header: {msg}", path.display())
+            }
+            WeightError::InvalidData { path, msg } => {
+                write!(f, "weights file {}: tensor data does not match the header: {msg}", path.display())
+            }
+            WeightError::Metadata { path, msg } => write!(f, "weights file {}: {msg}", path.display()),
+            WeightError::Problems { path, problems } => {
+                write!(f, "weights file {} does not fit the model ({} problems):", path.display(), problems.len())?;
+                for p in problems {
+                    write!(f, "\n  {p}")?;
+                }
+                Ok(())
+            }
+        }
+    }
+}
+
+impl std::error::Error for WeightError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            WeightError::Io { source, .. } => Some(source),
+            _ => None,
+        }
+    }
+}
+
+enum Storage {
+    Mapped(Mmap),
+    Owned(Vec<u8>),
+}
+
+impl Storage {
+    fn bytes(&self) -> &[u8] {
+        match self {
+            Storage::Mapped(m) => m,
+            Storage::Owned(v) => v,
+        }
+    }
+}
+
+/// A parsed safetensors file: the mapped bytes plus its header.
+pub struct Weights {
+    path: PathBuf,
+    storage: Storage,
+    data_start: usize,
+    header: Metadata,
+    config: Option<serde_json::Value>,
+}
+
+impl fmt::Debug for Weights {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "Weights({}, {} tensors)", self.path.display(), self.header.tensors().len())
+    }
+}
+
+fn dtype_name(d: Dtype) -> String {
+    format!("{d:?}")
+}
+
+impl Weights {
+    /// Opens a DAP-Pose weights file: safetensors with `__metadata__` holding
+    /// `format = "dap-pose"`, a supported `version` and the model `config` as JSON.
+    pub fn open(path: impl AsRef<Path>) -> Result<Self, WeightError> {
+        let w = Self::open_any(path)?;
+        w.check_dap_metadata()
+    }
+
+    /// Opens any safetensors file without metadata checks (golden fixtures, tools).
+    pub fn open_any(path: impl AsRef<Path>) -> Result<Self, WeightError> {
+        let path = path.as_ref().to_path_buf();
+        let file = File::open(&path).map_err(|source| WeightError::Io { path: path.clone(), source })?;
+        // SAFETY: the map is read-only; as with every mmap-based loader, a file truncated
+        // or rewritten by another process while mapped is outside what we can guard against.
+        let mmap = unsafe { Mmap::map(&file) }.map_err(|source| WeightError::Io { path: path.clone(), source })?;
+        Self::parse(path, Storage::Mapped(mmap))
+    }
+
+    /// A DAP-Pose weights file held in memory (e.g. embedded or received over the wire).
+    pub fn from_bytes(bytes: Vec<u8>) -> Result<Self, WeightError> {
+        Self::parse(PathBuf::from("<memory>"), Storage::Owned(bytes))?.check_dap_metadata()
+    }
+
+    /// Any safetensors buffer held in memory, without metadata checks.
+    pub fn from_bytes_any(bytes: Vec<u8>) -> Result<Self, WeightError> {
+        Self::parse(PathBuf::from("<memory>"), Storage::Owned(bytes))
+    }
+
+    fn parse(path: PathBuf, storage: Storage) -> Result<Self, WeightError> {
+        let bytes = storage.bytes();
+        let file_len = bytes.len() as u64;
+        // Check the framing ourselves first: safetensors' own errors do not say which bound failed.
+        if bytes.len() < 8 {
+            return Err(WeightError::Truncated { path, len: file_len });
+        }
+        let mut len8 = [0u8; 8];
+        len8.copy_from_slice(&bytes[..8]);
+        let header_len = u64::from_le_bytes(len8);
+        if header_len > file_len - 8 {
+            return Err(WeightError::HeaderLength { path, header_len, file_len });
+        }
+        let (n, header) = match SafeTensors::read_metadata(bytes) {
+            Ok(v) => v,
+            Err(e) => return Err(Self::map_parse_error(path, bytes, header_len as usize, e)),
+        };
+        let mut w = Weights { path, storage, data_start: 8 + n, header, config: None };
+        if let Some(cfg) = w.metadata().and_then(|m| m.get("config")).cloned() {
+            // Parsed here so every consumer sees the same JSON; a bad config is only an
+            // error for `open` (checked there), tools reading raw files may not care.
+            w.config = serde_json::from_str(&cfg).ok();
+        }
+        Ok(w)
+    }
+
+    fn map_parse_error(path: PathBuf, bytes: &[u8], header_len: usize, e: SafeTensorError) -> WeightError {
+        let file_len = bytes.len() as u64;
+        match e {
+            SafeTensorError::HeaderTooSmall => WeightError::Truncated { path, len: file_len },
+            SafeTensorError::HeaderTooLarge | SafeTensorError::InvalidHeaderLength => {
+                WeightError::HeaderLength { path, header_len: header_len as u64, file_len }
+            }
+            SafeTensorError::InvalidHeader => WeightError::InvalidHeader { path, msg: "header is not UTF-8".into() },
+            SafeTensorError::InvalidHeaderStart
+            | SafeTensorError::InvalidHeaderDeserialization
+            | SafeTensorError::JsonError(_) => {
+                // Re-parse to recover serde's line/column message, which safetensors drops.
+                let raw = &bytes[8..8 + header_len];
+                let msg = match serde_json::from_slice::<serde_json::Value>(raw) {
+                    Err(je) => je.to_string(),
+                    Ok(_) => "valid JSON but not a safetensors header (tensor entries need dtype, shape, data_offsets)"
+                        .to_string(),
+                };
+                WeightError::InvalidHeader { path, msg }
+            }
+            SafeTensorError::MetadataIncompleteBuffer => WeightError::InvalidData {
+                path,
+                msg: "the tensor data ends elsewhere than the file does (truncated or padded file)".into(),
+            },
+            SafeTensorError::InvalidOffset(name) => {
+                WeightError::InvalidData { path, msg: format!("tensor {name} has invalid data offsets") }
+            }
+            SafeTensorError::TensorInvalidInfo | SafeTensorError::ValidationOverflow => WeightError::InvalidData {
+                path,
+                msg: "a tensor's byte size disagrees with its dtype and shape".into(),
+            },
+            other => WeightError::InvalidData { path, msg: other.to_string() },
+        }
+    }
+
+    fn check_dap_metadata(self) -> Result<Self, WeightError> {
+        let err = |msg: String| WeightError::Metadata { path: self.path.clone(), msg };
+        let meta = self.metadata().ok_or_else(|| {
+            err(format!("no __metadata__ in the header: not a {FORMAT} export (format, version and config are required)"))
+        })?;
+        match meta.get("format") {
+            None => return Err(err(format!("__metadata__ lacks \"format\" (expected \"{FORMAT}\")"))),
+            Some(f) if f != FORMAT => {
+                return Err(err(format!("__metadata__ format is \"{f}\", expected \"{FORMAT}\"")))
+            }
+            Some(_) => {}
+        }
+        let version = meta.get("version").ok_or_else(|| err("__metadata__ lacks \"version\"".into()))?;
+        let major = version.split('.').next().and_then(|s| s.trim().parse::<u64>().ok());
+        if major != Some(FORMAT_VERSION_MAJOR) {
+            return Err(err(format!(
+                "unsupported format version \"{version}\" (this runtime reads {FORMAT_VERSION_MAJOR}.x)"
+            )));
+        }
+        let cfg = meta.get("config").ok_or_else(|| err("__metadata__ lacks \"config\" (the model config JSON)".into()))?;
+        if let Err(e) = serde_json::from_str::<serde_json::Value>(cfg) {
+            return Err(err(format!("__metadata__ config is not valid JSON: {e}")));
+        }
+        Ok(self)
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// The `__metadata__` string map, if the file has one.
+    pub fn metadata(&self) -> Option<&HashMap<String, String>> {
+        self.header.metadata().as_ref()
+    }
+
+    /// `__metadata__["version"]`.
+    pub fn version(&self) -> Option<&str> {
+        self.metadata().and_then(|m| m.get("version")).map(String::as_str)
+    }
+
+    /// The parsed model config (`__metadata__["config"]`); always present after [`Weights::open`].
+    pub fn config(&self) -> Option<&serde_json::Value> {
+        self.config.as_ref()
+    }
+
+    /// All tensor names, sorted.
+    pub fn names(&self) -> Vec<String> {
+        let mut v: Vec<String> = self.header.tensors().into_keys().collect();
+        v.sort();
+        v
+    }
+
+    pub fn contains(&self, name: &str) -> bool {
+        self.header.info(name).is_some()
+    }
+
+    /// Shape of `name` as stored.
+    pub fn shape_of(&self, name: &str) -> Option<&[usize]> {
+        self.header.info(name).map(|i| i.shape.as_slice())
+    }
+
+    /// Dtype of `name` as stored ("F32", "I64", ...).
+    pub fn dtype_of(&self, name: &str) -> Option<String> {
+        self.header.info(name).map(|i| dtype_name(i.dtype))
+    }
+
+    fn raw(&self, info: &TensorInfo) -> &[u8] {
+        let (s, e) = info.data_offsets;
+        &self.storage.bytes()[self.data_start + s..self.data_start + e]
+    }
+
+    fn problem(&self, p: WeightProblem) -> WeightError {
+        WeightError::Problems { path: self.path.clone(), problems: vec![p] }
+    }
+
+    /// Checks `name` against `shape` and dtype F32 without reading it.
+    fn check(&self, name: &str, shape: &[usize]) -> Result<&TensorInfo, WeightProblem> {
+        let info = self
+            .header
+            .info(name)
+            .ok_or_else(|| WeightProblem::Missing { name: name.into(), expected: shape.to_vec() })?;
+        if info.dtype != Dtype::F32 {
+            return Err(WeightProblem::WrongDtype {
+                name: name.into(),
+                expected: "F32".into(),
+                found: dtype_name(info.dtype),
+            });
+        }
+        if info.shape != shape {
+            return Err(WeightProblem::WrongShape {
+                name: name.into(),
+                expected: shape.to_vec(),
+                found: info.shape.clone(),
+            });
+        }
+        Ok(info)
+    }
+
+    fn decode_f32(&self, info: &TensorInfo) -> Tensor {
+        let data: Vec<f32> = self
+            .raw(info)
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
+        // The header validation guarantees bytes == 4 * prod(shape) for F32.
+        Tensor::new(data, &info.shape).unwrap_or_else(|_| Tensor::zeros(&info.shape))
+    }
+
+    /// The F32 tensor `name`, which must have exactly `shape`.
+    pub fn get(&self, name: &str, shape: &[usize]) -> Result<Tensor, WeightError> {
+        let info = self.check(name, shape).map_err(|p| self.problem(p))?;
+        Ok(self.decode_f32(info))
+    }
+
+    /// The F32 tensor `name` with whatever shape it has (fixtures, inspection).
+    pub fn get_any(&self, name: &str) -> Result<Tensor, WeightError> {
+        let info = self
+            .header
+            .info(name)
+            .ok_or_else(|| self.problem(WeightProblem::Missing { name: name.into(), expected: vec![] }))?;
+        let shape = info.shape.clone();
+        self.get(name, &shape)
+    }
+
+    fn info_of_dtype(&self, name: &str, dtype: Dtype) -> Result<&TensorInfo, WeightError> {
+        let info = self
+            .header
+            .info(name)
+            .ok_or_else(|| self.problem(WeightProblem::Missing { name: name.into(), expected: vec![] }))?;
+        if info.dtype != dtype {
+            return Err(self.problem(WeightProblem::WrongDtype {
+                name: name.into(),
+                expected: dtype_name(dtype),
+                found: dtype_name(info.dtype),
+            }));
+        }
+        Ok(info)
+    }
+
+    /// An I64 tensor (e.g. golden argmax indices) as (values, shape).
+    pub fn get_i64(&self, name: &str) -> Result<(Vec<i64>, Vec<usize>), WeightError> {
+        let info = self.info_of_dtype(name, Dtype::I64)?;
+        let v = self
+            .raw(info)
+            .chunks_exact(8)
+            .map(|c| i64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]))
+            .collect();
+        Ok((v, info.shape.clone()))
+    }
+
+    /// A BOOL tensor (e.g. validity masks) as (values, shape).
+    pub fn get_bool(&self, name: &str) -> Result<(Vec<bool>, Vec<usize>), WeightError> {
+        let info = self.info_of_dtype(name, Dtype::BOOL)?;
+        Ok((self.raw(info).iter().map(|&b| b != 0).collect(), info.shape.clone()))
+    }
+
+    /// A report that checks every tensor of the file for use at [`WeightsReport::finish`].
+    pub fn report(&self) -> WeightsReport<'_> {
+        WeightsReport::new(self)
+    }
+}
+
+#[derive(Default)]
+struct ReportState {
+    used: HashSet<String>,
+    problems: Vec<WeightProblem>,
+}
+
+/// Accumulates weight problems while a model is built; see the module docs.
+///
+/// Getters never fail: on a problem they record it and hand back zeros of the expected
+/// shape so that construction goes on and finds the remaining problems too. Nothing built
+/// from a report may be used before [`WeightsReport::finish`] returned `Ok`.
+pub struct WeightsReport<'w> {
+    weights: &'w Weights,
+    /// Only names under this prefix count as unexpected when unused.
+    unused_prefix: String,
+    state: RefCell<ReportState>,
+}
+
+impl<'w> WeightsReport<'w> {
+    pub fn new(weights: &'w Weights) -> Self {
+        Self::under(weights, "")
+    }
+
+    /// Like [`WeightsReport::new`] but only tensors whose names start with `prefix` must
+    /// be used (building one sub-module from a file that holds several).
+    pub fn under(weights: &'w Weights, prefix: &str) -> Self {
+        Self { weights, unused_prefix: prefix.to_string(), state: RefCell::new(ReportState::default()) }
+    }
+
+    pub fn weights(&self) -> &'w Weights {
+        self.weights
+    }
+
+    /// The root scope (no prefix).
+    pub fn root(&self) -> Scope<'_, 'w> {
+        Scope { report: self, prefix: String::new() }
+    }
+
+    /// A scope whose names are `prefix.name`.
+    pub fn pp(&self, prefix: &str) -> Scope<'_, 'w> {
+        self.root().pp(prefix)
+    }
+
+    fn record(&self, p: WeightProblem) {
+        self.state.borrow_mut().problems.push(p);
+    }
+
+    fn mark(&self, name: &str) {
+        self.state.borrow_mut().used.insert(name.to_string());
+    }
+
+    /// The tensor `name` of exactly `shape`, or zeros of `shape` with the problem recorded.
+    pub fn get(&self, name: &str, shape: &[usize]) -> Tensor {
+        self.mark(name);
+        match self.weights.check(name, shape) {
+            Ok(info) => self.weights.decode_f32(info),
+            Err(p) => {
+                self.record(p);
+                Tensor::zeros(shape)
+            }
+        }
+    }
+
+    /// An optional tensor (e.g. a bias a config may leave out): `None` if absent, else as
+    /// [`WeightsReport::get`].
+    pub fn get_opt(&self, name: &str, shape: &[usize]) -> Option<Tensor> {
+        if self.weights.contains(name) {
+            Some(self.get(name, shape))
+        } else {
+            None
+        }
+    }
+
+    /// Marks `name` used without reading it (e.g. BatchNorm's `num_batches_tracked`).
+    pub fn skip(&self, name: &str) {
+        if self.weights.contains(name) {
+            self.mark(name);
+        }
+    }
+
+    /// Problems so far, not counting unused tensors.
+    pub fn problems(&self) -> Vec<WeightProblem> {
+        self.state.borrow().problems.clone()
+    }
+
+    /// Adds every unused tensor under the prefix as [`WeightProblem::Unexpected`] and
+    /// errors listing all problems, or returns `Ok` if there are none.
+    pub fn finish(self) -> Result<(), WeightError> {
+        let state = self.state.into_inner();
+        let mut problems = state.problems;
+        let unused: BTreeSet<String> = self
+            .weights
+            .names()
+            .into_iter()
+            .filter(|n| n.starts_with(&self.unused_prefix) && !state.used.contains(n))
+            .collect();
+        for name in unused {
+            let shape = self.weights.shape_of(&name).map(<[usize]>::to_vec).unwrap_or_default();
+            problems.push(WeightProblem::Unexpected { name, shape });
+        }
+        if problems.is_empty() {
+            Ok(())
+        } else {
+            Err(WeightError::Problems { path: self.weights.path.clone(), problems })
+        }
+    }
+}
+
+/// A name prefix inside a [`WeightsReport`], as module paths nest in a torch `state_dict`.
+#[derive(Clone)]
+pub struct Scope<'r, 'w> {
+    report: &'r WeightsReport<'w>,
+    prefix: String,
+}
+
+impl<'r, 'w> Scope<'r, 'w> {
+    /// Full name of `leaf` in this scope.
+    pub fn name(&self, leaf: &str) -> String {
+        if self.prefix.is_empty() {
+            leaf.to_string()
+        } else if leaf.is_empty() {
+            self.prefix.clone()
+        } else {
+            format!("{}.{leaf}", self.prefix)
+        }
+    }
+
+    /// A nested scope `self.prefix.sub`.
+    pub fn pp(&self, sub: &str) -> Scope<'r, 'w> {
+        Scope { report: self.report, prefix: self.name(sub) }
+    }
+
+    pub fn prefix(&self) -> &str {
+        &self.prefix
+    }
+
+    pub fn contains(&self, leaf: &str) -> bool {
+        self.report.weights.contains(&self.name(leaf))
+    }
+
+    pub fn get(&self, leaf: &str, shape: &[usize]) -> Tensor {
+        self.report.get(&self.name(leaf), shape)
+    }
+
+    pub fn get_opt(&self, leaf: &str, shape: &[usize]) -> Option<Tensor> {
+        self.report.get_opt(&self.name(leaf), shape)
+    }
+
+    pub fn skip(&self, leaf: &str) {
+        self.report.skip(&self.name(leaf))
+    }
+
+    /// Shape of `leaf` as stored, for modules whose sizes are read from the file.
+    pub fn shape_of(&self, leaf: &str) -> Option<Vec<usize>> {
+        self.report.weights.shape_of(&self.name(leaf)).map(<[usize]>::to_vec)
+    }
+}
