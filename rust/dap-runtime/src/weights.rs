@@ -564,3 +564,7 @@ impl<'r, 'w> Scope<'r, 'w> {
         self.report.weights.shape_of(&self.name(leaf)).map(<[usize]>::to_vec)
     }
 }
+
+#[cfg(test)]
+#[path = "weights_tests.rs"]
+mod tests;
