@@ -24,6 +24,8 @@ from tqdm import tqdm
 from dap import geometry
 from dap.data.kitti import KittiSequence, load_sequence
 from dap.data.windows import WindowDataset
+IMU_RATE_HZ = 100.0  # DESIGN.md section 2: delays are counted in 10 ms IMU samples
+
 from dap.metrics import kitti_errors, plot_trajectory, shift_accuracy, write_kitti_poses, write_tum_poses
 
 
@@ -127,8 +129,10 @@ def evaluate_sequences(
     summary = {
         "delay_samples": delay,
         "sequences": per_seq,
-        "mean_t_rel": float(np.mean([r["t_rel"] for r in per_seq.values()])),
-        "mean_r_rel": float(np.mean([r["r_rel"] for r in per_seq.values()])),
+        # Mean of per-sequence values (as VIO papers report); sequences under 100 m have no
+        # KITTI segment (NaN) and are left out.
+        "mean_t_rel": float(np.nanmean([r["t_rel"] for r in per_seq.values()])),
+        "mean_r_rel": float(np.nanmean([r["r_rel"] for r in per_seq.values()])),
     }
     return summary
 
@@ -182,10 +186,9 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("no --sequences given and the checkpoint records no test split")
     sequences = [load_sequence(args.data, name) for name in names]
     out_dir = args.out or args.checkpoint.parent / "eval"
-    imu_rate = cfg["imu_per_frame"] * 10.0  # IMU samples per second at 10 Hz camera
     results = []
     for delay_s in args.imu_delay:
-        delay = int(round(delay_s * imu_rate))
+        delay = int(round(delay_s * IMU_RATE_HZ))
         if not cfg["offset_min"] <= delay <= cfg["offset_max"]:
             parser.error(f"--imu-delay {delay_s} s = {delay} samples is outside the model's shift range")
         start = time.time()

@@ -34,7 +34,7 @@ from tqdm import tqdm
 
 from dap.config import load_config
 from dap.data.kitti import KittiSequence, load_sequence
-from dap.data.windows import WindowDataset
+from dap.data.windows import WindowDataset, split_frame_range
 from dap.losses import total_loss
 from dap.model import DAPPose, count_parameters
 
@@ -115,7 +115,7 @@ def ensure_default_data(cfg: dict[str, Any], quiet: bool) -> Path:
 def make_windows(
     sequences: list[KittiSequence],
     cfg: dict[str, Any],
-    frame_range: tuple[float, float],
+    frame_range: dict[str, tuple[int, int]],
     random_delay: bool,
     seed: int,
 ) -> WindowDataset:
@@ -328,9 +328,10 @@ def main(argv: list[str] | None = None) -> int:
         run_info["data_generated"] = str(data_root)
     train_seqs = [load_sequence(data_root, n) for n in run_info["train_sequences"]]
     random_delay = bool(cfg["use_dta"])
-    split = 1.0 - run_info["val_fraction"]
-    train_set = make_windows(train_seqs, cfg, (0.0, split), random_delay, seed)
-    val_set = make_windows(train_seqs, cfg, (split, 1.0), random_delay, seed + 1)
+    # Validation = the tail of every training sequence; the test sequences select nothing.
+    ranges = {s.name: split_frame_range(s.num_frames, run_info["val_fraction"], cfg["seq_len"]) for s in train_seqs}
+    train_set = make_windows(train_seqs, cfg, {n: r[0] for n, r in ranges.items()}, random_delay, seed)
+    val_set = make_windows(train_seqs, cfg, {n: r[1] for n, r in ranges.items()}, random_delay, seed + 1)
 
     if ddp.main:
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -341,11 +342,13 @@ def main(argv: list[str] | None = None) -> int:
     optimizer = torch.optim.AdamW(model.parameters(), lr=tcfg["lr"], weight_decay=tcfg.get("weight_decay", 0.01))
     scheduler = torch.optim.lr_scheduler.CosineAnnealingWarmRestarts(optimizer, T_0=tcfg["restart_period"])
     start_epoch, skip_batches, global_step, best_val = 0, 0, 0, math.inf
+    resumed_sums: tuple[dict[str, float], int] = ({}, 0)
     if resume_state is not None:
         model.load_state_dict(resume_state["model"])
         optimizer.load_state_dict(resume_state["optimizer"])
         scheduler.load_state_dict(resume_state["scheduler"])
         start_epoch, skip_batches = resume_state["epoch"], resume_state["batches_done"]
+        resumed_sums = (dict(resume_state.get("epoch_sums", {})), int(resume_state.get("epoch_count", 0)))
         global_step, best_val = resume_state["global_step"], resume_state["best_val"]
         set_rng_state(resume_state["rng"][ddp.rank] if ddp.world > 1 else resume_state["rng"][0])
         if ddp.main:
@@ -356,7 +359,8 @@ def main(argv: list[str] | None = None) -> int:
 
     per_rank_batch = max(1, tcfg["batch_size"] // ddp.world)
     sampler = DistributedSampler(train_set, num_replicas=ddp.world, rank=ddp.rank, shuffle=True, seed=seed, drop_last=True)
-    val_loader = DataLoader(val_set, batch_size=per_rank_batch, shuffle=False, num_workers=args.workers)
+    val_loader = DataLoader(val_set, batch_size=per_rank_batch, shuffle=False, num_workers=args.workers,
+                            generator=torch.Generator().manual_seed(seed))
     steps_per_epoch = len(sampler) // per_rank_batch + (1 if len(sampler) % per_rank_batch else 0)
     metrics_csv = run_dir / "metrics.csv"
     if ddp.main:
@@ -365,7 +369,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{len(train_set)} train / {len(val_set)} val windows, {ddp.world} process(es), run folder {run_dir}"
         )
 
-    def checkpoint(epoch: int, batches_done: int, name: str = "last.pt") -> None:
+    def checkpoint(epoch: int, batches_done: int, name: str = "last.pt", running: tuple[dict, int] = ({}, 0)) -> None:
         # Every rank's RNG state is gathered so a resumed DDP run continues each rank exactly.
         states = [rng_state()]
         if ddp.world > 1:
@@ -387,6 +391,9 @@ def main(argv: list[str] | None = None) -> int:
                     "global_step": global_step,
                     "best_val": best_val,
                     "rng": states,
+                    # The partial epoch's loss sums, so a resumed epoch logs the same means.
+                    "epoch_sums": running[0],
+                    "epoch_count": running[1],
                 },
             )
 
@@ -397,10 +404,13 @@ def main(argv: list[str] | None = None) -> int:
         batches = epoch_batches(sampler, per_rank_batch, epoch, skip_batches)
         done_before = skip_batches
         skip_batches = 0
-        loader = DataLoader(train_set, batch_sampler=batches, num_workers=args.workers)
+        # A private generator: creating a DataLoader iterator draws a seed from the global
+        # RNG otherwise, which would shift dropout / Gumbel noise after a mid-epoch resume.
+        loader = DataLoader(train_set, batch_sampler=batches, num_workers=args.workers,
+                            generator=torch.Generator().manual_seed(seed + epoch))
         net.train()
-        sums: dict[str, float] = {}
-        count = 0
+        sums, count = resumed_sums
+        resumed_sums = ({}, 0)
         bar = tqdm(loader, desc=f"epoch {epoch + 1}/{tcfg['epochs']}", disable=args.quiet or not ddp.main, initial=done_before, total=steps_per_epoch)
         for i, batch in enumerate(bar, start=done_before):
             batch = to_device(batch, device)
@@ -411,15 +421,15 @@ def main(argv: list[str] | None = None) -> int:
             optimizer.step()
             scheduler.step(epoch + (i + 1) / steps_per_epoch)
             global_step += 1
-            for k, v in {"loss": float(loss), **parts}.items():
+            for k, v in {"loss": float(loss.detach()), **parts}.items():
                 sums[k] = sums.get(k, 0.0) + v
             count += 1
-            bar.set_postfix(loss=f"{float(loss):.4f}")
+            bar.set_postfix(loss=f"{float(loss.detach()):.4f}")
             if args.checkpoint_every and global_step % args.checkpoint_every == 0:
-                checkpoint(epoch, i + 1)
+                checkpoint(epoch, i + 1, running=(sums, count))
             if args.max_steps and global_step >= args.max_steps:
                 stopped = True
-                checkpoint(epoch, i + 1)
+                checkpoint(epoch, i + 1, running=(sums, count))
                 break
         if stopped:
             break

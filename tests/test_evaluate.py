@@ -1,0 +1,77 @@
+"""Evaluation protocol: stride-1 causal sliding windows composed into a trajectory."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import make_kitti_sequence
+from dap import geometry
+from dap.config import load_config
+from dap.data.kitti import load_sequence
+from dap.evaluate import constant_velocity_errors, evaluate_sequences, mean_motion, predict_sequence
+
+
+class ReplayModel(torch.nn.Module):
+    """Returns the ground-truth relative poses of the window it is shown, in call order.
+
+    Pairs other than the newest are corrupted in every window after the first: the protocol
+    must only use each later window's newest pair, so the trajectory must stay exact.
+    """
+
+    def __init__(self, relative: np.ndarray, n_pairs: int, shift_index: int) -> None:
+        super().__init__()
+        self.relative = torch.tensor(relative, dtype=torch.float32)
+        self.n_pairs = n_pairs
+        self.shift_index = shift_index
+        self.window = 0
+
+    def forward(self, images, imu, gnss, imu_valid=None):  # noqa: ANN001 - mimics DAPPose
+        batch = images.shape[0]
+        poses = torch.stack([self.relative[w : w + self.n_pairs] for w in range(self.window, self.window + batch)])
+        poses[1 if self.window == 0 else 0 :, :-1] += 1.0
+        self.window += batch
+        shift = torch.full((batch, self.n_pairs), self.shift_index, dtype=torch.int64)
+        return {"pose": poses, "shift_v": shift, "shift_g": shift}
+
+
+@pytest.fixture(scope="module")
+def sequence(tmp_path_factory: pytest.TempPathFactory):
+    # ~8 m/s for 15 s: 120 m, long enough for the 100 m KITTI segments.
+    root = make_kitti_sequence(tmp_path_factory.mktemp("eval-data"), "00", frames=150, seed=5)
+    return load_sequence(root, "00")
+
+
+def gt_relative(seq) -> np.ndarray:
+    rel = geometry.relative_poses(seq.poses)
+    return np.concatenate([geometry.matrix_to_euler(rel[:, :3, :3]), rel[:, :3, 3]], axis=1)
+
+
+def test_sliding_window_uses_first_window_then_newest_pair(sequence) -> None:
+    cfg = load_config("tiny")
+    model = ReplayModel(gt_relative(sequence), cfg["seq_len"] - 1, shift_index=7 - cfg["offset_min"])
+    pred = predict_sequence(model, sequence, cfg, delay=7, batch_size=4, progress=False)
+    assert pred["relative"].shape == (len(sequence.poses) - 1, 6)
+    np.testing.assert_allclose(pred["poses"], sequence.poses, atol=1e-4)
+    np.testing.assert_array_equal(pred["shift_v"], np.full(len(sequence.poses) - 1, 7.0))
+
+
+def test_evaluate_writes_poses_and_plots(sequence, tmp_path: Path) -> None:
+    cfg = load_config("tiny")
+    model = ReplayModel(gt_relative(sequence), cfg["seq_len"] - 1, shift_index=-cfg["offset_min"])
+    summary = evaluate_sequences(model, [sequence], cfg, delay=0, out_dir=tmp_path, progress=False, tag="_d0")
+    row = summary["sequences"]["00"]
+    assert row["t_rel"] < 1e-3 and row["r_rel"] < 1e-2
+    assert row["shift_v_acc"] == 1.0
+    for name in ("00_d0.txt", "00_d0_tum.txt", "00_d0.png"):
+        assert (tmp_path / name).stat().st_size > 0
+    kitti_rows = np.loadtxt(tmp_path / "00_d0.txt")
+    assert kitti_rows.shape == (len(sequence.poses), 12)
+
+
+def test_constant_velocity_baseline_is_worse_than_truth(sequence) -> None:
+    cv = constant_velocity_errors([sequence], mean_motion([sequence]))
+    assert cv["mean_t_rel"] > 1.0
