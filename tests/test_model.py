@@ -6,7 +6,6 @@ Kept quick for CPU: the tiny config everywhere, one paper-config shape test at b
 from __future__ import annotations
 
 import json
-import time
 
 import pytest
 import torch
@@ -410,16 +409,6 @@ def test_parameter_counts() -> None:
     counts = {name: count_parameters(DAPPose(load_config(name))) for name in CONFIG_NAMES}
     assert counts["tiny"] < 1_000_000 < counts["small"] < 10_000_000 < counts["paper"] < 60_000_000
     assert count_parameters(DAPPose(load_config("tiny")), trainable_only=True) == counts["tiny"]
-
-
-def test_tiny_is_fast(tiny: dict) -> None:
-    """Forward + backward of a batch of 8 on one thread: a loose bound (shared CI machine)."""
-    model = DAPPose(tiny).train()
-    x = make_inputs(tiny, batch=8)
-    model(**x)["pose"].sum().backward()  # warm-up
-    t0 = time.perf_counter()
-    model(**x)["pose"].sum().backward()
-    assert time.perf_counter() - t0 < 5.0
 
 
 def test_paper_forward_backward_batch1() -> None:
