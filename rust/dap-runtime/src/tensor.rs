@@ -124,7 +124,7 @@ impl Tensor {
         }
         if let Some(&i) = infer.first() {
             let known: usize = out.iter().enumerate().filter(|&(j, _)| j != i).map(|(_, &s)| s).product();
-            if known == 0 || self.numel() % known != 0 {
+            if known == 0 || !self.numel().is_multiple_of(known) {
                 return Err(Error::shape(
                     "Tensor::reshape",
                     format!("cannot infer a dimension of {:?} for {} elements", shape, self.numel()),
@@ -144,7 +144,7 @@ impl Tensor {
     /// Number of rows when viewed as (rows, last_dim).
     pub fn num_rows(&self) -> usize {
         let d = self.last_dim();
-        if d == 0 { 0 } else { self.numel() / d }
+        self.numel().checked_div(d).unwrap_or(0)
     }
 
     /// Row `i` of the (rows, last_dim) view.

@@ -40,7 +40,7 @@ fn st_bytes(meta: Option<&[(&str, &str)]>, tensors: &[(&str, &str, &[usize], Vec
         );
     }
     let mut text = serde_json::Value::Object(header).to_string().into_bytes();
-    while text.len() % 8 != 0 {
+    while !text.len().is_multiple_of(8) {
         text.push(b' ');
     }
     let mut out = (text.len() as u64).to_le_bytes().to_vec();
@@ -147,7 +147,8 @@ fn truncated_data() {
 #[test]
 fn metadata_checks() {
     let t = [("x", "F32", &[1usize][..], f32s(&[1.0]))];
-    let cases: Vec<(Option<&[(&str, &str)]>, &str)> = vec![
+    type Meta<'a> = Option<&'a [(&'a str, &'a str)]>;
+    let cases: Vec<(Meta, &str)> = vec![
         (None, "no __metadata__"),
         (Some(&[("version", "1"), ("config", "{}")]), "lacks \"format\""),
         (Some(&[("format", "onnx"), ("version", "1"), ("config", "{}")]), "format is \"onnx\", expected \"dap-pose\""),

@@ -44,8 +44,14 @@ impl AttnMask<'_> {
     }
 }
 
-/// Above this many score entries per head, scores and the weighted sum use gemm.
-const GEMM_MIN_SCORES: usize = 64 * 64;
+/// From this many score entries per head (and at least [`GEMM_MIN_QUERIES`] queries) scores
+/// and the weighted sum use gemm. Measured (`attention_path_timing`, E 128-512): the loop
+/// wins at 10x10 and for single queries (DTA's 1 x 51), gemm from 16x16 on (2x at 51x51).
+const GEMM_MIN_SCORES: usize = 16 * 16;
+const GEMM_MIN_QUERIES: usize = 8;
+
+/// Below this many multiply-adds (rows x Lk x E) the loop path runs serially.
+const PAR_MIN_WORK: usize = 1 << 17;
 
 /// Dot product with 8 independent accumulators so that it vectorises (a plain
 /// `zip().map().sum()` is a serial f32 dependency chain).
@@ -184,40 +190,64 @@ impl MultiheadAttention {
         let hd = e / h;
         let scale = 1.0 / (hd as f32).sqrt();
         let mut ctx = vec![0.0f32; b * lq * e];
-        if lq * lk >= GEMM_MIN_SCORES {
+        if lq >= GEMM_MIN_QUERIES && lq * lk >= GEMM_MIN_SCORES {
             self.attend_gemm(b, lq, lk, q, k, v, mask, key_padding, scale, &mut ctx)?;
         } else {
-            // One task per (batch, query) row of the context: all heads of that row.
-            ctx.par_chunks_exact_mut(e).enumerate().for_each_init(
-                || vec![0.0f32; lk],
-                |scores, (row, out)| {
-                    let (bi, i) = (row / lq, row % lq);
-                    for hi in 0..h {
-                        let c0 = hi * hd;
-                        let qr = &q.0[row * q.1 + q.2 + c0..][..hd];
-                        for (j, s) in scores.iter_mut().enumerate() {
-                            *s = if blocked(&mask, key_padding, bi, i, j, lk) {
-                                f32::NEG_INFINITY
-                            } else {
-                                let kr = &k.0[(bi * lk + j) * k.1 + k.2 + c0..][..hd];
-                                dot(qr, kr) * scale + additive(&mask, i, j)
-                            };
-                        }
-                        softmax_in_place(scores);
-                        let o = &mut out[c0..c0 + hd];
-                        for (j, &p) in scores.iter().enumerate() {
-                            if p != 0.0 {
-                                let vr = &v.0[(bi * lk + j) * v.1 + v.2 + c0..][..hd];
-                                o.iter_mut().zip(vr).for_each(|(a, &x)| *a += p * x);
-                            }
-                        }
-                    }
-                },
-            );
+            self.attend_loop(lq, lk, q, k, v, mask, key_padding, scale, &mut ctx);
         }
         let mut y = vec![0.0f32; b * lq * e];
         linear_rows(&ctx, self.out_proj.weight().data(), self.out_proj.bias(), b * lq, e, e, &mut y)?;
         Tensor::new(y, &[b, lq, e])
+    }
+
+    /// Short-sequence path: dot loops over contiguous head slices, one rayon task per
+    /// (batch, query) row of the context.
+    #[allow(clippy::too_many_arguments)]
+    fn attend_loop(
+        &self,
+        lq: usize,
+        lk: usize,
+        q: (&[f32], usize, usize),
+        k: (&[f32], usize, usize),
+        v: (&[f32], usize, usize),
+        mask: AttnMask,
+        key_padding: Option<&[bool]>,
+        scale: f32,
+        ctx: &mut [f32],
+    ) {
+        let (e, h) = (self.embed, self.heads);
+        let hd = e / h;
+        // A task is one (batch, query) row of the context, all heads of that row.
+        let row_task = |scores: &mut Vec<f32>, (row, out): (usize, &mut [f32])| {
+            let (bi, i) = (row / lq, row % lq);
+            for hi in 0..h {
+                let c0 = hi * hd;
+                let qr = &q.0[row * q.1 + q.2 + c0..][..hd];
+                for (j, s) in scores.iter_mut().enumerate() {
+                    *s = if blocked(&mask, key_padding, bi, i, j, lk) {
+                        f32::NEG_INFINITY
+                    } else {
+                        let kr = &k.0[(bi * lk + j) * k.1 + k.2 + c0..][..hd];
+                        dot(qr, kr) * scale + additive(&mask, i, j)
+                    };
+                }
+                softmax_in_place(scores);
+                let o = &mut out[c0..c0 + hd];
+                for (j, &p) in scores.iter().enumerate() {
+                    if p != 0.0 {
+                        let vr = &v.0[(bi * lk + j) * v.1 + v.2 + c0..][..hd];
+                        o.iter_mut().zip(vr).for_each(|(a, &x)| *a += p * x);
+                    }
+                }
+            }
+        };
+        // Rayon's per-task cost (microseconds) exceeds a small row's work: stay serial then.
+        if ctx.len() * lk >= PAR_MIN_WORK {
+            ctx.par_chunks_exact_mut(e).enumerate().for_each_init(|| vec![0.0f32; lk], row_task);
+        } else {
+            let mut scores = vec![0.0f32; lk];
+            ctx.chunks_exact_mut(e).enumerate().for_each(|t| row_task(&mut scores, t));
+        }
     }
 
     /// Long-sequence path: per (batch, head) copy q/k/v heads contiguous, S = q k^T by
@@ -344,5 +374,45 @@ mod tests {
         let bad = Tensor::zeros(&[2, 2]);
         assert!(m.self_attention(&Tensor::zeros(&[1, 3, 8]), AttnMask::Additive(&bad), None).is_err());
         assert!(MultiheadAttention::new(pseudo(&[24, 8], 1), None, Linear::new(pseudo(&[8, 8], 1), None).unwrap(), 3).is_err());
+    }
+
+    /// Timing of both paths, used to pick GEMM_MIN_SCORES:
+    /// `cargo test -p dap-runtime --release attention_path_timing -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn attention_path_timing() {
+        for &(e, h, lq, lk) in &[
+            (128usize, 4usize, 10usize, 10usize),
+            (512, 8, 10, 10),
+            (128, 4, 1, 51),
+            (512, 8, 1, 51),
+            (128, 4, 16, 16),
+            (128, 4, 32, 32),
+            (128, 4, 51, 51),
+            (256, 8, 64, 64),
+            (512, 8, 256, 256),
+        ] {
+            let m = mha(e, h);
+            let xq = pseudo(&[1, lq, e], 7);
+            let xk = pseudo(&[1, lk, e], 8);
+            let qp = m.project(&xq, 0, e).unwrap();
+            let kv = m.project(&xk, e, 3 * e).unwrap();
+            let (q, k, v) = ((&qp[..], e, 0), (&kv[..], 2 * e, 0), (&kv[..], 2 * e, e));
+            let scale = 1.0 / ((e / h) as f32).sqrt();
+            let mut ctx = vec![0.0f32; lq * e];
+            let reps = 200;
+            let t = std::time::Instant::now();
+            for _ in 0..reps {
+                ctx.fill(0.0);
+                m.attend_loop(lq, lk, q, k, v, AttnMask::None, None, scale, &mut ctx);
+            }
+            let t_loop = t.elapsed().as_secs_f64() / reps as f64;
+            let t = std::time::Instant::now();
+            for _ in 0..reps {
+                m.attend_gemm(1, lq, lk, q, k, v, AttnMask::None, None, scale, &mut ctx).unwrap();
+            }
+            let t_gemm = t.elapsed().as_secs_f64() / reps as f64;
+            println!("E={e} H={h} Lq={lq} Lk={lk}: loop {:.1} us, gemm {:.1} us", t_loop * 1e6, t_gemm * 1e6);
+        }
     }
 }

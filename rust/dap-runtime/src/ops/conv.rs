@@ -12,7 +12,7 @@ use rayon::prelude::*;
 
 use crate::error::{Error, Result};
 use crate::ops::activation::Activation;
-use crate::ops::matmul::{matmul_into, RhsLayout};
+use crate::ops::matmul::matmul_strided;
 use crate::ops::norm::BatchNorm;
 use crate::tensor::Tensor;
 use crate::weights::Scope;
@@ -50,13 +50,17 @@ impl ConvGeom {
     }
 }
 
-/// Fills `cols` ((C*kh*kw), (ho*wo)) row-major from one image `x` (C, h, w); C is implied
-/// by the length of `cols`.
-fn im2col(x: &[f32], h: usize, w: usize, g: &ConvGeom, ho: usize, wo: usize, cols: &mut [f32]) {
+/// Fills `cols` ((C*kh*kw), ((oy1-oy0)*wo)) row-major from one image `x` (C, h, w): the
+/// columns of output rows `oy0..oy1`. C is implied by the length of `cols`.
+#[allow(clippy::too_many_arguments)]
+fn im2col(x: &[f32], h: usize, w: usize, g: &ConvGeom, oy0: usize, oy1: usize, wo: usize, cols: &mut [f32], parallel: bool) {
     let [kh, kw] = g.kernel;
     let [sh, sw] = g.stride;
     let [ph, pw] = g.padding;
-    let plane = ho * wo;
+    let n = (oy1 - oy0) * wo;
+    if n == 0 {
+        return;
+    }
     let fill_row = |r: usize, dst: &mut [f32]| {
         let ch = r / (kh * kw);
         let ki = (r / kw) % kh;
@@ -65,8 +69,8 @@ fn im2col(x: &[f32], h: usize, w: usize, g: &ConvGeom, ho: usize, wo: usize, col
         // Valid output columns: 0 <= ox*sw + kj - pw < w.
         let ox_lo = if kj >= pw { 0 } else { (pw - kj).div_ceil(sw) };
         let ox_hi = if w + pw > kj { ((w + pw - kj - 1) / sw + 1).min(wo) } else { 0 };
-        for (oy, drow) in dst.chunks_exact_mut(wo).enumerate() {
-            let iy = (oy * sh + ki) as isize - ph as isize;
+        for (idx, drow) in dst.chunks_exact_mut(wo).enumerate() {
+            let iy = ((oy0 + idx) * sh + ki) as isize - ph as isize;
             if iy < 0 || iy >= h as isize || ox_lo >= ox_hi {
                 drow.fill(0.0);
                 continue;
@@ -83,30 +87,96 @@ fn im2col(x: &[f32], h: usize, w: usize, g: &ConvGeom, ho: usize, wo: usize, col
             }
         }
     };
-    if cols.len() >= PAR_MIN_COLS {
-        cols.par_chunks_exact_mut(plane).enumerate().for_each(|(r, dst)| fill_row(r, dst));
+    if parallel && cols.len() >= PAR_MIN_COLS {
+        cols.par_chunks_exact_mut(n).enumerate().for_each(|(r, dst)| fill_row(r, dst));
     } else {
-        cols.chunks_exact_mut(plane).enumerate().for_each(|(r, dst)| fill_row(r, dst));
+        cols.chunks_exact_mut(n).enumerate().for_each(|(r, dst)| fill_row(r, dst));
     }
 }
 
-/// Adds the per-channel bias and applies the activation over a (cout, plane) output.
-fn bias_act(out: &mut [f32], plane: usize, bias: Option<&[f32]>, act: Activation) {
+/// A raw output pointer shared by conv tasks that write disjoint column blocks.
+#[derive(Clone, Copy)]
+struct OutPtr(*mut f32);
+// SAFETY: tasks write disjoint elements (see `Conv2d::forward`); the pointee outlives them.
+unsafe impl Send for OutPtr {}
+unsafe impl Sync for OutPtr {}
+
+impl OutPtr {
+    /// Via a method so closures capture the `Send` wrapper, not its raw field.
+    fn at(self, offset: usize) -> *mut f32 {
+        self.0.wrapping_add(offset)
+    }
+}
+
+/// Adds the per-channel bias and applies the activation to `n` columns of each of the
+/// `cout` rows at `dst + o * plane`.
+///
+/// # Safety
+/// As [`matmul_strided`]'s `dst`: valid, and exclusively this call's, for those elements.
+#[allow(clippy::too_many_arguments)]
+unsafe fn bias_act(dst: OutPtr, plane: usize, cout: usize, n: usize, bias: Option<&[f32]>, act: Activation, parallel: bool) {
     if bias.is_none() && act == Activation::Identity {
         return;
     }
-    let work = |(o, row): (usize, &mut [f32])| {
+    let work = |o: usize| {
+        // SAFETY: row o's n elements are inside this call's exclusive region.
+        let row = unsafe { std::slice::from_raw_parts_mut(dst.at(o * plane), n) };
         if let Some(b) = bias {
             let bo = b[o];
             row.iter_mut().for_each(|v| *v += bo);
         }
         act.apply_slice(row);
     };
-    if out.len() >= PAR_MIN_COLS {
-        out.par_chunks_exact_mut(plane).enumerate().for_each(work);
+    if parallel && cout * n >= PAR_MIN_COLS {
+        (0..cout).into_par_iter().for_each(work);
     } else {
-        out.chunks_exact_mut(plane).enumerate().for_each(work);
+        (0..cout).for_each(work);
     }
+}
+
+/// Runs `f` on this thread's reused column buffer, at least `len` long.
+fn with_cols<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
+    let mut f = Some(f);
+    let mut run = |buf: &mut Vec<f32>| {
+        if buf.len() < len {
+            buf.resize(len, 0.0);
+        }
+        (f.take().expect("called once"))(&mut buf[..len])
+    };
+    COLS.with(|cell| match cell.try_borrow_mut() {
+        Ok(mut buf) => run(&mut buf),
+        // Re-entered on this thread (a rayon worker that stole another conv while
+        // waiting inside ours): use a private buffer instead.
+        Err(_) => run(&mut Vec::new()),
+    })
+}
+
+/// A column block holds at most this many floats (4 MiB), so that im2col's output is still
+/// in cache when gemm reads it, and the buffer stays small for big images.
+const COL_BLOCK_FLOATS: usize = 1 << 20;
+/// Blocks narrower than this make gemm repack the weights too often.
+const MIN_BLOCK_COLS: usize = 2048;
+/// Row blocking (and image-parallel tasks) only pays off for a short reduction: with
+/// `k = cin*kh*kw` above this, one rayon-parallel gemm per image is faster. Measured with
+/// `conv_timing` (paper sizes, 2 cores): k = 294 (conv1) 26 ms blocked vs 44 ms whole;
+/// k = 1600 (conv2) 79 ms blocked vs 59 ms whole; k >= 2304 equal.
+const BLOCK_MAX_K: usize = 1024;
+
+#[cfg(test)]
+static SINGLE_BLOCK: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Output rows per block for a (k, ho*wo) column matrix and a batch of `b` images.
+fn rows_per_block(k: usize, ho: usize, wo: usize, b: usize) -> usize {
+    #[cfg(test)]
+    if SINGLE_BLOCK.load(std::sync::atomic::Ordering::Relaxed) {
+        return ho.max(1);
+    }
+    let threads = rayon::current_num_threads().max(1);
+    let plane = ho * wo;
+    let max_cols = (COL_BLOCK_FLOATS / k.max(1)).max(MIN_BLOCK_COLS);
+    // Enough blocks for every thread when the batch alone does not provide them.
+    let target = if b >= 2 * threads { max_cols } else { plane.div_ceil(2 * threads / b.max(1)).clamp(MIN_BLOCK_COLS, max_cols) };
+    (target / wo.max(1)).clamp(1, ho.max(1))
 }
 
 /// `nn.Conv2d` (groups 1, dilation 1, zero padding), optionally with a folded BatchNorm
@@ -190,26 +260,42 @@ impl Conv2d {
         let plane = ho * wo;
         let mut out = vec![0.0f32; b * cout * plane];
         let direct = self.geom.kernel == [1, 1] && self.geom.stride == [1, 1] && self.geom.padding == [0, 0];
-        for (img, dst) in x.data().chunks_exact(c * h * w).zip(out.chunks_exact_mut(cout * plane)) {
-            if direct {
-                matmul_into(self.weight.data(), img, dst, cout, k, plane, RhsLayout::RowMajor, false)?;
-            } else {
-                let mut run = |buf: &mut Vec<f32>| -> Result<()> {
-                    if buf.len() < k * plane {
-                        buf.resize(k * plane, 0.0);
-                    }
-                    let cols = &mut buf[..k * plane];
-                    im2col(img, h, w, &self.geom, ho, wo, cols);
-                    matmul_into(self.weight.data(), cols, dst, cout, k, plane, RhsLayout::RowMajor, false)
-                };
-                COLS.with(|cell| match cell.try_borrow_mut() {
-                    Ok(mut buf) => run(&mut buf),
-                    // Re-entered on this thread (a rayon worker that stole another conv
-                    // while waiting inside ours): use a private buffer instead.
-                    Err(_) => run(&mut Vec::new()),
-                })?;
+        // Work is split into tasks = (image, block of output rows); each task im2cols its
+        // block into a thread-local buffer, gemms it straight into the output columns of
+        // that block and applies bias + activation there. Small-k convs run the tasks on
+        // rayon; large-k convs (and a single task) run images in turn and let im2col and
+        // gemm parallelise internally.
+        let blocked = direct || k <= BLOCK_MAX_K;
+        let rb = if blocked && !direct { rows_per_block(k, ho, wo, b) } else { ho };
+        let nblocks = ho.div_ceil(rb).max(1);
+        let tasks = b * nblocks;
+        let out_ptr = OutPtr(out.as_mut_ptr());
+        let (weight, geom, bias, act) = (self.weight.data(), &self.geom, self.bias.as_deref(), self.activation);
+        let run_task = |t: usize, parallel: bool| -> Result<()> {
+            let (bi, blk) = (t / nblocks, t % nblocks);
+            let (oy0, oy1) = (blk * rb, ((blk + 1) * rb).min(ho));
+            let n = (oy1 - oy0) * wo;
+            let img = &x.data()[bi * c * h * w..(bi + 1) * c * h * w];
+            // SAFETY: task t owns columns [oy0*wo, oy1*wo) of the cout rows of image bi:
+            // disjoint from every other task and inside `out`, which outlives the tasks.
+            unsafe {
+                let dst = OutPtr(out_ptr.at(bi * cout * plane + oy0 * wo));
+                if direct {
+                    matmul_strided(weight, &img[oy0 * wo..], plane, dst.at(0), plane, cout, k, n)?;
+                } else {
+                    with_cols(k * n, |cols| {
+                        im2col(img, h, w, geom, oy0, oy1, wo, cols, parallel);
+                        matmul_strided(weight, cols, n, dst.at(0), plane, cout, k, n)
+                    })?;
+                }
+                bias_act(dst, plane, cout, n, bias, act, parallel);
             }
-            bias_act(dst, plane, self.bias.as_deref(), self.activation);
+            Ok(())
+        };
+        if tasks == 1 || !blocked {
+            (0..tasks).try_for_each(|t| run_task(t, true))?;
+        } else {
+            (0..tasks).into_par_iter().try_for_each(|t| run_task(t, false))?;
         }
         let shape: Vec<usize> = if unbatched { vec![cout, ho, wo] } else { vec![b, cout, ho, wo] };
         Tensor::new(out, &shape)
@@ -325,6 +411,25 @@ mod tests {
     }
 
     #[test]
+    fn conv2d_blocked_rows_match_naive() {
+        // A 4-thread pool makes a single 130x160 image split into row blocks (and the batch
+        // of 3 into per-image tasks), whatever the machine's core count.
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(4).build().unwrap();
+        for &(b, k, s, p) in &[(1, 3, 1, 1), (1, 7, 2, 3), (3, 5, 2, 2), (1, 1, 1, 0)] {
+            let x = pseudo(&[b, 3, 130, 160], 5);
+            let wt = pseudo(&[6, 3, k, k], 6);
+            let bias = vec![0.1, 0.2, -0.3, 0.0, 0.5, -0.5];
+            let conv = Conv2d::new(wt.clone(), Some(bias.clone()), [s, s], [p, p]).unwrap().with_activation(Activation::LeakyRelu(0.1));
+            let (ho, wo) = conv.geom().output_hw(130, 160).unwrap();
+            assert!(k == 1 || b > 1 || pool.install(|| rows_per_block(3 * k * k, ho, wo, b)) < ho);
+            let got = pool.install(|| conv.forward(&x)).unwrap();
+            let want = naive(&x, &wt, Some(&bias), [s, s], [p, p]).map(|v| if v < 0.0 { 0.1 * v } else { v });
+            let d = got.max_abs_diff(&want).unwrap();
+            assert!(d < 1e-4, "b{b} k{k} s{s}: {d}");
+        }
+    }
+
+    #[test]
     fn conv_rejects_bad_inputs() {
         let conv = Conv2d::new(Tensor::zeros(&[2, 3, 3, 3]), None, [1, 1], [0, 0]).unwrap();
         assert!(conv.forward(&Tensor::zeros(&[1, 4, 5, 5])).is_err());
@@ -343,5 +448,48 @@ mod tests {
         let want = naive(&x.reshaped(&[2, 3, 1, 11]).unwrap(), &w.reshaped(&[5, 3, 1, 3]).unwrap(), None, [1, 1], [0, 1]);
         assert_eq!(got.shape(), &[2, 5, 11]);
         assert!(got.max_abs_diff(&want.reshape(&[2, 5, 11]).unwrap()).unwrap() < 1e-5);
+    }
+
+    /// `cargo test -p dap-runtime --release conv_timing -- --ignored --nocapture`: paper-size
+    /// FlowNetS layers, GFLOP/s of the whole forward (im2col + gemm + bias/activation).
+    #[test]
+    #[ignore]
+    fn conv_timing() {
+        // The inertial encoder's batch: N*J = 10*51 windows of 11 samples.
+        for &(cin, cout) in &[(6, 64), (64, 128), (128, 256)] {
+            let x = pseudo(&[510, cin, 11], 1);
+            let conv = Conv1d::new(pseudo(&[cout, cin, 3], 2), Some(vec![0.1; cout]), 1, 1).unwrap();
+            conv.forward(&x).unwrap();
+            let t = std::time::Instant::now();
+            conv.forward(&x).unwrap();
+            let dt = t.elapsed().as_secs_f64();
+            let flops = 2.0 * (510 * cout * cin * 3 * 11) as f64;
+            println!("conv1d 510x{cin}x11 -> {cout}: {:.2} ms ({:.1} GFLOP/s)", dt * 1e3, flops / dt / 1e9);
+        }
+        for &(cin, cout, k, s, h, w) in &[(6, 64, 7, 2, 256, 512), (64, 128, 5, 2, 128, 256), (128, 256, 5, 2, 64, 128), (256, 512, 3, 2, 32, 64), (512, 512, 3, 1, 16, 32)] {
+            let x = pseudo(&[1, cin, h, w], 1);
+            let conv = Conv2d::new(pseudo(&[cout, cin, k, k], 2), Some(vec![0.1; cout]), [s, s], [k / 2, k / 2])
+                .unwrap()
+                .with_activation(Activation::LeakyRelu(0.1));
+            conv.forward(&x).unwrap();
+            // Best of 5 for blocked and single-block (A/B in one process: the machine is shared).
+            let mut best = [f64::MAX; 2];
+            for rep in 0..10 {
+                SINGLE_BLOCK.store(rep % 2 == 1, std::sync::atomic::Ordering::Relaxed);
+                let t = std::time::Instant::now();
+                conv.forward(&x).unwrap();
+                best[rep % 2] = best[rep % 2].min(t.elapsed().as_secs_f64());
+            }
+            SINGLE_BLOCK.store(false, std::sync::atomic::Ordering::Relaxed);
+            let dt = best[0];
+            let (ho, wo) = conv.geom().output_hw(h, w).unwrap();
+            let flops = 2.0 * (cout * cin * k * k * ho * wo) as f64;
+            println!(
+                "{cin}->{cout} k{k} s{s} {h}x{w}: blocked {:.2} ms ({:.1} GFLOP/s), single block {:.2} ms",
+                dt * 1e3,
+                flops / dt / 1e9,
+                best[1] * 1e3
+            );
+        }
     }
 }

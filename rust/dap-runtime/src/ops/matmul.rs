@@ -96,6 +96,64 @@ pub fn matmul_into(
     Ok(())
 }
 
+/// `dst = lhs (m, k) @ rhs (k, n)` where rhs rows are `rhs_rs` apart and dst rows
+/// `dst_rs` apart: lets a conv write one block of output columns in place.
+///
+/// # Safety
+/// `dst` must be valid for writes of `n` elements at `dst + i * dst_rs` for every row
+/// `i < m`, and nothing else may access those elements during the call.
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn matmul_strided(
+    lhs: &[f32],
+    rhs: &[f32],
+    rhs_rs: usize,
+    dst: *mut f32,
+    dst_rs: usize,
+    m: usize,
+    k: usize,
+    n: usize,
+) -> Result<()> {
+    let rhs_needed = if k == 0 || n == 0 { 0 } else { (k - 1) * rhs_rs + n };
+    if lhs.len() != m * k || rhs.len() < rhs_needed || rhs_rs < n {
+        return Err(Error::shape(
+            "matmul",
+            format!("lhs {} (want {m}x{k}), rhs {} (want {k}x{n} with row stride {rhs_rs})", lhs.len(), rhs.len()),
+        ));
+    }
+    if m == 0 || n == 0 {
+        return Ok(());
+    }
+    if k == 0 {
+        for i in 0..m {
+            std::slice::from_raw_parts_mut(dst.add(i * dst_rs), n).fill(0.0);
+        }
+        return Ok(());
+    }
+    // SAFETY: lhs/rhs bounds checked above; dst validity is the caller's contract.
+    gemm::gemm(
+        m,
+        n,
+        k,
+        dst,
+        1,
+        dst_rs as isize,
+        false,
+        lhs.as_ptr(),
+        1,
+        k as isize,
+        rhs.as_ptr(),
+        1,
+        rhs_rs as isize,
+        1.0f32,
+        1.0f32,
+        false,
+        false,
+        false,
+        parallelism(m, n, k),
+    );
+    Ok(())
+}
+
 /// Allocating form of [`matmul_into`].
 pub fn matmul(lhs: &[f32], rhs: &[f32], m: usize, k: usize, n: usize, rhs_layout: RhsLayout) -> Result<Vec<f32>> {
     let mut out = vec![0.0f32; m * n];
