@@ -395,10 +395,26 @@ impl Weights {
         Ok((v, info.shape.clone()))
     }
 
-    /// A BOOL tensor (e.g. validity masks) as (values, shape).
+    /// A BOOL or U8 tensor (validity masks; numpy-side exporters often write bools as
+    /// U8) as (values != 0, shape).
     pub fn get_bool(&self, name: &str) -> Result<(Vec<bool>, Vec<usize>), WeightError> {
-        let info = self.info_of_dtype(name, Dtype::BOOL)?;
+        let info = match self.info_of_dtype(name, Dtype::BOOL) {
+            Ok(i) => i,
+            Err(_) if self.header.info(name).is_some_and(|i| i.dtype == Dtype::U8) => self.info_of_dtype(name, Dtype::U8)?,
+            Err(e) => return Err(e),
+        };
         Ok((self.raw(info).iter().map(|&b| b != 0).collect(), info.shape.clone()))
+    }
+
+    /// An F64 tensor (e.g. golden composed poses) as (values, shape).
+    pub fn get_f64(&self, name: &str) -> Result<(Vec<f64>, Vec<usize>), WeightError> {
+        let info = self.info_of_dtype(name, Dtype::F64)?;
+        let v = self
+            .raw(info)
+            .chunks_exact(8)
+            .map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]))
+            .collect();
+        Ok((v, info.shape.clone()))
     }
 
     /// A report that checks every tensor of the file for use at [`WeightsReport::finish`].

@@ -66,6 +66,25 @@ fn good_file() -> Vec<u8> {
     )
 }
 
+#[test]
+fn fixture_dtypes() {
+    let b = st_bytes(
+        None,
+        &[
+            ("m_bool", "BOOL", &[3], vec![1, 0, 1]),
+            ("m_u8", "U8", &[2], vec![0, 5]),
+            ("poses", "F64", &[2], [1.5f64, -2.0].iter().flat_map(|x| x.to_le_bytes()).collect()),
+        ],
+    );
+    let w = Weights::from_bytes_any(b).unwrap();
+    assert_eq!(w.get_bool("m_bool").unwrap(), (vec![true, false, true], vec![3]));
+    assert_eq!(w.get_bool("m_u8").unwrap(), (vec![false, true], vec![2]));
+    assert_eq!(w.get_f64("poses").unwrap(), (vec![1.5, -2.0], vec![2]));
+    let msg = w.get_bool("poses").unwrap_err().to_string();
+    assert!(msg.contains("wrong dtype: poses is F64, expected BOOL"), "{msg}");
+    assert!(w.get_f64("m_u8").is_err());
+}
+
 fn open_err(tag: &str, bytes: &[u8]) -> String {
     let f = TempFile::new(tag, bytes);
     match Weights::open(&f.0) {
