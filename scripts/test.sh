@@ -11,7 +11,7 @@ echo "== pytest"
 .venv/bin/python -m pytest -q "$@" || status=1
 echo "== cargo test"
 log="$(mktemp)"
-if cargo test --workspace >"$log" 2>&1; then
+if cargo test --release --workspace >"$log" 2>&1; then
     grep -E '^test result' "$log"
 else
     status=1
