@@ -64,6 +64,7 @@ ONNX_CHECK_SEED = 12345
 DEFAULT_ARGMAX_MARGIN = 1e-5
 FIXTURE_ARGMAX_MARGIN = 1e-4
 MAX_INPUT_DRAWS = 200
+MASK_EFFECT_DRAWS = 20
 
 # Step-by-step tensors captured by forward hooks (module name -> golden name), so a parity
 # failure can be pinned to one block. Names that the model lacks are skipped.
@@ -275,9 +276,10 @@ def load_exported(path: str | Path) -> tuple[DAPPose, dict[str, Any]]:
 def edge_validity(cfg: dict[str, Any], batch: int) -> torch.Tensor:
     """(B, N, J) bool imu_valid as windows at the edges of a stream produce them (delay 0).
 
-    Element 0 sits at a sequence start: candidate j of pair k reaches stamps 10k+j ..., so
-    j < -10k is invalid (the first pairs' most negative shifts). Element 1 sits at the end
-    of the stream: windows past sample 10N are invalid (the last pairs' positive shifts).
+    With R = imu_per_frame: element 0 sits at a sequence start, candidate j of pair k
+    starts at stamp R k + j, so j < -R k is invalid (the first pairs' most negative shifts).
+    Element 1 sits at the end of the stream: windows ending past stamp R N are invalid (the
+    last pairs' positive shifts).
     Later elements are all valid. Shift 0 is always valid (CONVENTIONS.md).
     """
     n, r = n_pairs(cfg), int(cfg["imu_per_frame"])
@@ -368,14 +370,17 @@ def draw_inputs(model: DAPPose, batch: int, seed: int, min_margin: float = DEFAU
                 require_mask_effect: bool = False) -> InputDraw:
     """Seeded random inputs whose DTA selections are unambiguous (margin >= min_margin).
 
-    With require_mask_effect, also demand that masking matters: for at least one pair the
+    With require_mask_effect, also try to make masking matter: for at least one pair the
     best raw similarity belongs to an invalid candidate, so a runtime that forgot the mask
-    picks another shift. Draws come one after another from one generator, so the result is
-    a function of (model, batch, seed) only.
+    picks another shift. A trained model may make that rare, so after MASK_EFFECT_DRAWS
+    draws the first draw with a good margin is taken instead (mask_changed says which
+    happened). Draws come one after another from one generator, so the result is a
+    function of (model, batch, seed) only.
     """
     generator = torch.Generator().manual_seed(seed)
     cfg = model.config
     need_mask = require_mask_effect and model.use_dta
+    fallback: InputDraw | None = None
     with reference_mode(model):
         for attempt in range(1, MAX_INPUT_DRAWS + 1):
             inputs = random_inputs(cfg, batch, generator)
@@ -386,11 +391,18 @@ def draw_inputs(model: DAPPose, batch: int, seed: int, min_margin: float = DEFAU
                 margin = min(margin, argmax_margin(out[sim_key], valid))
                 raw_best = out[sim_key].argmax(dim=-1)
                 changed += int((raw_best != out[shift_key]).sum())
-            if margin >= min_margin and (changed > 0 or not need_mask):
-                return InputDraw(inputs, attempt, margin, changed)
-    raise ExportError(f"no input draw in {MAX_INPUT_DRAWS} met argmax margin {min_margin}"
-                      + (" with masking changing an argmax" if need_mask else "")
-                      + "; lower the margin or change the seed")
+            if margin < min_margin:
+                continue
+            draw = InputDraw(inputs, attempt, margin, changed)
+            if changed > 0 or not need_mask:
+                return draw
+            fallback = fallback or draw
+            if attempt >= MASK_EFFECT_DRAWS:
+                return fallback
+    if fallback is not None:
+        return fallback
+    raise ExportError(f"no input draw in {MAX_INPUT_DRAWS} met the DTA argmax margin {min_margin}; "
+                      "lower the margin or change the seed")
 
 
 # ----------------------------------------------------------------------------- ONNX
