@@ -122,18 +122,94 @@ def value_noise(x: np.ndarray, y: np.ndarray, seed: int) -> np.ndarray:
 
 def octave_weight(freq: float, footprint: np.ndarray) -> np.ndarray:
     """1 where a frequency is well resolved, fading to 0 at the footprint's Nyquist limit."""
-    return np.clip(2.0 - 4.0 * freq * footprint, 0.0, 1.0).astype(np.float32)
+    return np.clip(np.float32(2.0) - np.float32(4.0 * freq) * footprint, 0.0, 1.0).astype(np.float32, copy=False)
 
 
-def fbm(x: np.ndarray, y: np.ndarray, seed: int, freqs: tuple[float, ...], footprint: np.ndarray, gain: float = 0.6) -> np.ndarray:
-    """Band-limited fractal noise, zero mean, roughly in [-0.5, 0.5]."""
+# Value noise is sampled from one precomputed periodic tile (64 x 64 lattice cells, 8
+# texels per cell, smoothstep-interpolated) with cv2.remap: several times faster than
+# hashing four lattice corners per sample. Each octave gets its own rotation and offset
+# (from the seed), so the tile's period never shows.
+_TILE_CELLS = 64
+_TILE_RES = 8
+_TILE: np.ndarray | None = None
+
+
+def _noise_tile() -> np.ndarray:
+    global _TILE
+    if _TILE is None:
+        n = _TILE_CELLS * _TILE_RES
+        c = (np.arange(n) + 0.5) / _TILE_RES
+        x, y = np.meshgrid(c, c)
+        xf, yf = np.floor(x), np.floor(y)
+        fx, fy = x - xf, y - yf
+        fx, fy = fx * fx * (3 - 2 * fx), fy * fy * (3 - 2 * fy)
+        ix, iy = xf.astype(np.int64), yf.astype(np.int64)
+
+        def lattice(i, j):
+            return _hash(i % _TILE_CELLS, j % _TILE_CELLS, 0x7111E)
+
+        a = lattice(ix, iy) + (lattice(ix + 1, iy) - lattice(ix, iy)) * fx
+        b = lattice(ix, iy + 1) + (lattice(ix + 1, iy + 1) - lattice(ix, iy + 1)) * fx
+        _TILE = (a + (b - a) * fy).astype(np.float32)
+    return _TILE
+
+
+def _remap_1d(image: np.ndarray, mx: np.ndarray, my: np.ndarray, border: int) -> np.ndarray:
+    """cv2.remap for flat coordinate arrays (reshaped to rows of 1024 so no map side
+    exceeds OpenCV's limits)."""
+    n = mx.size
+    cols = 1024
+    rows = -(-n // cols)
+    pad = rows * cols - n
+    mx = np.concatenate([mx.ravel(), np.zeros(pad, np.float32)]).reshape(rows, cols)
+    my = np.concatenate([my.ravel(), np.zeros(pad, np.float32)]).reshape(rows, cols)
+    out = cv2.remap(image, mx, my, cv2.INTER_LINEAR, borderMode=border)
+    return out.reshape(-1)[:n]
+
+
+def tiled_noise(x: np.ndarray, y: np.ndarray, seed: int, origin: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
+    """Smooth value noise in [0, 1) with unit lattice spacing (from the periodic tile), at
+    the points origin + (x, y). x, y are small float32 offsets; the large origin is folded
+    into the tile's period in float64, so world coordinates of thousands of metres keep
+    their precision and the same world point gives the same value from any origin."""
+    tile = _noise_tile()
+    rng = np.random.default_rng(seed & 0xFFFFFFFF)
+    angle = rng.uniform(0.0, 2.0 * math.pi)
+    off = rng.uniform(0.0, _TILE_CELLS, 2)
+    c, s = math.cos(angle), math.sin(angle)
+    period = float(_TILE_CELLS)
+    u0 = (c * origin[0] - s * origin[1] + off[0]) % period
+    v0 = (s * origin[0] + c * origin[1] + off[1]) % period
+    res = float(_TILE_RES)
+    size = period * res
+    # Texel centres sit at (i + 0.5) / res lattice units.
+    mx = np.float32(c * res) * x - np.float32(s * res) * y + np.float32(u0 * res - 0.5)
+    my = np.float32(s * res) * x + np.float32(c * res) * y + np.float32(v0 * res - 0.5)
+    mx -= np.floor(mx * np.float32(1.0 / size)) * np.float32(size)
+    my -= np.floor(my * np.float32(1.0 / size)) * np.float32(size)
+    return _remap_1d(tile, mx, my, cv2.BORDER_WRAP).reshape(np.shape(x))
+
+
+def fbm(
+    x: np.ndarray,
+    y: np.ndarray,
+    seed: int,
+    freqs: tuple[float, ...],
+    footprint: np.ndarray,
+    gain: float = 0.6,
+    origin: tuple[float, float] = (0.0, 0.0),
+) -> np.ndarray:
+    """Band-limited fractal noise at origin + (x, y), zero mean, roughly in [-0.5, 0.5]."""
+    x = np.asarray(x, np.float32)
+    y = np.asarray(y, np.float32)
     total = np.zeros(np.shape(x), dtype=np.float32)
     amp = 1.0
     norm = 0.0
     for k, f in enumerate(freqs):
         w = octave_weight(f, footprint)
         if np.any(w > 0):
-            total += (amp * w) * (value_noise(x * f, y * f, seed + 101 * k) - 0.5)
+            noise = tiled_noise(x * np.float32(f), y * np.float32(f), seed * 131 + 101 * k, (origin[0] * f, origin[1] * f))
+            total += (amp * w) * (noise - 0.5)
         norm += amp
         amp *= gain
     return total / norm * 2.0
@@ -274,7 +350,8 @@ class WorldConfig:
     view_distance: float = 120.0  # m; nothing farther is drawn (fog reaches full density)
     fog_start: float = 20.0  # m
     fog_scale: float = 90.0  # m
-    object_density: float = 1.0  # multiplies the spacing of objects inverse
+    object_density: float = 1.0  # objects per metre of road, relative to the default
+    objects: bool = True  # False: road, terrain and sky only (tests)
 
 
 @dataclass
@@ -395,6 +472,10 @@ class _ObjectPlacer:
                  CANOPY if hedge else WALL, colour, (0, 0, 0, rng.integers(1 << 20)), clearance=0.5)
         return length + rng.uniform(1.0, 8.0)
 
+    @staticmethod
+    def empty() -> Boxes:
+        return Boxes(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0, int), np.zeros((0, 3), np.float32), np.zeros((0, 4), np.float32))
+
     def place_all(self) -> Boxes:
         road, rng = self.road, self.rng
         # Zones along the road, shared by both sides.
@@ -416,7 +497,7 @@ class _ObjectPlacer:
                     step = self._place(kind, zone, vi, side, edge)
                     s += step / self.density
         if not self.out:
-            return Boxes(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0, int), np.zeros((0, 3), np.float32), np.zeros((0, 4), np.float32))
+            return self.empty()
         center, half, yaw, kind, color, param = zip(*self.out)
         return Boxes(np.array(center), np.array(half), np.array(yaw), np.array(kind), np.array(color, np.float32), np.array(param, np.float32))
 
@@ -452,7 +533,8 @@ def build_world(poses_world: np.ndarray, seed: int, config: WorldConfig | None =
     pos_g = poses_world[:, :3, 3] @ WORLD_TO_RENDER.T
     fwd_g = poses_world[:, :3, 2] @ WORLD_TO_RENDER.T
     road = build_road_map(pos_g, fwd_g, margin=config.view_distance + 40.0)
-    boxes = _ObjectPlacer(road, rng, config.object_density).place_all()
+    placer = _ObjectPlacer(road, rng, config.object_density)
+    boxes = placer.place_all() if config.objects else placer.empty()
     radius = np.hypot(boxes.half[:, 0], boxes.half[:, 1]) if len(boxes) else np.zeros(0)
     index = cKDTree(boxes.center[:, :2]) if len(boxes) else None
     azimuth = rng.uniform(0.0, 2.0 * math.pi)
@@ -517,33 +599,42 @@ class Renderer:
     def _ground(self, origin: np.ndarray, dx: np.ndarray, dy: np.ndarray, dz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Depth of the terrain hit per ray (inf if none within view), and the vertex index.
 
-        The terrain is the tangent plane of the nearest road vertex; starting from the plane
-        under the camera, each iteration re-intersects with the plane of the vertex nearest
-        to the current hit (converges in 2-3 steps on gentle slopes)."""
+        The terrain is the tangent plane of the nearest road vertex. Every ray starts on the
+        plane under the camera; rays whose hit lies nearer to another vertex re-intersect
+        with that vertex's plane, until the vertex no longer changes (2-3 rounds on gentle
+        slopes; only the rays still moving are recomputed)."""
         road = self.world.road
-        far = self.world.config.view_distance
+        far = self.world.config.view_distance * 1.3
+        shape = dx.shape
+        dx, dy, dz = dx.ravel(), dy.ravel(), dz.ravel()
         v0 = int(road.vertex_at(np.array([origin[0]]), np.array([origin[1]]))[0])
-        vi = np.full(dx.shape, v0, np.int32)
-        t = np.full(dx.shape, np.inf)
-        for _ in range(4):
+
+        def intersect(vi, ddx, ddy, ddz):
             g = road.grade[vi]
             bx = g * road.tangent[vi, 0]
             by = g * road.tangent[vi, 1]
             # Plane z = z_i + bx (x - x_i) + by (y - y_i) against the ray origin + t d.
             num = road.z[vi] + bx * (origin[0] - road.xy[vi, 0]) + by * (origin[1] - road.xy[vi, 1]) - origin[2]
-            den = dz - bx * dx - by * dy
+            den = ddz - bx * ddx - by * ddy
             with np.errstate(divide="ignore", invalid="ignore"):
                 t = np.where((den < -1e-6) & (num < 0), num / den, np.inf)
-            t = np.where(t <= far * 1.3, t, np.inf)
-            hit = np.isfinite(t)
-            if not hit.any():
+            return np.where(t <= far, t, np.inf)
+
+        t = intersect(v0, dx, dy, dz)
+        vi = np.full(t.shape, v0, np.int32)
+        active = np.flatnonzero(np.isfinite(t))
+        for _ in range(4):
+            if active.size == 0:
                 break
-            vi_new = vi.copy()
-            vi_new[hit] = road.vertex_at(origin[0] + t[hit] * dx[hit], origin[1] + t[hit] * dy[hit])
-            if np.array_equal(vi_new, vi):
-                break
-            vi = vi_new
-        return t, vi
+            ta = t[active]
+            hit = np.isfinite(ta)
+            active, ta = active[hit], ta[hit]
+            new = road.vertex_at(origin[0] + ta * dx[active], origin[1] + ta * dy[active])
+            moved = new != vi[active]
+            active = active[moved]
+            vi[active] = new[moved]
+            t[active] = intersect(vi[active], dx[active], dy[active], dz[active])
+        return t.reshape(shape), vi.reshape(shape)
 
     def _visible_boxes(self, rot: np.ndarray, origin: np.ndarray) -> np.ndarray:
         world = self.world
@@ -630,12 +721,14 @@ class Renderer:
 
     # ----------------------------------------------------------------- shading
 
-    def _shade_ground(self, x, y, vi, fp, sun_strength) -> np.ndarray:
+    def _shade_ground(self, xr, yr, origin, vi, fp, sun_strength) -> np.ndarray:
+        """Colour of ground points origin + (xr, yr) (offsets from the camera, metres)."""
         road = self.world.road
         seed = self.world.seed
-        d, s, _ = road.coords(x, y, vi)
-        fine = fbm(x, y, seed + 1, (0.7, 2.3, 7.0, 19.0), fp)
-        coarse = fbm(x, y, seed + 2, (0.05, 0.15, 0.4), fp, gain=0.7)
+        d, s, _ = road.coords(origin[0] + xr, origin[1] + yr, vi)
+        o = (float(origin[0]), float(origin[1]))
+        fine = fbm(xr, yr, seed + 1, (0.7, 2.3, 7.0, 19.0), fp, origin=o)
+        coarse = fbm(xr, yr, seed + 2, (0.05, 0.15, 0.4), fp, gain=0.7, origin=o)
         # Asphalt: grey with grain, darker repair patches and a worn lighter wheel track.
         asphalt = 0.33 + 0.10 * fine + 0.08 * coarse
         track = band(np.abs(d - 0.0), 0.55, 1.0, fp) * 0.04
@@ -656,7 +749,7 @@ class Renderer:
         paving = (0.55 + 0.12 * (tile_w * (tile_id - 0.5)) + 0.06 * fine) * joints
         paving = paving[..., None] * np.array([1.0, 0.97, 0.93], np.float32)
         curb_col = (0.68 + 0.05 * fine)[..., None] * np.ones(3, np.float32)
-        grass_n = fbm(x, y, seed + 4, (0.08, 0.3, 1.1, 4.0, 13.0), fp)
+        grass_n = fbm(xr, yr, seed + 4, (0.08, 0.3, 1.1, 4.0, 13.0), fp, origin=o)
         grass = np.stack([0.30 + 0.18 * grass_n + 0.10 * coarse, 0.42 + 0.16 * grass_n, 0.17 + 0.08 * grass_n], -1)
         beyond = band(out, CURB_WIDTH + SIDEWALK_WIDTH, 1e9, fp)
         colour = _mix(colour, curb_col, curb)
@@ -665,16 +758,38 @@ class Renderer:
         light = 0.55 + sun_strength * max(self.world.sun[2], 0.0)
         return colour * np.float32(light)
 
-    def _shade_boxes(self, hx, hy, hz, box_id, face, fp, sun_strength) -> np.ndarray:
+    def _face_light(self, sun_strength: float) -> np.ndarray:
+        """(M, 6) Lambertian sun + ambient (+ a little sky light on top faces) per box face.
+        Face 2a+1 is entered travelling along -axis, i.e. through the + face, whose outward
+        normal is +e_axis (-e_axis for face 2a)."""
+        boxes = self.world.boxes
+        c, s = np.cos(boxes.yaw), np.sin(boxes.yaw)
+        sun = self.world.sun
+        light = np.empty((len(boxes), 6), np.float32)
+        for face in range(6):
+            axis, sign = face // 2, (1.0 if face % 2 == 1 else -1.0)
+            nl = np.zeros(3)
+            nl[axis] = sign
+            nx = c * nl[0] - s * nl[1]
+            ny = s * nl[0] + c * nl[1]
+            lambert = np.maximum(nx * sun[0] + ny * sun[1] + nl[2] * sun[2], 0.0)
+            light[:, face] = 0.55 + 0.1 * nl[2] + sun_strength * lambert
+        return light
+
+    def _shade_boxes(self, rx, ry, rz, origin, box_id, face, fp, sun_strength) -> np.ndarray:
+        """Colour of box points origin + (rx, ry, rz) on faces `face` of boxes `box_id`."""
         boxes = self.world.boxes
         b = box_id
-        c, s = np.cos(boxes.yaw[b]), np.sin(boxes.yaw[b])
-        ex, ey, ez = hx - boxes.center[b, 0], hy - boxes.center[b, 1], hz - boxes.center[b, 2]
+        yaw_c, yaw_s = np.cos(boxes.yaw).astype(np.float32), np.sin(boxes.yaw).astype(np.float32)
+        rel = (boxes.center - origin).astype(np.float32)
+        c, s = yaw_c[b], yaw_s[b]
+        ex, ey, ez = rx - rel[b, 0], ry - rel[b, 1], rz - rel[b, 2]
         lx, ly, lz = c * ex + s * ey, -s * ex + c * ey, ez
-        half = boxes.half[b]
+        half = boxes.half.astype(np.float32)[b]
         axis = face // 2
         # Face coordinates: u along the face, v up from the box's base.
-        u = np.where(axis == 0, ly, lx) + np.where(axis == 0, half[:, 1], half[:, 0])
+        side_x = axis == 0
+        u = np.where(side_x, ly + half[:, 1], lx + half[:, 0])
         v = np.where(axis == 2, ly + half[:, 1], lz + half[:, 2])
         kind = boxes.kind[b]
         base = boxes.color[b]
@@ -700,16 +815,7 @@ class Renderer:
         if other.any():
             colour[other] = base[other] * (0.85 + 0.3 * grain[other])[:, None]
 
-        # Lambertian sun + ambient. Face 2a+1 was entered travelling along -axis, i.e.
-        # through the + face: its outward normal is +e_axis (-e_axis for face 2a).
-        nl = np.zeros((len(b), 3))
-        nl[np.arange(len(b)), axis] = np.where(face % 2 == 1, 1.0, -1.0)
-        nx = c * nl[:, 0] - s * nl[:, 1]
-        ny = s * nl[:, 0] + c * nl[:, 1]
-        sun = self.world.sun
-        lambert = np.maximum(nx * sun[0] + ny * sun[1] + nl[:, 2] * sun[2], 0.0)
-        light = (0.55 + 0.1 * nl[:, 2] + sun_strength * lambert).astype(np.float32)
-        return colour * light[:, None]
+        return colour * self._face_light(sun_strength)[b, face][:, None]
 
     @staticmethod
     def _facade(u, v, axis, fp, base, param, grain, tex_seed) -> np.ndarray:
@@ -769,12 +875,13 @@ class Renderer:
             tg = t_ground[ground]
             cos_inc = np.maximum(np.abs(dz[ground]) / ray_len[ground], 0.02)
             fp = (tg * ray_len[ground] * self.pixel_angle / np.sqrt(cos_inc)).astype(np.float32)
-            colour[ground] = self._shade_ground(origin[0] + tg * dx[ground], origin[1] + tg * dy[ground], vi[ground], fp, sun_strength)
+            colour[ground] = self._shade_ground(tg * dx[ground], tg * dy[ground], origin, vi[ground], fp, sun_strength)
         if boxm.any():
             tb = t_box[boxm]
             fp = (tb * ray_len[boxm] * self.pixel_angle * 1.4).astype(np.float32)
             colour[boxm] = self._shade_boxes(
-                origin[0] + tb * dx[boxm], origin[1] + tb * dy[boxm], origin[2] + tb * dz[boxm], box_id[boxm], face[boxm], fp, sun_strength
+                (tb * dx[boxm]).astype(np.float32), (tb * dy[boxm]).astype(np.float32), (tb * dz[boxm]).astype(np.float32),
+                origin, box_id[boxm], face[boxm], fp, sun_strength,
             )
         if sky.any():
             colour[sky] = self._shade_sky(dx[sky], dy[sky], dz[sky])
