@@ -20,7 +20,6 @@ from dap.data.trajectory import (
     TrajectoryConfig,
     camera_poses_world,
     make_route,
-    simulate_driver,
     trajectory_from_route,
     vehicle_trajectory,
 )

@@ -101,8 +101,8 @@ def _hash(ix: np.ndarray, iy: np.ndarray, seed: int) -> np.ndarray:
     return (h >> np.uint32(8)).astype(np.float32) * np.float32(1.0 / 16777216.0)
 
 
-def value_noise(x: np.ndarray, y: np.ndarray, seed: int) -> np.ndarray:
-    """Smooth value noise in [0, 1) with unit lattice spacing."""
+def value_noise(x: np.ndarray, y: np.ndarray, seed: int, period: int | None = None) -> np.ndarray:
+    """Smooth value noise in [0, 1) with unit lattice spacing (periodic if `period`)."""
     xf = np.floor(x)
     yf = np.floor(y)
     fx = (x - xf).astype(np.float32)
@@ -111,10 +111,12 @@ def value_noise(x: np.ndarray, y: np.ndarray, seed: int) -> np.ndarray:
     iy = yf.astype(np.int64)
     fx = fx * fx * (3.0 - 2.0 * fx)
     fy = fy * fy * (3.0 - 2.0 * fy)
-    n00 = _hash(ix, iy, seed)
-    n10 = _hash(ix + 1, iy, seed)
-    n01 = _hash(ix, iy + 1, seed)
-    n11 = _hash(ix + 1, iy + 1, seed)
+
+    def lattice(i, j):
+        return _hash(i, j, seed) if period is None else _hash(i % period, j % period, seed)
+
+    n00, n10 = lattice(ix, iy), lattice(ix + 1, iy)
+    n01, n11 = lattice(ix, iy + 1), lattice(ix + 1, iy + 1)
     a = n00 + (n10 - n00) * fx
     b = n01 + (n11 - n01) * fx
     return a + (b - a) * fy
@@ -137,20 +139,9 @@ _TILE: np.ndarray | None = None
 def _noise_tile() -> np.ndarray:
     global _TILE
     if _TILE is None:
-        n = _TILE_CELLS * _TILE_RES
-        c = (np.arange(n) + 0.5) / _TILE_RES
+        c = (np.arange(_TILE_CELLS * _TILE_RES) + 0.5) / _TILE_RES
         x, y = np.meshgrid(c, c)
-        xf, yf = np.floor(x), np.floor(y)
-        fx, fy = x - xf, y - yf
-        fx, fy = fx * fx * (3 - 2 * fx), fy * fy * (3 - 2 * fy)
-        ix, iy = xf.astype(np.int64), yf.astype(np.int64)
-
-        def lattice(i, j):
-            return _hash(i % _TILE_CELLS, j % _TILE_CELLS, 0x7111E)
-
-        a = lattice(ix, iy) + (lattice(ix + 1, iy) - lattice(ix, iy)) * fx
-        b = lattice(ix, iy + 1) + (lattice(ix + 1, iy + 1) - lattice(ix, iy + 1)) * fx
-        _TILE = (a + (b - a) * fy).astype(np.float32)
+        _TILE = value_noise(x, y, 0x7111E, period=_TILE_CELLS).astype(np.float32)
     return _TILE
 
 
