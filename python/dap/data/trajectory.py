@@ -14,7 +14,9 @@ Frames
 - nav frame: local level frame, x = initial heading, y = left, z = up (gravity is -z).
 - body (IMU) frame: x forward, y left, z up; R_nav_body = Rz(yaw) Ry(pitch) Rx(roll).
   The vehicle moves along the road tangent; the body additionally pitches with the
-  longitudinal acceleration and rolls with the lateral acceleration (suspension).
+  longitudinal acceleration, rolls with the lateral acceleration (suspension) and heaves,
+  pitches and rolls a little with the road surface (0.8-3 Hz, growing with speed; sized so
+  the IMU's spread matches KITTI's: az std ~0.4 m/s^2, wx/wy std ~0.02-0.03 rad/s).
 The trajectory starts level and on a straight, so camera 0 of frame 0 is level; the
 generator uses that to define the ENU frame of the simulated GNSS.
 """
@@ -55,6 +57,12 @@ class TrajectoryConfig:
     pitch_per_accel: float = 0.005  # rad per m/s^2 (nose dips when braking)
     roll_per_lat_accel: float = 0.007  # rad per m/s^2 (body rolls out of a turn)
     suspension_tau: float = 0.25  # s, lag of the pitch response
+    # Road-induced body motion (heave, pitch, roll), band-limited to 0.8-3 Hz (body modes
+    # of the suspension) and scaled with speed: min(v / vibration_ref_speed, 1.5).
+    heave_std: float = 0.0015  # m
+    pitch_vibration_std: float = 0.0016  # rad
+    roll_vibration_std: float = 0.0012  # rad
+    vibration_ref_speed: float = 8.0  # m/s
     initial_speed: tuple[float, float] = (0.0, 12.0)  # m/s
 
 
@@ -262,29 +270,53 @@ def vehicle_trajectory(
     duration = (frames - 1) * frame_dt
     route = make_route(cfg.max_speed * duration + 200.0, rng, cfg)
     s, v, a = simulate_driver(route, duration, rng, cfg)
-    return trajectory_from_route(route, s, v, a, cfg)
+    return trajectory_from_route(route, s, v, a, cfg, road_vibration(len(s), rng))
+
+
+def road_vibration(n: int, rng: np.random.Generator) -> np.ndarray:
+    """(n, 3) unit-std noise band-limited to 0.8-3 Hz on the 1 kHz grid (heave, pitch,
+    roll shapes). An 8th-order band-pass: its roll-off keeps the accelerations and rates
+    it implies smooth at the 100 Hz IMU rate."""
+    from scipy.signal import butter, sosfilt
+
+    sos = butter(4, [0.8, 3.0], btype="band", fs=FINE_RATE_HZ, output="sos")
+    burn_in = int(10 * FINE_RATE_HZ)  # let the filter reach its stationary state
+    x = sosfilt(sos, rng.standard_normal((n + burn_in, 3)), axis=0)[burn_in:]
+    return x / np.maximum(x.std(axis=0), 1e-12)
 
 
 def trajectory_from_route(
-    route: Route, s: np.ndarray, v: np.ndarray, a: np.ndarray, cfg: TrajectoryConfig
+    route: Route, s: np.ndarray, v: np.ndarray, a: np.ndarray, cfg: TrajectoryConfig, vibration: np.ndarray | None = None
 ) -> VehicleTrajectory:
-    """Position, velocity and attitude on the fine grid from the driver's s, v, a."""
+    """Position, velocity and attitude on the fine grid from the driver's s, v, a, plus
+    road-induced body motion from `vibration` (unit shapes from road_vibration)."""
     dt = 1.0 / FINE_RATE_HZ
+    time = (np.arange(len(s)) - 1) * dt
     yaw = route.heading(s)
     grade = route.grade(s)
     kappa = route.curvature(s)
     # Body attitude = road attitude + suspension response (pitch lags the acceleration).
     pitch = -grade - cfg.pitch_per_accel * _lowpass(a, cfg.suspension_tau, dt)
     roll = route.bank(s) + cfg.roll_per_lat_accel * v**2 * kappa
+    heave = np.zeros_like(s)
+    if vibration is not None:
+        # Zero at rest, growing with speed; faded in over the first second so that the
+        # drive (and camera 0) starts exactly level.
+        ramp = np.clip(time, 0.0, 1.0)
+        gain = np.minimum(v / cfg.vibration_ref_speed, 1.5) * ramp * ramp * (3.0 - 2.0 * ramp)
+        heave = cfg.heave_std * gain * vibration[:, 0]
+        pitch = pitch + cfg.pitch_vibration_std * gain * vibration[:, 1]
+        roll = roll + cfg.roll_vibration_std * gain * vibration[:, 2]
     rotation = euler_to_matrix(np.stack([roll, pitch, yaw], -1))
 
-    # The vehicle moves along the road tangent (no side slip).
+    # The vehicle moves along the road tangent (no side slip), plus the vertical heave.
     tangent = np.stack([np.cos(grade) * np.cos(yaw), np.cos(grade) * np.sin(yaw), np.sin(grade)], -1)
     velocity = v[:, None] * tangent
     position = np.zeros_like(velocity)
     position[1:] = np.cumsum(0.5 * (velocity[1:] + velocity[:-1]) * dt, axis=0)
+    position[:, 2] += heave
+    velocity[:, 2] += np.gradient(heave, dt)
     position -= position[1]  # t = 0 at the origin
-    time = (np.arange(len(s)) - 1) * dt
     return VehicleTrajectory(dt, time, s, v, a, position, velocity, rotation)
 
 
