@@ -117,6 +117,30 @@ def test_rendered_motion_matches_the_pose_and_depth(scene, k):
     assert stats["farneback_within_1px"] > 0.6
 
 
+def test_warping_by_the_predicted_flow_reproduces_the_frame(scene):
+    """Photometric check without a flow estimator: frame k+1 sampled at x + flow(x) looks
+    like frame k, and best so at the true scale of the motion (not 10 % more or less)."""
+    poses, world = scene
+    k = 200
+    intr = CameraIntrinsics.kitti_scaled(256, 128)
+    renderer = Renderer(world, intr, supersample=2)
+    a = renderer.render(poses[k], k, noise=False, lighting=FIXED_LIGHT)
+    b = renderer.render(poses[k + 1], k + 1, noise=False, lighting=FIXED_LIGHT)
+    pred, inside = _predicted_flow(a.depth, geometry.invert_pose(poses[k + 1]) @ poses[k], intr)
+    uu, vv = np.meshgrid(np.arange(256), np.arange(128))
+    mask = inside & np.isfinite(pred).all(-1)
+
+    def error(scale: float) -> float:
+        mx = (uu + scale * pred[..., 0]).astype(np.float32)
+        my = (vv + scale * pred[..., 1]).astype(np.float32)
+        warped = cv2.remap(b.image.astype(np.float32), mx, my, cv2.INTER_LINEAR)
+        return float(np.abs(warped - a.image)[mask].mean())
+
+    still = float(np.abs(b.image.astype(np.float32) - a.image)[mask].mean())
+    e = {s: error(s) for s in (0.9, 1.0, 1.1)}
+    assert e[1.0] < 0.8 * e[0.9] and e[1.0] < 0.8 * e[1.1] and e[1.0] < 0.4 * still, (e, still)
+
+
 def test_box_culling_changes_nothing(scene, monkeypatch):
     """Testing each box only on its projected rectangle gives the same frame as testing it
     on every pixel."""
