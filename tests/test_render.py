@@ -149,7 +149,14 @@ def test_box_culling_changes_nothing(scene, monkeypatch):
     renderer = Renderer(world, intr, supersample=1)
     fast = renderer.render(poses[150], 150)
     full = (0, renderer.ray_intr.height, 0, renderer.ray_intr.width)
-    monkeypatch.setattr(Renderer, "_box_rect", lambda self, *args: full)
+    original = Renderer._box_rects
+
+    def everywhere(self, *args):
+        rects = original(self, *args)
+        assert rects, "the frame should show boxes"
+        return [(b, full, 0.0) for b, _, _ in rects]
+
+    monkeypatch.setattr(Renderer, "_box_rects", everywhere)
     slow = renderer.render(poses[150], 150)
     np.testing.assert_array_equal(fast.image, slow.image)
     np.testing.assert_array_equal(fast.depth, slow.depth)

@@ -28,6 +28,7 @@ KITTI images (so pixels are not square unless W/H = 1241/376).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -158,16 +159,22 @@ def _remap_1d(image: np.ndarray, mx: np.ndarray, my: np.ndarray, border: int) ->
     return out.reshape(-1)[:n]
 
 
+@functools.lru_cache(maxsize=4096)
+def _octave_transform(seed: int) -> tuple[float, float, tuple[float, float]]:
+    """Rotation (cos, sin) and offset of the noise tile for one octave seed."""
+    rng = np.random.default_rng(seed & 0xFFFFFFFF)
+    angle = rng.uniform(0.0, 2.0 * math.pi)
+    off = rng.uniform(0.0, _TILE_CELLS, 2)
+    return math.cos(angle), math.sin(angle), (float(off[0]), float(off[1]))
+
+
 def tiled_noise(x: np.ndarray, y: np.ndarray, seed: int, origin: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
     """Smooth value noise in [0, 1) with unit lattice spacing (from the periodic tile), at
     the points origin + (x, y). x, y are small float32 offsets; the large origin is folded
     into the tile's period in float64, so world coordinates of thousands of metres keep
     their precision and the same world point gives the same value from any origin."""
     tile = _noise_tile()
-    rng = np.random.default_rng(seed & 0xFFFFFFFF)
-    angle = rng.uniform(0.0, 2.0 * math.pi)
-    off = rng.uniform(0.0, _TILE_CELLS, 2)
-    c, s = math.cos(angle), math.sin(angle)
+    c, s, off = _octave_transform(seed)
     period = float(_TILE_CELLS)
     u0 = (c * origin[0] - s * origin[1] + off[0]) % period
     v0 = (s * origin[0] + c * origin[1] + off[1]) % period
@@ -545,6 +552,8 @@ class RenderOutput:
     depth: np.ndarray  # (H, W) float32 camera-frame z (m), inf for sky
 
 
+# Corners in the order (sx, sy, sz) for sx, sy, sz in +-1, and the box edges between them.
+_CORNER_SIGNS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
 _BOX_EDGES = [(0, 1), (2, 3), (4, 5), (6, 7), (0, 2), (1, 3), (4, 6), (5, 7), (0, 4), (1, 5), (2, 6), (3, 7)]
 
 
@@ -640,48 +649,65 @@ class Renderer:
         reach = np.linalg.norm(world.boxes.half[cand], axis=1)
         return np.sort(cand[forward > -reach])
 
-    def _box_rect(self, rot: np.ndarray, origin: np.ndarray, b: int, near: float) -> tuple[int, int, int, int] | None:
-        """Pixel rectangle (r0, r1, c0, c1) covered by box b's projection (clipped to near)."""
+    def _box_rects(self, rot: np.ndarray, origin: np.ndarray, cand: np.ndarray, near: float) -> list[tuple[int, tuple[int, int, int, int], float]]:
+        """(box, pixel rectangle (r0, r1, c0, c1) its projection covers, nearest camera
+        depth of its corners) for the candidate boxes, nearest first. Boxes wholly in front
+        of the near plane are projected together; the few that straddle it (beside the
+        camera) are clipped against it edge by edge."""
         boxes = self.world.boxes
-        c, s = math.cos(boxes.yaw[b]), math.sin(boxes.yaw[b])
-        hx, hy, hz = boxes.half[b]
-        corners_l = np.array([[sx * hx, sy * hy, sz * hz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
-        rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-        corners_cam = (corners_l @ rz.T + boxes.center[b] - origin) @ rot
-        z = corners_cam[:, 2]
-        if z.max() < near:
-            return None
-        pts = [corners_cam[z >= near]]
-        for i, j in _BOX_EDGES:
-            if (z[i] - near) * (z[j] - near) < 0:
-                w = (near - z[i]) / (z[j] - z[i])
-                pts.append((corners_cam[i] + w * (corners_cam[j] - corners_cam[i]))[None])
-        pts = np.concatenate(pts)
+        if len(cand) == 0:
+            return []
+        c, s = np.cos(boxes.yaw[cand]), np.sin(boxes.yaw[cand])
+        local = boxes.half[cand][:, None, :] * _CORNER_SIGNS[None]  # (K, 8, 3)
+        wx = c[:, None] * local[..., 0] - s[:, None] * local[..., 1]
+        wy = s[:, None] * local[..., 0] + c[:, None] * local[..., 1]
+        world = np.stack([wx, wy, local[..., 2]], -1) + (boxes.center[cand] - origin)[:, None, :]
+        cam = world @ rot  # (K, 8, 3): camera-frame corners
+        z = cam[..., 2]
         ri = self.ray_intr
-        u = ri.fx * pts[:, 0] / pts[:, 2] + ri.cx
-        v = ri.fy * pts[:, 1] / pts[:, 2] + ri.cy
-        c0 = max(int(math.floor(u.min())), 0)
-        c1 = min(int(math.ceil(u.max())) + 1, ri.width)
-        r0 = max(int(math.floor(v.min())), 0)
-        r1 = min(int(math.ceil(v.max())) + 1, ri.height)
-        if c0 >= c1 or r0 >= r1:
-            return None
-        return r0, r1, c0, c1
+        out = []
+        front = z.min(axis=1) >= near
+        if front.any():
+            u = ri.fx * cam[front, :, 0] / z[front] + ri.cx
+            v = ri.fy * cam[front, :, 1] / z[front] + ri.cy
+            rect = np.stack([np.floor(v.min(1)), np.ceil(v.max(1)) + 1, np.floor(u.min(1)), np.ceil(u.max(1)) + 1], -1)
+            for b, r, zmin in zip(cand[front], rect, z[front].min(axis=1)):
+                out.append((int(b), r, float(zmin)))
+        for k in np.flatnonzero(~front & (z.max(axis=1) >= near)):
+            corners, zk = cam[k], z[k]
+            pts = [corners[zk >= near]]
+            for i, j in _BOX_EDGES:
+                if (zk[i] - near) * (zk[j] - near) < 0:
+                    w = (near - zk[i]) / (zk[j] - zk[i])
+                    pts.append((corners[i] + w * (corners[j] - corners[i]))[None])
+            p = np.concatenate(pts)
+            u = ri.fx * p[:, 0] / p[:, 2] + ri.cx
+            v = ri.fy * p[:, 1] / p[:, 2] + ri.cy
+            out.append((int(cand[k]), np.array([np.floor(v.min()), np.ceil(v.max()) + 1, np.floor(u.min()), np.ceil(u.max()) + 1]), near))
+        rects = []
+        for b, r, zmin in out:
+            r0, r1 = max(int(r[0]), 0), min(int(r[1]), ri.height)
+            c0, c1 = max(int(r[2]), 0), min(int(r[3]), ri.width)
+            if r0 < r1 and c0 < c1:
+                rects.append((b, (r0, r1, c0, c1), zmin))
+        rects.sort(key=lambda item: item[2])
+        return rects
 
-    def _boxes(self, rot, origin, dx, dy, dz) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Nearest box hit per ray: depth (inf if none), box index, entry face (0..5 =
-        -x, +x, -y, +y, -z, +z in box coordinates)."""
+    def _boxes(self, rot, origin, dx, dy, dz, t_ground) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Nearest surface per ray after the boxes: depth (ground or box; inf if none), box
+        index (-1 where the ground or nothing is nearer), entry face (0..5 = -x, +x, -y, +y,
+        -z, +z in box coordinates). Boxes are tested nearest first, each only on its
+        projected rectangle, and skipped when everything there is already nearer."""
         shape = dx.shape
-        t_best = np.full(shape, np.inf)
+        t_best = t_ground.copy()
         box_id = np.full(shape, -1, np.int32)
         face = np.zeros(shape, np.int8)
         near = 0.05
         boxes = self.world.boxes
-        for b in self._visible_boxes(rot, origin):
-            rect = self._box_rect(rot, origin, b, near)
-            if rect is None:
+        for b, (r0, r1, c0, c1), zmin in self._box_rects(rot, origin, self._visible_boxes(rot, origin), near):
+            sub = t_best[r0:r1, c0:c1]
+            if zmin > sub.max():
                 continue
-            r0, r1, c0, c1 = rect
             ddx, ddy, ddz = dx[r0:r1, c0:c1], dy[r0:r1, c0:c1], dz[r0:r1, c0:c1]
             c, s = math.cos(boxes.yaw[b]), math.sin(boxes.yaw[b])
             ox, oy, oz = origin - boxes.center[b]
@@ -698,7 +724,6 @@ class Renderer:
                     tmax.append(np.maximum(t1, t2))
             t_near = np.maximum(np.maximum(tmin[0], tmin[1]), tmin[2])
             t_far = np.minimum(np.minimum(tmax[0], tmax[1]), tmax[2])
-            sub = t_best[r0:r1, c0:c1]
             hit = (t_near <= t_far) & (t_near > near) & (t_near < sub)
             if not hit.any():
                 continue
@@ -854,10 +879,9 @@ class Renderer:
         gain, sun_strength = lighting if lighting is not None else self.lighting(time_s)
         rot, origin, dx, dy, dz = self._rays(pose_world)
         t_ground, vi = self._ground(origin, dx, dy, dz)
-        t_box, box_id, face = self._boxes(rot, origin, dx, dy, dz)
-        t = np.minimum(t_ground, t_box)
-        ground = np.isfinite(t_ground) & (t_ground <= t_box)
-        boxm = np.isfinite(t_box) & ~ground
+        t, box_id, face = self._boxes(rot, origin, dx, dy, dz, t_ground)
+        boxm = box_id >= 0
+        ground = ~boxm & np.isfinite(t_ground)
         sky = ~(ground | boxm)
 
         colour = np.empty(dx.shape + (3,), np.float32)
@@ -868,7 +892,7 @@ class Renderer:
             fp = (tg * ray_len[ground] * self.pixel_angle / np.sqrt(cos_inc)).astype(np.float32)
             colour[ground] = self._shade_ground(tg * dx[ground], tg * dy[ground], origin, vi[ground], fp, sun_strength)
         if boxm.any():
-            tb = t_box[boxm]
+            tb = t[boxm]
             fp = (tb * ray_len[boxm] * self.pixel_angle * 1.4).astype(np.float32)
             colour[boxm] = self._shade_boxes(
                 (tb * dx[boxm]).astype(np.float32), (tb * dy[boxm]).astype(np.float32), (tb * dz[boxm]).astype(np.float32),
