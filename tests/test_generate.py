@@ -311,3 +311,10 @@ def test_from_real_kitti_first_frames(tmp_path):
     enu = geometry.gnss_to_enu(lla)
     truth = poses[:, [3, 7, 11]] @ world_to_enu_rotation(0.0).T
     assert np.abs(enu - (truth - truth[0])).max() < 5.0
+
+
+def test_rerun_into_the_same_folder_leaves_no_stale_frames(tmp_path):
+    generate.generate_dataset(tmp_path, "00", seed=2, frames=14, **SMALL)
+    generate.generate_dataset(tmp_path, "00", seed=2, frames=9, **SMALL)
+    assert len(list((tmp_path / "sequences" / "00" / "image_2").glob("*.png"))) == 9
+    assert len(np.loadtxt(tmp_path / "poses" / "00.txt")) == 9

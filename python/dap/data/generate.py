@@ -229,6 +229,8 @@ def generate_sequence(
     renderer = Renderer(world, intrinsics, supersample)
     image_dir = out / "sequences" / data.name / "image_2"
     image_dir.mkdir(parents=True, exist_ok=True)
+    for stale in image_dir.glob("*.png"):  # from an earlier, longer run into the same folder
+        stale.unlink()
     render_start = time.perf_counter()
     for k in tqdm(range(len(data.times)), desc=f"seq {data.name}", unit="frame", disable=quiet, leave=False):
         frame = renderer.render(data.poses[k], k, time_s=float(data.times[k]), noise=image_noise)
@@ -272,6 +274,10 @@ def generate_dataset(
     unless `sequences` is given; `max_frames` truncates them).
     """
     out = Path(out)
+    if isinstance(sequences, str):
+        sequences = [sequences]
+    if height < 8 or width < 8:
+        raise ValueError(f"image size {width}x{height} is too small")
     out.mkdir(parents=True, exist_ok=True)
     gnss = gnss or GnssConfig()
     imu_noise = imu_noise or ImuNoiseConfig()
