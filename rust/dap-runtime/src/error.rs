@@ -14,6 +14,9 @@ pub enum Error {
     Invalid { op: &'static str, msg: String },
     /// A weights file problem surfaced while building a module.
     Weights(WeightError),
+    /// A model config (models/*.json, or the JSON in a weights file's metadata) that is
+    /// missing a key or has an invalid value; the message names the key.
+    Config(String),
 }
 
 impl Error {
@@ -31,6 +34,7 @@ impl fmt::Display for Error {
             Error::Shape { op, msg } => write!(f, "{op}: shape error: {msg}"),
             Error::Invalid { op, msg } => write!(f, "{op}: invalid argument: {msg}"),
             Error::Weights(e) => write!(f, "{e}"),
+            Error::Config(msg) => write!(f, "invalid model config: {msg}"),
         }
     }
 }

@@ -1,14 +1,17 @@
 //! DAP-Pose inference runtime (see ../shared/DESIGN.md, kept in sync with `python/dap`).
 //!
 //! Numeric core: [`tensor::Tensor`], the ops in [`ops`], weight loading in [`weights`];
-//! docs/RUNTIME.md describes them.
+//! docs/RUNTIME.md describes them. The model ([`model::DapPose`], one module per
+//! python/dap/model file) is assembled from them.
 
 pub mod error;
+pub mod model;
 pub mod ops;
 pub mod pose;
 pub mod tensor;
 pub mod weights;
 
 pub use error::{Error, Result};
+pub use model::{DapPose, ModelConfig};
 pub use tensor::Tensor;
 pub use weights::{Scope, WeightError, WeightProblem, Weights, WeightsReport};

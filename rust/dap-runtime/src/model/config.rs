@@ -1,0 +1,398 @@
+//! The model config (models/*.json; the same JSON sits in a weights file's
+//! `__metadata__["config"]`), parsed with serde_json and validated like
+//! `python/dap/config.py`'s `validate_config`, so a config Python rejects fails here too,
+//! with a message naming the key.
+//!
+//! Only what the forward pass needs is read: the top-level sizes and the `visual`,
+//! `inertial`, `gnss`, `dta`, `bcf` and `decoder` sections. The trainer-only `loss` and
+//! `train` sections, comment keys (`_doc*`) and unknown extra keys are ignored. The
+//! original JSON text is kept ([`ModelConfig::json`]) so tools can show it verbatim.
+
+use serde_json::{Map, Value};
+
+use crate::error::{Error, Result};
+
+/// FlowNetS layer names, in order (`visual.channels` gives their output widths).
+pub const VISUAL_LAYERS: [&str; 9] = ["conv1", "conv2", "conv3", "conv3_1", "conv4", "conv4_1", "conv5", "conv5_1", "conv6"];
+/// (kernel, stride) of each FlowNetS layer; padding is (kernel - 1) / 2.
+pub const VISUAL_KERNELS: [(usize, usize); 9] = [(7, 2), (5, 2), (5, 2), (3, 1), (3, 2), (3, 1), (3, 2), (3, 1), (3, 2)];
+
+/// `modalities`: "VIG" (visual + inertial + GNSS) or "VI" (Ours-VI, no GNSS branch).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Modalities {
+    Vig,
+    Vi,
+}
+
+impl Modalities {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Modalities::Vig => "VIG",
+            Modalities::Vi => "VI",
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct VisualConfig {
+    /// Output widths of conv1 .. conv6 (9 entries).
+    pub channels: Vec<usize>,
+    pub dropout: f64,
+    pub feature_dim: usize,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct InertialConfig {
+    pub channels: Vec<usize>,
+    pub dropout: f64,
+    pub feature_dim: usize,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct GnssConfig {
+    pub feature_dim: usize,
+    pub layers: usize,
+    pub heads: usize,
+    pub ff_dim: usize,
+    pub dropout: f64,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct DtaConfig {
+    pub latent_dim: usize,
+    pub layers: usize,
+    pub heads: usize,
+    pub ff_dim: usize,
+    pub dropout: f64,
+    pub tau: f64,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct BcfConfig {
+    pub d_model: usize,
+    pub heads: usize,
+    pub ff_dim: usize,
+    pub fused_dim: usize,
+    pub dropout: f64,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct DecoderConfig {
+    pub channels: Vec<usize>,
+    pub kernel_size: usize,
+}
+
+/// A validated model config.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ModelConfig {
+    pub name: String,
+    pub image_height: usize,
+    pub image_width: usize,
+    pub seq_len: usize,
+    pub imu_per_frame: usize,
+    pub offset_min: i64,
+    pub offset_max: i64,
+    pub use_dta: bool,
+    pub modalities: Modalities,
+    pub visual: VisualConfig,
+    pub inertial: InertialConfig,
+    pub gnss: GnssConfig,
+    pub dta: DtaConfig,
+    pub bcf: BcfConfig,
+    pub decoder: DecoderConfig,
+    json: String,
+}
+
+fn err(msg: impl Into<String>) -> Error {
+    Error::Config(msg.into())
+}
+
+/// Typed access to one JSON object, with `where` (e.g. "visual.") in messages.
+struct Section<'a> {
+    map: &'a Map<String, Value>,
+    prefix: &'a str,
+}
+
+impl Section<'_> {
+    fn value(&self, key: &str) -> Result<&Value> {
+        self.map.get(key).ok_or_else(|| err(format!("missing key '{}{key}'", self.prefix)))
+    }
+
+    fn type_err(&self, key: &str, want: &str, v: &Value) -> Error {
+        err(format!("{}{key}: expected {want}, got {v}", self.prefix))
+    }
+
+    /// A JSON integer (not a float like 64.0, not a bool), as Python's `isinstance(v, int)`.
+    fn int(&self, key: &str) -> Result<i64> {
+        let v = self.value(key)?;
+        v.as_i64().ok_or_else(|| self.type_err(key, "an integer", v))
+    }
+
+    /// A non-negative integer size.
+    fn size(&self, key: &str) -> Result<usize> {
+        let i = self.int(key)?;
+        usize::try_from(i).map_err(|_| err(format!("{}{key} must be >= 0, got {i}", self.prefix)))
+    }
+
+    /// A positive integer size (a width or count the model cannot build with 0).
+    fn positive(&self, key: &str) -> Result<usize> {
+        let n = self.size(key)?;
+        if n == 0 {
+            return Err(err(format!("{}{key} must be > 0", self.prefix)));
+        }
+        Ok(n)
+    }
+
+    fn number(&self, key: &str) -> Result<f64> {
+        let v = self.value(key)?;
+        if v.is_boolean() {
+            return Err(self.type_err(key, "a number", v));
+        }
+        v.as_f64().ok_or_else(|| self.type_err(key, "a number", v))
+    }
+
+    fn boolean(&self, key: &str) -> Result<bool> {
+        let v = self.value(key)?;
+        v.as_bool().ok_or_else(|| self.type_err(key, "true or false", v))
+    }
+
+    fn string(&self, key: &str) -> Result<&str> {
+        let v = self.value(key)?;
+        v.as_str().ok_or_else(|| self.type_err(key, "a string", v))
+    }
+
+    fn positive_list(&self, key: &str) -> Result<Vec<usize>> {
+        let v = self.value(key)?;
+        let arr = v.as_array().ok_or_else(|| self.type_err(key, "a list", v))?;
+        arr.iter()
+            .map(|x| match x.as_u64() {
+                Some(n) if n > 0 => Ok(n as usize),
+                _ => Err(err(format!("{}{key} must be a list of positive ints, got {v}", self.prefix))),
+            })
+            .collect()
+    }
+
+    fn section<'s>(&'s self, key: &str, prefix: &'s str) -> Result<Section<'s>> {
+        match self.map.get(key) {
+            Some(Value::Object(map)) => Ok(Section { map, prefix }),
+            _ => Err(err(format!("missing section '{key}' (an object)"))),
+        }
+    }
+
+    fn dropout(&self) -> Result<f64> {
+        let p = self.number("dropout")?;
+        if !(0.0..1.0).contains(&p) {
+            return Err(err(format!("{}dropout must be in [0, 1)", self.prefix)));
+        }
+        Ok(p)
+    }
+}
+
+impl ModelConfig {
+    /// Parses and validates a config from JSON text.
+    pub fn from_json(text: &str) -> Result<Self> {
+        let value: Value = serde_json::from_str(text).map_err(|e| err(format!("not valid JSON: {e}")))?;
+        Self::from_value(&value, text.to_string())
+    }
+
+    /// Reads and validates a config file (e.g. models/tiny.json).
+    pub fn from_file(path: impl AsRef<std::path::Path>) -> Result<Self> {
+        let path = path.as_ref();
+        let text = std::fs::read_to_string(path).map_err(|e| err(format!("cannot read {}: {e}", path.display())))?;
+        Self::from_json(&text).map_err(|e| match e {
+            Error::Config(m) => err(format!("{}: {m}", path.display())),
+            other => other,
+        })
+    }
+
+    fn from_value(value: &Value, json: String) -> Result<Self> {
+        let map = value.as_object().ok_or_else(|| err("config must be a JSON object"))?;
+        let top = Section { map, prefix: "" };
+        let modalities = match top.string("modalities")? {
+            "VIG" => Modalities::Vig,
+            "VI" => Modalities::Vi,
+            other => return Err(err(format!("modalities must be 'VIG' or 'VI', got '{other}'"))),
+        };
+
+        let v = top.section("visual", "visual.")?;
+        let visual = VisualConfig { channels: v.positive_list("channels")?, dropout: v.dropout()?, feature_dim: v.positive("feature_dim")? };
+        if visual.channels.len() != VISUAL_LAYERS.len() {
+            return Err(err(format!(
+                "visual.channels must be {} positive ints (output widths of {}), got {}",
+                VISUAL_LAYERS.len(),
+                VISUAL_LAYERS.join(", "),
+                visual.channels.len()
+            )));
+        }
+        let i = top.section("inertial", "inertial.")?;
+        let inertial = InertialConfig { channels: i.positive_list("channels")?, dropout: i.dropout()?, feature_dim: i.positive("feature_dim")? };
+        if inertial.channels.is_empty() {
+            return Err(err("inertial.channels must be a non-empty list of positive ints"));
+        }
+        let g = top.section("gnss", "gnss.")?;
+        let gnss = GnssConfig {
+            feature_dim: g.positive("feature_dim")?,
+            layers: g.size("layers")?,
+            heads: g.positive("heads")?,
+            ff_dim: g.positive("ff_dim")?,
+            dropout: g.dropout()?,
+        };
+        let d = top.section("dta", "dta.")?;
+        let dta = DtaConfig {
+            latent_dim: d.positive("latent_dim")?,
+            layers: d.size("layers")?,
+            heads: d.positive("heads")?,
+            ff_dim: d.positive("ff_dim")?,
+            dropout: d.dropout()?,
+            tau: d.number("tau")?,
+        };
+        let b = top.section("bcf", "bcf.")?;
+        let bcf = BcfConfig {
+            d_model: b.positive("d_model")?,
+            heads: b.positive("heads")?,
+            ff_dim: b.positive("ff_dim")?,
+            fused_dim: b.positive("fused_dim")?,
+            dropout: b.dropout()?,
+        };
+        let dc = top.section("decoder", "decoder.")?;
+        let decoder = DecoderConfig { channels: dc.positive_list("channels")?, kernel_size: dc.positive("kernel_size")? };
+
+        let cfg = ModelConfig {
+            name: top.string("name")?.to_string(),
+            image_height: top.positive("image_height")?,
+            image_width: top.positive("image_width")?,
+            seq_len: top.size("seq_len")?,
+            imu_per_frame: top.positive("imu_per_frame")?,
+            offset_min: top.int("offset_min")?,
+            offset_max: top.int("offset_max")?,
+            use_dta: top.boolean("use_dta")?,
+            modalities,
+            visual,
+            inertial,
+            gnss,
+            dta,
+            bcf,
+            decoder,
+            json,
+        };
+        cfg.check_values()?;
+        Ok(cfg)
+    }
+
+    fn check_values(&self) -> Result<()> {
+        if self.seq_len < 2 {
+            return Err(err("seq_len must be >= 2 (at least one frame pair)"));
+        }
+        if !(self.offset_min <= 0 && 0 <= self.offset_max) {
+            return Err(err("offset range must contain 0 (offset_min <= 0 <= offset_max)"));
+        }
+        for (section, key, dim, heads) in [
+            ("gnss", "feature_dim", self.gnss.feature_dim, self.gnss.heads),
+            ("dta", "latent_dim", self.dta.latent_dim, self.dta.heads),
+            ("bcf", "d_model", self.bcf.d_model, self.bcf.heads),
+        ] {
+            if dim % heads != 0 {
+                return Err(err(format!("{section}.{key}={dim} must be divisible by {section}.heads={heads}")));
+            }
+        }
+        if self.gnss.feature_dim % 2 != 0 {
+            return Err(err("gnss.feature_dim must be even (sin/cos position encoding)"));
+        }
+        if !(self.dta.tau > 0.0) {
+            return Err(err("dta.tau must be > 0"));
+        }
+        Ok(())
+    }
+
+    /// The JSON text this config was parsed from (comments and trainer sections included).
+    pub fn json(&self) -> &str {
+        &self.json
+    }
+
+    /// N = S - 1 frame pairs per window.
+    pub fn n_pairs(&self) -> usize {
+        self.seq_len - 1
+    }
+
+    /// J = offset_max - offset_min + 1 candidate shifts.
+    pub fn n_candidates(&self) -> usize {
+        (self.offset_max - self.offset_min + 1) as usize
+    }
+
+    /// R + 1 IMU samples per pair window.
+    pub fn imu_window(&self) -> usize {
+        self.imu_per_frame + 1
+    }
+
+    /// Candidate index of shift 0 (the window used when `use_dta` is off).
+    pub fn zero_shift_index(&self) -> usize {
+        (-self.offset_min) as usize
+    }
+
+    /// The shift in IMU samples of candidate index `i` (offset_min + i).
+    pub fn shift_of_index(&self, i: usize) -> i64 {
+        self.offset_min + i as i64
+    }
+
+    pub fn has_gnss(&self) -> bool {
+        self.modalities == Modalities::Vig
+    }
+}
+
+/// Output length of a conv with padding (kernel - 1) / 2, as PyTorch computes it.
+pub fn conv_out_size(size: usize, kernel: usize, stride: usize) -> usize {
+    let pad = (kernel - 1) / 2;
+    (size + 2 * pad - kernel) / stride + 1
+}
+
+/// Spatial size of conv6's output for an (H, W) input (paper 256x512 -> 4x8).
+pub fn visual_feature_map_size(height: usize, width: usize) -> (usize, usize) {
+    VISUAL_KERNELS.iter().fold((height, width), |(h, w), &(k, s)| (conv_out_size(h, k, s), conv_out_size(w, k, s)))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn models_dir() -> std::path::PathBuf {
+        std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../models")
+    }
+
+    #[test]
+    fn shipped_configs_parse() {
+        for name in ["paper", "small", "tiny"] {
+            let cfg = ModelConfig::from_file(models_dir().join(format!("{name}.json"))).unwrap();
+            assert_eq!(cfg.name, name);
+            assert_eq!(cfg.n_candidates(), 51);
+            assert_eq!(cfg.zero_shift_index(), 25);
+        }
+        assert_eq!(visual_feature_map_size(256, 512), (4, 8));
+    }
+
+    fn tiny_value() -> Value {
+        serde_json::from_str(&std::fs::read_to_string(models_dir().join("tiny.json")).unwrap()).unwrap()
+    }
+
+    fn reject(edit: impl FnOnce(&mut Value), needle: &str) {
+        let mut v = tiny_value();
+        edit(&mut v);
+        let e = ModelConfig::from_json(&v.to_string()).unwrap_err().to_string();
+        assert!(e.contains(needle), "{e:?} lacks {needle:?}");
+    }
+
+    #[test]
+    fn invalid_configs_name_the_key() {
+        reject(|v| drop(v.as_object_mut().unwrap().remove("seq_len")), "missing key 'seq_len'");
+        reject(|v| v["visual"]["feature_dim"] = serde_json::json!(64.0), "visual.feature_dim: expected an integer");
+        reject(|v| v["use_dta"] = serde_json::json!(1), "use_dta: expected true or false");
+        reject(|v| v["modalities"] = serde_json::json!("VG"), "modalities must be 'VIG' or 'VI'");
+        reject(|v| v["visual"]["channels"] = serde_json::json!([8, 16]), "visual.channels must be 9");
+        reject(|v| v["bcf"]["heads"] = serde_json::json!(3), "bcf.d_model=64 must be divisible by bcf.heads=3");
+        reject(|v| v["offset_min"] = serde_json::json!(1), "offset range must contain 0");
+        reject(|v| v["dta"]["tau"] = serde_json::json!(0), "dta.tau must be > 0");
+        reject(|v| drop(v.as_object_mut().unwrap().remove("dta")), "missing section 'dta'");
+        reject(|v| v["gnss"]["dropout"] = serde_json::json!(1.0), "gnss.dropout must be in [0, 1)");
+        assert!(ModelConfig::from_json("[1]").is_err());
+        assert!(ModelConfig::from_json("{").unwrap_err().to_string().contains("not valid JSON"));
+    }
+}

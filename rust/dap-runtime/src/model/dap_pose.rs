@@ -1,0 +1,414 @@
+//! `DapPose`: the assembled eval-mode model (python/dap/model/dap_pose.py), loaded from a
+//! DAP-Pose safetensors export whose `__metadata__["config"]` gives the architecture.
+//!
+//!     images (B, S, 3, H, W) in [0, 1]  --pairs (k, k+1)-->     visual   (B, N, D_V)
+//!     imu    (B, N, J, L, 6)            --every candidate-->    inertial (B, N, J, D_I)
+//!     gnss   (B, N, 4)                  --causal transformer--> gnss     (B, N, D_G)
+//!     dta_v(visual, inertial) -> align_v, dta_g(gnss, inertial) -> align_g (hard argmax)
+//!     bcf(visual, align_v, align_g, gnss) -> fused (B, N, F);  decoder(fused) -> pose (B, N, 6)
+//!
+//! Variants as in python: `use_dta` off = no dta modules, both branches use the shift-0
+//! candidate (imu may then carry J = 1 or all J windows); `modalities = "VI"` = no gnss /
+//! dta_g, BCF's G branch takes the visual features and align_v.
+//!
+//! The stages are public one by one (`encode_visual_pair`, `encode_inertial`,
+//! `encode_gnss`, `align`, `fuse`, `decode`), so a stream runtime can cache per-pair
+//! features and recompute only what a new frame changes.
+
+use std::path::Path;
+
+use crate::error::{Error, Result};
+use crate::model::bcf::{BcfOutput, BiLevelCrossModalFusion};
+use crate::model::config::ModelConfig;
+use crate::model::decoder::{PoseDecoder, POSE_DIM};
+use crate::model::dta::{DeepTemporalAlignment, DtaOutput};
+use crate::model::gnss::GnssEncoder;
+use crate::model::inertial::InertialEncoder;
+use crate::model::visual::VisualEncoder;
+use crate::pose;
+use crate::tensor::Tensor;
+use crate::weights::{Weights, WeightsReport};
+
+/// The model.
+#[derive(Clone, Debug)]
+pub struct DapPose {
+    pub config: ModelConfig,
+    pub visual: VisualEncoder,
+    pub inertial: InertialEncoder,
+    pub gnss: Option<GnssEncoder>,
+    pub dta_v: Option<DeepTemporalAlignment>,
+    pub dta_g: Option<DeepTemporalAlignment>,
+    pub bcf: BiLevelCrossModalFusion,
+    pub decoder: PoseDecoder,
+}
+
+/// What `align` produced: the inertial sequences of both BCF branches and the DTA outputs.
+#[derive(Clone, Debug)]
+pub struct Alignment {
+    /// (B, N, D_I) inertial sequence of the V-I branch.
+    pub align_v: Tensor,
+    /// (B, N, D_I) inertial sequence of the G-I branch; `None` in the VI variant, where
+    /// that branch reuses `align_v` (see [`Alignment::align_g_or_v`]).
+    pub align_g: Option<Tensor>,
+    pub dta_v: Option<DtaOutput>,
+    pub dta_g: Option<DtaOutput>,
+}
+
+impl Alignment {
+    /// The sequence BCF's G-I branch reads.
+    pub fn align_g_or_v(&self) -> &Tensor {
+        self.align_g.as_ref().unwrap_or(&self.align_v)
+    }
+}
+
+/// A tensor of the golden naming scheme (docs/EXPORT.md), in its golden dtype.
+#[derive(Clone, Debug, PartialEq)]
+pub enum NamedTensor {
+    F32(Tensor),
+    I64(Vec<i64>, Vec<usize>),
+    F64(Vec<f64>, Vec<usize>),
+}
+
+impl NamedTensor {
+    pub fn shape(&self) -> &[usize] {
+        match self {
+            NamedTensor::F32(t) => t.shape(),
+            NamedTensor::I64(_, s) | NamedTensor::F64(_, s) => s,
+        }
+    }
+}
+
+/// Every output of one window forward pass.
+#[derive(Clone, Debug)]
+pub struct Output {
+    /// (B, N, D_V)
+    pub visual: Tensor,
+    /// (B, N, J, D_I), or (B, N, 1, D_I) without DTA.
+    pub inertial: Tensor,
+    /// (B, N, D_G), VIG only.
+    pub gnss: Option<Tensor>,
+    pub alignment: Alignment,
+    pub bcf: BcfOutput,
+    /// (B, N, 6) = (rx, ry, rz, tx, ty, tz).
+    pub pose: Tensor,
+    /// (B, N+1, 4, 4) absolute poses from identity, row-major homogeneous matrices.
+    pub poses: Vec<f64>,
+}
+
+impl Output {
+    pub fn batch(&self) -> usize {
+        self.pose.shape()[0]
+    }
+
+    pub fn pairs(&self) -> usize {
+        self.pose.shape()[1]
+    }
+
+    /// dta_v's selected candidate indices, (B * N) (use_dta only).
+    pub fn shift_v(&self) -> Option<&[usize]> {
+        self.alignment.dta_v.as_ref().map(|d| d.argmax.as_slice())
+    }
+
+    /// dta_g's selected candidate indices, (B * N) (use_dta and VIG only).
+    pub fn shift_g(&self) -> Option<&[usize]> {
+        self.alignment.dta_g.as_ref().map(|d| d.argmax.as_slice())
+    }
+
+    /// Every tensor under its golden name (docs/EXPORT.md "golden.safetensors"), only those
+    /// the variant has: visual, inertial, gnss, dta_v.sim, dta_v.argmax, dta_g.*, align_v,
+    /// align_g, bcf.fused, decoder.pose, poses, and the step.* tensors.
+    pub fn named(&self) -> Vec<(String, NamedTensor)> {
+        let (b, n) = (self.batch(), self.pairs());
+        let mut out: Vec<(String, NamedTensor)> = Vec::new();
+        let mut f32 = |name: &str, t: &Tensor| out.push((name.to_string(), NamedTensor::F32(t.clone())));
+        f32("visual", &self.visual);
+        f32("inertial", &self.inertial);
+        if let Some(g) = &self.gnss {
+            f32("gnss", g);
+        }
+        let mut dta = Vec::new();
+        for (branch, d) in [("v", &self.alignment.dta_v), ("g", &self.alignment.dta_g)] {
+            if let Some(d) = d {
+                f32(&format!("dta_{branch}.sim"), &d.sim);
+                f32(&format!("step.dta_{branch}.decoder"), &d.decoder);
+                dta.push((branch, d.argmax.iter().map(|&i| i as i64).collect::<Vec<i64>>()));
+            }
+        }
+        f32("align_v", &self.alignment.align_v);
+        if let Some(g) = &self.alignment.align_g {
+            f32("align_g", g);
+        }
+        f32("bcf.fused", &self.bcf.fused);
+        f32("step.bcf.self_v", &self.bcf.self_v);
+        f32("step.bcf.self_i_v", &self.bcf.self_i_v);
+        f32("step.bcf.self_i_g", &self.bcf.self_i_g);
+        f32("step.bcf.self_g", &self.bcf.self_g);
+        f32("step.bcf.norm_vi", &self.bcf.norm_vi);
+        f32("step.bcf.norm_gi", &self.bcf.norm_gi);
+        f32("decoder.pose", &self.pose);
+        for (branch, idx) in dta {
+            out.push((format!("dta_{branch}.argmax"), NamedTensor::I64(idx, vec![b, n])));
+        }
+        out.push(("poses".to_string(), NamedTensor::F64(self.poses.clone(), vec![b, n + 1, 4, 4])));
+        out
+    }
+}
+
+impl DapPose {
+    /// Opens a DAP-Pose weights file, reads the config from its metadata and builds the
+    /// model; every tensor is checked by name, shape and dtype against the config, and a
+    /// mismatch lists every missing / unexpected / mis-shaped tensor by name.
+    pub fn load(path: impl AsRef<Path>) -> Result<Self> {
+        let weights = Weights::open(path)?;
+        Self::from_weights(&weights)
+    }
+
+    /// As [`DapPose::load`] from an opened file.
+    pub fn from_weights(weights: &Weights) -> Result<Self> {
+        let text = weights
+            .metadata()
+            .and_then(|m| m.get("config"))
+            .ok_or_else(|| Error::Config(format!("weights file {}: no config in __metadata__", weights.path().display())))?;
+        let config = ModelConfig::from_json(text).map_err(|e| match e {
+            Error::Config(m) => Error::Config(format!("weights file {}: __metadata__ config: {m}", weights.path().display())),
+            other => other,
+        })?;
+        Self::from_weights_with_config(weights, config)
+    }
+
+    /// Builds the model of `config` from `weights` (which must hold exactly its tensors).
+    pub fn from_weights_with_config(weights: &Weights, config: ModelConfig) -> Result<Self> {
+        let report = WeightsReport::new(weights);
+        let model = Self::build(&report, config)?;
+        report.finish()?;
+        Ok(model)
+    }
+
+    fn build(report: &WeightsReport, config: ModelConfig) -> Result<Self> {
+        let cfg = &config;
+        let visual = VisualEncoder::load(&report.pp("visual"), cfg)?;
+        let inertial = InertialEncoder::load(&report.pp("inertial"), cfg)?;
+        let (d_v, d_i, d_g) = (visual.feature_dim(), inertial.feature_dim(), cfg.gnss.feature_dim);
+        let gnss = if cfg.has_gnss() { Some(GnssEncoder::load(&report.pp("gnss"), cfg)?) } else { None };
+        let (dta_v, dta_g) = if cfg.use_dta {
+            let v = DeepTemporalAlignment::load(&report.pp("dta_v"), d_v, d_i, cfg)?;
+            let g = if cfg.has_gnss() { Some(DeepTemporalAlignment::load(&report.pp("dta_g"), d_g, d_i, cfg)?) } else { None };
+            (Some(v), g)
+        } else {
+            (None, None)
+        };
+        let bcf = BiLevelCrossModalFusion::load(&report.pp("bcf"), d_v, d_i, d_g, cfg)?;
+        let decoder = PoseDecoder::load(&report.pp("decoder"), bcf.fused_dim(), cfg)?;
+        Ok(Self { config, visual, inertial, gnss, dta_v, dta_g, bcf, decoder })
+    }
+
+    pub fn has_gnss(&self) -> bool {
+        self.gnss.is_some()
+    }
+
+    pub fn use_dta(&self) -> bool {
+        self.dta_v.is_some()
+    }
+
+    /// J, the candidate shifts a window's `imu` carries (with DTA).
+    pub fn num_candidates(&self) -> usize {
+        self.config.n_candidates()
+    }
+
+    // --- stages -----------------------------------------------------------------------
+
+    /// (B, S, 3, H, W) frames in [0, 1] -> (B, S-1, D_V); pair k = [frame k, frame k+1] on
+    /// channels. All B * (S-1) pairs go through the encoder as one batch.
+    pub fn encode_visual(&self, images: &Tensor) -> Result<Tensor> {
+        let (b, s, plane) = match *images.shape() {
+            [b, s, 3, h, w] if s >= 2 => (b, s, 3 * h * w),
+            _ => {
+                return Err(Error::shape("encode_visual", format!("images {:?}, expected (B, S >= 2, 3, H, W)", images.shape())))
+            }
+        };
+        let n = s - 1;
+        let mut data = Vec::with_capacity(b * n * 2 * plane);
+        for seq in images.data().chunks_exact(s * plane.max(1)).take(b) {
+            for k in 0..n {
+                data.extend_from_slice(&seq[k * plane..(k + 2) * plane]);
+            }
+        }
+        let sh = images.shape();
+        let pairs = Tensor::new(data, &[b * n, 6, sh[3], sh[4]])?;
+        self.visual.forward(&pairs)?.reshape(&[b, n, self.visual.feature_dim()])
+    }
+
+    /// (B, N, 6, H, W) pre-stacked pairs -> (B, N, D_V).
+    pub fn encode_visual_pairs(&self, pairs: &Tensor) -> Result<Tensor> {
+        let (b, n) = match *pairs.shape() {
+            [b, n, 6, _, _] => (b, n),
+            _ => return Err(Error::shape("encode_visual_pairs", format!("pairs {:?}, expected (B, N, 6, H, W)", pairs.shape()))),
+        };
+        let sh = pairs.shape();
+        let flat = pairs.reshaped(&[b * n, 6, sh[3], sh[4]])?;
+        self.visual.forward(&flat)?.reshape(&[b, n, self.visual.feature_dim()])
+    }
+
+    /// One pair: frames k and k+1, each (3, H, W) in [0, 1] -> (D_V,) (a stream encodes
+    /// each new pair once and caches it).
+    pub fn encode_visual_pair(&self, frame_a: &Tensor, frame_b: &Tensor) -> Result<Tensor> {
+        if frame_a.rank() != 3 || frame_a.shape()[0] != 3 || frame_a.shape() != frame_b.shape() {
+            return Err(Error::shape(
+                "encode_visual_pair",
+                format!("frames {:?} and {:?}, expected two (3, H, W)", frame_a.shape(), frame_b.shape()),
+            ));
+        }
+        let sh = frame_a.shape();
+        let pair = Tensor::cat(&[frame_a, frame_b], 0)?.reshape(&[1, 6, sh[1], sh[2]])?;
+        self.visual.forward(&pair)?.reshape(&[self.visual.feature_dim()])
+    }
+
+    /// (..., L, 6) IMU windows -> (..., D_I); e.g. all candidates of a window
+    /// (B, N, J, L, 6) or of one pair (J, L, 6).
+    pub fn encode_inertial(&self, imu: &Tensor) -> Result<Tensor> {
+        self.inertial.forward(imu)
+    }
+
+    /// The shift-0 candidate windows (B, N, 1, L, 6) of `imu` with J candidates or J = 1.
+    pub fn shift0_imu(&self, imu: &Tensor) -> Result<Tensor> {
+        let j = match *imu.shape() {
+            [_, _, j, _, _] => j,
+            _ => return Err(Error::shape("shift0_imu", format!("imu {:?}, expected (B, N, J, L, 6)", imu.shape()))),
+        };
+        if j == 1 {
+            return Ok(imu.clone());
+        }
+        if j != self.num_candidates() {
+            return Err(Error::shape("shift0_imu", format!("imu has {j} candidates, config expects {} (or 1)", self.num_candidates())));
+        }
+        imu.narrow(2, self.config.zero_shift_index(), 1)
+    }
+
+    /// (B, N, 4) -> (B, N, D_G) (VIG only).
+    pub fn encode_gnss(&self, gnss: &Tensor) -> Result<Tensor> {
+        match &self.gnss {
+            Some(g) => g.forward(gnss),
+            None => Err(Error::invalid("encode_gnss", "this model has no GNSS branch (modalities 'VI')")),
+        }
+    }
+
+    /// DTA on both branches (hard argmax). `f_i` is (B, N, J, D_I) with DTA, else
+    /// (B, N, 1, D_I); `valid` holds B*N*J flags (None = all valid; ignored without DTA).
+    pub fn align(&self, f_v: &Tensor, f_i: &Tensor, f_g: Option<&Tensor>, valid: Option<&[bool]>) -> Result<Alignment> {
+        let Some(dta_v) = &self.dta_v else {
+            if f_i.rank() != 4 || f_i.shape()[2] != 1 {
+                return Err(Error::shape("align", format!("inertial features {:?}, expected (B, N, 1, D_I) without DTA", f_i.shape())));
+            }
+            let (b, n, d) = (f_i.shape()[0], f_i.shape()[1], f_i.shape()[3]);
+            let align_v = f_i.reshaped(&[b, n, d])?;
+            let align_g = self.has_gnss().then(|| align_v.clone());
+            return Ok(Alignment { align_v, align_g, dta_v: None, dta_g: None });
+        };
+        if f_i.rank() != 4 || f_i.shape()[2] != self.num_candidates() {
+            return Err(Error::shape(
+                "align",
+                format!("inertial features {:?}, expected (B, N, {}, D_I)", f_i.shape(), self.num_candidates()),
+            ));
+        }
+        let v = dta_v.forward(f_v, f_i, valid)?;
+        let g = match (&self.dta_g, f_g) {
+            (Some(dta_g), Some(f_g)) => Some(dta_g.forward(f_g, f_i, valid)?),
+            (Some(_), None) => return Err(Error::invalid("align", "gnss features are required for modalities 'VIG'")),
+            (None, _) => None,
+        };
+        let align_v = v.aligned.clone();
+        let align_g = g.as_ref().map(|g| g.aligned.clone());
+        Ok(Alignment { align_v, align_g, dta_v: Some(v), dta_g: g })
+    }
+
+    /// BCF. In the VI variant the G branch gets `f_v` (pass `f_g = None`) and `align_g`
+    /// should be `align_v`.
+    pub fn fuse(&self, f_v: &Tensor, align_v: &Tensor, align_g: &Tensor, f_g: Option<&Tensor>) -> Result<BcfOutput> {
+        let g = if self.has_gnss() {
+            f_g.ok_or_else(|| Error::invalid("fuse", "gnss features are required for modalities 'VIG'"))?
+        } else {
+            f_v
+        };
+        self.bcf.forward(f_v, align_v, align_g, g)
+    }
+
+    /// (B, N, fused_dim) -> (B, N, 6).
+    pub fn decode(&self, fused: &Tensor) -> Result<Tensor> {
+        self.decoder.forward(fused)
+    }
+
+    /// (B, N, 6) relative poses -> (B, N+1, 4, 4) absolute poses from identity (f64,
+    /// row-major), composed with [`crate::pose`].
+    pub fn compose_poses(pose: &Tensor) -> Result<Vec<f64>> {
+        let (b, n) = match *pose.shape() {
+            [b, n, POSE_DIM] => (b, n),
+            _ => return Err(Error::shape("compose_poses", format!("pose {:?}, expected (B, N, 6)", pose.shape()))),
+        };
+        let mut out = Vec::with_capacity(b * (n + 1) * 16);
+        for seq in pose.data().chunks_exact((n * POSE_DIM).max(1)).take(b) {
+            let rel: Vec<_> = seq
+                .chunks_exact(POSE_DIM)
+                .map(|p| pose::pose_from_output(&[p[0], p[1], p[2], p[3], p[4], p[5]]))
+                .collect();
+            for abs in pose::compose(&rel) {
+                let m = abs.to_homogeneous();
+                for r in 0..4 {
+                    for c in 0..4 {
+                        out.push(m[(r, c)]);
+                    }
+                }
+            }
+        }
+        Ok(out)
+    }
+
+    // --- the whole window -------------------------------------------------------------
+
+    /// images (B, S, 3, H, W) in [0, 1], imu (B, N, J, L, 6), gnss (B, N, 4) (VIG; ignored
+    /// in VI), imu_valid B*N*J flags of (B, N, J) (None = all valid; ignored without DTA).
+    pub fn forward(&self, images: &Tensor, imu: &Tensor, gnss: Option<&Tensor>, imu_valid: Option<&[bool]>) -> Result<Output> {
+        let (b, n) = match *images.shape() {
+            [b, s, 3, _, _] if s >= 2 => (b, s - 1),
+            _ => return Err(Error::shape("forward", format!("images {:?}, expected (B, S >= 2, 3, H, W)", images.shape()))),
+        };
+        if b == 0 {
+            return Err(Error::shape("forward", "empty batch (B = 0)"));
+        }
+        let (l, j) = (self.config.imu_window(), self.num_candidates());
+        match *imu.shape() {
+            [ib, inn, ij, il, 6] if ib == b && inn == n && il == l => {
+                if self.use_dta() && ij != j {
+                    return Err(Error::shape("forward", format!("imu {:?} has {ij} candidates, the config expects J = {j}", imu.shape())));
+                }
+                if !self.use_dta() && ij != j && ij != 1 {
+                    return Err(Error::shape("forward", format!("imu {:?} has {ij} candidates, expected J = {j} or 1", imu.shape())));
+                }
+            }
+            _ => {
+                return Err(Error::shape("forward", format!("imu {:?}, expected (B, N, J, L, 6) = ({b}, {n}, {j}, {l}, 6)", imu.shape())))
+            }
+        }
+        let f_v = self.encode_visual(images)?;
+        let f_i = if self.use_dta() { self.encode_inertial(imu)? } else { self.encode_inertial(&self.shift0_imu(imu)?)? };
+        let f_g = if self.has_gnss() {
+            let g = gnss.ok_or_else(|| Error::invalid("forward", "gnss is required for modalities 'VIG'"))?;
+            if g.shape() != [b, n, 4] {
+                return Err(Error::shape("forward", format!("gnss {:?}, expected ({b}, {n}, 4)", g.shape())));
+            }
+            Some(self.encode_gnss(g)?)
+        } else {
+            None
+        };
+        let valid = if self.use_dta() { imu_valid } else { None };
+        if let Some(v) = valid {
+            if v.len() != b * n * j {
+                return Err(Error::shape("forward", format!("imu_valid has {} flags, expected (B, N, J) = ({b}, {n}, {j})", v.len())));
+            }
+        }
+        let alignment = self.align(&f_v, &f_i, f_g.as_ref(), valid)?;
+        let bcf = self.fuse(&f_v, &alignment.align_v, alignment.align_g_or_v(), f_g.as_ref())?;
+        let pose = self.decode(&bcf.fused)?;
+        let poses = Self::compose_poses(&pose)?;
+        Ok(Output { visual: f_v, inertial: f_i, gnss: f_g, alignment, bcf, pose, poses })
+    }
+}

@@ -1,0 +1,83 @@
+//! `decoder`: causal 1-D CNN over the pair sequence (python/dap/model/decoder.py).
+//!
+//!     conv{i}: left-pad by kernel_size - 1 zeros, Conv1d(kernel_size, no padding), LeakyReLU(0.1)
+//!     head:    Conv1d(kernel 1) -> 6 = (rx, ry, rz, tx, ty, tz)
+//!
+//! Left padding only, so pair k's pose depends on pairs <= k. Weight names:
+//! decoder.conv{i}.{weight,bias}, decoder.head.{weight,bias}.
+
+use crate::error::{Error, Result};
+use crate::model::config::ModelConfig;
+use crate::ops::{Activation, Conv1d, LEAKY_SLOPE};
+use crate::tensor::Tensor;
+use crate::weights::Scope;
+
+/// Output width: (rx, ry, rz, tx, ty, tz).
+pub const POSE_DIM: usize = 6;
+
+/// `PoseDecoder`; `convs[i]` is torch's `conv{i+1}` (LeakyReLU fused).
+#[derive(Clone, Debug)]
+pub struct PoseDecoder {
+    pub convs: Vec<Conv1d>,
+    pub head: Conv1d,
+    kernel_size: usize,
+    in_dim: usize,
+}
+
+/// (B, C, L) -> (B, C, pad + L) with `pad` zeros on the left of every row.
+pub fn pad_left(x: &Tensor, pad: usize) -> Result<Tensor> {
+    let (b, c, l) = match *x.shape() {
+        [b, c, l] => (b, c, l),
+        _ => return Err(Error::shape("pad_left", format!("input {:?}, expected (B, C, L)", x.shape()))),
+    };
+    if pad == 0 {
+        return Ok(x.clone());
+    }
+    let lo = l + pad;
+    let mut data = vec![0.0f32; b * c * lo];
+    if l > 0 {
+        for (dst, src) in data.chunks_exact_mut(lo).zip(x.data().chunks_exact(l)) {
+            dst[pad..].copy_from_slice(src);
+        }
+    }
+    Tensor::new(data, &[b, c, lo])
+}
+
+impl PoseDecoder {
+    pub fn load(scope: &Scope, in_dim: usize, cfg: &ModelConfig) -> Result<Self> {
+        let k = cfg.decoder.kernel_size;
+        let mut cin = in_dim;
+        let mut convs = Vec::with_capacity(cfg.decoder.channels.len());
+        for (i, &cout) in cfg.decoder.channels.iter().enumerate() {
+            let conv = Conv1d::load(&scope.pp(&format!("conv{}", i + 1)), cin, cout, k, 1, 0, true)?;
+            convs.push(conv.with_activation(Activation::LeakyRelu(LEAKY_SLOPE)));
+            cin = cout;
+        }
+        let head = Conv1d::load(&scope.pp("head"), cin, POSE_DIM, 1, 1, 0, true)?;
+        Ok(Self { convs, head, kernel_size: k, in_dim })
+    }
+
+    /// (B, N, C) fused features -> (B, N, 6).
+    pub fn forward(&self, fused: &Tensor) -> Result<Tensor> {
+        match *fused.shape() {
+            [_, _, c] if c == self.in_dim => {}
+            _ => return Err(Error::shape("decoder", format!("fused {:?}, expected (B, N, {})", fused.shape(), self.in_dim))),
+        }
+        let mut x = fused.transpose(1, 2)?;
+        for conv in &self.convs {
+            x = conv.forward(&pad_left(&x, self.kernel_size - 1)?)?;
+        }
+        self.head.forward(&x)?.transpose(1, 2)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pad_left_shifts_rows() {
+        let x = Tensor::from_fn(&[1, 2, 2], |i| i as f32 + 1.0);
+        assert_eq!(pad_left(&x, 2).unwrap().data(), &[0., 0., 1., 2., 0., 0., 3., 4.]);
+    }
+}

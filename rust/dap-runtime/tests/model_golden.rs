@@ -1,0 +1,215 @@
+//! Model parity against PyTorch: the committed fixtures tests/fixtures/model_<name>.safetensors
+//! (weights + config in the metadata) and golden_<name>.safetensors (inputs and every
+//! module's output, written by `python -m dap.export --write-test-fixtures`; names in
+//! docs/EXPORT.md). Every golden tensor is compared: F32/F64 with
+//! |got - want| <= 1e-4 * max(1, |want|), argmax indices exactly.
+//! `cargo test --release -p dap-runtime --test model_golden -- --nocapture` prints the diffs.
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+
+use dap_runtime::model::{DapPose, NamedTensor};
+use dap_runtime::{Tensor, Weights};
+
+const TOL: f64 = 1e-4;
+const FIXTURES: [&str; 3] = ["tiny_vig", "tiny_vi", "tiny_nodta"];
+
+fn fixture_path(file: &str) -> PathBuf {
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures").join(file);
+    if !path.exists() {
+        panic!(
+            "fixture {} is missing: run `.venv/bin/python -m dap.export --write-test-fixtures` from the repository root",
+            path.display()
+        );
+    }
+    path
+}
+
+/// Largest |got - want| / max(1, |want|) (NaN vs NaN equal, NaN vs number infinite).
+fn rel_diff(got: impl Iterator<Item = f64>, want: impl Iterator<Item = f64>) -> f64 {
+    got.zip(want)
+        .map(|(g, w)| {
+            if g.is_nan() && w.is_nan() {
+                0.0
+            } else if g.is_nan() || w.is_nan() {
+                f64::INFINITY
+            } else {
+                (g - w).abs() / w.abs().max(1.0)
+            }
+        })
+        .fold(0.0, f64::max)
+}
+
+struct Golden {
+    weights: Weights,
+}
+
+impl Golden {
+    fn open(name: &str) -> Self {
+        let weights = Weights::open_any(fixture_path(&format!("golden_{name}.safetensors"))).unwrap_or_else(|e| panic!("{e}"));
+        Self { weights }
+    }
+    fn f32(&self, name: &str) -> Tensor {
+        self.weights.get_any(name).unwrap_or_else(|e| panic!("{e}"))
+    }
+    fn has(&self, name: &str) -> bool {
+        self.weights.contains(name)
+    }
+}
+
+/// Runs fixture `name` and compares every golden tensor; returns (name, diff) per tensor.
+fn run_fixture(name: &str) -> Vec<(String, f64)> {
+    let model = DapPose::load(fixture_path(&format!("model_{name}.safetensors"))).unwrap_or_else(|e| panic!("{name}: {e}"));
+    let g = Golden::open(name);
+    let images = g.f32("input.images");
+    let imu = g.f32("input.imu");
+    let gnss = g.has("input.gnss").then(|| g.f32("input.gnss"));
+    let (valid, _) = g.weights.get_bool("input.imu_valid").unwrap_or_else(|e| panic!("{e}"));
+    let out = model.forward(&images, &imu, gnss.as_ref(), Some(&valid)).unwrap_or_else(|e| panic!("{name}: forward: {e}"));
+    let named: HashMap<String, NamedTensor> = out.named().into_iter().collect();
+
+    let mut diffs = Vec::new();
+    let golden_outputs: Vec<String> = g.weights.names().into_iter().filter(|n| !n.starts_with("input.")).collect();
+    for gname in &golden_outputs {
+        let got = named.get(gname).unwrap_or_else(|| panic!("{name}: the runtime does not produce golden tensor {gname}"));
+        let want_shape = g.weights.shape_of(gname).map(<[usize]>::to_vec).unwrap_or_default();
+        assert_eq!(got.shape(), want_shape.as_slice(), "{name}: {gname} shape");
+        let d = match got {
+            NamedTensor::F32(t) => {
+                let want = g.f32(gname);
+                rel_diff(t.data().iter().map(|&v| v as f64), want.data().iter().map(|&v| v as f64))
+            }
+            NamedTensor::F64(v, _) => {
+                let (want, _) = g.weights.get_f64(gname).unwrap_or_else(|e| panic!("{e}"));
+                rel_diff(v.iter().copied(), want.into_iter())
+            }
+            NamedTensor::I64(v, _) => {
+                let (want, _) = g.weights.get_i64(gname).unwrap_or_else(|e| panic!("{e}"));
+                assert_eq!(v, &want, "{name}: {gname} (argmax indices) differ");
+                0.0
+            }
+        };
+        println!("{name:<11} {gname:<22} {d:.3e}");
+        assert!(d <= TOL, "{name}: {gname} differs by {d:e} (> {TOL:e}, relative to max(1, |ref|))");
+        diffs.push((gname.clone(), d));
+    }
+    // Everything the runtime names must be in the golden file too (same naming scheme).
+    for key in named.keys() {
+        assert!(golden_outputs.contains(key), "{name}: the runtime produces {key}, which the golden file lacks");
+    }
+    diffs
+}
+
+#[test]
+fn fixtures_match_pytorch() {
+    for name in FIXTURES {
+        let diffs = run_fixture(name);
+        assert!(diffs.len() >= 10, "{name}: only {} golden tensors compared", diffs.len());
+    }
+}
+
+#[test]
+fn fixture_masks_matter() {
+    // The fixtures are drawn so that ignoring imu_valid changes at least one argmax: the
+    // runtime must agree with the golden argmax only with the mask applied.
+    let model = DapPose::load(fixture_path("model_tiny_vig.safetensors")).unwrap();
+    let g = Golden::open("tiny_vig");
+    let gnss = g.f32("input.gnss");
+    let out = model.forward(&g.f32("input.images"), &g.f32("input.imu"), Some(&gnss), None).unwrap();
+    let (want, _) = g.weights.get_i64("dta_v.argmax").unwrap();
+    let (want_g, _) = g.weights.get_i64("dta_g.argmax").unwrap();
+    let got: Vec<i64> = out.shift_v().unwrap().iter().map(|&i| i as i64).collect();
+    let got_g: Vec<i64> = out.shift_g().unwrap().iter().map(|&i| i as i64).collect();
+    assert!(got != want || got_g != want_g, "unmasked argmax equals the masked golden one: the fixture does not test the mask");
+}
+
+#[test]
+fn stages_equal_forward() {
+    // The stage-wise API (what a stream runtime will call) gives the forward's numbers,
+    // pair by pair for the encoders and the DTA.
+    let model = DapPose::load(fixture_path("model_tiny_vig.safetensors")).unwrap();
+    let g = Golden::open("tiny_vig");
+    let (images, imu, gnss) = (g.f32("input.images"), g.f32("input.imu"), g.f32("input.gnss"));
+    let (valid, _) = g.weights.get_bool("input.imu_valid").unwrap();
+    let full = model.forward(&images, &imu, Some(&gnss), Some(&valid)).unwrap();
+    let (b, s) = (images.shape()[0], images.shape()[1]);
+    let n = s - 1;
+    let j = model.num_candidates();
+    // visual, one pair at a time
+    for bi in 0..b {
+        let seq = images.get0(bi).unwrap();
+        for k in 0..n {
+            let fa = seq.get0(k).unwrap();
+            let fb = seq.get0(k + 1).unwrap();
+            let f = model.encode_visual_pair(&fa, &fb).unwrap();
+            let want = full.visual.get0(bi).unwrap().get0(k).unwrap();
+            assert!(f.max_abs_diff(&want).unwrap() <= 1e-6, "visual pair ({bi}, {k})");
+        }
+    }
+    // inertial of one pair's candidates
+    let pair_imu = imu.get0(1).unwrap().get0(2).unwrap(); // (J, L, 6)
+    let fi = model.encode_inertial(&pair_imu).unwrap();
+    let want = full.inertial.get0(1).unwrap().get0(2).unwrap();
+    assert!(fi.max_abs_diff(&want).unwrap() <= 1e-6);
+    // DTA of one pair (N = 1)
+    let f_v = full.visual.narrow(1, 3, 1).unwrap();
+    let f_i = full.inertial.narrow(1, 3, 1).unwrap();
+    let f_g = full.gnss.as_ref().unwrap().narrow(1, 3, 1).unwrap();
+    let v1: Vec<bool> = (0..b).flat_map(|bi| valid[(bi * n + 3) * j..(bi * n + 4) * j].to_vec()).collect();
+    let al = model.align(&f_v, &f_i, Some(&f_g), Some(&v1)).unwrap();
+    let sv = full.shift_v().unwrap();
+    for bi in 0..b {
+        assert_eq!(al.dta_v.as_ref().unwrap().argmax[bi], sv[bi * n + 3]);
+    }
+    // fuse + decode on the full alignment
+    let bcf = model.fuse(&full.visual, &full.alignment.align_v, full.alignment.align_g_or_v(), full.gnss.as_ref()).unwrap();
+    assert_eq!(bcf.fused.max_abs_diff(&full.bcf.fused).unwrap(), 0.0);
+    assert_eq!(model.decode(&bcf.fused).unwrap().max_abs_diff(&full.pose).unwrap(), 0.0);
+}
+
+#[test]
+fn causal_prefix_gives_the_same_poses() {
+    // All sequence attention is causal and the decoder left-padded: a window cut after
+    // pair k gives the first k poses unchanged.
+    let model = DapPose::load(fixture_path("model_tiny_vi.safetensors")).unwrap();
+    let g = Golden::open("tiny_vi");
+    let (images, imu) = (g.f32("input.images"), g.f32("input.imu"));
+    let (valid, _) = g.weights.get_bool("input.imu_valid").unwrap();
+    let full = model.forward(&images, &imu, None, Some(&valid)).unwrap();
+    let n = images.shape()[1] - 1;
+    let j = model.num_candidates();
+    let k = 4;
+    let out = model
+        .forward(&images.narrow(1, 0, k + 1).unwrap(), &imu.narrow(1, 0, k).unwrap(), None, Some(&valid[..k * j]))
+        .unwrap();
+    let want = full.pose.narrow(1, 0, k).unwrap();
+    let d = out.pose.max_abs_diff(&want).unwrap();
+    assert!(d <= 1e-5, "prefix poses differ by {d} (N = {n}, prefix {k})");
+}
+
+#[test]
+fn forward_shape_errors_are_results() {
+    let model = DapPose::load(fixture_path("model_tiny_vig.safetensors")).unwrap();
+    let g = Golden::open("tiny_vig");
+    let (images, imu, gnss) = (g.f32("input.images"), g.f32("input.imu"), g.f32("input.gnss"));
+    let (valid, _) = g.weights.get_bool("input.imu_valid").unwrap();
+    let err = |r: dap_runtime::Result<dap_runtime::model::Output>| r.err().map(|e| e.to_string()).unwrap_or_default();
+    // wrong image size
+    let small = images.narrow(3, 0, 10).unwrap();
+    assert!(err(model.forward(&small, &imu, Some(&gnss), Some(&valid))).contains("visual"));
+    // wrong J
+    let few = imu.narrow(2, 0, 3).unwrap();
+    assert!(err(model.forward(&images, &few, Some(&gnss), Some(&valid))).contains("candidates"));
+    // imu_valid of the wrong length
+    assert!(err(model.forward(&images, &imu, Some(&gnss), Some(&valid[1..]))).contains("imu_valid"));
+    // gnss missing / mis-shaped
+    assert!(err(model.forward(&images, &imu, None, Some(&valid))).contains("gnss is required"));
+    let g1 = gnss.narrow(1, 0, 2).unwrap();
+    assert!(err(model.forward(&images, &imu, Some(&g1), Some(&valid))).contains("gnss"));
+    // one frame only
+    let one = images.narrow(1, 0, 1).unwrap();
+    assert!(err(model.forward(&one, &imu, Some(&gnss), Some(&valid))).contains("S >= 2"));
+    // imu with the wrong window length
+    let short = imu.narrow(3, 0, 5).unwrap();
+    assert!(err(model.forward(&images, &short, Some(&gnss), Some(&valid))).contains("imu"));
+}
