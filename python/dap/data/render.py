@@ -549,7 +549,9 @@ def build_world(poses_world: np.ndarray, seed: int, config: WorldConfig | None =
 @dataclass
 class RenderOutput:
     image: np.ndarray  # (H, W, 3) uint8 RGB
-    depth: np.ndarray  # (H, W) float32 camera-frame z (m), inf for sky
+    # (H, W) float32 camera-frame z (m); inf for sky. Per output pixel the harmonic mean
+    # over its sub-samples (sky counting as 1/z = 0), the average that flow (~1/z) needs.
+    depth: np.ndarray
 
 
 # Corners in the order (sx, sy, sz) for sx, sy, sz in +-1, and the box edges between them.
