@@ -1,15 +1,17 @@
 //! `bcf`: Bi-level Cross-modal Fusion (python/dap/model/bcf.py). All attention is causal
 //! over the pair axis.
 //!
-//!     X'    = self_x(proj_x(F_X))                 X in {v, i_v, i_g, g}; Linear -> d, one
-//!                                                 post-LN TransformerEncoderLayer
-//!     level 1 (block: h = Q + cross(Q, KV); out = norm(h + mlp(h))):
-//!     F_VI  = block_vi(Q = V', KV = Iv')
-//!     F_GI  = block_gi(Q = G', KV = Ig')
-//!     level 2:
-//!     F_GIV = F_GI + cross_giv(Q = F_GI, KV = F_VI)
-//!     F_VIG = F_VI + cross_vig(Q = F_VI, KV = F_GI)
-//!     F_fuse = norm_fuse(mlp_fuse([F_GIV, F_VIG]))  (no residual: the width changes)
+//! ```text
+//! X'    = self_x(proj_x(F_X))                 X in {v, i_v, i_g, g}; Linear -> d, one
+//!                                             post-LN TransformerEncoderLayer
+//! level 1 (block: h = Q + cross(Q, KV); out = norm(h + mlp(h))):
+//! F_VI  = block_vi(Q = V', KV = Iv')
+//! F_GI  = block_gi(Q = G', KV = Ig')
+//! level 2:
+//! F_GIV = F_GI + cross_giv(Q = F_GI, KV = F_VI)
+//! F_VIG = F_VI + cross_vig(Q = F_VI, KV = F_GI)
+//! F_fuse = norm_fuse(mlp_fuse([F_GIV, F_VIG]))  (no residual: the width changes)
+//! ```
 //!
 //! In the VI variant the "G" branch is a second visual branch (proj_g reads F_V and
 //! F_Ig is the dta_v-aligned sequence); the caller passes those, module names are equal.

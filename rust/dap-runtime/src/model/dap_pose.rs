@@ -1,11 +1,13 @@
 //! `DapPose`: the assembled eval-mode model (python/dap/model/dap_pose.py), loaded from a
 //! DAP-Pose safetensors export whose `__metadata__["config"]` gives the architecture.
 //!
-//!     images (B, S, 3, H, W) in [0, 1]  --pairs (k, k+1)-->     visual   (B, N, D_V)
-//!     imu    (B, N, J, L, 6)            --every candidate-->    inertial (B, N, J, D_I)
-//!     gnss   (B, N, 4)                  --causal transformer--> gnss     (B, N, D_G)
-//!     dta_v(visual, inertial) -> align_v, dta_g(gnss, inertial) -> align_g (hard argmax)
-//!     bcf(visual, align_v, align_g, gnss) -> fused (B, N, F);  decoder(fused) -> pose (B, N, 6)
+//! ```text
+//! images (B, S, 3, H, W) in [0, 1]  --pairs (k, k+1)-->     visual   (B, N, D_V)
+//! imu    (B, N, J, L, 6)            --every candidate-->    inertial (B, N, J, D_I)
+//! gnss   (B, N, 4)                  --causal transformer--> gnss     (B, N, D_G)
+//! dta_v(visual, inertial) -> align_v, dta_g(gnss, inertial) -> align_g (hard argmax)
+//! bcf(visual, align_v, align_g, gnss) -> fused (B, N, F);  decoder(fused) -> pose (B, N, 6)
+//! ```
 //!
 //! Variants as in python: `use_dta` off = no dta modules, both branches use the shift-0
 //! candidate (imu may then carry J = 1 or all J windows); `modalities = "VI"` = no gnss /

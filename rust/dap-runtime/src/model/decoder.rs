@@ -1,7 +1,9 @@
 //! `decoder`: causal 1-D CNN over the pair sequence (python/dap/model/decoder.py).
 //!
-//!     conv{i}: left-pad by kernel_size - 1 zeros, Conv1d(kernel_size, no padding), LeakyReLU(0.1)
-//!     head:    Conv1d(kernel 1) -> 6 = (rx, ry, rz, tx, ty, tz)
+//! ```text
+//! conv{i}: left-pad by kernel_size - 1 zeros, Conv1d(kernel_size, no padding), LeakyReLU(0.1)
+//! head:    Conv1d(kernel 1) -> 6 = (rx, ry, rz, tx, ty, tz)
+//! ```
 //!
 //! Left padding only, so pair k's pose depends on pairs <= k. Weight names:
 //! decoder.conv{i}.{weight,bias}, decoder.head.{weight,bias}.

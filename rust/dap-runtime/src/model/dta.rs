@@ -3,12 +3,14 @@
 //!
 //! Per pair k, with J candidate inertial features F_I(k, j):
 //!
-//!     q     = target_proj(F_tgt(k))                      (1, D_L) one query token
-//!     m_j   = ref_proj(F_I(k, j))                        (J, D_L) memory
-//!     F_out = decoder(q, m, memory_key_padding = !valid) nn.TransformerDecoder, no final norm
-//!     sim_j = cos(F_out, m_j)                            raw, unmasked
-//!     logit_j = sim_j / tau, or -1e9 where invalid; i* = argmax (ties: lowest index)
-//!     F_align = F_I(k, i*)                               un-projected feature
+//! ```text
+//! q     = target_proj(F_tgt(k))                      (1, D_L) one query token
+//! m_j   = ref_proj(F_I(k, j))                        (J, D_L) memory
+//! F_out = decoder(q, m, memory_key_padding = !valid) nn.TransformerDecoder, no final norm
+//! sim_j = cos(F_out, m_j)                            raw, unmasked
+//! logit_j = sim_j / tau, or -1e9 where invalid; i* = argmax (ties: lowest index)
+//! F_align = F_I(k, i*)                               un-projected feature
+//! ```
 //!
 //! A row of `valid` with no valid candidate is treated as all valid (as python's
 //! `_guard_valid`). Pairs are independent, so a stream can align one pair at a time

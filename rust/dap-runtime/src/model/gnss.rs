@@ -1,8 +1,10 @@
 //! `gnss`: per-pair GNSS displacements -> causal transformer features
 //! (python/dap/model/gnss.py).
 //!
-//!     x = input_proj(gnss) + PE[:N]        Linear 4 -> D_G, sin/cos table (not in the weights)
-//!     x = encoder(x, causal mask)          nn.TransformerEncoder, post-LN, ReLU, no final norm
+//! ```text
+//! x = input_proj(gnss) + PE[:N]        Linear 4 -> D_G, sin/cos table (not in the weights)
+//! x = encoder(x, causal mask)          nn.TransformerEncoder, post-LN, ReLU, no final norm
+//! ```
 //!
 //! Position n is the pair index inside the window. Weight names: gnss.input_proj.*,
 //! gnss.encoder.layers.{l}.{self_attn,linear1,linear2,norm1,norm2}.*.

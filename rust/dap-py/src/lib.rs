@@ -1,0 +1,197 @@
+//! Python bindings of the DAP-Pose Rust runtime: the `dap_runtime` module.
+//!
+//! ```python
+//! import dap_runtime
+//! model = dap_runtime.Model("exported/model.safetensors")
+//! model.config                      # the config JSON from the weights' metadata
+//! out = model.forward(images, imu, gnss, imu_valid)
+//! out["decoder.pose"]               # (B, N, 6); every golden name of docs/EXPORT.md
+//! ```
+//!
+//! `forward` takes numpy arrays (or anything `numpy.asarray` accepts): images
+//! (B, S, 3, H, W) float32 in [0, 1], imu (B, N, J, L, 6), gnss (B, N, 4) (VIG; None in
+//! VI), imu_valid (B, N, J) bool (None = all valid). It returns a dict of numpy arrays
+//! under the golden names (visual, inertial, gnss, dta_v.sim, dta_v.argmax, dta_g.*,
+//! align_v, align_g, bcf.fused, decoder.pose, poses, step.*) plus the names python's
+//! `DAPPose.forward` uses (pose, sim_v, shift_v, sim_g, shift_g, fused). The GIL is released
+//! while the model runs. Every error (file, weights, config, input shape) is a ValueError
+//! carrying the runtime's message.
+
+use std::path::PathBuf;
+
+use dap_runtime::model::{DapPose, NamedTensor};
+use dap_runtime::Tensor;
+use numpy::ndarray::{ArrayD, IxDyn};
+use numpy::{IntoPyArray, PyArrayDyn, PyArrayMethods, PyUntypedArrayMethods};
+use pyo3::exceptions::PyValueError;
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+
+fn value_error(e: impl std::fmt::Display) -> PyErr {
+    PyValueError::new_err(e.to_string())
+}
+
+/// `numpy.ascontiguousarray(obj, dtype)` as an owned (data, shape).
+fn contiguous<'py>(obj: &Bound<'py, PyAny>, dtype: &str) -> PyResult<Bound<'py, PyAny>> {
+    let np = obj.py().import("numpy")?;
+    np.call_method1("ascontiguousarray", (obj, dtype))
+}
+
+fn to_tensor(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<Tensor> {
+    let arr = contiguous(obj, "float32").map_err(|e| value_error(format!("{what}: not convertible to a float32 array: {e}")))?;
+    let arr = arr.cast::<PyArrayDyn<f32>>().map_err(|e| value_error(format!("{what}: {e}")))?;
+    let ro = arr.readonly();
+    let data = ro.as_slice().map_err(|e| value_error(format!("{what}: {e}")))?.to_vec();
+    Tensor::new(data, ro.shape()).map_err(value_error)
+}
+
+fn to_flags(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<(Vec<bool>, Vec<usize>)> {
+    let arr = contiguous(obj, "bool").map_err(|e| value_error(format!("{what}: not convertible to a bool array: {e}")))?;
+    let arr = arr.cast::<PyArrayDyn<bool>>().map_err(|e| value_error(format!("{what}: {e}")))?;
+    let ro = arr.readonly();
+    let data = ro.as_slice().map_err(|e| value_error(format!("{what}: {e}")))?.to_vec();
+    Ok((data, ro.shape().to_vec()))
+}
+
+fn to_numpy<'py, T: numpy::Element>(py: Python<'py>, data: Vec<T>, shape: &[usize]) -> PyResult<Bound<'py, PyAny>> {
+    let arr = ArrayD::from_shape_vec(IxDyn(shape), data).map_err(value_error)?;
+    Ok(arr.into_pyarray(py).into_any())
+}
+
+/// A DAP-Pose model loaded from a safetensors export (config from its metadata).
+#[pyclass(module = "dap_runtime", name = "Model", frozen)]
+struct Model {
+    model: DapPose,
+    path: PathBuf,
+}
+
+#[pymethods]
+impl Model {
+    /// Model(path): load and check a DAP-Pose weights file.
+    #[new]
+    fn new(py: Python<'_>, path: PathBuf) -> PyResult<Self> {
+        let p = path.clone();
+        let model = py.detach(move || DapPose::load(&p)).map_err(value_error)?;
+        Ok(Self { model, path })
+    }
+
+    /// The model config as JSON text (as stored in the weights' metadata).
+    #[getter]
+    fn config(&self) -> &str {
+        self.model.config.json()
+    }
+
+    #[getter]
+    fn name(&self) -> &str {
+        &self.model.config.name
+    }
+
+    /// "VIG" or "VI".
+    #[getter]
+    fn modalities(&self) -> &str {
+        self.model.config.modalities.as_str()
+    }
+
+    #[getter]
+    fn use_dta(&self) -> bool {
+        self.model.use_dta()
+    }
+
+    /// J, the number of candidate shifts (index i = shift offset_min + i).
+    #[getter]
+    fn num_candidates(&self) -> usize {
+        self.model.num_candidates()
+    }
+
+    #[getter]
+    fn offset_min(&self) -> i64 {
+        self.model.config.offset_min
+    }
+
+    #[getter]
+    fn offset_max(&self) -> i64 {
+        self.model.config.offset_max
+    }
+
+    /// forward(images, imu, gnss=None, imu_valid=None) -> dict[str, numpy.ndarray]
+    #[pyo3(signature = (images, imu, gnss=None, imu_valid=None))]
+    fn forward<'py>(
+        &self,
+        py: Python<'py>,
+        images: &Bound<'py, PyAny>,
+        imu: &Bound<'py, PyAny>,
+        gnss: Option<&Bound<'py, PyAny>>,
+        imu_valid: Option<&Bound<'py, PyAny>>,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let images = to_tensor(images, "images")?;
+        let imu = to_tensor(imu, "imu")?;
+        let gnss = gnss.filter(|g| !g.is_none()).map(|g| to_tensor(g, "gnss")).transpose()?;
+        let valid = match imu_valid.filter(|v| !v.is_none()) {
+            Some(v) => {
+                let (flags, shape) = to_flags(v, "imu_valid")?;
+                if self.model.use_dta() && imu.rank() >= 3 && shape != imu.shape()[..3] {
+                    return Err(value_error(format!(
+                        "imu_valid {shape:?} must have the (B, N, J) = {:?} of imu {:?}",
+                        &imu.shape()[..3],
+                        imu.shape()
+                    )));
+                }
+                Some(flags)
+            }
+            None => None,
+        };
+        let model = &self.model;
+        let out = py
+            .detach(|| model.forward(&images, &imu, gnss.as_ref(), valid.as_deref()))
+            .map_err(value_error)?;
+        let dict = PyDict::new(py);
+        for (name, t) in out.named() {
+            let arr = match t {
+                NamedTensor::F32(t) => {
+                    let shape = t.shape().to_vec();
+                    to_numpy(py, t.into_data(), &shape)?
+                }
+                NamedTensor::I64(v, s) => to_numpy(py, v, &s)?,
+                NamedTensor::F64(v, s) => to_numpy(py, v, &s)?,
+            };
+            dict.set_item(name, arr)?;
+        }
+        // python DAPPose.forward's names for the same arrays
+        for (alias, golden) in [
+            ("pose", "decoder.pose"),
+            ("fused", "bcf.fused"),
+            ("sim_v", "dta_v.sim"),
+            ("shift_v", "dta_v.argmax"),
+            ("sim_g", "dta_g.sim"),
+            ("shift_g", "dta_g.argmax"),
+        ] {
+            if let Some(v) = dict.get_item(golden)? {
+                dict.set_item(alias, v)?;
+            }
+        }
+        Ok(dict)
+    }
+
+    fn __repr__(&self) -> String {
+        let c = &self.model.config;
+        format!(
+            "dap_runtime.Model({:?}, config={:?}, modalities={}, use_dta={}, {}x{}, S={}, J={})",
+            self.path.display().to_string(),
+            c.name,
+            c.modalities.as_str(),
+            c.use_dta,
+            c.image_height,
+            c.image_width,
+            c.seq_len,
+            c.n_candidates()
+        )
+    }
+}
+
+/// DAP-Pose Rust runtime (eval-mode forward pass of a dap.export model).
+#[pymodule(name = "dap_runtime")]
+fn dap_runtime_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<Model>()?;
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    Ok(())
+}
