@@ -129,12 +129,11 @@ impl Model {
         let valid = match imu_valid.filter(|v| !v.is_none()) {
             Some(v) => {
                 let (flags, shape) = to_flags(v, "imu_valid")?;
-                if self.model.use_dta() && imu.rank() >= 3 && shape != imu.shape()[..3] {
-                    return Err(value_error(format!(
-                        "imu_valid {shape:?} must have the (B, N, J) = {:?} of imu {:?}",
-                        &imu.shape()[..3],
-                        imu.shape()
-                    )));
+                if self.model.use_dta() && imu.rank() >= 2 {
+                    let want = [imu.shape()[0], imu.shape()[1], self.model.num_candidates()];
+                    if shape != want {
+                        return Err(value_error(format!("imu_valid {shape:?}, expected (B, N, J) = {want:?}")));
+                    }
                 }
                 Some(flags)
             }
