@@ -291,14 +291,14 @@ impl ModelConfig {
             ("dta", "latent_dim", self.dta.latent_dim, self.dta.heads),
             ("bcf", "d_model", self.bcf.d_model, self.bcf.heads),
         ] {
-            if dim % heads != 0 {
+            if !dim.is_multiple_of(heads) {
                 return Err(err(format!("{section}.{key}={dim} must be divisible by {section}.heads={heads}")));
             }
         }
-        if self.gnss.feature_dim % 2 != 0 {
+        if !self.gnss.feature_dim.is_multiple_of(2) {
             return Err(err("gnss.feature_dim must be even (sin/cos position encoding)"));
         }
-        if !(self.dta.tau > 0.0) {
+        if self.dta.tau <= 0.0 || self.dta.tau.is_nan() {
             return Err(err("dta.tau must be > 0"));
         }
         Ok(())
