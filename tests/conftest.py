@@ -9,6 +9,7 @@ or use the `kitti_factory` / `kitti_root` fixtures.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -24,6 +25,8 @@ FRAME_DT = 0.1  # s, 10 Hz camera
 IMU_PER_FRAME = 10  # 100 Hz IMU
 GRAVITY = 9.81
 GNSS_ORIGIN = (49.011, 8.416, 112.0)  # lat, lon (degrees), alt (m): Karlsruhe
+# The real KITTI ground truth + IMU, when present (tests that need it skip and say so).
+SHARED_KITTI = Path(os.environ.get("DAP_KITTI_ROOT", Path(__file__).resolve().parents[1].parent / "shared" / "kitti"))
 
 
 def _trajectory(t: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import scipy.io
 
+from conftest import SHARED_KITTI
 from dap import geometry
 from dap.data import generate
 from dap.data.gnss_sim import GnssConfig, simulate_gnss, world_to_enu_rotation
@@ -25,7 +26,6 @@ from dap.data.trajectory import (
 )
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED_KITTI = Path(os.environ.get("DAP_KITTI_ROOT", REPO.parent / "shared" / "kitti"))
 SMALL = {"height": 24, "width": 48, "supersample": 1, "quiet": True}
 
 

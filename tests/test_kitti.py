@@ -13,8 +13,8 @@ from scipy.io import loadmat, savemat
 from dap import geometry
 from dap.data import kitti
 from dap.data.kitti import KittiFormatError, gnss_enu, list_sequences, load_image, load_sequence
+from conftest import SHARED_KITTI
 
-SHARED_KITTI = Path(__file__).resolve().parents[1].parent / "shared" / "kitti"
 # frames per sequence, from ../shared/kitti/README.md
 REAL_FRAMES = {
     "00": 4541, "01": 1101, "02": 4661, "03": 801, "04": 271, "05": 2761,
@@ -25,7 +25,7 @@ REAL_FRAMES = {
 @pytest.fixture(scope="module")
 def real_root() -> Path:
     if not (SHARED_KITTI / "poses").is_dir():
-        pytest.skip(f"real KITTI ground truth: {SHARED_KITTI} /work/shared/kitti not present")
+        pytest.skip(f"real KITTI ground truth: {SHARED_KITTI} not present (set DAP_KITTI_ROOT)")
     return SHARED_KITTI
 
 

@@ -14,9 +14,9 @@ import pytest
 from dap import geometry
 from dap.data.render import CameraIntrinsics, Renderer, WorldConfig, build_world
 from dap.data.trajectory import camera_poses_world, vehicle_trajectory
+from conftest import SHARED_KITTI
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED_KITTI = Path(os.environ.get("DAP_KITTI_ROOT", REPO.parent / "shared" / "kitti"))
 FIXED_LIGHT = (1.0, 0.5)  # exposure gain, sun strength: constant brightness for flow
 
 
