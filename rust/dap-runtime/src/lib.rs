@@ -5,6 +5,7 @@
 //! python/dap/model file) is assembled from them.
 
 pub mod error;
+pub mod input;
 pub mod model;
 pub mod ops;
 pub mod pose;

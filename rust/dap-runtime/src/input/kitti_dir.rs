@@ -1,0 +1,333 @@
+//! A KITTI-layout sequence folder as an event source (DESIGN.md section 5):
+//!
+//! ```text
+//! ROOT/sequences/XX/times.txt         one time (s) per frame, strictly increasing
+//! ROOT/sequences/XX/image_2/%06d.png  one image per frame (read lazily, one at a time)
+//! ROOT/imus/XX.mat                    imu_data_interp, ((F-1)*10+1, 6) = ax ay az wx wy wz
+//! ROOT/gnss/XX.txt                    optional: `lat lon alt` per frame, `nan nan nan` = outage
+//! ```
+//!
+//! Validation follows `dap.data.kitti` (same rules, errors naming the file and 1-based line
+//! or row). Ground-truth poses are not read (the runtime does not need them).
+//!
+//! Stamps (the convention of docs/STREAMS.md, identical to the MCAP converter minus its base
+//! epoch): frame k at round(t_k * 1e9) ns; IMU sample 10k + r at
+//! round((t_k + (r (t_(k+1) - t_k)) / 10) * 1e9) + delay ns. Events come in stamp order, ties
+//! IMU, GNSS, image. GNSS outages are events with status NO_FIX and NaN coordinates.
+
+use std::path::{Path, PathBuf};
+
+use super::mat;
+use super::{Event, ImageEncoding, InputError, InputResult, StampNs, GNSS_STATUS_FIX, GNSS_STATUS_NO_FIX};
+
+pub const IMU_KEY: &str = "imu_data_interp";
+pub const IMU_PER_FRAME: usize = 10;
+const IMU_CHANNELS: [&str; 6] = ["ax", "ay", "az", "wx", "wy", "wz"];
+
+/// Options of a KITTI folder source.
+#[derive(Clone, Debug, Default)]
+pub struct KittiOptions {
+    /// Added to every IMU stamp (ns): simulates a delayed IMU stream, as `--imu-delay` of
+    /// the MCAP converter.
+    pub imu_delay_ns: i64,
+    /// Use only the first N frames (and (N-1)*10+1 IMU samples); at least 2.
+    pub max_frames: Option<usize>,
+}
+
+/// A loaded and validated KITTI sequence; images are read when their event is produced.
+#[derive(Clone, Debug)]
+pub struct KittiSource {
+    pub root: PathBuf,
+    pub name: String,
+    /// Frame times (s) from times.txt.
+    pub times: Vec<f64>,
+    /// IMU rows (ax ay az wx wy wz), (frames-1)*10+1 of them.
+    pub imu: Vec<[f64; 6]>,
+    /// GNSS `lat lon alt` per frame (NaN rows are outages), when gnss/XX.txt exists.
+    pub gnss: Option<Vec<[f64; 3]>>,
+    pub image_paths: Vec<PathBuf>,
+    pub imu_delay_ns: i64,
+}
+
+/// Seconds -> ns rounded half to even (as numpy's rint in the converter).
+pub fn seconds_to_ns(t: f64) -> StampNs {
+    (t * 1e9).round_ties_even() as i64
+}
+
+/// Time (s) of IMU sample `n` for frame times `times` (sample 10k + r at
+/// t_k + (r (t_(k+1) - t_k)) / 10, evaluated in this order as the converter does).
+pub fn imu_time(times: &[f64], n: usize) -> f64 {
+    let Some(last) = times.len().checked_sub(1) else { return 0.0 };
+    let k = (n / IMU_PER_FRAME).min(last);
+    let r = n - k * IMU_PER_FRAME;
+    let k1 = (k + 1).min(last);
+    times[k] + (r as f64 * (times[k1] - times[k])) / IMU_PER_FRAME as f64
+}
+
+fn read_text(path: &Path, what: &str) -> InputResult<String> {
+    if !path.is_file() {
+        return Err(InputError::kitti(path, None, format!("missing {what} file")));
+    }
+    std::fs::read_to_string(path).map_err(|e| InputError::io(path, e))
+}
+
+/// Whitespace-separated numbers, `columns` per line, like dap.data.kitti._read_table:
+/// trailing blank lines tolerated, a blank line inside is an error, every value finite
+/// except whole-NaN rows when `allow_nan_rows`.
+fn read_table<const N: usize>(path: &Path, what: &str, allow_nan_rows: bool) -> InputResult<Vec<[f64; N]>> {
+    let text = read_text(path, what)?;
+    let mut lines: Vec<&str> = text.lines().collect();
+    while lines.last().is_some_and(|l| l.trim().is_empty()) {
+        lines.pop();
+    }
+    if lines.is_empty() {
+        return Err(InputError::kitti(path, None, format!("empty {what} file")));
+    }
+    let mut out = Vec::with_capacity(lines.len());
+    for (i, line) in lines.iter().enumerate() {
+        let fields: Vec<&str> = line.split_whitespace().collect();
+        if fields.len() != N {
+            return Err(InputError::kitti(path, Some(i + 1), format!("expected {N} numbers, found {}", fields.len())));
+        }
+        let mut row = [0.0; N];
+        for (v, f) in row.iter_mut().zip(&fields) {
+            *v = f
+                .parse::<f64>()
+                .map_err(|_| InputError::kitti(path, Some(i + 1), format!("not a number in {:?}", line.trim())))?;
+        }
+        let finite = row.iter().all(|v| v.is_finite());
+        if !finite && !(allow_nan_rows && row.iter().all(|v| v.is_nan())) {
+            return Err(InputError::kitti(path, Some(i + 1), format!("non-finite value in {:?}", line.trim())));
+        }
+        out.push(row);
+    }
+    Ok(out)
+}
+
+fn read_times(path: &Path) -> InputResult<Vec<f64>> {
+    let times: Vec<f64> = read_table::<1>(path, "times", false)?.into_iter().map(|r| r[0]).collect();
+    for i in 1..times.len() {
+        if times[i] <= times[i - 1] {
+            return Err(InputError::kitti(
+                path,
+                Some(i + 1),
+                format!("times must be strictly increasing ({} after {} on line {i})", times[i], times[i - 1]),
+            ));
+        }
+    }
+    Ok(times)
+}
+
+fn read_imu(path: &Path) -> InputResult<Vec<[f64; 6]>> {
+    if !path.is_file() {
+        return Err(InputError::kitti(path, None, "missing IMU file"));
+    }
+    let bytes = std::fs::read(path).map_err(|e| InputError::io(path, e))?;
+    let m = mat::read_matrix(&bytes, IMU_KEY)
+        .map_err(|e| InputError::kitti(path, None, format!("not a readable MATLAB file ({e})")))?;
+    if m.cols != 6 {
+        return Err(InputError::kitti(path, None, format!("{IMU_KEY} has shape ({}, {}), expected (M, 6)", m.rows, m.cols)));
+    }
+    let mut rows = Vec::with_capacity(m.rows);
+    let mut bad = 0usize;
+    let mut first_bad: Option<(usize, usize, f64)> = None;
+    for (r, chunk) in m.data.chunks_exact(6).enumerate() {
+        let mut row = [0.0; 6];
+        row.copy_from_slice(chunk);
+        for (c, v) in row.iter().enumerate() {
+            if !v.is_finite() {
+                bad += 1;
+                first_bad.get_or_insert((r, c, *v));
+            }
+        }
+        rows.push(row);
+    }
+    if let Some((r, c, v)) = first_bad {
+        return Err(InputError::kitti(
+            path,
+            None,
+            format!("non-finite IMU value {v} at row {} (channel {}), {bad} bad value(s) in total", r + 1, IMU_CHANNELS[c]),
+        ));
+    }
+    Ok(rows)
+}
+
+fn image_paths(dir: &Path, frames: usize) -> InputResult<Vec<PathBuf>> {
+    if !dir.is_dir() {
+        return Err(InputError::kitti(dir, None, "missing image directory"));
+    }
+    let paths: Vec<PathBuf> = (0..frames).map(|i| dir.join(format!("{i:06}.png"))).collect();
+    for p in &paths {
+        if !p.is_file() {
+            return Err(InputError::kitti(p, None, format!("missing image (sequence has {frames} frames)")));
+        }
+    }
+    let found = std::fs::read_dir(dir)
+        .map_err(|e| InputError::io(dir, e))?
+        .filter_map(|e| e.ok())
+        .filter(|e| e.path().extension().is_some_and(|x| x == "png"))
+        .count();
+    if found != frames {
+        return Err(InputError::kitti(dir, None, format!("{found} images but {frames} frames in times.txt")));
+    }
+    Ok(paths)
+}
+
+impl KittiSource {
+    /// Load sequence `name` of data root `root` (validating times, IMU, GNSS and images).
+    pub fn open(root: &Path, name: &str, options: &KittiOptions) -> InputResult<Self> {
+        let seq_dir = root.join("sequences").join(name);
+        let t_path = seq_dir.join("times.txt");
+        let mut times = read_times(&t_path)?;
+        let i_path = root.join("imus").join(format!("{name}.mat"));
+        let mut imu = read_imu(&i_path)?;
+        let expected = (times.len() - 1) * IMU_PER_FRAME + 1;
+        if imu.len() != expected {
+            return Err(InputError::kitti(
+                &i_path,
+                None,
+                format!("{} IMU rows, expected (frames-1)*10+1 = {expected} for {} frames", imu.len(), times.len()),
+            ));
+        }
+        let g_path = root.join("gnss").join(format!("{name}.txt"));
+        let mut gnss = None;
+        if g_path.is_file() {
+            let fixes = read_table::<3>(&g_path, "gnss", true)?;
+            if fixes.len() != times.len() {
+                return Err(InputError::kitti(
+                    &g_path,
+                    None,
+                    format!("{} GNSS fixes but {} frames in {}", fixes.len(), times.len(), t_path.display()),
+                ));
+            }
+            gnss = Some(fixes);
+        }
+        let mut images = image_paths(&seq_dir.join("image_2"), times.len())?;
+        if let Some(n) = options.max_frames {
+            if n < 2 {
+                return Err(InputError::kitti(&seq_dir, None, format!("max_frames must be at least 2, got {n}")));
+            }
+            let n = n.min(times.len());
+            times.truncate(n);
+            imu.truncate((n - 1) * IMU_PER_FRAME + 1);
+            images.truncate(n);
+            if let Some(g) = gnss.as_mut() {
+                g.truncate(n);
+            }
+        }
+        Ok(KittiSource {
+            root: root.to_path_buf(),
+            name: name.to_string(),
+            times,
+            imu,
+            gnss,
+            image_paths: images,
+            imu_delay_ns: options.imu_delay_ns,
+        })
+    }
+
+    /// Load from a sequence directory `ROOT/sequences/XX` (ROOT = two levels up).
+    pub fn open_sequence_dir(dir: &Path, options: &KittiOptions) -> InputResult<Self> {
+        let name = dir.file_name().and_then(|n| n.to_str()).map(str::to_string);
+        let parent = dir.parent();
+        let root = parent.and_then(|p| p.parent());
+        match (name, parent, root) {
+            (Some(name), Some(p), Some(root)) if p.file_name().is_some_and(|n| n == "sequences") => {
+                Self::open(root, &name, options)
+            }
+            _ => Err(InputError::kitti(
+                dir,
+                None,
+                "not a KITTI sequence directory (expected ROOT/sequences/XX holding times.txt and image_2/)",
+            )),
+        }
+    }
+
+    pub fn num_frames(&self) -> usize {
+        self.times.len()
+    }
+
+    /// Stamp (ns) of frame k (image and GNSS fix).
+    pub fn frame_stamp_ns(&self, k: usize) -> StampNs {
+        self.times.get(k).map(|&t| seconds_to_ns(t)).unwrap_or(0)
+    }
+
+    /// Stamp (ns) of IMU sample n, delay included.
+    pub fn imu_stamp_ns(&self, n: usize) -> StampNs {
+        seconds_to_ns(imu_time(&self.times, n)) + self.imu_delay_ns
+    }
+
+    pub fn describe(&self) -> String {
+        format!(
+            "KITTI sequence {} in {} ({} frames, {} IMU samples, {})",
+            self.name,
+            self.root.display(),
+            self.times.len(),
+            self.imu.len(),
+            if self.gnss.is_some() { "GNSS" } else { "no GNSS" }
+        )
+    }
+
+    /// The events in stamp order (ties: IMU, GNSS, image); images are read from disk as
+    /// their event is produced. Stops after the first error.
+    pub fn events(&self) -> KittiEvents<'_> {
+        KittiEvents { src: self, next_imu: 0, next_frame: 0, gnss_done: false, failed: false }
+    }
+}
+
+/// Iterator over a [`KittiSource`]'s events.
+pub struct KittiEvents<'a> {
+    src: &'a KittiSource,
+    next_imu: usize,
+    next_frame: usize,
+    /// GNSS of `next_frame` already yielded.
+    gnss_done: bool,
+    failed: bool,
+}
+
+impl Iterator for KittiEvents<'_> {
+    type Item = InputResult<Event>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        if self.failed {
+            return None;
+        }
+        let s = self.src;
+        let imu_stamp = (self.next_imu < s.imu.len()).then(|| s.imu_stamp_ns(self.next_imu));
+        let frame_stamp = (self.next_frame < s.times.len()).then(|| s.frame_stamp_ns(self.next_frame));
+        let take_imu = match (imu_stamp, frame_stamp) {
+            (None, None) => return None,
+            (Some(_), None) => true,
+            (None, Some(_)) => false,
+            (Some(a), Some(b)) => a <= b,
+        };
+        if take_imu {
+            let row = s.imu[self.next_imu];
+            self.next_imu += 1;
+            return Some(Ok(Event::Imu {
+                stamp_ns: imu_stamp.unwrap_or_default(),
+                accel: [row[0], row[1], row[2]],
+                gyro: [row[3], row[4], row[5]],
+            }));
+        }
+        let k = self.next_frame;
+        let stamp_ns = frame_stamp.unwrap_or_default();
+        if let (Some(g), false) = (&s.gnss, self.gnss_done) {
+            self.gnss_done = true;
+            let [lat, lon, alt] = g[k];
+            let outage = !(lat.is_finite() && lon.is_finite() && alt.is_finite());
+            let status = if outage { GNSS_STATUS_NO_FIX } else { GNSS_STATUS_FIX };
+            return Some(Ok(Event::Gnss { stamp_ns, lat, lon, alt, status }));
+        }
+        self.next_frame += 1;
+        self.gnss_done = false;
+        let path = &s.image_paths[k];
+        match std::fs::read(path) {
+            Ok(data) => Some(Ok(Event::Image { stamp_ns, width: 0, height: 0, encoding: ImageEncoding::Png, step: 0, data })),
+            Err(e) => {
+                self.failed = true;
+                Some(Err(InputError::io(path, e)))
+            }
+        }
+    }
+}

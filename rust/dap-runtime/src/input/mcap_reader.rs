@@ -1,0 +1,501 @@
+//! MCAP recordings with ROS 2 (CDR) messages as an event source.
+//!
+//! The file is memory-mapped; messages are streamed through the `mcap` crate's indexed
+//! reader in log-time order (chunk indexes of the summary section; zstd, lz4 or
+//! uncompressed chunks), so at most the chunks that overlap in time are decompressed at once
+//! and no message list is built. A file with a summary but no chunk index (unchunked
+//! messages) is read linearly, and then its messages must already be in log-time order.
+//!
+//! Topics: one per kind, auto-detected by schema name when the user gives none and exactly
+//! one channel has a matching type (image: sensor_msgs/msg/Image or CompressedImage; imu:
+//! sensor_msgs/msg/Imu; gnss: sensor_msgs/msg/NavSatFix; the ROS 1 style names without
+//! "/msg/" are accepted too). Camera and IMU are required, GNSS optional. Stamps are the
+//! header stamps (the log time when a header stamp is zero).
+
+use std::collections::HashMap;
+use std::fs::File;
+use std::path::{Path, PathBuf};
+
+use mcap::sans_io::indexed_reader::{IndexedReadEvent, IndexedReader, IndexedReaderOptions};
+
+use super::cdr::{self, CdrError};
+use super::{Event, ImageEncoding, InputError, InputResult};
+
+/// The longest record (compressed or decompressed chunk, message) accepted.
+pub const RECORD_LIMIT: usize = 1 << 30;
+
+/// User-chosen topics; `None` = auto-detect (GNSS: use it when exactly one exists).
+#[derive(Clone, Debug, Default)]
+pub struct TopicOptions {
+    pub image: Option<String>,
+    pub imu: Option<String>,
+    pub gnss: Option<String>,
+}
+
+/// One channel of the file.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct ChannelInfo {
+    pub id: u16,
+    pub topic: String,
+    /// Schema name, e.g. "sensor_msgs/msg/Imu" ("" when the channel has no schema).
+    pub schema: String,
+    /// Message encoding, e.g. "cdr".
+    pub message_encoding: String,
+    /// From the summary statistics, when present.
+    pub message_count: Option<u64>,
+}
+
+/// The message types the runtime decodes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum MessageType {
+    Image,
+    CompressedImage,
+    Imu,
+    NavSatFix,
+}
+
+impl MessageType {
+    /// Recognise a schema name ("sensor_msgs/msg/Imu" or "sensor_msgs/Imu").
+    pub fn from_schema(name: &str) -> Option<Self> {
+        match name.replace("/msg/", "/").as_str() {
+            "sensor_msgs/Image" => Some(Self::Image),
+            "sensor_msgs/CompressedImage" => Some(Self::CompressedImage),
+            "sensor_msgs/Imu" => Some(Self::Imu),
+            "sensor_msgs/NavSatFix" => Some(Self::NavSatFix),
+            _ => None,
+        }
+    }
+}
+
+/// The topics in use and their message types.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct SelectedTopics {
+    pub image: String,
+    pub image_type: MessageType,
+    pub imu: String,
+    pub gnss: Option<String>,
+}
+
+/// An opened MCAP recording.
+pub struct McapSource {
+    path: PathBuf,
+    mmap: memmap2::Mmap,
+    summary: mcap::Summary,
+    channels: Vec<ChannelInfo>,
+    topics: SelectedTopics,
+    /// channel id -> message type, for the selected channels only
+    routes: HashMap<u16, (MessageType, String)>,
+}
+
+fn mcap_err(path: &Path, detail: impl Into<String>) -> InputError {
+    InputError::Mcap { path: path.to_path_buf(), detail: detail.into() }
+}
+
+fn describe_mcap_error(e: &mcap::McapError) -> String {
+    match e {
+        mcap::McapError::UnexpectedEof => "truncated MCAP file (ends in the middle of a record)".into(),
+        mcap::McapError::UnexpectedEoc => "corrupt chunk (ends in the middle of a record)".into(),
+        other => format!("corrupt MCAP file: {other}"),
+    }
+}
+
+/// Map `path` and read its summary, with clear errors for non-MCAP and truncated files.
+fn map_and_summarize(path: &Path) -> InputResult<(memmap2::Mmap, mcap::Summary)> {
+    let file = File::open(path).map_err(|e| InputError::io(path, e))?;
+    // SAFETY: the map is read-only; a file truncated by another process while mapped would
+    // fault, as any mmap reader would (recordings are not written while being read).
+    let mmap = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| InputError::io(path, e))?;
+    let bytes: &[u8] = &mmap;
+    if !bytes.starts_with(mcap::MAGIC) {
+        return Err(mcap_err(path, format!("not an MCAP file (no MCAP magic at the start; {} bytes)", bytes.len())));
+    }
+    if !bytes.ends_with(mcap::MAGIC) || bytes.len() < 2 * mcap::MAGIC.len() + 21 {
+        return Err(mcap_err(
+            path,
+            format!(
+                "truncated MCAP file ({} bytes, no footer and end magic): the recording was not finished; \
+                 `mcap recover` can rebuild it",
+                bytes.len()
+            ),
+        ));
+    }
+    let summary = mcap::Summary::read(bytes).map_err(|e| mcap_err(path, format!("reading the summary: {}", describe_mcap_error(&e))))?;
+    let summary = match summary {
+        Some(s) => s,
+        None => {
+            // no summary section: collect channels with one linear pass
+            let mut s = mcap::Summary::default();
+            let stream = mcap::MessageStream::new(bytes).map_err(|e| mcap_err(path, describe_mcap_error(&e)))?;
+            for m in stream {
+                let m = m.map_err(|e| mcap_err(path, describe_mcap_error(&e)))?;
+                s.channels.entry(m.channel.id).or_insert_with(|| {
+                    std::sync::Arc::new(mcap::Channel {
+                        id: m.channel.id,
+                        topic: m.channel.topic.clone(),
+                        schema: m.channel.schema.as_ref().map(|sc| {
+                            std::sync::Arc::new(mcap::Schema {
+                                id: sc.id,
+                                name: sc.name.clone(),
+                                encoding: sc.encoding.clone(),
+                                data: std::borrow::Cow::Owned(sc.data.to_vec()),
+                            })
+                        }),
+                        message_encoding: m.channel.message_encoding.clone(),
+                        metadata: m.channel.metadata.clone(),
+                    })
+                });
+            }
+            s
+        }
+    };
+    Ok((mmap, summary))
+}
+
+fn channel_infos(summary: &mcap::Summary) -> Vec<ChannelInfo> {
+    let counts = summary.stats.as_ref().map(|s| &s.channel_message_counts);
+    let mut out: Vec<ChannelInfo> = summary
+        .channels
+        .values()
+        .map(|c| ChannelInfo {
+            id: c.id,
+            topic: c.topic.clone(),
+            schema: c.schema.as_ref().map(|s| s.name.clone()).unwrap_or_default(),
+            message_encoding: c.message_encoding.clone(),
+            message_count: counts.and_then(|m| m.get(&c.id).copied()),
+        })
+        .collect();
+    out.sort_by(|a, b| a.topic.cmp(&b.topic).then(a.id.cmp(&b.id)));
+    out
+}
+
+fn list(channels: &[ChannelInfo]) -> String {
+    if channels.is_empty() {
+        return "the file has no channels".into();
+    }
+    let items: Vec<String> = channels
+        .iter()
+        .map(|c| {
+            let schema = if c.schema.is_empty() { "no schema" } else { c.schema.as_str() };
+            match c.message_count {
+                Some(n) => format!("{} [{schema}, {n} messages]", c.topic),
+                None => format!("{} [{schema}]", c.topic),
+            }
+        })
+        .collect();
+    format!("channels in the file: {}", items.join(", "))
+}
+
+/// List the channels of an MCAP file (topic, schema, encoding, count).
+pub fn list_channels(path: &Path) -> InputResult<Vec<ChannelInfo>> {
+    let (_, summary) = map_and_summarize(path)?;
+    Ok(channel_infos(&summary))
+}
+
+/// Pick the topic of one kind: the user's (checked) or the only candidate.
+fn select(
+    path: &Path,
+    channels: &[ChannelInfo],
+    wanted: Option<&str>,
+    kinds: &[MessageType],
+    kind_name: &str,
+    flag: &str,
+    required: bool,
+) -> InputResult<Option<(String, MessageType)>> {
+    let type_names: Vec<&str> = kinds
+        .iter()
+        .map(|k| match k {
+            MessageType::Image => cdr::IMAGE,
+            MessageType::CompressedImage => cdr::COMPRESSED_IMAGE,
+            MessageType::Imu => cdr::IMU,
+            MessageType::NavSatFix => cdr::NAV_SAT_FIX,
+        })
+        .collect();
+    let types = type_names.join(" or ");
+    let topic_err = |detail: String| InputError::Topic { path: path.to_path_buf(), detail };
+    let check = |c: &ChannelInfo| -> InputResult<(String, MessageType)> {
+        let ty = MessageType::from_schema(&c.schema).filter(|t| kinds.contains(t)).ok_or_else(|| {
+            topic_err(format!("{kind_name} topic {} has type {:?}, expected {types}", c.topic, c.schema))
+        })?;
+        if c.message_encoding != "cdr" {
+            return Err(topic_err(format!(
+                "{kind_name} topic {} has message encoding {:?}; only ROS 2 \"cdr\" is supported",
+                c.topic, c.message_encoding
+            )));
+        }
+        Ok((c.topic.clone(), ty))
+    };
+    if let Some(topic) = wanted {
+        let matching: Vec<&ChannelInfo> = channels.iter().filter(|c| c.topic == topic).collect();
+        return match matching.as_slice() {
+            [] => Err(topic_err(format!("{kind_name} topic {topic} not found; {}", list(channels)))),
+            [c] => check(c).map(Some),
+            [c, rest @ ..] => {
+                if rest.iter().all(|r| r.schema == c.schema) {
+                    check(c).map(Some)
+                } else {
+                    Err(topic_err(format!("{kind_name} topic {topic} has channels of different types; {}", list(channels))))
+                }
+            }
+        };
+    }
+    let mut candidates: Vec<&ChannelInfo> = channels
+        .iter()
+        .filter(|c| MessageType::from_schema(&c.schema).is_some_and(|t| kinds.contains(&t)))
+        .collect();
+    candidates.dedup_by(|a, b| a.topic == b.topic);
+    match candidates.as_slice() {
+        [] if required => Err(topic_err(format!(
+            "no {kind_name} topic (a channel of type {types}); {}; pass {flag} TOPIC",
+            list(channels)
+        ))),
+        [] => Ok(None),
+        [c] => check(c).map(Some),
+        many => {
+            let names: Vec<&str> = many.iter().map(|c| c.topic.as_str()).collect();
+            Err(topic_err(format!(
+                "{} {kind_name} topics ({}): choose one with {flag} TOPIC",
+                many.len(),
+                names.join(", ")
+            )))
+        }
+    }
+}
+
+impl McapSource {
+    /// Open a recording and choose its topics (see the module docs). Errors name the file
+    /// and list its channels.
+    pub fn open(path: &Path, topics: &TopicOptions) -> InputResult<Self> {
+        let (mmap, summary) = map_and_summarize(path)?;
+        let channels = channel_infos(&summary);
+        let image_kinds = [MessageType::Image, MessageType::CompressedImage];
+        let (image, image_type) = select(path, &channels, topics.image.as_deref(), &image_kinds, "camera", "--image-topic", true)?
+            .ok_or_else(|| mcap_err(path, "no camera topic"))?;
+        let (imu, _) = select(path, &channels, topics.imu.as_deref(), &[MessageType::Imu], "IMU", "--imu-topic", true)?
+            .ok_or_else(|| mcap_err(path, "no IMU topic"))?;
+        let gnss = select(path, &channels, topics.gnss.as_deref(), &[MessageType::NavSatFix], "GNSS", "--gnss-topic", false)?
+            .map(|(t, _)| t);
+        let mut routes = HashMap::new();
+        for c in &channels {
+            let ty = if c.topic == image {
+                Some(image_type)
+            } else if c.topic == imu {
+                Some(MessageType::Imu)
+            } else if gnss.as_deref() == Some(c.topic.as_str()) {
+                Some(MessageType::NavSatFix)
+            } else {
+                None
+            };
+            if let Some(ty) = ty {
+                routes.insert(c.id, (ty, c.topic.clone()));
+            }
+        }
+        let topics = SelectedTopics { image, image_type, imu, gnss };
+        Ok(McapSource { path: path.to_path_buf(), mmap, summary, channels, topics, routes })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    pub fn channels(&self) -> &[ChannelInfo] {
+        &self.channels
+    }
+
+    pub fn topics(&self) -> &SelectedTopics {
+        &self.topics
+    }
+
+    /// Message count of the selected topics, from the summary statistics (None without).
+    pub fn message_count(&self, topic: &str) -> Option<u64> {
+        let counts: Vec<u64> = self.channels.iter().filter(|c| c.topic == topic).filter_map(|c| c.message_count).collect();
+        (!counts.is_empty()).then(|| counts.iter().sum())
+    }
+
+    pub fn describe(&self) -> String {
+        let t = &self.topics;
+        format!(
+            "MCAP {} (camera {}, IMU {}, GNSS {})",
+            self.path.display(),
+            t.image,
+            t.imu,
+            t.gnss.as_deref().unwrap_or("none")
+        )
+    }
+
+    /// Stream the selected topics' messages as [`Event`]s in log-time order. The iterator
+    /// stops after the first error it yields.
+    pub fn events(&self) -> McapEvents<'_> {
+        let mut topics = vec![self.topics.image.clone(), self.topics.imu.clone()];
+        topics.extend(self.topics.gnss.clone());
+        let mode = if self.summary.chunk_indexes.is_empty() {
+            match mcap::MessageStream::new(&self.mmap) {
+                Ok(stream) => Mode::Linear { stream, last_log_time: 0 },
+                Err(e) => Mode::Failed(Some(mcap_err(&self.path, describe_mcap_error(&e)))),
+            }
+        } else {
+            let options = IndexedReaderOptions::new().include_topics(topics).with_record_length_limit(RECORD_LIMIT);
+            match IndexedReader::new_with_options(&self.summary, options) {
+                Ok(reader) => Mode::Indexed(Box::new(reader)),
+                Err(e) => Mode::Failed(Some(mcap_err(&self.path, format!("chunk index: {}", describe_mcap_error(&e))))),
+            }
+        };
+        McapEvents { src: self, mode, done: false }
+    }
+
+    fn decode(&self, channel_id: u16, log_time: u64, data: &[u8]) -> Option<InputResult<Event>> {
+        let (ty, topic) = self.routes.get(&channel_id)?;
+        let msg_err = |e: CdrError| InputError::Message {
+            path: self.path.clone(),
+            topic: topic.clone(),
+            log_time,
+            detail: e.to_string(),
+        };
+        let stamp = |t: cdr::Time| if t.sec == 0 && t.nanosec == 0 { log_time as i64 } else { t.to_ns() };
+        let event = match ty {
+            MessageType::Image => cdr::decode_image(data).map_err(msg_err).and_then(|m| {
+                let encoding = ImageEncoding::from_raw_encoding(&m.encoding).ok_or_else(|| InputError::Message {
+                    path: self.path.clone(),
+                    topic: topic.clone(),
+                    log_time,
+                    detail: format!("unsupported image encoding {:?} (supported: rgb8, bgr8, mono8, 8UC1, rgba8, bgra8)", m.encoding),
+                })?;
+                Ok(Event::Image {
+                    stamp_ns: stamp(m.header.stamp),
+                    width: m.width,
+                    height: m.height,
+                    encoding,
+                    step: m.step,
+                    data: m.data,
+                })
+            }),
+            MessageType::CompressedImage => cdr::decode_compressed_image(data).map_err(msg_err).and_then(|m| {
+                let encoding = ImageEncoding::from_compressed_format(&m.format).ok_or_else(|| InputError::Message {
+                    path: self.path.clone(),
+                    topic: topic.clone(),
+                    log_time,
+                    detail: format!("unsupported compressed image format {:?} (supported: png, jpeg)", m.format),
+                })?;
+                Ok(Event::Image { stamp_ns: stamp(m.header.stamp), width: 0, height: 0, encoding, step: 0, data: m.data })
+            }),
+            MessageType::Imu => cdr::decode_imu(data).map_err(msg_err).map(|m| Event::Imu {
+                stamp_ns: stamp(m.header.stamp),
+                accel: m.linear_acceleration,
+                gyro: m.angular_velocity,
+            }),
+            MessageType::NavSatFix => cdr::decode_nav_sat_fix(data).map_err(msg_err).map(|m| Event::Gnss {
+                stamp_ns: stamp(m.header.stamp),
+                lat: m.latitude,
+                lon: m.longitude,
+                alt: m.altitude,
+                status: m.status,
+            }),
+        };
+        Some(event)
+    }
+}
+
+enum Mode<'a> {
+    Indexed(Box<IndexedReader>),
+    Linear { stream: mcap::MessageStream<'a>, last_log_time: u64 },
+    Failed(Option<InputError>),
+}
+
+/// Iterator over an [`McapSource`]'s events.
+pub struct McapEvents<'a> {
+    src: &'a McapSource,
+    mode: Mode<'a>,
+    done: bool,
+}
+
+impl McapEvents<'_> {
+    fn fail(&mut self, e: InputError) -> Option<InputResult<Event>> {
+        self.done = true;
+        Some(Err(e))
+    }
+}
+
+impl Iterator for McapEvents<'_> {
+    type Item = InputResult<Event>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        if self.done {
+            return None;
+        }
+        let src = self.src;
+        let bytes: &[u8] = &src.mmap;
+        loop {
+            match &mut self.mode {
+                Mode::Failed(e) => {
+                    self.done = true;
+                    return e.take().map(Err);
+                }
+                Mode::Indexed(reader) => {
+                    let event = match reader.next_event() {
+                        None => {
+                            self.done = true;
+                            return None;
+                        }
+                        Some(Err(e)) => Err(describe_mcap_error(&e)),
+                        Some(Ok(IndexedReadEvent::ReadChunkRequest { offset, length })) => {
+                            let chunk = usize::try_from(offset)
+                                .ok()
+                                .and_then(|o| o.checked_add(length).map(|end| (o, end)))
+                                .and_then(|(o, end)| bytes.get(o..end));
+                            match chunk {
+                                None => Err(format!(
+                                    "corrupt chunk index: chunk data at offset {offset} ({length} bytes) lies outside the \
+                                     {}-byte file",
+                                    bytes.len()
+                                )),
+                                Some(chunk) => match reader.insert_chunk_record_data(offset, chunk) {
+                                    Ok(()) => continue,
+                                    Err(e) => Err(format!("chunk at offset {offset}: {}", describe_mcap_error(&e))),
+                                },
+                            }
+                        }
+                        Some(Ok(IndexedReadEvent::Message { header, data })) => {
+                            match src.decode(header.channel_id, header.log_time, data) {
+                                Some(Ok(ev)) => return Some(Ok(ev)),
+                                Some(Err(e)) => return self.fail(e),
+                                None => continue, // a channel that shares a topic filter but is not routed
+                            }
+                        }
+                    };
+                    match event {
+                        Err(detail) => return self.fail(mcap_err(&src.path, detail)),
+                        Ok(()) => continue,
+                    }
+                }
+                Mode::Linear { stream, last_log_time } => match stream.next() {
+                    None => {
+                        self.done = true;
+                        return None;
+                    }
+                    Some(Err(e)) => {
+                        let detail = describe_mcap_error(&e);
+                        return self.fail(mcap_err(&src.path, detail));
+                    }
+                    Some(Ok(m)) => {
+                        if !src.routes.contains_key(&m.channel.id) {
+                            continue;
+                        }
+                        if m.log_time < *last_log_time {
+                            let detail = format!(
+                                "messages are not in log-time order ({} after {}) and the file has no chunk index to \
+                                 sort them; rewrite it with `mcap sort`",
+                                m.log_time, last_log_time
+                            );
+                            return self.fail(mcap_err(&src.path, detail));
+                        }
+                        *last_log_time = m.log_time;
+                        match src.decode(m.channel.id, m.log_time, &m.data) {
+                            Some(Ok(ev)) => return Some(Ok(ev)),
+                            Some(Err(e)) => return self.fail(e),
+                            None => continue,
+                        }
+                    }
+                },
+            }
+        }
+    }
+}

@@ -1,0 +1,255 @@
+//! Stream input: sensor events from a recording (MCAP with ROS 2 messages) or a KITTI-layout
+//! sequence folder, and the image preparation the model needs (docs/RUNTIME.md, "Stream
+//! input"; the converter and stamp convention in docs/STREAMS.md).
+//!
+//! - [`mcap_reader::McapSource`]: an MCAP file, topics auto-detected by message type or given,
+//!   messages streamed chunk by chunk in log-time order ([`cdr`] decodes the ROS 2 payloads).
+//! - [`kitti_dir::KittiSource`]: `ROOT/sequences/XX` with times, PNGs, `imus/XX.mat`
+//!   ([`mat`] reads it) and the optional `gnss/XX.txt`.
+//! - [`image`]: raw / PNG / JPEG frames to RGB, OpenCV-exact `INTER_AREA` resize, model input.
+//!
+//! Both sources yield the same [`Event`]s in the same order; nothing here panics on bad input:
+//! every problem is an [`InputError`] naming the file (and topic, line or field).
+
+pub mod cdr;
+pub mod image;
+pub mod kitti_dir;
+pub mod mat;
+pub mod mcap_reader;
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+pub use image::{ImageError, RgbImage};
+pub use kitti_dir::{KittiOptions, KittiSource};
+pub use mcap_reader::{ChannelInfo, McapSource, SelectedTopics, TopicOptions};
+
+/// Nanoseconds from the recording's epoch (ROS time for MCAP, the sequence clock of
+/// times.txt for a KITTI folder).
+pub type StampNs = i64;
+
+/// NavSatStatus.STATUS_NO_FIX: an outage (latitude, longitude and altitude are NaN).
+pub const GNSS_STATUS_NO_FIX: i8 = -1;
+/// NavSatStatus.STATUS_FIX.
+pub const GNSS_STATUS_FIX: i8 = 0;
+
+/// How the bytes of an [`Event::Image`] are encoded.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ImageEncoding {
+    /// sensor_msgs/Image "rgb8" (also "8UC3" is *not* taken as rgb8: it is rejected).
+    Rgb8,
+    /// sensor_msgs/Image "bgr8".
+    Bgr8,
+    /// sensor_msgs/Image "mono8" / "8UC1".
+    Mono8,
+    /// sensor_msgs/Image "rgba8" (alpha dropped).
+    Rgba8,
+    /// sensor_msgs/Image "bgra8" (alpha dropped).
+    Bgra8,
+    /// A PNG file (CompressedImage format "png", or a KITTI image_2 file).
+    Png,
+    /// A JPEG file (CompressedImage format "jpeg" / "jpg").
+    Jpeg,
+}
+
+impl ImageEncoding {
+    /// Parse a sensor_msgs/Image `encoding` string.
+    pub fn from_raw_encoding(s: &str) -> Option<Self> {
+        match s {
+            "rgb8" => Some(Self::Rgb8),
+            "bgr8" => Some(Self::Bgr8),
+            "mono8" | "8UC1" => Some(Self::Mono8),
+            "rgba8" => Some(Self::Rgba8),
+            "bgra8" => Some(Self::Bgra8),
+            _ => None,
+        }
+    }
+
+    /// Parse a sensor_msgs/CompressedImage `format` string: "png", "jpeg", "jpg", and the
+    /// image_transport form "rgb8; png compressed bgr8" (the part after ';' names the codec).
+    pub fn from_compressed_format(s: &str) -> Option<Self> {
+        let lower = s.to_ascii_lowercase();
+        let codec = match lower.split_once(';') {
+            Some((_, rest)) => rest.to_string(),
+            None => lower,
+        };
+        let first = codec.split_whitespace().next().unwrap_or("");
+        match first {
+            "png" => Some(Self::Png),
+            "jpeg" | "jpg" => Some(Self::Jpeg),
+            _ => None,
+        }
+    }
+
+    /// Bytes per pixel of a raw encoding (None for compressed ones).
+    pub fn raw_channels(self) -> Option<usize> {
+        match self {
+            Self::Mono8 => Some(1),
+            Self::Rgb8 | Self::Bgr8 => Some(3),
+            Self::Rgba8 | Self::Bgra8 => Some(4),
+            Self::Png | Self::Jpeg => None,
+        }
+    }
+
+    pub fn is_compressed(self) -> bool {
+        matches!(self, Self::Png | Self::Jpeg)
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Rgb8 => "rgb8",
+            Self::Bgr8 => "bgr8",
+            Self::Mono8 => "mono8",
+            Self::Rgba8 => "rgba8",
+            Self::Bgra8 => "bgra8",
+            Self::Png => "png",
+            Self::Jpeg => "jpeg",
+        }
+    }
+}
+
+impl fmt::Display for ImageEncoding {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// One sensor event. Stamps are the messages' header stamps (MCAP) or the KITTI clock; both
+/// sources yield events in stamp order with ties ordered IMU, GNSS, image.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Event {
+    /// A camera frame. For raw encodings `width`, `height` and `step` (bytes per row) describe
+    /// `data`; for PNG / JPEG they are 0 (known once decoded, see [`image::decode_event`]).
+    Image { stamp_ns: StampNs, width: u32, height: u32, encoding: ImageEncoding, step: u32, data: Vec<u8> },
+    /// One IMU sample: specific force (m/s^2, gravity included) and body rates (rad/s), body
+    /// frame x forward, y left, z up (DESIGN.md section 2).
+    Imu { stamp_ns: StampNs, accel: [f64; 3], gyro: [f64; 3] },
+    /// One GNSS fix (degrees, degrees, metres). `status` < 0 (NO_FIX) or non-finite values
+    /// mark an outage; see [`Event::is_gnss_outage`].
+    Gnss { stamp_ns: StampNs, lat: f64, lon: f64, alt: f64, status: i8 },
+}
+
+/// The kind of an [`Event`] (and the order of kinds at equal stamps).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum EventKind {
+    Imu,
+    Gnss,
+    Image,
+}
+
+impl Event {
+    pub fn stamp_ns(&self) -> StampNs {
+        match self {
+            Event::Image { stamp_ns, .. } | Event::Imu { stamp_ns, .. } | Event::Gnss { stamp_ns, .. } => *stamp_ns,
+        }
+    }
+
+    pub fn kind(&self) -> EventKind {
+        match self {
+            Event::Image { .. } => EventKind::Image,
+            Event::Imu { .. } => EventKind::Imu,
+            Event::Gnss { .. } => EventKind::Gnss,
+        }
+    }
+
+    /// True for a GNSS event without a usable fix (status NO_FIX or a non-finite coordinate).
+    pub fn is_gnss_outage(&self) -> bool {
+        match self {
+            Event::Gnss { lat, lon, alt, status, .. } => {
+                *status < GNSS_STATUS_FIX || !(lat.is_finite() && lon.is_finite() && alt.is_finite())
+            }
+            _ => false,
+        }
+    }
+}
+
+/// Everything that can go wrong reading input. Messages name the file and, where it applies,
+/// the topic, line, field or message.
+#[derive(Debug)]
+pub enum InputError {
+    /// A file could not be opened or read.
+    Io { path: PathBuf, source: std::io::Error },
+    /// Not an MCAP file, truncated, or a record / chunk that does not parse.
+    Mcap { path: PathBuf, detail: String },
+    /// A topic flag names no channel, a required topic is missing, or several candidates exist.
+    Topic { path: PathBuf, detail: String },
+    /// A message payload that does not decode.
+    Message { path: PathBuf, topic: String, log_time: u64, detail: String },
+    /// A KITTI-layout file that is missing or malformed (line is 1-based).
+    Kitti { path: PathBuf, line: Option<usize>, detail: String },
+    /// An image that does not decode.
+    Image { what: String, source: ImageError },
+}
+
+impl InputError {
+    pub(crate) fn io(path: &Path, source: std::io::Error) -> Self {
+        InputError::Io { path: path.to_path_buf(), source }
+    }
+
+    pub(crate) fn kitti(path: &Path, line: Option<usize>, detail: impl Into<String>) -> Self {
+        InputError::Kitti { path: path.to_path_buf(), line, detail: detail.into() }
+    }
+}
+
+impl fmt::Display for InputError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            InputError::Io { path, source } => write!(f, "{}: {source}", path.display()),
+            InputError::Mcap { path, detail } => write!(f, "{}: {detail}", path.display()),
+            InputError::Topic { path, detail } => write!(f, "{}: {detail}", path.display()),
+            InputError::Message { path, topic, log_time, detail } => {
+                write!(f, "{}: message on {topic} at log time {log_time} ns: {detail}", path.display())
+            }
+            InputError::Kitti { path, line: Some(line), detail } => write!(f, "{}:{line}: {detail}", path.display()),
+            InputError::Kitti { path, line: None, detail } => write!(f, "{}: {detail}", path.display()),
+            InputError::Image { what, source } => write!(f, "{what}: {source}"),
+        }
+    }
+}
+
+impl std::error::Error for InputError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            InputError::Io { source, .. } => Some(source),
+            InputError::Image { source, .. } => Some(source),
+            _ => None,
+        }
+    }
+}
+
+pub type InputResult<T> = std::result::Result<T, InputError>;
+
+/// Either input kind behind one type: `open` picks MCAP for a file, a KITTI sequence for a
+/// directory (`ROOT/sequences/XX`).
+pub enum Source {
+    Mcap(McapSource),
+    Kitti(KittiSource),
+}
+
+impl Source {
+    /// Open `path`: a file is read as MCAP with `topics`; a directory as a KITTI sequence
+    /// folder with `kitti` options.
+    pub fn open(path: &Path, topics: &TopicOptions, kitti: &KittiOptions) -> InputResult<Self> {
+        if path.is_dir() {
+            Ok(Source::Kitti(KittiSource::open_sequence_dir(path, kitti)?))
+        } else {
+            Ok(Source::Mcap(McapSource::open(path, topics)?))
+        }
+    }
+
+    /// The events in order. The iterator stops after the first error it yields.
+    pub fn events(&self) -> Box<dyn Iterator<Item = InputResult<Event>> + '_> {
+        match self {
+            Source::Mcap(s) => Box::new(s.events()),
+            Source::Kitti(s) => Box::new(s.events()),
+        }
+    }
+
+    /// A one-line description (file, topics or sequence).
+    pub fn describe(&self) -> String {
+        match self {
+            Source::Mcap(s) => s.describe(),
+            Source::Kitti(s) => s.describe(),
+        }
+    }
+}
