@@ -37,7 +37,9 @@ fn resize_matches_opencv_inter_area() {
         let (sh, sw, cn, dh, dw) = (src[0], src[1], src[2], dst[0], dst[1]);
         let seed = case["seed"].as_u64().expect("seed") as u32;
         let input = source_pixels(sh, sw, cn, seed);
+        let t0 = std::time::Instant::now();
         let out = resize_area_u8(&input, sh, sw, cn, dh, dw).expect("resize");
+        let ms = t0.elapsed().as_secs_f64() * 1e3;
         let reference = st.tensor(&format!("resize.{name}")).expect("tensor");
         let got: Vec<u8> = if case["stored"] == "full" {
             out.clone()
@@ -49,7 +51,7 @@ fn resize_matches_opencv_inter_area() {
         let (max, share) = compare(&got, reference.data());
         let hash = format!("{:016x}", fnv1a64(&out));
         println!(
-            "{name:>20}: {sh}x{sw}x{cn} -> {dh}x{dw}: max abs diff {max}, {:.4} % equal, whole-output hash {}",
+            "{name:>20}: {sh}x{sw}x{cn} -> {dh}x{dw}: max abs diff {max}, {:.4} % equal, whole-output hash {} ({ms:.2} ms)",
             share * 100.0,
             if hash == case["fnv1a64"].as_str().unwrap_or("") { "equal" } else { "DIFFERS" }
         );

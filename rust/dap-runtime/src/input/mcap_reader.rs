@@ -120,34 +120,31 @@ fn map_and_summarize(path: &Path) -> InputResult<(memmap2::Mmap, mcap::Summary)>
         ));
     }
     let summary = mcap::Summary::read(bytes).map_err(|e| mcap_err(path, format!("reading the summary: {}", describe_mcap_error(&e))))?;
-    let summary = match summary {
-        Some(s) => s,
-        None => {
-            // no summary section: collect channels with one linear pass
-            let mut s = mcap::Summary::default();
-            let stream = mcap::MessageStream::new(bytes).map_err(|e| mcap_err(path, describe_mcap_error(&e)))?;
-            for m in stream {
-                let m = m.map_err(|e| mcap_err(path, describe_mcap_error(&e)))?;
-                s.channels.entry(m.channel.id).or_insert_with(|| {
-                    std::sync::Arc::new(mcap::Channel {
-                        id: m.channel.id,
-                        topic: m.channel.topic.clone(),
-                        schema: m.channel.schema.as_ref().map(|sc| {
-                            std::sync::Arc::new(mcap::Schema {
-                                id: sc.id,
-                                name: sc.name.clone(),
-                                encoding: sc.encoding.clone(),
-                                data: std::borrow::Cow::Owned(sc.data.to_vec()),
-                            })
-                        }),
-                        message_encoding: m.channel.message_encoding.clone(),
-                        metadata: m.channel.metadata.clone(),
-                    })
-                });
-            }
-            s
+    let mut summary = summary.unwrap_or_default();
+    if summary.channels.is_empty() {
+        // no summary section, or one without channel records: collect the channels with one
+        // linear pass (chunk by chunk; nothing is kept but the channels)
+        let stream = mcap::MessageStream::new(bytes).map_err(|e| mcap_err(path, describe_mcap_error(&e)))?;
+        for m in stream {
+            let m = m.map_err(|e| mcap_err(path, describe_mcap_error(&e)))?;
+            summary.channels.entry(m.channel.id).or_insert_with(|| {
+                std::sync::Arc::new(mcap::Channel {
+                    id: m.channel.id,
+                    topic: m.channel.topic.clone(),
+                    schema: m.channel.schema.as_ref().map(|sc| {
+                        std::sync::Arc::new(mcap::Schema {
+                            id: sc.id,
+                            name: sc.name.clone(),
+                            encoding: sc.encoding.clone(),
+                            data: std::borrow::Cow::Owned(sc.data.to_vec()),
+                        })
+                    }),
+                    message_encoding: m.channel.message_encoding.clone(),
+                    metadata: m.channel.metadata.clone(),
+                })
+            });
         }
-    };
+    }
     Ok((mmap, summary))
 }
 

@@ -28,6 +28,10 @@ pub use mcap_reader::{ChannelInfo, McapSource, SelectedTopics, TopicOptions};
 /// times.txt for a KITTI folder).
 pub type StampNs = i64;
 
+/// The base epoch `python -m dap.data.to_mcap` adds to the sequence clock (1.6e9 s, i.e.
+/// 2020-09-13T12:26:40Z): an MCAP stamp minus this is the KITTI folder's stamp.
+pub const CONVERTER_BASE_EPOCH_NS: i64 = 1_600_000_000_000_000_000;
+
 /// NavSatStatus.STATUS_NO_FIX: an outage (latitude, longitude and altitude are NaN).
 pub const GNSS_STATUS_NO_FIX: i8 = -1;
 /// NavSatStatus.STATUS_FIX.
@@ -36,7 +40,7 @@ pub const GNSS_STATUS_FIX: i8 = 0;
 /// How the bytes of an [`Event::Image`] are encoded.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum ImageEncoding {
-    /// sensor_msgs/Image "rgb8" (also "8UC3" is *not* taken as rgb8: it is rejected).
+    /// sensor_msgs/Image "rgb8" ("8UC3" is rejected: its channel order is not defined).
     Rgb8,
     /// sensor_msgs/Image "bgr8".
     Bgr8,
