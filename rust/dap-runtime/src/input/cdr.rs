@@ -401,7 +401,7 @@ mod tests {
             let mut p: Vec<u8> = Vec::new();
             let align = |p: &mut Vec<u8>, n: usize| {
                 let a = if cdr2 { n.min(4) } else { n };
-                while p.len() % a != 0 {
+                while !p.len().is_multiple_of(a) {
                     p.push(0);
                 }
             };

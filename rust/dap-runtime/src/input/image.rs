@@ -313,7 +313,7 @@ fn area_fast(src: &[u8], sh: usize, sw: usize, cn: usize, dst: &mut [u8], dh: us
             }
         }
         // partial blocks at the right / bottom edge: mean of what lies inside the source
-        for dx in w..drow {
+        for (dx, o) in out.iter_mut().enumerate().skip(w) {
             let c = dx % cn;
             let sx0 = (dx - c) * sx + c;
             let (mut sum, mut count) = (0i32, 0i32);
@@ -330,7 +330,7 @@ fn area_fast(src: &[u8], sh: usize, sw: usize, cn: usize, dst: &mut [u8], dh: us
                     count += 1;
                 }
             }
-            out[dx] = if count > 0 { saturate_u8(sum as f32 / count as f32) } else { 0 };
+            *o = if count > 0 { saturate_u8(sum as f32 / count as f32) } else { 0 };
         }
     }
 }

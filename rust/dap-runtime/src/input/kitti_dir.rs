@@ -96,7 +96,8 @@ fn read_table<const N: usize>(path: &Path, what: &str, allow_nan_rows: bool) -> 
                 .map_err(|_| InputError::kitti(path, Some(i + 1), format!("not a number in {:?}", line.trim())))?;
         }
         let finite = row.iter().all(|v| v.is_finite());
-        if !finite && !(allow_nan_rows && row.iter().all(|v| v.is_nan())) {
+        let outage = allow_nan_rows && row.iter().all(|v| v.is_nan());
+        if !(finite || outage) {
             return Err(InputError::kitti(path, Some(i + 1), format!("non-finite value in {:?}", line.trim())));
         }
         out.push(row);

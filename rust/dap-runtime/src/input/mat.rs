@@ -143,7 +143,7 @@ fn numeric(ty: u32, data: &[u8], e: Endian, what: &str) -> Result<Vec<f64>, Stri
         MI_DOUBLE | MI_INT64 | MI_UINT64 => 8,
         other => return Err(format!("{what}: data type {other} is not numeric")),
     };
-    if data.len() % size != 0 {
+    if !data.len().is_multiple_of(size) {
         return Err(format!("{what}: {} bytes is not a whole number of {size}-byte values", data.len()));
     }
     let out = data
@@ -329,7 +329,7 @@ mod tests {
             m.extend_from_slice(&ty.to_le_bytes());
             m.extend_from_slice(&(data.len() as u32).to_le_bytes());
             m.extend_from_slice(data);
-            while m.len() % 8 != 0 {
+            while !m.len().is_multiple_of(8) {
                 m.push(0);
             }
         };

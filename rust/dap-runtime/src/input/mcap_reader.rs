@@ -326,7 +326,7 @@ impl McapSource {
         topics.extend(self.topics.gnss.clone());
         let mode = if self.summary.chunk_indexes.is_empty() {
             match mcap::MessageStream::new(&self.mmap) {
-                Ok(stream) => Mode::Linear { stream, last_log_time: 0 },
+                Ok(stream) => Mode::Linear { stream: Box::new(stream), last_log_time: 0 },
                 Err(e) => Mode::Failed(Some(mcap_err(&self.path, describe_mcap_error(&e)))),
             }
         } else {
@@ -393,7 +393,7 @@ impl McapSource {
 
 enum Mode<'a> {
     Indexed(Box<IndexedReader>),
-    Linear { stream: mcap::MessageStream<'a>, last_log_time: u64 },
+    Linear { stream: Box<mcap::MessageStream<'a>>, last_log_time: u64 },
     Failed(Option<InputError>),
 }
 

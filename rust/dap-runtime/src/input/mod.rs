@@ -225,6 +225,7 @@ pub type InputResult<T> = std::result::Result<T, InputError>;
 
 /// Either input kind behind one type: `open` picks MCAP for a file, a KITTI sequence for a
 /// directory (`ROOT/sequences/XX`).
+#[allow(clippy::large_enum_variant)] // one value per run
 pub enum Source {
     Mcap(McapSource),
     Kitti(KittiSource),
