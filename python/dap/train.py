@@ -118,6 +118,7 @@ def make_windows(
     frame_range: dict[str, tuple[int, int]],
     random_delay: bool,
     seed: int,
+    stride: int = 1,
 ) -> WindowDataset:
     return WindowDataset(
         sequences,
@@ -127,7 +128,7 @@ def make_windows(
         offset_max=cfg["offset_max"],
         height=cfg["image_height"],
         width=cfg["image_width"],
-        stride=1,
+        stride=stride,
         delay=None if random_delay else 0,
         random_delay=random_delay,
         seed=seed,
@@ -246,6 +247,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--train-sequences", nargs="+", default=None)
     p.add_argument("--test-sequences", nargs="+", default=None)
     p.add_argument("--val-fraction", type=float, default=0.1, help="tail of each training sequence held out for validation")
+    p.add_argument("--stride", type=int, default=1, help="training window stride in frames (1 = every window)")
     p.add_argument("--epochs", type=int, default=None)
     p.add_argument("--batch-size", type=int, default=None, help="global batch size (split over ranks)")
     p.add_argument("--lr", type=float, default=None)
@@ -308,6 +310,7 @@ def main(argv: list[str] | None = None) -> int:
             "train_sequences": args.train_sequences or (DEFAULT_TRAIN if embedded else KITTI_TRAIN),
             "test_sequences": args.test_sequences or (DEFAULT_TEST if embedded else KITTI_TEST),
             "val_fraction": args.val_fraction,
+            "stride": args.stride,
             "device": args.device,
             "command": " ".join([Path(sys.executable).name, "-m", "dap.train", *(argv if argv is not None else sys.argv[1:])]),
             "started": time.strftime("%Y-%m-%d %H:%M:%S"),
@@ -330,7 +333,8 @@ def main(argv: list[str] | None = None) -> int:
     random_delay = bool(cfg["use_dta"])
     # Validation = the tail of every training sequence; the test sequences select nothing.
     ranges = {s.name: split_frame_range(s.num_frames, run_info["val_fraction"], cfg["seq_len"]) for s in train_seqs}
-    train_set = make_windows(train_seqs, cfg, {n: r[0] for n, r in ranges.items()}, random_delay, seed)
+    train_set = make_windows(train_seqs, cfg, {n: r[0] for n, r in ranges.items()}, random_delay, seed,
+                             stride=run_info.get("stride", 1))
     val_set = make_windows(train_seqs, cfg, {n: r[1] for n, r in ranges.items()}, random_delay, seed + 1)
 
     if ddp.main:
