@@ -16,6 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import torch
 from scipy.io import savemat
 from scipy.spatial.transform import Rotation
 
@@ -142,3 +143,12 @@ def kitti_factory(tmp_path: Path) -> Callable[..., Path]:
 def kitti_root(kitti_factory) -> Path:
     """A data root holding one fabricated sequence "00" (40 frames, 32x64, GNSS)."""
     return kitti_factory()
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Every test on one torch thread (deterministic, and polite on a shared machine)."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)

@@ -20,15 +20,6 @@ from dap.geometry import euler_trans_to_pose
 from dap.model import DAPPose
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """The test machine is shared: keep every test on one thread, restore afterwards."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
-
-
 @pytest.fixture(scope="module")
 def tiny_export(tmp_path_factory) -> Path:
     """`python -m dap.export --config tiny --seed 3 --golden` into a temp folder."""

@@ -16,15 +16,6 @@ from dap.model import (DAPPose, DeepTemporalAlignment, count_parameters, sinusoi
                        visual_feature_map_size)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """The test machine is shared: keep every test on one thread, restore afterwards."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
-
-
 @pytest.fixture(scope="module")
 def tiny() -> dict:
     return load_config("tiny")

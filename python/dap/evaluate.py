@@ -29,21 +29,6 @@ IMU_RATE_HZ = 100.0  # DESIGN.md section 2: delays are counted in 10 ms IMU samp
 from dap.metrics import kitti_errors, plot_trajectory, shift_accuracy, write_kitti_poses, write_tum_poses
 
 
-def window_dataset_for(seq: KittiSequence, cfg: dict[str, Any], delay: int = 0) -> WindowDataset:
-    """Stride-1 windows over a whole sequence with a fixed IMU delay (in samples)."""
-    return WindowDataset(
-        [seq],
-        seq_len=cfg["seq_len"],
-        imu_per_frame=cfg["imu_per_frame"],
-        offset_min=cfg["offset_min"],
-        offset_max=cfg["offset_max"],
-        height=cfg["image_height"],
-        width=cfg["image_width"],
-        stride=1,
-        delay=delay,
-    )
-
-
 @torch.inference_mode()
 def predict_sequence(
     model: torch.nn.Module,
@@ -60,7 +45,7 @@ def predict_sequence(
     in samples (NaN where the branch has none), `true_shift` (F-1,), `poses` (F, 4, 4).
     """
     model.eval()
-    dataset = window_dataset_for(seq, cfg, delay)
+    dataset = WindowDataset.from_config([seq], cfg, stride=1, delay=delay)
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=0)
     n_pairs = cfg["seq_len"] - 1
     outputs: list[np.ndarray] = []

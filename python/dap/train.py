@@ -112,30 +112,6 @@ def ensure_default_data(cfg: dict[str, Any], quiet: bool) -> Path:
     return out
 
 
-def make_windows(
-    sequences: list[KittiSequence],
-    cfg: dict[str, Any],
-    frame_range: dict[str, tuple[int, int]],
-    random_delay: bool,
-    seed: int,
-    stride: int = 1,
-) -> WindowDataset:
-    return WindowDataset(
-        sequences,
-        seq_len=cfg["seq_len"],
-        imu_per_frame=cfg["imu_per_frame"],
-        offset_min=cfg["offset_min"],
-        offset_max=cfg["offset_max"],
-        height=cfg["image_height"],
-        width=cfg["image_width"],
-        stride=stride,
-        delay=None if random_delay else 0,
-        random_delay=random_delay,
-        seed=seed,
-        frame_range=frame_range,
-    )
-
-
 # ----------------------------------------------------------------------------- checkpoints
 
 
@@ -333,9 +309,11 @@ def main(argv: list[str] | None = None) -> int:
     random_delay = bool(cfg["use_dta"])
     # Validation = the tail of every training sequence; the test sequences select nothing.
     ranges = {s.name: split_frame_range(s.num_frames, run_info["val_fraction"], cfg["seq_len"]) for s in train_seqs}
-    train_set = make_windows(train_seqs, cfg, {n: r[0] for n, r in ranges.items()}, random_delay, seed,
-                             stride=run_info.get("stride", 1))
-    val_set = make_windows(train_seqs, cfg, {n: r[1] for n, r in ranges.items()}, random_delay, seed + 1)
+    delays = {"random_delay": True} if random_delay else {"delay": 0}
+    train_set = WindowDataset.from_config(train_seqs, cfg, frame_range={n: r[0] for n, r in ranges.items()},
+                                          stride=run_info.get("stride", 1), seed=seed, **delays)
+    val_set = WindowDataset.from_config(train_seqs, cfg, frame_range={n: r[1] for n, r in ranges.items()},
+                                        seed=seed + 1, **delays)
 
     if ddp.main:
         run_dir.mkdir(parents=True, exist_ok=True)

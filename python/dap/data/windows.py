@@ -199,6 +199,20 @@ class WindowDataset(Dataset):
         r = np.arange(imu_per_frame + 1)[None, None, :]
         self._stamp_offsets = (k + j + r).astype(np.int64)
 
+    @classmethod
+    def from_config(cls, sequences: Sequence[KittiSequence], cfg: Mapping, **kwargs) -> "WindowDataset":
+        """Windows shaped for a model config (sequence length, shift range, image size)."""
+        return cls(
+            sequences,
+            seq_len=cfg["seq_len"],
+            imu_per_frame=cfg["imu_per_frame"],
+            offset_min=cfg["offset_min"],
+            offset_max=cfg["offset_max"],
+            height=cfg["image_height"],
+            width=cfg["image_width"],
+            **kwargs,
+        )
+
     # -- set-up ------------------------------------------------------------------------
 
     @property
