@@ -14,6 +14,7 @@ use crate::error::{Error, Result};
 use crate::ops::activation::Activation;
 use crate::ops::matmul::matmul_strided;
 use crate::ops::norm::BatchNorm;
+use crate::ops::sgemm::{self, Epilogue, Lhs, Out, PackedLhs, Rhs, NR};
 use crate::tensor::Tensor;
 use crate::weights::Scope;
 
@@ -188,6 +189,72 @@ pub struct Conv2d {
     bias: Option<Vec<f32>>,
     geom: ConvGeom,
     activation: Activation,
+    /// The weight packed for the AVX-512 kernel (`sgemm::enabled()`), at construction.
+    packed: Option<PackedLhs>,
+}
+
+fn pack_weight(weight: &Tensor) -> Option<PackedLhs> {
+    if !sgemm::enabled() {
+        return None;
+    }
+    let s = weight.shape();
+    Some(PackedLhs::new(weight.data(), s[0], s[1] * s[2] * s[3]))
+}
+
+/// Fills packed B strips (`sgemm::RhsPacker` layout) with the im2col columns of a batch:
+/// column n = (image n / plane, output pixel n % plane), row r = (ci, ky, kx) of the kernel.
+#[allow(clippy::too_many_arguments)]
+fn im2col_pack(x: &[f32], c: usize, h: usize, w: usize, g: &ConvGeom, wo: usize, plane: usize, k0: usize, kc: usize, n0: usize, nc: usize, dst: &mut [f32]) {
+    let [kh, kw] = g.kernel;
+    let [sh, sw] = g.stride;
+    let [ph, pw] = g.padding;
+    for s in 0..nc.div_ceil(NR) {
+        let d = &mut dst[s * kc * NR..(s + 1) * kc * NR];
+        let ns = n0 + s * NR;
+        let cnt = NR.min(n0 + nc - ns);
+        if cnt < NR {
+            d.chunks_exact_mut(NR).for_each(|r| r[cnt..].fill(0.0));
+        }
+        let mut j = 0;
+        while j < cnt {
+            let n = ns + j;
+            let (bi, p) = (n / plane, n % plane);
+            let (oy, ox0) = (p / wo, p % wo);
+            let len = (cnt - j).min(wo - ox0);
+            let img = &x[bi * c * h * w..(bi + 1) * c * h * w];
+            let (mut ci, mut ky, mut kx) = (k0 / (kh * kw), (k0 / kw) % kh, k0 % kw);
+            for kk in 0..kc {
+                let seg = &mut d[kk * NR + j..kk * NR + j + len];
+                let iy = (oy * sh + ky) as isize - ph as isize;
+                if iy < 0 || iy >= h as isize {
+                    seg.fill(0.0);
+                } else {
+                    let row = &img[(ci * h + iy as usize) * w..][..w];
+                    // Output columns ox0 + t read ix = (ox0 + t) * sw + kx - pw, valid in [0, w).
+                    let t_lo = if kx >= pw { 0 } else { (pw - kx).div_ceil(sw).saturating_sub(ox0).min(len) };
+                    let t_hi = if w + pw > kx { ((w + pw - kx).div_ceil(sw)).saturating_sub(ox0).min(len) } else { 0 };
+                    if t_lo >= t_hi {
+                        seg.fill(0.0);
+                    } else {
+                        seg[..t_lo].fill(0.0);
+                        seg[t_hi..].fill(0.0);
+                        let ix = (ox0 + t_lo) * sw + kx - pw;
+                        sgemm::strided_copy(&mut seg[t_lo..t_hi], &row[ix..], sw);
+                    }
+                }
+                kx += 1;
+                if kx == kw {
+                    kx = 0;
+                    ky += 1;
+                    if ky == kh {
+                        ky = 0;
+                        ci += 1;
+                    }
+                }
+            }
+            j += len;
+        }
+    }
 }
 
 impl Conv2d {
@@ -205,7 +272,8 @@ impl Conv2d {
         if kh == 0 || kw == 0 {
             return Err(Error::invalid("Conv2d::new", "empty kernel"));
         }
-        Ok(Self { weight, bias, geom: ConvGeom { kernel: [kh, kw], stride, padding }, activation: Activation::Identity })
+        let packed = pack_weight(&weight);
+        Ok(Self { weight, bias, geom: ConvGeom { kernel: [kh, kw], stride, padding }, activation: Activation::Identity, packed })
     }
 
     /// Reads `weight` (cout, cin, k, k) and, when `bias`, `bias` (cout,) from `scope`.
@@ -219,7 +287,8 @@ impl Conv2d {
     /// The conv followed by `bn` as one conv (eval mode): what the runtime does at load.
     pub fn fold_batch_norm(self, bn: &BatchNorm) -> Result<Self> {
         let (weight, bias) = bn.fold(&self.weight, self.bias.as_deref())?;
-        Ok(Self { weight, bias: Some(bias), ..self })
+        let packed = pack_weight(&weight);
+        Ok(Self { weight, bias: Some(bias), packed, ..self })
     }
 
     /// Fuses `act` into the output pass.
@@ -258,6 +327,10 @@ impl Conv2d {
         let cout = self.out_channels();
         let k = c * self.geom.kernel[0] * self.geom.kernel[1];
         let plane = ho * wo;
+        let shape: Vec<usize> = if unbatched { vec![cout, ho, wo] } else { vec![b, cout, ho, wo] };
+        if let Some(packed) = &self.packed {
+            return Tensor::new(self.forward_packed(packed, x.data(), b, c, h, w, wo, plane), &shape);
+        }
         let mut out = vec![0.0f32; b * cout * plane];
         let direct = self.geom.kernel == [1, 1] && self.geom.stride == [1, 1] && self.geom.padding == [0, 0];
         // Work is split into tasks = (image, block of output rows); each task im2cols its
@@ -297,8 +370,45 @@ impl Conv2d {
         } else {
             (0..tasks).into_par_iter().try_for_each(|t| run_task(t, false))?;
         }
-        let shape: Vec<usize> = if unbatched { vec![cout, ho, wo] } else { vec![b, cout, ho, wo] };
         Tensor::new(out, &shape)
+    }
+
+    /// The AVX-512 path: one product over the columns of every image, im2col packed
+    /// straight into the kernel's B layout, bias + activation in the kernel's epilogue.
+    #[allow(clippy::too_many_arguments)]
+    fn forward_packed(&self, packed: &PackedLhs, x: &[f32], b: usize, c: usize, h: usize, w: usize, wo: usize, plane: usize) -> Vec<f32> {
+        let cout = self.out_channels();
+        let k = packed.depth();
+        let n = b * plane;
+        let geom = self.geom;
+        let packer = |k0: usize, kc: usize, n0: usize, nc: usize, dst: &mut [f32]| im2col_pack(x, c, h, w, &geom, wo, plane, k0, kc, n0, nc, dst);
+        let epi = Epilogue { bias_rows: self.bias.as_deref(), activation: self.activation, ..Default::default() };
+        // Columns of all images go into one product when no NR strip crosses an image
+        // (plane a multiple of NR, or one image); otherwise through a (cout, B*plane) buffer.
+        let merged = b == 1 || plane % NR == 0;
+        let mut out: Vec<f32> = Vec::with_capacity(b * cout * plane);
+        if merged {
+            let dst = Out { ptr: out.as_mut_ptr(), ldc: plane, plane, batch_stride: cout * plane };
+            // SAFETY: enabled() (packed exists only then); the gemm writes every element of
+            // the (b, cout, plane) output exactly once (no accumulate), so set_len follows.
+            unsafe {
+                sgemm::gemm(cout, n, k, Lhs::Packed(packed), Rhs::Packer(&packer), dst, &epi, true);
+                out.set_len(b * cout * plane);
+            }
+        } else {
+            let mut tmp: Vec<f32> = Vec::with_capacity(cout * n);
+            // SAFETY: as above, for the (cout, n) matrix.
+            unsafe {
+                sgemm::gemm(cout, n, k, Lhs::Packed(packed), Rhs::Packer(&packer), Out::matrix(tmp.as_mut_ptr(), n), &epi, true);
+                tmp.set_len(cout * n);
+            }
+            for bi in 0..b {
+                for o in 0..cout {
+                    out.extend_from_slice(&tmp[o * n + bi * plane..][..plane]);
+                }
+            }
+        }
+        out
     }
 }
 
