@@ -110,3 +110,15 @@ def test_dry_run_prints_parameter_count(capsys: pytest.CaptureFixture[str]) -> N
     assert train_main(["--config", "tiny", "--dry-run", "--batch-size", "2"]) == 0
     out = capsys.readouterr().out
     assert "parameters" in out and "pose (2, 10, 6)" in out
+
+
+def test_run_ends_with_test_set_evaluation(data_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "run"
+    assert train_main([*TRAIN_ARGS, "--data", str(data_root), "--epochs", "1", "--out", str(out)]) == 0
+    summary = json.loads((out / "eval" / "metrics.json").read_text())
+    assert set(summary["sequences"]) == {"02"}
+    assert {"untrained", "constant_velocity"} <= set(summary)
+    for name in ("02.txt", "02_tum.txt", "02.png"):
+        assert (out / "eval" / name).stat().st_size > 0
+    printed = capsys.readouterr().out
+    assert "held-out test sequences" in printed and "constant-velocity baseline" in printed

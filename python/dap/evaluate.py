@@ -141,6 +141,24 @@ def mean_motion(sequences: list[KittiSequence]) -> np.ndarray:
     return np.concatenate([euler.mean(0), rel[:, :3, 3].mean(0)])
 
 
+def add_baselines(
+    summary: dict[str, Any],
+    cfg: dict[str, Any],
+    test_seqs: list[KittiSequence],
+    train_seqs: list[KittiSequence],
+    seed: int,
+    device: str = "cpu",
+) -> None:
+    """Score an untrained model (seeded init) and the constant-velocity baseline alongside."""
+    from dap.model import DAPPose
+
+    torch.manual_seed(seed)
+    untrained = DAPPose(cfg).to(device).eval()
+    summary["untrained"] = evaluate_sequences(untrained, test_seqs, cfg, delay=summary["delay_samples"],
+                                              device=device, progress=False)
+    summary["constant_velocity"] = constant_velocity_errors(test_seqs, mean_motion(train_seqs))
+
+
 def format_summary(summary: dict[str, Any]) -> str:
     lines = [f"IMU delay {summary['delay_samples']} samples"]
     for name, row in summary["sequences"].items():
@@ -149,6 +167,10 @@ def format_summary(summary: dict[str, Any]) -> str:
         )
         lines.append(f"  seq {name}: t_rel {row['t_rel']:7.3f} %  r_rel {row['r_rel']:7.3f} deg/100m{extra}")
     lines.append(f"  mean:   t_rel {summary['mean_t_rel']:7.3f} %  r_rel {summary['mean_r_rel']:7.3f} deg/100m")
+    for key, label in (("untrained", "untrained model"), ("constant_velocity", "constant-velocity baseline")):
+        if key in summary:
+            b = summary[key]
+            lines.append(f"  {label + ':':28s} t_rel {b['mean_t_rel']:7.3f} %  r_rel {b['mean_r_rel']:7.3f} deg/100m")
     return "\n".join(lines)
 
 
@@ -161,6 +183,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sequences", nargs="+", default=None, help="sequences to evaluate (default: the run's test split)")
     parser.add_argument("--imu-delay", nargs="+", type=float, default=[0.0], help="IMU delays in seconds, e.g. 0 0.1 0.2")
     parser.add_argument("--out", type=Path, default=None, help="output folder (default: next to the checkpoint)")
+    parser.add_argument("--baselines", action="store_true",
+                        help="also score an untrained model and the constant-velocity baseline (mean training motion)")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
@@ -183,6 +207,10 @@ def main(argv: list[str] | None = None) -> int:
         )
         summary["delay_seconds"] = delay_s
         summary["seconds"] = time.time() - start
+        if args.baselines:
+            train_names = run_info.get("train_sequences") or []
+            train_seqs = [load_sequence(args.data, n) for n in train_names] or sequences
+            add_baselines(summary, cfg, sequences, train_seqs, run_info.get("seed", 0), args.device)
         print(format_summary(summary))
         results.append(summary)
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -447,24 +447,15 @@ def main(argv: list[str] | None = None) -> int:
 
     if stopped or args.no_eval or not ddp.main:
         return 0
-    from dap.evaluate import constant_velocity_errors, evaluate_sequences, format_summary, mean_motion
+    from dap.evaluate import add_baselines, evaluate_sequences, format_summary
 
     best_model, _, _ = load_checkpoint_model(run_dir / "best.pt", device=device)
     test_seqs = [load_sequence(data_root, n) for n in run_info["test_sequences"]]
     summary = evaluate_sequences(best_model, test_seqs, cfg, delay=0, out_dir=run_dir / "eval", device=device, progress=not args.quiet)
-    untrained = DAPPose(cfg).to(device).eval()
-    seed_everything(seed)
-    summary["untrained"] = evaluate_sequences(untrained, test_seqs, cfg, delay=0, device=device, progress=False)
-    summary["constant_velocity"] = constant_velocity_errors(test_seqs, mean_motion(train_seqs))
+    add_baselines(summary, cfg, test_seqs, train_seqs, seed, device)
     (run_dir / "eval" / "metrics.json").write_text(json.dumps(summary, indent=2))
     print("held-out test sequences (best checkpoint by validation loss):")
     print(format_summary(summary))
-    print(
-        f"  untrained model:             t_rel {summary['untrained']['mean_t_rel']:7.3f} %  "
-        f"r_rel {summary['untrained']['mean_r_rel']:7.3f} deg/100m\n"
-        f"  constant-velocity baseline:  t_rel {summary['constant_velocity']['mean_t_rel']:7.3f} %  "
-        f"r_rel {summary['constant_velocity']['mean_r_rel']:7.3f} deg/100m"
-    )
     print(f"run folder: {run_dir}")
     return 0
 
