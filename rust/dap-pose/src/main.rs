@@ -1,8 +1,9 @@
 //! `dap-pose`: the deployment binary.
 //!
 //!     dap-pose inspect WEIGHTS [--tensors]    config and tensor summary of an export
-//!
-//! More subcommands (stream runtime) arrive with later issues.
+//!     dap-pose run --weights W --input IN --output POSES.txt [...]
+//!                                             poses from a recording or KITTI sequence
+//!                                             (docs/STREAMS.md, "dap-pose run")
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -10,6 +11,8 @@ use std::process::ExitCode;
 
 use clap::{Args, Parser, Subcommand};
 use dap_runtime::{DapPose, Weights};
+
+mod run;
 
 #[derive(Parser, Debug)]
 #[command(name = "dap-pose", version, about = "DAP-Pose runtime: deep visual-inertial-GNSS pose estimation")]
@@ -23,6 +26,9 @@ enum Command {
     /// Show the config and a tensor summary of a weights file (python -m dap.export) and
     /// check that this runtime can build the model from it.
     Inspect(InspectArgs),
+    /// Estimate poses from an MCAP recording or a KITTI sequence folder with the stream
+    /// engine: one pose per camera frame, optional JSON-lines log and PoseStamped MCAP.
+    Run(Box<run::RunArgs>),
 }
 
 #[derive(Args, Debug)]
@@ -41,6 +47,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     match cli.command {
         Command::Inspect(args) => inspect(&args),
+        Command::Run(args) => run::run(&args),
     }
 }
 
@@ -198,9 +205,22 @@ mod tests {
     fn cli_is_consistent() {
         Cli::command().debug_assert();
         let cli = Cli::try_parse_from(["dap-pose", "inspect", "m.safetensors", "--tensors"]).unwrap();
-        let Command::Inspect(a) = cli.command;
+        let Command::Inspect(a) = cli.command else { panic!("inspect expected") };
         assert!(a.tensors && a.weights == Path::new("m.safetensors"));
         assert!(Cli::try_parse_from(["dap-pose", "inspect"]).is_err());
+        let cli = Cli::try_parse_from([
+            "dap-pose", "run", "--weights", "m.safetensors", "--input", "in.mcap", "--output", "p.txt", "--format", "tum",
+            "--offset-mode", "robust", "--offset-window", "20", "--threads", "2", "--quiet",
+        ])
+        .unwrap();
+        let Command::Run(r) = cli.command else { panic!("run expected") };
+        assert_eq!(r.format, run::FormatArg::Tum);
+        assert_eq!(r.offset_mode, run::OffsetModeArg::Robust);
+        assert_eq!((r.offset_window, r.threads, r.quiet), (20, Some(2), true));
+        assert_eq!(r.lookahead, run::LookaheadArg::Exact);
+        assert!(Cli::try_parse_from(["dap-pose", "run", "--weights", "m", "--input", "i"]).is_err());
+        let neg = Cli::try_parse_from(["dap-pose", "run", "--weights", "m", "--input", "d", "--output", "o", "--imu-delay", "-0.1"]);
+        assert!(neg.is_ok());
     }
 
     #[test]

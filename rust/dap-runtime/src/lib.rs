@@ -9,6 +9,7 @@ pub mod input;
 pub mod model;
 pub mod ops;
 pub mod pose;
+pub mod stream;
 pub mod tensor;
 pub mod weights;
 

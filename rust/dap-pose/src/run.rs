@@ -1,0 +1,490 @@
+//! `dap-pose run`: a recording or KITTI sequence through the stream engine
+//! (dap_runtime::stream), poses to a file, optional JSON-lines log and PoseStamped MCAP.
+
+use std::collections::{BTreeMap, HashMap};
+use std::fs::File;
+use std::io::{BufWriter, IsTerminal, Write};
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::Instant;
+
+use clap::{Args, ValueEnum};
+use dap_runtime::input::{Event, KittiOptions, KittiSource, McapSource, Source, TopicOptions};
+use dap_runtime::stream::output::{frame_record, stamp_seconds};
+use dap_runtime::stream::{
+    Engine, EngineOptions, FrameOutput, LatencyStats, Lookahead, OffsetMode, PoseFormat, PoseMcapWriter, PoseWriter, Warning,
+    WarningKind,
+};
+use dap_runtime::DapPose;
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use serde_json::json;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum FormatArg {
+    /// 12 numbers a line (row-major 3x4), as the KITTI devkit and evo read.
+    Kitti,
+    /// `t x y z qx qy qz qw`, t in seconds.
+    Tum,
+}
+
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, ValueEnum)]
+pub enum OffsetModeArg {
+    /// Per-frame DTA argmax (equals the offline evaluation protocol).
+    #[default]
+    Argmax,
+    /// The running median of the per-frame shifts selects the IMU candidate.
+    Robust,
+}
+
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, ValueEnum)]
+pub enum LookaheadArg {
+    /// Wait for the frames that fix the IMU grid of the newest pair (offline-exact on any
+    /// frame timing; up to one frame more latency).
+    #[default]
+    Exact,
+    /// offset_max x 10 ms of IMU look-ahead, grid extrapolated past the newest frame (exact
+    /// for a constant frame rate).
+    Extrapolate,
+}
+
+#[derive(Args, Debug)]
+pub struct RunArgs {
+    /// Weights file written by `python -m dap.export` (model.safetensors).
+    #[arg(long, value_name = "MODEL.safetensors")]
+    pub weights: PathBuf,
+    /// An MCAP recording, or a KITTI sequence folder ROOT/sequences/XX (or ROOT with
+    /// --sequence XX).
+    #[arg(long, value_name = "FILE.mcap|DIR")]
+    pub input: PathBuf,
+    /// Sequence name when --input is a KITTI data root.
+    #[arg(long, value_name = "XX")]
+    pub sequence: Option<String>,
+    /// Poses out, one line per camera frame (frame 0 = identity).
+    #[arg(long, value_name = "POSES.txt")]
+    pub output: PathBuf,
+    #[arg(long, value_enum, default_value_t = FormatArg::Kitti)]
+    pub format: FormatArg,
+    /// JSON-lines log, one record per frame (pose, relative pose, shifts, offsets, timings).
+    #[arg(long, value_name = "FRAMES.jsonl")]
+    pub log: Option<PathBuf>,
+    /// Also write the poses as geometry_msgs/msg/PoseStamped to an MCAP file.
+    #[arg(long, value_name = "OUT.mcap")]
+    pub pose_mcap: Option<PathBuf>,
+    /// Topic of --pose-mcap.
+    #[arg(long, default_value = "/dap/pose")]
+    pub pose_topic: String,
+    /// header.frame_id of --pose-mcap.
+    #[arg(long, default_value = "map")]
+    pub frame_id: String,
+    /// Camera topic (MCAP; auto-detected when the file has exactly one).
+    #[arg(long, value_name = "T")]
+    pub image_topic: Option<String>,
+    /// IMU topic (MCAP).
+    #[arg(long, value_name = "T")]
+    pub imu_topic: Option<String>,
+    /// GNSS topic (MCAP).
+    #[arg(long, value_name = "T")]
+    pub gnss_topic: Option<String>,
+    /// Run a VIG model on input without GNSS, feeding zeros (every pair an outage).
+    #[arg(long)]
+    pub allow_no_gnss: bool,
+    /// KITTI folder input only: shift every IMU stamp by this many seconds (as
+    /// `python -m dap.data.to_mcap --imu-delay`).
+    #[arg(long, value_name = "SECONDS", allow_hyphen_values = true)]
+    pub imu_delay: Option<f64>,
+    /// KITTI folder input only: use the first N frames.
+    #[arg(long, value_name = "N")]
+    pub max_frames: Option<usize>,
+    /// Worker threads (rayon pool; default: all cores).
+    #[arg(long, value_name = "N")]
+    pub threads: Option<usize>,
+    #[arg(long, value_enum, default_value_t = OffsetModeArg::Argmax)]
+    pub offset_mode: OffsetModeArg,
+    /// Frames in the running offset median.
+    #[arg(long, default_value_t = 50, value_name = "N")]
+    pub offset_window: usize,
+    #[arg(long, value_enum, default_value_t = LookaheadArg::Exact)]
+    pub lookahead: LookaheadArg,
+    /// Write the final summary as JSON.
+    #[arg(long, value_name = "SUMMARY.json")]
+    pub summary_json: Option<PathBuf>,
+    /// No progress bar and no summary (warnings and errors still go to stderr).
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+/// Shows the first few warnings of each kind, then says that the rest are only counted.
+struct WarningPrinter {
+    shown: HashMap<WarningKind, u64>,
+    limit: u64,
+}
+
+impl WarningPrinter {
+    fn print(&mut self, w: &Warning, pb: &ProgressBar) {
+        let n = self.shown.entry(w.kind).or_default();
+        *n += 1;
+        if *n <= self.limit {
+            pb.suspend(|| eprintln!("warning: [{}] {} (stamp {} s)", w.kind, w.message, stamp_seconds(w.stamp_ns)));
+        } else if *n == self.limit + 1 {
+            pb.suspend(|| eprintln!("warning: [{}] further warnings of this kind are not shown (counted in the summary)", w.kind));
+        }
+    }
+}
+
+struct Outputs {
+    poses: PoseWriter<BufWriter<File>>,
+    log: Option<BufWriter<File>>,
+    mcap: Option<PoseMcapWriter<BufWriter<File>>>,
+}
+
+fn create(path: &Path, what: &str) -> Result<BufWriter<File>, String> {
+    if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent).map_err(|e| format!("cannot create {}: {e}", parent.display()))?;
+    }
+    File::create(path).map(BufWriter::new).map_err(|e| format!("cannot create {what} {}: {e}", path.display()))
+}
+
+impl Outputs {
+    fn write(&mut self, f: &FrameOutput, args: &RunArgs) -> Result<(), String> {
+        self.poses.write(f).map_err(|e| format!("writing {}: {e}", args.output.display()))?;
+        if let Some(log) = &mut self.log {
+            writeln!(log, "{}", frame_record(f)).map_err(|e| format!("writing the log: {e}"))?;
+        }
+        if let Some(m) = &mut self.mcap {
+            m.write(f.stamp_ns, &f.pose)?;
+        }
+        Ok(())
+    }
+
+    fn finish(self) -> Result<(), String> {
+        let mut poses = self.poses;
+        poses.flush().map_err(|e| format!("writing poses: {e}"))?;
+        if let Some(mut log) = self.log {
+            log.flush().map_err(|e| format!("writing the log: {e}"))?;
+        }
+        if let Some(m) = self.mcap {
+            m.finish()?.flush().map_err(|e| format!("writing the pose MCAP: {e}"))?;
+        }
+        Ok(())
+    }
+}
+
+fn open_source(args: &RunArgs) -> Result<(Source, Option<u64>, bool), String> {
+    let topics = TopicOptions { image: args.image_topic.clone(), imu: args.imu_topic.clone(), gnss: args.gnss_topic.clone() };
+    if args.input.is_dir() {
+        let delay_ns = match args.imu_delay {
+            Some(d) if !d.is_finite() => return Err(format!("--imu-delay must be finite, got {d}")),
+            Some(d) => (d * 1e9).round_ties_even() as i64,
+            None => 0,
+        };
+        if args.image_topic.is_some() || args.imu_topic.is_some() || args.gnss_topic.is_some() {
+            return Err("--image-topic / --imu-topic / --gnss-topic apply to MCAP input, not a KITTI folder".into());
+        }
+        let opts = KittiOptions { imu_delay_ns: delay_ns, max_frames: args.max_frames };
+        let src = match &args.sequence {
+            Some(name) => KittiSource::open(&args.input, name, &opts).map_err(|e| e.to_string()),
+            None => KittiSource::open_sequence_dir(&args.input, &opts).map_err(|e| {
+                if args.input.join("sequences").is_dir() {
+                    format!("{e}; {} looks like a KITTI data root: name the sequence with --sequence XX", args.input.display())
+                } else {
+                    e.to_string()
+                }
+            }),
+        }?;
+        let frames = src.num_frames() as u64;
+        let gnss = src.gnss.is_some();
+        Ok((Source::Kitti(src), Some(frames), gnss))
+    } else {
+        if args.sequence.is_some() {
+            return Err("--sequence needs a KITTI data root as --input".into());
+        }
+        if args.imu_delay.is_some() || args.max_frames.is_some() {
+            return Err("--imu-delay and --max-frames apply to KITTI folder input only".into());
+        }
+        let src = McapSource::open(&args.input, &topics).map_err(|e| e.to_string())?;
+        let frames = src.message_count(&src.topics().image);
+        let gnss = src.topics().gnss.is_some();
+        Ok((Source::Mcap(src), frames, gnss))
+    }
+}
+
+fn progress(total: Option<u64>, quiet: bool) -> ProgressBar {
+    if quiet || !std::io::stderr().is_terminal() {
+        return ProgressBar::hidden();
+    }
+    let pb = match total {
+        Some(n) => ProgressBar::with_draw_target(Some(n), ProgressDrawTarget::stderr()),
+        None => ProgressBar::with_draw_target(None, ProgressDrawTarget::stderr()),
+    };
+    let template = if total.is_some() {
+        "{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} frames ({per_sec}, ETA {eta}) {msg}"
+    } else {
+        "{spinner} [{elapsed_precise}] {pos} frames ({per_sec}) {msg}"
+    };
+    pb.set_style(ProgressStyle::with_template(template).unwrap_or_else(|_| ProgressStyle::default_bar()));
+    pb
+}
+
+pub fn run(args: &RunArgs) -> ExitCode {
+    match run_inner(args) {
+        Ok(code) => code,
+        Err(msg) => {
+            eprintln!("error: {msg}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run_inner(args: &RunArgs) -> Result<ExitCode, String> {
+    if let Some(n) = args.threads {
+        if n == 0 {
+            return Err("--threads must be at least 1".into());
+        }
+        rayon::ThreadPoolBuilder::new().num_threads(n).build_global().map_err(|e| format!("--threads: {e}"))?;
+    }
+    if args.offset_window == 0 {
+        return Err("--offset-window must be at least 1".into());
+    }
+    let model = DapPose::load(&args.weights).map_err(|e| format!("{}: {e}", args.weights.display()))?;
+    let (source, total_frames, has_gnss_input) = open_source(args)?;
+    let cfg = &model.config;
+    if model.has_gnss() && !has_gnss_input && !args.allow_no_gnss {
+        return Err(format!(
+            "{}: the model ({} {}) needs GNSS but the input has none ({}); pass --allow-no-gnss to feed zeros \
+             (every pair counts as a GNSS outage)",
+            args.input.display(),
+            cfg.name,
+            cfg.modalities.as_str(),
+            source.describe()
+        ));
+    }
+    let opts = EngineOptions {
+        offset_mode: match args.offset_mode {
+            OffsetModeArg::Argmax => OffsetMode::Argmax,
+            OffsetModeArg::Robust => OffsetMode::Robust,
+        },
+        offset_window: args.offset_window,
+        lookahead: match args.lookahead {
+            LookaheadArg::Exact => Lookahead::Exact,
+            LookaheadArg::Extrapolate => Lookahead::Extrapolate,
+        },
+        ..EngineOptions::default()
+    };
+    let mut engine = Engine::new(&model, opts);
+    let format = match args.format {
+        FormatArg::Kitti => PoseFormat::Kitti,
+        FormatArg::Tum => PoseFormat::Tum,
+    };
+    let mut outputs = Outputs {
+        poses: PoseWriter::new(create(&args.output, "poses file")?, format),
+        log: args.log.as_deref().map(|p| create(p, "log")).transpose()?,
+        mcap: match &args.pose_mcap {
+            Some(p) => Some(PoseMcapWriter::new(create(p, "pose MCAP")?, &args.pose_topic, &args.frame_id)?),
+            None => None,
+        },
+    };
+    if model.has_gnss() && !has_gnss_input {
+        eprintln!("warning: no GNSS input: the model's GNSS branch gets zeros (--allow-no-gnss)");
+    }
+    let pb = progress(total_frames, args.quiet);
+    let mut printer = WarningPrinter { shown: HashMap::new(), limit: 5 };
+    let mut latency = LatencyStats::default();
+    let mut latency_all = LatencyStats::default();
+    let wall = Instant::now();
+    let skip_gnss = !model.has_gnss();
+
+    let mut handle = |outs: Vec<FrameOutput>, outputs: &mut Outputs| -> Result<(), String> {
+        for f in outs {
+            outputs.write(&f, args)?;
+            if f.ran_window {
+                latency.push(f.times.total_ms());
+            }
+            if f.frame > 0 {
+                latency_all.push(f.times.total_ms());
+            }
+        }
+        Ok(())
+    };
+
+    let mut failure: Option<String> = None;
+    for event in source.events() {
+        let event = match event {
+            Ok(e) => e,
+            Err(e) => {
+                failure = Some(e.to_string());
+                break;
+            }
+        };
+        if skip_gnss && matches!(event, Event::Gnss { .. }) {
+            continue;
+        }
+        let is_image = matches!(event, Event::Image { .. });
+        match engine.push(&event) {
+            Ok(outs) => {
+                if let Err(e) = handle(outs, &mut outputs) {
+                    failure = Some(e);
+                    break;
+                }
+            }
+            Err(e) => {
+                failure = Some(e.to_string());
+                break;
+            }
+        }
+        for w in engine.take_warnings() {
+            printer.print(&w, &pb);
+        }
+        if is_image {
+            pb.set_position(engine.stats().frames_in);
+        }
+    }
+    if failure.is_none() {
+        match engine.finish() {
+            Ok(outs) => {
+                if let Err(e) = handle(outs, &mut outputs) {
+                    failure = Some(e);
+                }
+            }
+            Err(e) => failure = Some(e.to_string()),
+        }
+        for w in engine.take_warnings() {
+            printer.print(&w, &pb);
+        }
+    }
+    pb.finish_and_clear();
+    // close the files even after a failure, so that what was written is readable
+    let closed = outputs.finish();
+    if let Some(msg) = failure {
+        return Err(msg);
+    }
+    closed?;
+
+    let wall_s = wall.elapsed().as_secs_f64();
+    let summary = summary_json(&engine, &latency, &latency_all, wall_s, source.describe(), args);
+    if let Some(p) = &args.summary_json {
+        let mut f = create(p, "summary")?;
+        writeln!(f, "{}", serde_json::to_string_pretty(&summary).unwrap_or_default())
+            .and_then(|_| f.flush())
+            .map_err(|e| format!("writing {}: {e}", p.display()))?;
+    }
+    if !args.quiet {
+        eprint!("{}", summary_text(&summary));
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn round3(v: Option<f64>) -> serde_json::Value {
+    v.filter(|x| x.is_finite()).map_or(serde_json::Value::Null, |x| json!((x * 1000.0).round() / 1000.0))
+}
+
+fn summary_json(
+    engine: &Engine<'_>,
+    latency: &LatencyStats,
+    latency_all: &LatencyStats,
+    wall_s: f64,
+    source: String,
+    args: &RunArgs,
+) -> serde_json::Value {
+    let s = engine.stats();
+    let model = engine.model();
+    let c = &model.config;
+    let mut warnings = BTreeMap::new();
+    for k in WarningKind::ALL {
+        warnings.insert(k.name().to_string(), engine.warning_counts().get(&k).copied().unwrap_or(0));
+    }
+    let (rv, rg) = engine.robust_offsets();
+    let lookahead_s = engine.lookahead_ns() as f64 * 1e-9;
+    json!({
+        "input": source,
+        "weights": args.weights.display().to_string(),
+        "model": {
+            "name": c.name, "modalities": c.modalities.as_str(), "height": c.image_height, "width": c.image_width,
+            "seq_len": c.seq_len, "offset_min": c.offset_min, "offset_max": c.offset_max, "use_dta": c.use_dta,
+        },
+        "offset_mode": format!("{:?}", args.offset_mode).to_lowercase(),
+        "lookahead": format!("{:?}", args.lookahead).to_lowercase(),
+        "lookahead_imu_s": lookahead_s,
+        "frames_in": s.frames_in,
+        "frames_dropped": s.frames_dropped,
+        "poses": s.poses_out,
+        "windows": s.windows,
+        "imu_samples": s.imu_in,
+        "imu_dropped": s.imu_dropped,
+        "gnss_fixes": s.gnss_in,
+        "gnss_dropped": s.gnss_dropped,
+        "gnss_outage_pairs": s.gnss_outage_pairs,
+        "pairs_with_imu_gap": s.pairs_with_gap,
+        "forced_completions": s.forced_completions,
+        "latency_ms": {
+            "frames": latency.count(),
+            "mean": round3(latency.mean()),
+            "p99": round3(latency.quantile(0.99)),
+            "max": round3(latency.max()),
+            "all_frames_mean": round3(latency_all.mean()),
+        },
+        "wall_s": (wall_s * 1000.0).round() / 1000.0,
+        "offset_robust_v_samples": rv,
+        "offset_robust_g_samples": rg,
+        "offset_robust_v_ms": rv.map(|v| v * 10.0),
+        "offset_robust_g_ms": rg.map(|v| v * 10.0),
+        "offset_window": args.offset_window,
+        "warnings": warnings,
+        "peak_buffers": {
+            "imu_samples": s.peak.imu, "gnss_fixes": s.peak.gnss, "pending_frames": s.peak.pending_frames,
+            "pairs": s.peak.pairs, "grid_frames": s.peak.grid_frames,
+        },
+    })
+}
+
+fn summary_text(s: &serde_json::Value) -> String {
+    let num = |v: &serde_json::Value| v.as_f64().map_or("-".to_string(), |x| format!("{x:.2}"));
+    let mut out = String::new();
+    out.push_str(&format!("dap-pose run: {}\n", s["input"].as_str().unwrap_or("")));
+    let m = &s["model"];
+    out.push_str(&format!(
+        "  model {} {} {}x{}, offset mode {}, lookahead {} (IMU look-ahead {:.2} s)\n",
+        m["name"].as_str().unwrap_or("?"),
+        m["modalities"].as_str().unwrap_or("?"),
+        m["height"],
+        m["width"],
+        s["offset_mode"].as_str().unwrap_or("?"),
+        s["lookahead"].as_str().unwrap_or("?"),
+        s["lookahead_imu_s"].as_f64().unwrap_or(0.0)
+    ));
+    let fps = match (s["frames_in"].as_f64(), s["wall_s"].as_f64()) {
+        (Some(f), Some(w)) if w > 0.0 => format!("{:.1}", f / w),
+        _ => "-".into(),
+    };
+    out.push_str(&format!(
+        "  frames {} in, {} dropped, {} poses; wall {} s ({fps} frames/s)\n",
+        s["frames_in"], s["frames_dropped"], s["poses"], num(&s["wall_s"])
+    ));
+    let l = &s["latency_ms"];
+    out.push_str(&format!(
+        "  per-frame latency (compute, {} frames): mean {} ms, p99 {} ms, max {} ms\n",
+        l["frames"],
+        num(&l["mean"]),
+        num(&l["p99"]),
+        num(&l["max"])
+    ));
+    let off = |k: &str| match s[k].as_f64() {
+        Some(v) => format!("{:+.1} ms ({:+} samples)", v, v / 10.0),
+        None => "-".into(),
+    };
+    out.push_str(&format!(
+        "  estimated IMU offset (median of the last {} frames): dta_v {}, dta_g {}\n",
+        s["offset_window"],
+        off("offset_robust_v_ms"),
+        off("offset_robust_g_ms")
+    ));
+    out.push_str(&format!(
+        "  IMU {} samples ({} dropped, {} pairs with a large gap); GNSS {} fixes ({} dropped), {} pairs without GNSS\n",
+        s["imu_samples"], s["imu_dropped"], s["pairs_with_imu_gap"], s["gnss_fixes"], s["gnss_dropped"], s["gnss_outage_pairs"]
+    ));
+    let warns: Vec<String> = s["warnings"]
+        .as_object()
+        .map(|m| m.iter().filter(|(_, v)| v.as_u64().unwrap_or(0) > 0).map(|(k, v)| format!("{k} {v}")).collect())
+        .unwrap_or_default();
+    out.push_str(&format!("  warnings: {}\n", if warns.is_empty() { "none".to_string() } else { warns.join(", ") }));
+    out
+}

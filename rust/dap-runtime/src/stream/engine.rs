@@ -1,0 +1,966 @@
+//! The stream engine: sensor [`Event`]s in, one pose per camera frame out, with the numbers
+//! of the offline stride-1 protocol (`python/dap/evaluate.py`) in `--offset-mode argmax`.
+//!
+//! Per accepted camera frame f (index from 0, in arrival order):
+//! 1. on arrival: decode, INTER_AREA resize to the model input, encode the visual pair
+//!    (f-1, f) (cached);
+//! 2. once the IMU look-ahead is there (see [`Lookahead`]): resample the J candidate IMU
+//!    windows of pair f-1 from the grid (candidate j reads grid indices R(f-1)+j ..
+//!    R(f-1)+R+j), their validity, the inertial features, `dta_v` (per pair: its target is
+//!    the pair's visual feature) and the pair's GNSS input; all cached for the last N pairs;
+//! 3. from frame S-1 on, per frame: the GNSS encoder and `dta_g` over the window (the causal
+//!    GNSS transformer's features depend on the window start), BCF and the decoder over the
+//!    last N pairs; the first window emits frame 0 (identity) and all N poses, every later
+//!    window the newest pair's pose, composed into absolute poses from identity at frame 0.
+//!
+//! Memory is bounded: the previous frame's image, the frames waiting for look-ahead
+//! (at most [`EngineOptions::max_pending_frames`]), N cached pairs, IMU samples from the
+//! oldest grid time still needed, GNSS fixes from the last resolved frame, the offset window.
+
+use std::collections::{BTreeMap, VecDeque};
+use std::fmt;
+use std::time::Instant;
+
+use nalgebra::Isometry3;
+
+use super::buffers::{FrameGrid, ImuBuffer, ImuGap, ImuPush, ImuSample, Lookup, Ring, GRID_SNAP_NS};
+use super::gnss::{pair_feature, GnssAt, GnssBuffer, GnssPush};
+use super::offset::{nearest_candidate, RunningMedian};
+use crate::error::Error;
+use crate::input::image::{self, ImageError};
+use crate::input::Event;
+use crate::model::dta::gather_candidates;
+use crate::model::DapPose;
+use crate::pose;
+use crate::tensor::Tensor;
+
+/// Nominal camera frame interval (DESIGN.md section 2: ~10 Hz).
+pub const NOMINAL_FRAME_NS: i64 = 100_000_000;
+/// One IMU sample in seconds (100 Hz): shifts are reported as samples and samples * this.
+pub const IMU_SAMPLE_S: f64 = 0.01;
+
+/// Which IMU candidate each DTA head's branch uses.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum OffsetMode {
+    /// The per-pair hard argmax, as the model and the offline protocol do.
+    Argmax,
+    /// The candidate nearest to the running median of the per-frame shifts (per head),
+    /// among the pair's valid candidates.
+    Robust,
+}
+
+/// When a frame's IMU window counts as complete.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Lookahead {
+    /// Wait until the grid times of the newest pair's most positive candidate are final
+    /// (the frames defining them have arrived) and the IMU covers them: equals the offline
+    /// protocol on any frame timing; latency ceil(offset_max / R) frames.
+    Exact,
+    /// Complete once the IMU covers offset_max samples past the frame, extrapolating the grid
+    /// beyond the newest frame with its last interval: offset_max x 10 ms of latency, equal
+    /// to the offline protocol when the camera runs at a constant rate.
+    Extrapolate,
+}
+
+/// Engine settings (defaults in brackets).
+#[derive(Clone, Debug)]
+pub struct EngineOptions {
+    /// [Argmax]
+    pub offset_mode: OffsetMode,
+    /// Frames in the running offset median [50].
+    pub offset_window: usize,
+    /// [Exact]
+    pub lookahead: Lookahead,
+    /// Nominal IMU sample period [10 ms]; sets the gap rule.
+    pub imu_period_ns: i64,
+    /// Gaps of up to this many missing IMU samples are interpolated [5].
+    pub max_interpolated_gap: usize,
+    /// GNSS fixes further apart are not interpolated [1 s].
+    pub gnss_max_interval_ns: i64,
+    /// A frame waits at most this long (stream time, past its look-ahead) for IMU / frames;
+    /// then it completes with what is there, later samples counting as missing [1 s].
+    pub input_timeout_ns: i64,
+    /// At most this many frames wait for look-ahead; the oldest is completed beyond [64].
+    pub max_pending_frames: usize,
+    /// Warnings kept for [`Engine::take_warnings`] (older ones dropped; counts stay) [1024].
+    pub max_queued_warnings: usize,
+    /// Hard caps of the IMU and GNSS buffers (samples / fixes; the oldest go first). Only a
+    /// stream whose camera stops while the other sensors go on reaches them [12000, 2400].
+    pub max_imu_samples: usize,
+    pub max_gnss_fixes: usize,
+}
+
+impl Default for EngineOptions {
+    fn default() -> Self {
+        Self {
+            offset_mode: OffsetMode::Argmax,
+            offset_window: 50,
+            lookahead: Lookahead::Exact,
+            imu_period_ns: 10_000_000,
+            max_interpolated_gap: 5,
+            gnss_max_interval_ns: 1_000_000_000,
+            input_timeout_ns: 1_000_000_000,
+            max_pending_frames: 64,
+            max_queued_warnings: 1024,
+            max_imu_samples: 12_000,
+            max_gnss_fixes: 2_400,
+        }
+    }
+}
+
+/// Kinds of input problems the engine works around (each counted in [`EngineStats`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum WarningKind {
+    ImuDuplicate,
+    ImuOutOfOrder,
+    ImuNonFinite,
+    ImuGapInterpolated,
+    ImuGap,
+    ImuLate,
+    CandidateInGap,
+    NoValidCandidate,
+    FrameOutOfOrder,
+    FrameUndecodable,
+    GnssDuplicate,
+    GnssOutOfOrder,
+    PendingOverflow,
+    ShortStream,
+}
+
+impl WarningKind {
+    pub const ALL: [WarningKind; 14] = [
+        WarningKind::ImuDuplicate,
+        WarningKind::ImuOutOfOrder,
+        WarningKind::ImuNonFinite,
+        WarningKind::ImuGapInterpolated,
+        WarningKind::ImuGap,
+        WarningKind::ImuLate,
+        WarningKind::CandidateInGap,
+        WarningKind::NoValidCandidate,
+        WarningKind::FrameOutOfOrder,
+        WarningKind::FrameUndecodable,
+        WarningKind::GnssDuplicate,
+        WarningKind::GnssOutOfOrder,
+        WarningKind::PendingOverflow,
+        WarningKind::ShortStream,
+    ];
+
+    /// Stable snake_case name (summary keys).
+    pub fn name(self) -> &'static str {
+        match self {
+            WarningKind::ImuDuplicate => "imu_duplicate",
+            WarningKind::ImuOutOfOrder => "imu_out_of_order",
+            WarningKind::ImuNonFinite => "imu_non_finite",
+            WarningKind::ImuGapInterpolated => "imu_gap_interpolated",
+            WarningKind::ImuGap => "imu_gap",
+            WarningKind::ImuLate => "imu_late",
+            WarningKind::CandidateInGap => "candidate_in_gap",
+            WarningKind::NoValidCandidate => "no_valid_candidate",
+            WarningKind::FrameOutOfOrder => "frame_out_of_order",
+            WarningKind::FrameUndecodable => "frame_undecodable",
+            WarningKind::GnssDuplicate => "gnss_duplicate",
+            WarningKind::GnssOutOfOrder => "gnss_out_of_order",
+            WarningKind::PendingOverflow => "pending_overflow",
+            WarningKind::ShortStream => "short_stream",
+        }
+    }
+}
+
+impl fmt::Display for WarningKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// One warning: what, at which (absolute) stamp, in words.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Warning {
+    pub kind: WarningKind,
+    pub stamp_ns: i64,
+    pub message: String,
+}
+
+/// Compute time per stage (ms) spent on one frame.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct StageTimes {
+    /// Image decode + resize + conversion.
+    pub decode_ms: f64,
+    /// Visual encoder of the pair ending at this frame.
+    pub visual_ms: f64,
+    /// IMU resampling + inertial encoder of the pair's J candidates.
+    pub inertial_ms: f64,
+    /// dta_v of the pair.
+    pub dta_v_ms: f64,
+    /// GNSS encoder + dta_g over the window.
+    pub gnss_ms: f64,
+    /// BCF over the window.
+    pub bcf_ms: f64,
+    /// Pose decoder over the window.
+    pub decoder_ms: f64,
+}
+
+impl StageTimes {
+    pub fn total_ms(&self) -> f64 {
+        self.decode_ms + self.visual_ms + self.inertial_ms + self.dta_v_ms + self.gnss_ms + self.bcf_ms + self.decoder_ms
+    }
+}
+
+/// The engine's result for one camera frame.
+#[derive(Clone, Debug)]
+pub struct FrameOutput {
+    /// Frame index (accepted frames from 0).
+    pub frame: usize,
+    /// The frame's stamp as the input gave it (ns).
+    pub stamp_ns: i64,
+    /// Absolute pose: identity at frame 0, then the composed relative poses.
+    pub pose: Isometry3<f64>,
+    /// Pair (frame-1, frame) as the decoder gave it: (rx, ry, rz, tx, ty, tz); None at frame 0.
+    pub relative: Option<[f32; 6]>,
+    /// dta_v / dta_g argmax shift of this pair (IMU samples) in the window that emitted it.
+    pub shift_v: Option<i64>,
+    pub shift_g: Option<i64>,
+    /// The shift whose candidate each branch used (= argmax in argmax mode).
+    pub selected_v: Option<i64>,
+    pub selected_g: Option<i64>,
+    /// Running medians of the per-frame shifts (samples), as of this pair.
+    pub robust_v: Option<f64>,
+    pub robust_g: Option<f64>,
+    /// False when the pair's GNSS input was zeros (outage at either end).
+    pub gnss_valid: bool,
+    /// Valid IMU candidates of the pair (of J).
+    pub valid_candidates: usize,
+    /// First pair of the emitting window.
+    pub window_start: usize,
+    /// Compute spent on this frame; the frame that runs a window carries its cost.
+    pub times: StageTimes,
+    /// Whether this frame ran the window (the pose's latency is `times.total_ms()`).
+    pub ran_window: bool,
+}
+
+/// Current lengths of the engine's buffers.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct BufferLens {
+    pub imu: usize,
+    pub gnss: usize,
+    pub pending_frames: usize,
+    pub pairs: usize,
+    pub grid_frames: usize,
+    pub offset_window: usize,
+}
+
+impl BufferLens {
+    fn max(self, o: BufferLens) -> BufferLens {
+        BufferLens {
+            imu: self.imu.max(o.imu),
+            gnss: self.gnss.max(o.gnss),
+            pending_frames: self.pending_frames.max(o.pending_frames),
+            pairs: self.pairs.max(o.pairs),
+            grid_frames: self.grid_frames.max(o.grid_frames),
+            offset_window: self.offset_window.max(o.offset_window),
+        }
+    }
+}
+
+/// Counters over the whole stream.
+#[derive(Clone, Debug, Default)]
+pub struct EngineStats {
+    pub frames_in: u64,
+    pub frames_dropped: u64,
+    pub imu_in: u64,
+    pub imu_accepted: u64,
+    pub imu_dropped: u64,
+    pub gnss_in: u64,
+    pub gnss_dropped: u64,
+    pub pairs: u64,
+    pub windows: u64,
+    pub poses_out: u64,
+    /// Pairs whose GNSS input was zeros.
+    pub gnss_outage_pairs: u64,
+    /// Pairs with at least one candidate invalid because of a large IMU gap.
+    pub pairs_with_gap: u64,
+    /// Frames completed by the input timeout or the pending cap rather than by look-ahead.
+    pub forced_completions: u64,
+    /// Peak buffer lengths.
+    pub peak: BufferLens,
+}
+
+/// What can stop the engine.
+#[derive(Debug)]
+pub enum StreamError {
+    Model(Error),
+    /// A frame that cannot be brought to the model's input size (smaller than the input:
+    /// upscaling is not supported).
+    Image { stamp_ns: i64, source: ImageError },
+    /// `push` after `finish`.
+    Finished,
+}
+
+impl fmt::Display for StreamError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            StreamError::Model(e) => write!(f, "model: {e}"),
+            StreamError::Image { stamp_ns, source } => write!(f, "camera frame at stamp {stamp_ns} ns: {source}"),
+            StreamError::Finished => write!(f, "the stream has already been finished"),
+        }
+    }
+}
+
+impl std::error::Error for StreamError {}
+
+impl From<Error> for StreamError {
+    fn from(e: Error) -> Self {
+        StreamError::Model(e)
+    }
+}
+
+pub type StreamResult<T> = std::result::Result<T, StreamError>;
+
+struct PendingFrame {
+    index: usize,
+    stamp: i64,
+    visual: Tensor,
+    times: StageTimes,
+}
+
+struct PairState {
+    /// Pair k = frames (k, k+1).
+    index: usize,
+    /// Stamp (relative) of frame k+1.
+    stamp: i64,
+    visual: Vec<f32>,
+    /// (J', D_I) inertial features of the encoded candidates.
+    inertial: Vec<f32>,
+    valid: Vec<bool>,
+    argmax_v: Option<usize>,
+    robust_v: Option<f64>,
+    robust_sel_v: Option<usize>,
+    robust_g: Option<f64>,
+    robust_sel_g: Option<usize>,
+    gnss: [f32; 4],
+    gnss_valid: bool,
+    times: StageTimes,
+}
+
+fn ms(since: Instant) -> f64 {
+    since.elapsed().as_secs_f64() * 1e3
+}
+
+/// The stream engine for one model (see the module docs).
+pub struct Engine<'m> {
+    model: &'m DapPose,
+    opts: EngineOptions,
+    per_frame: usize,
+    n_pairs: usize,
+    /// Candidate shifts encoded: jmin..=jmax (only 0 without DTA).
+    jmin: i64,
+    jmax: i64,
+    height: usize,
+    width: usize,
+    origin: Option<i64>,
+    newest_event: Option<i64>,
+    ended: bool,
+    grid: FrameGrid,
+    imu: ImuBuffer,
+    gnss: GnssBuffer,
+    last_frame_stamp: Option<i64>,
+    frame0_stamp: Option<i64>,
+    prev_image: Option<Tensor>,
+    pending: VecDeque<PendingFrame>,
+    pairs: Ring<PairState>,
+    /// (frame index, position) of the frame whose GNSS position was resolved last.
+    last_position: Option<(usize, Option<[f64; 3]>)>,
+    history_v: RunningMedian,
+    history_g: RunningMedian,
+    /// The latest medians of history_v / history_g.
+    robust_now: (Option<f64>, Option<f64>),
+    pose: Isometry3<f64>,
+    emitted_window: bool,
+    warnings: VecDeque<Warning>,
+    counts: BTreeMap<WarningKind, u64>,
+    stats: EngineStats,
+}
+
+impl<'m> Engine<'m> {
+    pub fn new(model: &'m DapPose, opts: EngineOptions) -> Self {
+        let c = &model.config;
+        let (jmin, jmax) = if model.use_dta() { (c.offset_min, c.offset_max) } else { (0, 0) };
+        let per_frame = c.imu_per_frame;
+        Self {
+            model,
+            per_frame,
+            n_pairs: c.n_pairs(),
+            jmin,
+            jmax,
+            height: c.image_height,
+            width: c.image_width,
+            origin: None,
+            newest_event: None,
+            ended: false,
+            grid: FrameGrid::new(per_frame, NOMINAL_FRAME_NS as f64),
+            imu: ImuBuffer::new(opts.imu_period_ns, opts.max_interpolated_gap),
+            gnss: GnssBuffer::new(opts.gnss_max_interval_ns),
+            last_frame_stamp: None,
+            frame0_stamp: None,
+            prev_image: None,
+            pending: VecDeque::new(),
+            pairs: Ring::new(c.n_pairs()),
+            last_position: None,
+            history_v: RunningMedian::new(opts.offset_window),
+            history_g: RunningMedian::new(opts.offset_window),
+            robust_now: (None, None),
+            pose: Isometry3::identity(),
+            emitted_window: false,
+            warnings: VecDeque::new(),
+            counts: BTreeMap::new(),
+            stats: EngineStats::default(),
+            opts,
+        }
+    }
+
+    pub fn model(&self) -> &DapPose {
+        self.model
+    }
+
+    pub fn options(&self) -> &EngineOptions {
+        &self.opts
+    }
+
+    pub fn stats(&self) -> &EngineStats {
+        &self.stats
+    }
+
+    /// Warnings per kind so far.
+    pub fn warning_counts(&self) -> &BTreeMap<WarningKind, u64> {
+        &self.counts
+    }
+
+    /// The queued warnings (oldest first), emptying the queue.
+    pub fn take_warnings(&mut self) -> Vec<Warning> {
+        self.warnings.drain(..).collect()
+    }
+
+    /// Current buffer lengths.
+    pub fn buffer_lens(&self) -> BufferLens {
+        BufferLens {
+            imu: self.imu.len(),
+            gnss: self.gnss.len(),
+            pending_frames: self.pending.len(),
+            pairs: self.pairs.len(),
+            grid_frames: self.grid.len(),
+            offset_window: self.history_v.len().max(self.history_g.len()),
+        }
+    }
+
+    /// Current running offset estimates (samples) of dta_v and dta_g (None before the first
+    /// pair / window, or when the head does not exist).
+    pub fn robust_offsets(&self) -> (Option<f64>, Option<f64>) {
+        (self.robust_now.0, self.robust_now.1)
+    }
+
+    /// Stream time of the IMU look-ahead a frame waits for (offset_max samples; `Exact`
+    /// waits for the frame that fixes those grid times, up to one frame more).
+    pub fn lookahead_ns(&self) -> i64 {
+        self.jmax.max(0) * self.opts.imu_period_ns
+    }
+
+    fn warn(&mut self, kind: WarningKind, rel_stamp: i64, message: String) {
+        *self.counts.entry(kind).or_default() += 1;
+        if self.warnings.len() >= self.opts.max_queued_warnings.max(1) {
+            self.warnings.pop_front();
+        }
+        let stamp_ns = self.origin.unwrap_or(0).saturating_add(rel_stamp);
+        self.warnings.push_back(Warning { kind, stamp_ns, message });
+    }
+
+    fn abs(&self, rel: i64) -> i64 {
+        self.origin.unwrap_or(0).saturating_add(rel)
+    }
+
+    fn secs(&self, rel: i64) -> String {
+        format!("{:.3} s", self.abs(rel) as f64 * 1e-9)
+    }
+
+    /// Feed one event; returns the frames whose poses became available.
+    pub fn push(&mut self, event: &Event) -> StreamResult<Vec<FrameOutput>> {
+        if self.ended {
+            return Err(StreamError::Finished);
+        }
+        let stamp = event.stamp_ns();
+        let origin = *self.origin.get_or_insert(stamp);
+        let t = stamp.saturating_sub(origin);
+        match event {
+            Event::Imu { accel, gyro, .. } => self.on_imu(t, [accel[0], accel[1], accel[2], gyro[0], gyro[1], gyro[2]]),
+            Event::Gnss { lat, lon, alt, .. } => self.on_gnss(t, *lat, *lon, *alt, event.is_gnss_outage()),
+            Event::Image { width, height, encoding, step, data, .. } => {
+                self.on_image(t, stamp, *encoding, *width, *height, *step, data)?
+            }
+        }
+        self.newest_event = Some(self.newest_event.map_or(t, |n| n.max(t)));
+        let out = self.advance()?;
+        self.stats.peak = self.stats.peak.max(self.buffer_lens());
+        Ok(out)
+    }
+
+    /// End of stream: complete the waiting frames with the candidates masked as at a sequence
+    /// end (grid times past the last IMU sample are invalid), emit their poses.
+    pub fn finish(&mut self) -> StreamResult<Vec<FrameOutput>> {
+        if self.ended {
+            return Ok(Vec::new());
+        }
+        self.ended = true;
+        let out = self.advance()?;
+        let frames = self.grid.count();
+        if !self.emitted_window && frames > 0 {
+            let msg = format!(
+                "the stream ended after {frames} camera frame(s); a window needs {} frames, so no pose was produced",
+                self.n_pairs + 1
+            );
+            self.warn(WarningKind::ShortStream, self.last_frame_stamp.unwrap_or(0), msg);
+        }
+        self.stats.peak = self.stats.peak.max(self.buffer_lens());
+        Ok(out)
+    }
+
+    fn on_imu(&mut self, t: i64, values: [f64; 6]) {
+        self.stats.imu_in += 1;
+        match self.imu.push(ImuSample { stamp: t, values }) {
+            ImuPush::Accepted(gap) => {
+                self.stats.imu_accepted += 1;
+                if let Some(g) = gap {
+                    self.report_gap(g);
+                }
+            }
+            ImuPush::Duplicate => {
+                self.stats.imu_dropped += 1;
+                self.warn(WarningKind::ImuDuplicate, t, format!("IMU sample at {} repeats the previous stamp: dropped", self.secs(t)));
+            }
+            ImuPush::OutOfOrder => {
+                self.stats.imu_dropped += 1;
+                let newest = self.imu.newest_stamp().unwrap_or(t);
+                let msg = format!(
+                    "IMU sample at {} is {:.1} ms older than the newest one: dropped",
+                    self.secs(t),
+                    (newest - t) as f64 * 1e-6
+                );
+                self.warn(WarningKind::ImuOutOfOrder, t, msg);
+            }
+            ImuPush::NonFinite => {
+                self.stats.imu_dropped += 1;
+                let msg = format!("IMU sample at {} has a NaN or infinite value {values:?}: dropped (a gap)", self.secs(t));
+                self.warn(WarningKind::ImuNonFinite, t, msg);
+            }
+        }
+        if self.grid.is_empty() {
+            // no frame yet: keep what the first pair's most negative candidates may need
+            let keep = (self.jmin.abs() + 2 * self.per_frame as i64 + 2) * 2 * self.opts.imu_period_ns;
+            self.imu.prune_older_than(keep);
+        }
+        self.imu.cap_len(self.opts.max_imu_samples);
+    }
+
+    fn report_gap(&mut self, g: ImuGap) {
+        let span_ms = (g.to - g.from) as f64 * 1e-6;
+        if g.interpolated {
+            let msg = format!(
+                "IMU gap of {} sample(s) ({span_ms:.1} ms between stamps) after {}: interpolated",
+                g.missing,
+                self.secs(g.from)
+            );
+            self.warn(WarningKind::ImuGapInterpolated, g.to, msg);
+        } else {
+            let msg = format!(
+                "IMU gap of {} samples ({span_ms:.1} ms between stamps) after {}: candidate windows reaching into it are \
+                 invalid",
+                g.missing,
+                self.secs(g.from)
+            );
+            self.warn(WarningKind::ImuGap, g.to, msg);
+        }
+    }
+
+    fn on_gnss(&mut self, t: i64, lat: f64, lon: f64, alt: f64, outage: bool) {
+        self.stats.gnss_in += 1;
+        match self.gnss.push(t, lat, lon, alt, outage) {
+            GnssPush::Accepted => {}
+            GnssPush::Duplicate => {
+                self.stats.gnss_dropped += 1;
+                self.warn(WarningKind::GnssDuplicate, t, format!("GNSS fix at {} repeats the previous stamp: dropped", self.secs(t)));
+            }
+            GnssPush::OutOfOrder => {
+                self.stats.gnss_dropped += 1;
+                self.warn(WarningKind::GnssOutOfOrder, t, format!("GNSS fix at {} is older than the newest one: dropped", self.secs(t)));
+            }
+        }
+        if self.grid.is_empty() {
+            self.gnss.prune_older_than(2 * self.opts.gnss_max_interval_ns);
+        }
+        self.gnss.cap_len(self.opts.max_gnss_fixes);
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn on_image(
+        &mut self,
+        t: i64,
+        abs_stamp: i64,
+        encoding: crate::input::ImageEncoding,
+        width: u32,
+        height: u32,
+        step: u32,
+        data: &[u8],
+    ) -> StreamResult<()> {
+        self.stats.frames_in += 1;
+        if let Some(last) = self.last_frame_stamp {
+            if t <= last {
+                self.stats.frames_dropped += 1;
+                let what = if t == last { "repeats the previous frame's stamp" } else { "is older than the previous frame" };
+                self.warn(WarningKind::FrameOutOfOrder, t, format!("camera frame at {} {what}: dropped", self.secs(t)));
+                return Ok(());
+            }
+        }
+        let start = Instant::now();
+        let img = match image::prepare(encoding, width, height, step, data, self.height, self.width) {
+            Ok(img) => img,
+            Err(e @ ImageError::Upscale { .. }) => return Err(StreamError::Image { stamp_ns: abs_stamp, source: e }),
+            Err(e) => {
+                self.stats.frames_dropped += 1;
+                self.warn(WarningKind::FrameUndecodable, t, format!("camera frame at {}: {e}: dropped", self.secs(t)));
+                return Ok(());
+            }
+        };
+        let frame = Tensor::new(image::to_chw_f32(&img), &[3, self.height, self.width])?;
+        let mut times = StageTimes { decode_ms: ms(start), ..Default::default() };
+        let index = self.grid.push(t);
+        self.last_frame_stamp = Some(t);
+        if let Some(prev) = self.prev_image.take() {
+            let start = Instant::now();
+            let visual = self.model.encode_visual_pair(&prev, &frame)?;
+            times.visual_ms = ms(start);
+            self.pending.push_back(PendingFrame { index, stamp: t, visual, times });
+        } else {
+            self.frame0_stamp = Some(t);
+        }
+        self.prev_image = Some(frame);
+        Ok(())
+    }
+
+    /// Is pending frame `f` complete? Some(forced) when it is.
+    fn ready(&self, f: usize) -> Option<bool> {
+        if self.ended {
+            return Some(false);
+        }
+        let m = (self.per_frame * f) as i64 + self.jmax;
+        let (t, exact) = self.grid.time(m)?;
+        let covered = self.imu.newest_stamp().is_some_and(|s| s as f64 >= t - GRID_SNAP_NS);
+        if covered && (exact || self.opts.lookahead == Lookahead::Extrapolate) {
+            return Some(false);
+        }
+        let newest = self.newest_event.unwrap_or(i64::MIN) as f64;
+        (newest > t + self.opts.input_timeout_ns as f64).then_some(true)
+    }
+
+    fn advance(&mut self) -> StreamResult<Vec<FrameOutput>> {
+        let mut out = Vec::new();
+        while let Some(front) = self.pending.front() {
+            let overflow = self.pending.len() > self.opts.max_pending_frames.max(1);
+            let forced = match self.ready(front.index) {
+                Some(forced) => forced,
+                None if overflow => true,
+                None => break,
+            };
+            let Some(frame) = self.pending.pop_front() else { break };
+            if forced {
+                self.stats.forced_completions += 1;
+                if overflow {
+                    let msg = format!(
+                        "more than {} frames wait for IMU look-ahead: frame {} completed with the IMU there is",
+                        self.opts.max_pending_frames, frame.index
+                    );
+                    self.warn(WarningKind::PendingOverflow, frame.stamp, msg);
+                }
+            }
+            out.extend(self.complete(frame, forced)?);
+        }
+        Ok(out)
+    }
+
+    fn grid_time(&self, m: i64) -> StreamResult<f64> {
+        self.grid
+            .time(m)
+            .map(|(t, _)| t)
+            .ok_or_else(|| StreamError::Model(Error::invalid("stream", format!("IMU grid index {m} outside the retained frames"))))
+    }
+
+    /// Candidate windows of pair k: ((J', L, 6) values, validity, any large-gap sample per
+    /// candidate).
+    fn candidates(&self, k: usize) -> StreamResult<(Vec<f32>, Vec<bool>, Vec<bool>)> {
+        let r = self.per_frame as i64;
+        let base = r * k as i64;
+        let (lo, hi) = (base + self.jmin, base + r + self.jmax);
+        let mut samples = Vec::with_capacity((hi - lo + 1) as usize);
+        for m in lo..=hi {
+            samples.push(self.imu.lookup(self.grid_time(m)?));
+        }
+        let jn = (self.jmax - self.jmin + 1) as usize;
+        let l = self.per_frame + 1;
+        let mut data = Vec::with_capacity(jn * l * 6);
+        let mut valid = vec![true; jn];
+        let mut in_gap = vec![false; jn];
+        for i in 0..jn {
+            for &(v, status) in &samples[i..i + l] {
+                data.extend(v.iter().map(|&x| x as f32));
+                valid[i] &= status.is_valid();
+                in_gap[i] |= status == Lookup::Gap;
+            }
+        }
+        Ok((data, valid, in_gap))
+    }
+
+    fn position(&self, rel_stamp: i64) -> Option<[f64; 3]> {
+        match self.gnss.at(rel_stamp) {
+            GnssAt::Fix(p) | GnssAt::Interpolated(p) => Some(p),
+            GnssAt::Outage => None,
+        }
+    }
+
+    fn shift(&self, index: usize) -> i64 {
+        self.jmin + index as i64
+    }
+
+    fn complete(&mut self, frame: PendingFrame, forced: bool) -> StreamResult<Vec<FrameOutput>> {
+        let k = frame.index - 1;
+        let mut times = frame.times;
+        let start = Instant::now();
+        let (imu, valid, in_gap) = self.candidates(k)?;
+        let jn = valid.len();
+        let l = self.per_frame + 1;
+        let inertial = self.model.encode_inertial(&Tensor::new(imu, &[jn, l, 6])?)?;
+        times.inertial_ms = ms(start);
+        let n_valid = valid.iter().filter(|&&v| v).count();
+        if forced && n_valid < jn {
+            let msg = format!(
+                "frame {} at {}: the IMU did not arrive in time; {} of {jn} candidate windows are missing",
+                frame.index,
+                self.secs(frame.stamp),
+                jn - n_valid
+            );
+            self.warn(WarningKind::ImuLate, frame.stamp, msg);
+        }
+
+        // dta_v: its target is the pair's own visual feature, so it runs once per pair
+        let start = Instant::now();
+        let (dv, di) = (self.model.visual.feature_dim(), self.model.inertial.feature_dim());
+        let argmax_v = match &self.model.dta_v {
+            Some(dta) => {
+                let target = frame.visual.reshaped(&[1, 1, dv])?;
+                let refs = inertial.reshaped(&[1, 1, jn, di])?;
+                dta.forward(&target, &refs, Some(&valid))?.argmax.first().copied()
+            }
+            None => None,
+        };
+        times.dta_v_ms = ms(start);
+
+        // candidates the IMU could not supply
+        if in_gap.iter().any(|&g| g) {
+            self.stats.pairs_with_gap += 1;
+            let expected = self.robust_now.0.or(self.robust_now.1).unwrap_or(0.0);
+            let ei = nearest_candidate(expected, self.jmin, &vec![true; jn]);
+            if in_gap[ei] {
+                let msg = format!(
+                    "pair {k} (frame {}): a large IMU gap covers the expected candidate (shift {}); the pose uses the {n_valid} \
+                     valid candidate(s)",
+                    frame.index,
+                    self.shift(ei)
+                );
+                self.warn(WarningKind::CandidateInGap, frame.stamp, msg);
+            }
+        }
+        if n_valid == 0 && self.model.use_dta() {
+            let msg = format!(
+                "pair {k} (frame {}): no valid IMU candidate; DTA chooses among all of them (as the model does)",
+                frame.index
+            );
+            self.warn(WarningKind::NoValidCandidate, frame.stamp, msg);
+        }
+
+        let (robust_v, robust_sel_v) = match argmax_v {
+            Some(a) => {
+                let med = self.history_v.push(self.shift(a));
+                self.robust_now.0 = Some(med);
+                (Some(med), Some(nearest_candidate(med, self.jmin, &valid)))
+            }
+            None => (None, None),
+        };
+
+        // GNSS input of the pair: positions at both frame stamps
+        let prev = match self.last_position {
+            Some((i, p)) if i == k => p,
+            _ => {
+                let t_prev = self.grid.stamp(k).or(if k == 0 { self.frame0_stamp } else { None });
+                t_prev.and_then(|t| self.position(t))
+            }
+        };
+        let cur = self.position(frame.stamp);
+        self.last_position = Some((frame.index, cur));
+        let (gnss, gnss_valid) = pair_feature(prev, cur);
+        if !gnss_valid {
+            self.stats.gnss_outage_pairs += 1;
+        }
+
+        self.pairs.push(PairState {
+            index: k,
+            stamp: frame.stamp,
+            visual: frame.visual.into_data(),
+            inertial: inertial.into_data(),
+            valid,
+            argmax_v,
+            robust_v,
+            robust_sel_v,
+            robust_g: None,
+            robust_sel_g: None,
+            gnss,
+            gnss_valid,
+            times,
+        });
+        self.stats.pairs += 1;
+
+        // what the next pair needs: grid indices from R (k+1) + jmin, positions after this frame
+        let next_lo = (self.per_frame * (k + 1)) as i64 + self.jmin;
+        let t_next = self.grid_time(next_lo)?;
+        self.imu.prune_before(t_next - GRID_SNAP_NS);
+        self.grid.prune_before(next_lo.div_euclid(self.per_frame as i64).max(0) as usize);
+        self.gnss.prune_before(frame.stamp);
+
+        if self.pairs.len() == self.n_pairs {
+            self.run_window()
+        } else {
+            Ok(Vec::new())
+        }
+    }
+
+    fn run_window(&mut self) -> StreamResult<Vec<FrameOutput>> {
+        let model = self.model;
+        let n = self.pairs.len();
+        let (dv, di) = (model.visual.feature_dim(), model.inertial.feature_dim());
+        let jn = (self.jmax - self.jmin + 1) as usize;
+        let first_window = !self.emitted_window;
+        let mut f_v = Vec::with_capacity(n * dv);
+        let mut f_i = Vec::with_capacity(n * jn * di);
+        let mut valid = Vec::with_capacity(n * jn);
+        let mut gnss = Vec::with_capacity(n * 4);
+        for p in self.pairs.iter() {
+            f_v.extend_from_slice(&p.visual);
+            f_i.extend_from_slice(&p.inertial);
+            valid.extend_from_slice(&p.valid);
+            gnss.extend_from_slice(&p.gnss);
+        }
+        let f_v = Tensor::new(f_v, &[1, n, dv])?;
+        let f_i = Tensor::new(f_i, &[1, n, jn, di])?;
+
+        // GNSS features and dta_g: per window
+        let start = Instant::now();
+        let (f_g, argmax_g) = if model.has_gnss() {
+            let fg = model.encode_gnss(&Tensor::new(gnss, &[1, n, 4])?)?;
+            let am = match &model.dta_g {
+                Some(dta) => Some(dta.forward(&fg, &f_i, Some(&valid))?.argmax),
+                None => None,
+            };
+            (Some(fg), am)
+        } else {
+            (None, None)
+        };
+        let gnss_ms = ms(start);
+        if let Some(am) = &argmax_g {
+            let from = if first_window { 0 } else { n - 1 };
+            for i in from..n {
+                let shift = self.jmin + am[i] as i64;
+                let med = self.history_g.push(shift);
+                self.robust_now.1 = Some(med);
+                if let Some(p) = self.pairs.get_mut(i) {
+                    p.robust_g = Some(med);
+                    p.robust_sel_g = Some(nearest_candidate(med, self.jmin, &p.valid));
+                }
+            }
+        }
+
+        let robust = self.opts.offset_mode == OffsetMode::Robust;
+        let sel_v: Vec<usize> = self
+            .pairs
+            .iter()
+            .map(|p| if robust { p.robust_sel_v.or(p.argmax_v) } else { p.argmax_v }.unwrap_or(0))
+            .collect();
+        let sel_g: Vec<usize> = match &argmax_g {
+            Some(am) => self.pairs.iter().zip(am).map(|(p, &a)| if robust { p.robust_sel_g.unwrap_or(a) } else { a }).collect(),
+            None => sel_v.clone(),
+        };
+        let start = Instant::now();
+        let align_v = gather_candidates(&f_i, &sel_v)?;
+        let align_g = if argmax_g.is_some() { Some(gather_candidates(&f_i, &sel_g)?) } else { None };
+        let bcf = model.fuse(&f_v, &align_v, align_g.as_ref().unwrap_or(&align_v), f_g.as_ref())?;
+        let bcf_ms = ms(start);
+        let start = Instant::now();
+        let pose_out = model.decode(&bcf.fused)?;
+        let decoder_ms = ms(start);
+        let rel = pose_out.data();
+        if rel.len() != n * 6 {
+            return Err(StreamError::Model(Error::shape("stream", format!("decoder output {:?}", pose_out.shape()))));
+        }
+
+        let mut out = Vec::new();
+        let window_start = self.pairs.front().map_or(0, |p| p.index);
+        if first_window {
+            out.push(FrameOutput {
+                frame: 0,
+                stamp_ns: self.abs(self.frame0_stamp.unwrap_or(0)),
+                pose: Isometry3::identity(),
+                relative: None,
+                shift_v: None,
+                shift_g: None,
+                selected_v: None,
+                selected_g: None,
+                robust_v: None,
+                robust_g: None,
+                gnss_valid: false,
+                valid_candidates: 0,
+                window_start,
+                times: StageTimes::default(),
+                ran_window: false,
+            });
+        }
+        let from = if first_window { 0 } else { n - 1 };
+        let use_dta = model.use_dta();
+        for i in from..n {
+            let Some(p) = self.pairs.get(i) else { continue };
+            let r = [rel[i * 6], rel[i * 6 + 1], rel[i * 6 + 2], rel[i * 6 + 3], rel[i * 6 + 4], rel[i * 6 + 5]];
+            self.pose *= pose::pose_from_output(&r);
+            let mut times = p.times;
+            let last = i == n - 1;
+            if last {
+                times.gnss_ms = gnss_ms;
+                times.bcf_ms = bcf_ms;
+                times.decoder_ms = decoder_ms;
+            }
+            let shift = |idx: usize| self.jmin + idx as i64;
+            out.push(FrameOutput {
+                frame: p.index + 1,
+                stamp_ns: self.origin.unwrap_or(0).saturating_add(p.stamp),
+                pose: self.pose,
+                relative: Some(r),
+                shift_v: p.argmax_v.map(shift),
+                shift_g: argmax_g.as_ref().map(|am| shift(am[i])),
+                selected_v: use_dta.then(|| shift(sel_v[i])),
+                selected_g: argmax_g.as_ref().map(|_| shift(sel_g[i])),
+                robust_v: p.robust_v,
+                robust_g: p.robust_g,
+                gnss_valid: p.gnss_valid,
+                valid_candidates: p.valid.iter().filter(|&&v| v).count(),
+                window_start,
+                times,
+                ran_window: last,
+            });
+        }
+        self.emitted_window = true;
+        self.stats.windows += 1;
+        self.stats.poses_out += out.len() as u64;
+        Ok(out)
+    }
+}

@@ -1,0 +1,22 @@
+//! The stream runtime: sensor events ([`crate::input::Event`]) in, one pose per camera frame
+//! out, with bounded memory (docs/STREAMS.md, "Stream engine").
+//!
+//! - [`engine::Engine`]: buffering, IMU resampling onto the frame grid, per-pair feature
+//!   caching, the sliding window, pose composition, offset estimates, degradations.
+//! - [`buffers`]: the bounded ring, the frame grid, the IMU buffer and its resampling.
+//! - [`gnss`]: KITTI Mercator, GNSS fixes, positions at camera stamps, the pair input.
+//! - [`offset`]: the running (median) offset estimate.
+//! - [`output`]: KITTI / TUM pose files, the JSON-lines log, the PoseStamped MCAP writer,
+//!   latency statistics.
+
+pub mod buffers;
+pub mod engine;
+pub mod gnss;
+pub mod offset;
+pub mod output;
+
+pub use engine::{
+    BufferLens, Engine, EngineOptions, EngineStats, FrameOutput, Lookahead, OffsetMode, StageTimes, StreamError, StreamResult,
+    Warning, WarningKind,
+};
+pub use output::{LatencyStats, PoseFormat, PoseMcapWriter, PoseWriter};
