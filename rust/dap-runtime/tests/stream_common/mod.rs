@@ -1,0 +1,269 @@
+//! Shared helpers of the stream_* tests: a synthetic sensor stream (frames, 100 Hz IMU,
+//! GNSS, in the converter's stamp convention) and an offline reference that builds every
+//! window the way `dap.data.windows.WindowDataset` does and runs `DapPose::forward` on it,
+//! taking the first window's N poses and every later window's newest (python/dap/evaluate.py).
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+
+use dap_runtime::input::image::{self, RgbImage};
+use dap_runtime::input::{Event, ImageEncoding, GNSS_STATUS_FIX, GNSS_STATUS_NO_FIX};
+use dap_runtime::stream::gnss::{pair_feature, Mercator};
+use dap_runtime::stream::{Engine, EngineOptions, FrameOutput, WarningKind};
+use dap_runtime::{DapPose, Tensor};
+
+pub const BASE: i64 = 1_600_000_000_000_000_000;
+pub const R: usize = 10;
+
+pub fn fixture_model(name: &str) -> DapPose {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("../../tests/fixtures/model_{name}.safetensors"));
+    DapPose::load(&p).expect("fixture model")
+}
+
+pub fn scratch(test: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("dap_stream_{}_{test}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("scratch dir");
+    dir
+}
+
+fn hash(mut x: u64) -> u64 {
+    x ^= x >> 33;
+    x = x.wrapping_mul(0xff51_afd7_ed55_8ccd);
+    x ^= x >> 33;
+    x = x.wrapping_mul(0xc4ce_b9fe_1a85_ec53);
+    x ^ (x >> 33)
+}
+
+/// How the IMU values evolve.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Signal {
+    /// Smooth sinusoids.
+    Smooth,
+    /// Linear in the sample index, so that interpolation across a gap is exact.
+    Linear,
+}
+
+/// A synthetic sequence in the trainer's terms: frame times, true IMU samples (F-1)*R+1,
+/// GNSS per frame (NaN rows = outages), rgb8 images.
+#[derive(Clone, Debug)]
+pub struct Synth {
+    pub times_ns: Vec<i64>,
+    pub imu: Vec<[f64; 6]>,
+    pub lla: Vec<[f64; 3]>,
+    pub images: Vec<RgbImage>,
+}
+
+impl Synth {
+    pub fn new(frames: usize, h: usize, w: usize, seed: u64, jitter: bool, signal: Signal) -> Self {
+        let times_ns: Vec<i64> = (0..frames)
+            .map(|k| {
+                let j = if jitter && k > 0 { (hash(seed ^ (k as u64 * 7919)) % 4_000_001) as i64 - 2_000_000 } else { 0 };
+                k as i64 * 100_000_000 + j
+            })
+            .collect();
+        let n = (frames - 1) * R + 1;
+        let imu = (0..n)
+            .map(|i| {
+                let t = i as f64;
+                match signal {
+                    Signal::Smooth => [
+                        0.3 * (0.05 * t + seed as f64).sin(),
+                        0.2 * (0.031 * t).cos(),
+                        9.81 + 0.1 * (0.07 * t).sin(),
+                        0.01 * (0.02 * t).sin(),
+                        0.02 * (0.043 * t + 1.0).sin(),
+                        0.05 * (0.011 * t).cos(),
+                    ],
+                    Signal::Linear => [0.001 * t, -0.002 * t + 0.5, 9.81 + 0.0005 * t, 1e-4 * t, -2e-4 * t, 3e-4 * t + 0.01],
+                }
+            })
+            .collect();
+        let lla = (0..frames)
+            .map(|k| {
+                let s = k as f64 * 0.1;
+                [49.0 + 7e-6 * s, 8.4 + 1.1e-5 * s, 110.0 + 0.05 * s]
+            })
+            .collect();
+        let images = (0..frames)
+            .map(|k| {
+                let data = (0..h * w * 3).map(|i| (hash(seed * 1_000_003 + (k * h * w * 3 + i) as u64) >> 56) as u8).collect();
+                RgbImage::new(w, h, data).expect("image")
+            })
+            .collect();
+        Self { times_ns, imu, lla, images }
+    }
+
+    pub fn frames(&self) -> usize {
+        self.times_ns.len()
+    }
+
+    pub fn outage(&mut self, frames: &[usize]) {
+        for &k in frames {
+            self.lla[k] = [f64::NAN; 3];
+        }
+    }
+
+    /// Stamp (relative ns) of IMU sample n: t_k + (r (t_(k+1) - t_k)) / R.
+    pub fn imu_stamp(&self, n: usize) -> i64 {
+        let last = self.frames() - 1;
+        let k = (n / R).min(last);
+        let r = n - k * R;
+        let k1 = (k + 1).min(last);
+        let (a, b) = (self.times_ns[k] as f64, self.times_ns[k1] as f64);
+        (a + (r as f64 * (b - a)) / R as f64).round() as i64
+    }
+
+    pub fn image_event(&self, k: usize) -> Event {
+        let img = &self.images[k];
+        Event::Image {
+            stamp_ns: BASE + self.times_ns[k],
+            width: img.width as u32,
+            height: img.height as u32,
+            encoding: ImageEncoding::Rgb8,
+            step: 3 * img.width as u32,
+            data: img.data.clone(),
+        }
+    }
+
+    pub fn imu_event(&self, n: usize, delay: i64) -> Event {
+        let v = self.imu[n];
+        Event::Imu { stamp_ns: BASE + self.imu_stamp(n) + delay * 10_000_000, accel: [v[0], v[1], v[2]], gyro: [v[3], v[4], v[5]] }
+    }
+
+    pub fn gnss_event(&self, k: usize, offset_ns: i64) -> Event {
+        let [lat, lon, alt] = self.lla[k];
+        let status = if lat.is_nan() { GNSS_STATUS_NO_FIX } else { GNSS_STATUS_FIX };
+        Event::Gnss { stamp_ns: BASE + self.times_ns[k] + offset_ns, lat, lon, alt, status }
+    }
+
+    /// All events in stamp order (ties IMU, GNSS, image), IMU delayed by `delay` samples.
+    pub fn events(&self, delay: i64, with_gnss: bool) -> Vec<Event> {
+        let mut ev: Vec<Event> = (0..self.imu.len()).map(|n| self.imu_event(n, delay)).collect();
+        for k in 0..self.frames() {
+            if with_gnss {
+                ev.push(self.gnss_event(k, 0));
+            }
+            ev.push(self.image_event(k));
+        }
+        sort_events(&mut ev);
+        ev
+    }
+}
+
+pub fn sort_events(ev: &mut [Event]) {
+    ev.sort_by_key(|e| (e.stamp_ns(), e.kind()));
+}
+
+/// The reference's view of the IMU stream: which stamped indices are missing (a large gap).
+#[derive(Clone, Debug, Default)]
+pub struct RefOptions {
+    pub delay: i64,
+    /// Stamped indices inside a large gap: candidates touching them are invalid.
+    pub gap: Option<(i64, i64)>,
+    /// GNSS input all zeros (no GNSS).
+    pub no_gnss: bool,
+}
+
+/// Per emitted pair: relative pose and shifts (samples).
+#[derive(Clone, Debug, Default)]
+pub struct Reference {
+    pub relative: Vec<[f32; 6]>,
+    pub shift_v: Vec<Option<i64>>,
+    pub shift_g: Vec<Option<i64>>,
+}
+
+pub fn reference(model: &DapPose, s: &Synth, opts: &RefOptions) -> Reference {
+    let c = &model.config;
+    let (sl, n, (h, w)) = (c.seq_len, c.n_pairs(), (c.image_height, c.image_width));
+    let (jmin, jn) = (c.offset_min, c.n_candidates());
+    let l = (s.frames() - 1) * R + 1;
+    let frames: Vec<Vec<f32>> =
+        s.images.iter().map(|img| image::to_chw_f32(&image::resize_area(img, h, w).expect("resize"))).collect();
+    // GNSS as dap.data.kitti.gnss_enu + windows._gnss_pairs
+    let origin = s.lla.iter().find(|p| p[0].is_finite()).map(|p| Mercator::new(p[0], p[1], p[2]));
+    let enu: Vec<Option<[f64; 3]>> = s
+        .lla
+        .iter()
+        .map(|p| match origin {
+            Some(m) if p[0].is_finite() && !opts.no_gnss => Some(m.enu(p[0], p[1], p[2])),
+            _ => None,
+        })
+        .collect();
+    let mut out = Reference::default();
+    for start in 0..=(s.frames() - sl) {
+        let mut img = Vec::new();
+        for f in start..start + sl {
+            img.extend_from_slice(&frames[f]);
+        }
+        let images = Tensor::new(img, &[1, sl, 3, h, w]).expect("images");
+        let mut imu = Vec::with_capacity(n * jn * (R + 1) * 6);
+        let mut valid = Vec::with_capacity(n * jn);
+        for k in 0..n {
+            for i in 0..jn {
+                let j = jmin + i as i64;
+                let first = ((start + k) * R) as i64 + j;
+                let t0 = first - opts.delay;
+                let mut ok = t0 >= 0 && t0 + R as i64 <= l as i64 - 1;
+                if let Some((a, b)) = opts.gap {
+                    ok &= (first + R as i64) < a || first > b;
+                }
+                valid.push(ok);
+                for r in 0..=R as i64 {
+                    let idx = (t0 + r).clamp(0, l as i64 - 1) as usize;
+                    // inside the gap the stream is interpolated linearly (exact for Signal::Linear)
+                    imu.extend(s.imu[idx].iter().map(|&v| v as f32));
+                }
+            }
+        }
+        let imu = Tensor::new(imu, &[1, n, jn, R + 1, 6]).expect("imu");
+        let mut g = Vec::with_capacity(n * 4);
+        for k in 0..n {
+            let (f, _) = pair_feature(enu[start + k], enu[start + k + 1]);
+            g.extend_from_slice(&f);
+        }
+        let gnss = Tensor::new(g, &[1, n, 4]).expect("gnss");
+        let o = model.forward(&images, &imu, model.has_gnss().then_some(&gnss), Some(&valid)).expect("forward");
+        let from = if start == 0 { 0 } else { n - 1 };
+        for k in from..n {
+            let p = &o.pose.data()[k * 6..k * 6 + 6];
+            out.relative.push([p[0], p[1], p[2], p[3], p[4], p[5]]);
+            out.shift_v.push(o.shift_v().map(|a| jmin + a[k] as i64));
+            out.shift_g.push(o.shift_g().map(|a| jmin + a[k] as i64));
+        }
+    }
+    out
+}
+
+/// Run the engine over events; outputs and the engine's warning counts.
+pub fn run_engine(model: &DapPose, events: &[Event], opts: EngineOptions) -> (Vec<FrameOutput>, std::collections::BTreeMap<WarningKind, u64>) {
+    let mut e = Engine::new(model, opts);
+    let mut out = Vec::new();
+    for ev in events {
+        out.extend(e.push(ev).expect("push"));
+    }
+    out.extend(e.finish().expect("finish"));
+    (out, e.warning_counts().clone())
+}
+
+/// Stream outputs vs the reference: relative poses within `tol`, shifts equal.
+pub fn assert_matches(out: &[FrameOutput], r: &Reference, tol: f32, what: &str) {
+    assert_eq!(out.len(), r.relative.len() + 1, "{what}: frames out");
+    assert_eq!(out[0].frame, 0);
+    assert!(out[0].relative.is_none());
+    let mut worst = 0f32;
+    for (i, f) in out[1..].iter().enumerate() {
+        assert_eq!(f.frame, i + 1, "{what}: frame order");
+        let rel = f.relative.expect("relative");
+        for c in 0..6 {
+            worst = worst.max((rel[c] - r.relative[i][c]).abs());
+        }
+        assert_eq!(f.shift_v, r.shift_v[i], "{what}: shift_v of pair {i}");
+        assert_eq!(f.shift_g, r.shift_g[i], "{what}: shift_g of pair {i}");
+    }
+    assert!(worst <= tol, "{what}: relative poses differ by {worst}");
+}
+
+pub fn count(w: &std::collections::BTreeMap<WarningKind, u64>, k: WarningKind) -> u64 {
+    w.get(&k).copied().unwrap_or(0)
+}
