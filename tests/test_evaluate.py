@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -75,3 +76,23 @@ def test_evaluate_writes_poses_and_plots(sequence, tmp_path: Path) -> None:
 def test_constant_velocity_baseline_is_worse_than_truth(sequence) -> None:
     cv = constant_velocity_errors([sequence], mean_motion([sequence]))
     assert cv["mean_t_rel"] > 1.0
+
+
+def test_cli_on_exported_weights_matches_the_pose_file_score(sequence, tmp_path: Path, capsys) -> None:
+    """`dap.evaluate --weights` (the runtime's file) and `dap.metrics` agree on the same poses."""
+    from dap.evaluate import main as evaluate_main
+    from dap.export import main as export_main
+    from dap.metrics import main as metrics_main
+
+    assert export_main(["--config", "tiny", "--seed", "1", "--no-onnx", "--out", str(tmp_path / "exp")]) == 0
+    out = tmp_path / "eval"
+    assert evaluate_main(["--weights", str(tmp_path / "exp" / "model.safetensors"), "--data", str(sequence.root),
+                          "--sequences", "00", "--imu-delay", "0.1", "--out", str(out), "--quiet"]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())[0]
+    assert metrics["delay_samples"] == 10
+    capsys.readouterr()
+    gt = tmp_path / "gt.txt"
+    np.savetxt(gt, sequence.poses[:, :3, :].reshape(-1, 12))
+    assert metrics_main(["--gt", str(gt), "--est", str(out / "00_delay10.txt")]) == 0
+    printed = capsys.readouterr().out
+    assert f"t_rel {metrics['sequences']['00']['t_rel']:.3f} %" in printed

@@ -178,7 +178,9 @@ def main(argv: list[str] | None = None) -> int:
     from dap.train import load_checkpoint_model
 
     parser = argparse.ArgumentParser(prog="python -m dap.evaluate", description=__doc__.split("\n")[0])
-    parser.add_argument("--checkpoint", required=True, type=Path, help="a .pt checkpoint written by dap.train")
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--checkpoint", type=Path, help="a .pt checkpoint written by dap.train")
+    source.add_argument("--weights", type=Path, help="a model.safetensors written by dap.export (the runtime's input)")
     parser.add_argument("--data", required=True, type=Path, help="KITTI-layout data root")
     parser.add_argument("--sequences", nargs="+", default=None, help="sequences to evaluate (default: the run's test split)")
     parser.add_argument("--imu-delay", nargs="+", type=float, default=[0.0], help="IMU delays in seconds, e.g. 0 0.1 0.2")
@@ -189,12 +191,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
 
-    model, cfg, run_info = load_checkpoint_model(args.checkpoint, device=args.device)
+    if args.checkpoint is not None:
+        model, cfg, run_info = load_checkpoint_model(args.checkpoint, device=args.device)
+    else:
+        from dap.export import load_exported
+
+        model, cfg = load_exported(args.weights)
+        model, run_info = model.to(args.device).eval(), {}
     names = args.sequences or run_info.get("test_sequences")
     if not names:
         parser.error("no --sequences given and the checkpoint records no test split")
     sequences = [load_sequence(args.data, name) for name in names]
-    out_dir = args.out or args.checkpoint.parent / "eval"
+    out_dir = args.out or (args.checkpoint or args.weights).parent / "eval"
     results = []
     for delay_s in args.imu_delay:
         delay = int(round(delay_s * IMU_RATE_HZ))

@@ -370,3 +370,27 @@ def plot_trajectory(path_png: str | Path, gt: Any, est: Any, title: str = "") ->
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, bbox_inches="tight")
     return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m dap.metrics --gt GT.txt --est EST.txt`: KITTI devkit errors of a pose file."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m dap.metrics", description=main.__doc__.split(": ")[1])
+    parser.add_argument("--gt", required=True, type=Path, help="ground-truth poses, KITTI format (poses/XX.txt)")
+    parser.add_argument("--est", required=True, type=Path, help="estimated poses, KITTI format (e.g. dap-pose run --output)")
+    parser.add_argument("--plot", type=Path, default=None, help="also write a top-view trajectory PNG")
+    args = parser.parse_args(argv)
+    gt, est = read_kitti_poses(args.gt), read_kitti_poses(args.est)
+    if len(gt) != len(est):
+        parser.error(f"{args.gt} has {len(gt)} poses, {args.est} has {len(est)}")
+    errors = kitti_errors(gt, est)
+    print(f"{args.est}: t_rel {errors['t_rel']:.3f} %  r_rel {errors['r_rel']:.3f} deg/100m  "
+          f"({errors['segments']} segments, {len(gt)} frames)")
+    if args.plot is not None:
+        plot_trajectory(args.plot, gt, est, title=f"{args.est.name}: t_rel {errors['t_rel']:.2f} %")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
