@@ -290,8 +290,8 @@ fn gnss_interpolated_absent_and_out_of_order() {
     let (out, _) = run_engine(&model, &shifted, EngineOptions::default());
     let mut worst = 0f32;
     for (f, rr) in out[1..].iter().zip(&r.relative) {
-        for c in 0..6 {
-            worst = worst.max((f.relative.expect("rel")[c] - rr[c]).abs());
+        for (a, b) in f.relative.expect("rel").iter().zip(rr) {
+            worst = worst.max((a - b).abs());
         }
     }
     assert!(worst < 1e-4, "interpolated GNSS: {worst}");

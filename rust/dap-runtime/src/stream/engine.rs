@@ -871,8 +871,8 @@ impl<'m> Engine<'m> {
         let gnss_ms = ms(start);
         if let Some(am) = &argmax_g {
             let from = if first_window { 0 } else { n - 1 };
-            for i in from..n {
-                let shift = self.jmin + am[i] as i64;
+            for (i, &a) in am.iter().enumerate().skip(from) {
+                let shift = self.jmin + a as i64;
                 let med = self.history_g.push(shift);
                 self.robust_now.1 = Some(med);
                 if let Some(p) = self.pairs.get_mut(i) {

@@ -193,8 +193,8 @@ pub fn reference(model: &DapPose, s: &Synth, opts: &RefOptions) -> Reference {
     let mut out = Reference::default();
     for start in 0..=(s.frames() - sl) {
         let mut img = Vec::new();
-        for f in start..start + sl {
-            img.extend_from_slice(&frames[f]);
+        for f in &frames[start..start + sl] {
+            img.extend_from_slice(f);
         }
         let images = Tensor::new(img, &[1, sl, 3, h, w]).expect("images");
         let mut imu = Vec::with_capacity(n * jn * (R + 1) * 6);
@@ -204,7 +204,7 @@ pub fn reference(model: &DapPose, s: &Synth, opts: &RefOptions) -> Reference {
                 let j = jmin + i as i64;
                 let first = ((start + k) * R) as i64 + j;
                 let t0 = first - opts.delay;
-                let mut ok = t0 >= 0 && t0 + R as i64 <= l as i64 - 1;
+                let mut ok = t0 >= 0 && t0 + (R as i64) < l as i64;
                 if let Some((a, b)) = opts.gap {
                     ok &= (first + R as i64) < a || first > b;
                 }
@@ -255,8 +255,8 @@ pub fn assert_matches(out: &[FrameOutput], r: &Reference, tol: f32, what: &str) 
     for (i, f) in out[1..].iter().enumerate() {
         assert_eq!(f.frame, i + 1, "{what}: frame order");
         let rel = f.relative.expect("relative");
-        for c in 0..6 {
-            worst = worst.max((rel[c] - r.relative[i][c]).abs());
+        for (a, b) in rel.iter().zip(&r.relative[i]) {
+            worst = worst.max((a - b).abs());
         }
         assert_eq!(f.shift_v, r.shift_v[i], "{what}: shift_v of pair {i}");
         assert_eq!(f.shift_g, r.shift_g[i], "{what}: shift_g of pair {i}");
