@@ -229,15 +229,8 @@ impl DapPose {
             }
         };
         let n = s - 1;
-        let mut data = Vec::with_capacity(b * n * 2 * plane);
-        for seq in images.data().chunks_exact(s * plane.max(1)).take(b) {
-            for k in 0..n {
-                data.extend_from_slice(&seq[k * plane..(k + 2) * plane]);
-            }
-        }
-        let sh = images.shape();
-        let pairs = Tensor::new(data, &[b * n, 6, sh[3], sh[4]])?;
-        self.visual.forward(&pairs)?.reshape(&[b, n, self.visual.feature_dim()])
+        let _ = plane;
+        self.visual.forward_frames(images)?.reshape(&[b, n, self.visual.feature_dim()])
     }
 
     /// (B, N, 6, H, W) pre-stacked pairs -> (B, N, D_V).

@@ -7,11 +7,34 @@
 //! Weight names: visual.conv1.conv.weight, visual.conv1.bn.{weight,bias,running_mean,
 //! running_var[,num_batches_tracked]}, ..., visual.fc.{weight,bias}.
 
+use std::sync::Mutex;
+
 use crate::error::{Error, Result};
 use crate::model::config::{visual_feature_map_size, ModelConfig, VISUAL_KERNELS};
-use crate::ops::{Activation, BatchNorm, Conv2d, Linear, LEAKY_SLOPE, NORM_EPS};
+use crate::ops::{Activation, BatchNorm, Conv2d, ConvInput, Linear, LEAKY_SLOPE, NORM_EPS};
 use crate::tensor::Tensor;
 use crate::weights::Scope;
+
+/// Pixels are centred by `x - 0.5` before conv1 (python: `pair - 0.5`).
+const PIXEL_SHIFT: f32 = -0.5;
+
+/// Activation buffers kept between calls (two per concurrent forward), so that the steady
+/// state neither allocates nor page-faults: a window's conv1 output alone is 84 MB, above
+/// malloc's mmap threshold, i.e. fresh zero pages on every call otherwise.
+#[derive(Default)]
+struct Scratch(Mutex<Vec<(Vec<f32>, Vec<f32>)>>);
+
+impl Clone for Scratch {
+    fn clone(&self) -> Self {
+        Self::default()
+    }
+}
+
+impl std::fmt::Debug for Scratch {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("Scratch")
+    }
+}
 
 /// torch's `ConvBlock` with its BatchNorm folded in: one conv with a fused LeakyReLU.
 fn conv_block(scope: &Scope, cin: usize, cout: usize, kernel: usize, stride: usize) -> Result<Conv2d> {
@@ -36,6 +59,7 @@ pub struct VisualEncoder {
     pub fc: Linear,
     image_height: usize,
     image_width: usize,
+    scratch: Scratch,
 }
 
 impl VisualEncoder {
@@ -64,6 +88,7 @@ impl VisualEncoder {
             fc,
             image_height: cfg.image_height,
             image_width: cfg.image_width,
+            scratch: Scratch::default(),
         })
     }
 
@@ -85,12 +110,42 @@ impl VisualEncoder {
                 return Err(Error::shape("visual", format!("pairs {:?}, expected (B, 6, {h}, {w})", pairs.shape())));
             }
         };
-        let mut x = pairs.map(|v| v - 0.5);
-        for conv in self.layers() {
-            x = conv.forward(&x)?;
+        self.forward_input(ConvInput { data: pairs.data(), offsets: None, b, c: 6, h, w, shift: PIXEL_SHIFT })
+    }
+
+    /// All pairs of frame sequences (B, S, 3, H, W) -> (B * (S-1), D_V), read in place: pair
+    /// k of sequence i is the 6 channels starting at frame k (no stacked copy).
+    pub fn forward_frames(&self, images: &Tensor) -> Result<Tensor> {
+        let (h, w) = (self.image_height, self.image_width);
+        let (b, s) = match *images.shape() {
+            [b, s, 3, ih, iw] if s >= 2 && ih == h && iw == w => (b, s),
+            _ => {
+                return Err(Error::shape("visual", format!("images {:?}, expected (B, S >= 2, 3, {h}, {w})", images.shape())));
+            }
+        };
+        let frame = 3 * h * w;
+        let offsets: Vec<usize> = (0..b).flat_map(|i| (0..s - 1).map(move |k| (i * s + k) * frame)).collect();
+        self.forward_input(ConvInput { data: images.data(), offsets: Some(&offsets), b: b * (s - 1), c: 6, h, w, shift: PIXEL_SHIFT })
+    }
+
+    fn forward_input(&self, input: ConvInput) -> Result<Tensor> {
+        let b = input.b;
+        let (mut x, mut y) = self.scratch.0.lock().map(|mut p| p.pop()).ok().flatten().unwrap_or_default();
+        let (mut c, mut h, mut w) = (input.c, input.h, input.w);
+        for (i, conv) in self.layers().into_iter().enumerate() {
+            let (ho, wo) = if i == 0 {
+                conv.forward_into(&input, &mut y)?
+            } else {
+                conv.forward_into(&ConvInput::dense(&x, b, c, h, w), &mut y)?
+            };
+            std::mem::swap(&mut x, &mut y);
+            (c, h, w) = (conv.out_channels(), ho, wo);
         }
-        let flat: usize = x.shape()[1..].iter().product();
-        let x = x.reshape(&[b, flat])?;
-        self.fc.forward(&x)
+        let flat = c * h * w;
+        let out = self.fc.forward(&Tensor::new(x[..b * flat].to_vec(), &[b, flat])?);
+        if let Ok(mut pool) = self.scratch.0.lock() {
+            pool.push((x, y));
+        }
+        out
     }
 }

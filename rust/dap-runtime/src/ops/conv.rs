@@ -201,10 +201,61 @@ fn pack_weight(weight: &Tensor) -> Option<PackedLhs> {
     Some(PackedLhs::new(weight.data(), s[0], s[1] * s[2] * s[3]))
 }
 
+/// A batch of `b` images (c, h, w) inside `data` for [`Conv2d::forward_into`]: image i
+/// starts at `offsets[i]` (default `i * c * h * w`; the visual encoder reads frame pairs
+/// straight out of a (S, 3, H, W) sequence, pair k at `k * 3 * H * W`), and every pixel
+/// gets `+ shift` before the zero padding (the encoder's `x - 0.5`, fused into im2col).
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct ConvInput<'a> {
+    pub data: &'a [f32],
+    pub offsets: Option<&'a [usize]>,
+    pub b: usize,
+    pub c: usize,
+    pub h: usize,
+    pub w: usize,
+    pub shift: f32,
+}
+
+impl<'a> ConvInput<'a> {
+    pub fn dense(data: &'a [f32], b: usize, c: usize, h: usize, w: usize) -> Self {
+        Self { data, offsets: None, b, c, h, w, shift: 0.0 }
+    }
+
+    #[inline]
+    fn image(&self, i: usize) -> &'a [f32] {
+        let len = self.c * self.h * self.w;
+        let off = self.offsets.map_or(i * len, |o| o[i]);
+        &self.data[off..off + len]
+    }
+
+    fn check(&self) -> Result<()> {
+        let len = self.c * self.h * self.w;
+        let ok = match self.offsets {
+            None => self.data.len() >= self.b * len,
+            Some(o) => o.len() == self.b && o.iter().all(|&off| off + len <= self.data.len()),
+        };
+        if ok {
+            Ok(())
+        } else {
+            Err(Error::shape("Conv2d", format!("{} values do not hold {} images of {}x{}x{}", self.data.len(), self.b, self.c, self.h, self.w)))
+        }
+    }
+
+    /// The images as a dense (b, c, h, w) tensor with the shift applied (fallback path).
+    fn to_tensor(&self) -> Result<Tensor> {
+        let mut data = Vec::with_capacity(self.b * self.c * self.h * self.w);
+        for i in 0..self.b {
+            data.extend(self.image(i).iter().map(|&v| v + self.shift));
+        }
+        Tensor::new(data, &[self.b, self.c, self.h, self.w])
+    }
+}
+
 /// Fills packed B strips (`sgemm::RhsPacker` layout) with the im2col columns of a batch:
 /// column n = (image n / plane, output pixel n % plane), row r = (ci, ky, kx) of the kernel.
 #[allow(clippy::too_many_arguments)]
-fn im2col_pack(x: &[f32], c: usize, h: usize, w: usize, g: &ConvGeom, wo: usize, plane: usize, k0: usize, kc: usize, n0: usize, nc: usize, dst: &mut [f32]) {
+fn im2col_pack(inp: &ConvInput, g: &ConvGeom, wo: usize, plane: usize, k0: usize, kc: usize, n0: usize, nc: usize, dst: &mut [f32]) {
+    let (h, w) = (inp.h, inp.w);
     let [kh, kw] = g.kernel;
     let [sh, sw] = g.stride;
     let [ph, pw] = g.padding;
@@ -221,7 +272,15 @@ fn im2col_pack(x: &[f32], c: usize, h: usize, w: usize, g: &ConvGeom, wo: usize,
             let (bi, p) = (n / plane, n % plane);
             let (oy, ox0) = (p / wo, p % wo);
             let len = (cnt - j).min(wo - ox0);
-            let img = &x[bi * c * h * w..(bi + 1) * c * h * w];
+            let img = inp.image(bi);
+            let ix_base = (ox0 * sw) as isize - pw as isize;
+            let shift = inp.shift;
+            let seg = sgemm::Im2colSegment { img: img.as_ptr(), h, w, kh, kw, sh, sw, ph, oy, ix_base, shift, k0, kc, len };
+            // SAFETY: img is the whole image, d holds kc rows of NR.
+            if unsafe { sgemm::im2col_segment(&seg, d[j..].as_mut_ptr()) } {
+                j += len;
+                continue;
+            }
             let (mut ci, mut ky, mut kx) = (k0 / (kh * kw), (k0 / kw) % kh, k0 % kw);
             for kk in 0..kc {
                 let seg = &mut d[kk * NR + j..kk * NR + j + len];
@@ -229,18 +288,9 @@ fn im2col_pack(x: &[f32], c: usize, h: usize, w: usize, g: &ConvGeom, wo: usize,
                 if iy < 0 || iy >= h as isize {
                     seg.fill(0.0);
                 } else {
+                    // Output column ox0 + t reads ix = (ox0 + t) * sw + kx - pw (zero outside [0, w)).
                     let row = &img[(ci * h + iy as usize) * w..][..w];
-                    // Output columns ox0 + t read ix = (ox0 + t) * sw + kx - pw, valid in [0, w).
-                    let t_lo = if kx >= pw { 0 } else { (pw - kx).div_ceil(sw).saturating_sub(ox0).min(len) };
-                    let t_hi = if w + pw > kx { ((w + pw - kx).div_ceil(sw)).saturating_sub(ox0).min(len) } else { 0 };
-                    if t_lo >= t_hi {
-                        seg.fill(0.0);
-                    } else {
-                        seg[..t_lo].fill(0.0);
-                        seg[t_hi..].fill(0.0);
-                        let ix = (ox0 + t_lo) * sw + kx - pw;
-                        sgemm::strided_copy(&mut seg[t_lo..t_hi], &row[ix..], sw);
-                    }
+                    sgemm::pack_run(seg, row, ix_base + kx as isize, sw, shift);
                 }
                 kx += 1;
                 if kx == kw {
@@ -329,7 +379,9 @@ impl Conv2d {
         let plane = ho * wo;
         let shape: Vec<usize> = if unbatched { vec![cout, ho, wo] } else { vec![b, cout, ho, wo] };
         if let Some(packed) = &self.packed {
-            return Tensor::new(self.forward_packed(packed, x.data(), b, c, h, w, wo, plane), &shape);
+            let mut out = Vec::new();
+            self.forward_packed(packed, &ConvInput::dense(x.data(), b, c, h, w), wo, plane, &mut out);
+            return Tensor::new(out, &shape);
         }
         let mut out = vec![0.0f32; b * cout * plane];
         let direct = self.geom.kernel == [1, 1] && self.geom.stride == [1, 1] && self.geom.padding == [0, 0];
@@ -373,20 +425,41 @@ impl Conv2d {
         Tensor::new(out, &shape)
     }
 
+    /// As [`Conv2d::forward`] on a [`ConvInput`], into `out` (cleared; its capacity is
+    /// reused, so a caller that keeps its buffers allocates nothing in the steady state).
+    /// Returns (ho, wo); `out` holds (b, cout, ho, wo).
+    pub(crate) fn forward_into(&self, inp: &ConvInput, out: &mut Vec<f32>) -> Result<(usize, usize)> {
+        inp.check()?;
+        if inp.c != self.in_channels() {
+            return Err(Error::shape("Conv2d", format!("input has {} channels, weight wants {}", inp.c, self.in_channels())));
+        }
+        let (ho, wo) = self.geom.output_hw(inp.h, inp.w)?;
+        match &self.packed {
+            Some(packed) => self.forward_packed(packed, inp, wo, ho * wo, out),
+            None => {
+                let y = self.forward(&inp.to_tensor()?)?;
+                out.clear();
+                out.extend_from_slice(y.data());
+            }
+        }
+        Ok((ho, wo))
+    }
+
     /// The AVX-512 path: one product over the columns of every image, im2col packed
     /// straight into the kernel's B layout, bias + activation in the kernel's epilogue.
-    #[allow(clippy::too_many_arguments)]
-    fn forward_packed(&self, packed: &PackedLhs, x: &[f32], b: usize, c: usize, h: usize, w: usize, wo: usize, plane: usize) -> Vec<f32> {
+    fn forward_packed(&self, packed: &PackedLhs, inp: &ConvInput, wo: usize, plane: usize, out: &mut Vec<f32>) {
         let cout = self.out_channels();
         let k = packed.depth();
+        let b = inp.b;
         let n = b * plane;
         let geom = self.geom;
-        let packer = |k0: usize, kc: usize, n0: usize, nc: usize, dst: &mut [f32]| im2col_pack(x, c, h, w, &geom, wo, plane, k0, kc, n0, nc, dst);
+        let packer = |k0: usize, kc: usize, n0: usize, nc: usize, dst: &mut [f32]| im2col_pack(inp, &geom, wo, plane, k0, kc, n0, nc, dst);
         let epi = Epilogue { bias_rows: self.bias.as_deref(), activation: self.activation, ..Default::default() };
         // Columns of all images go into one product when no NR strip crosses an image
         // (plane a multiple of NR, or one image); otherwise through a (cout, B*plane) buffer.
         let merged = b == 1 || plane % NR == 0;
-        let mut out: Vec<f32> = Vec::with_capacity(b * cout * plane);
+        out.clear();
+        out.reserve(b * cout * plane);
         if merged {
             let dst = Out { ptr: out.as_mut_ptr(), ldc: plane, plane, batch_stride: cout * plane };
             // SAFETY: enabled() (packed exists only then); the gemm writes every element of
@@ -408,7 +481,6 @@ impl Conv2d {
                 }
             }
         }
-        out
     }
 }
 
@@ -602,4 +674,48 @@ mod tests {
             );
         }
     }
+}
+
+#[cfg(test)]
+mod pack_timing {
+    use super::*;
+
+    /// Time of im2col packing alone vs the whole packed forward, paper layers, 1 image.
+    #[test]
+    #[ignore]
+    fn im2col_pack_timing() {
+        for &(cin, cout, k, s, h, w) in &[(6, 64, 7, 2, 256, 512), (64, 128, 5, 2, 128, 256), (128, 256, 5, 2, 64, 128), (256, 256, 3, 1, 32, 64), (256, 512, 3, 2, 32, 64), (512, 512, 3, 1, 16, 32), (512, 512, 3, 2, 16, 32), (512, 512, 3, 1, 8, 16), (512, 1024, 3, 2, 8, 16)] {
+            let x = Tensor::from_fn(&[1, cin, h, w], |i| (i % 17) as f32 * 0.1);
+            let conv = Conv2d::new(Tensor::from_fn(&[cout, cin, k, k], |i| (i % 13) as f32 * 0.01), Some(vec![0.1; cout]), [s, s], [k / 2, k / 2]).unwrap().with_activation(Activation::LeakyRelu(0.1));
+            let (ho, wo) = conv.geom().output_hw(h, w).unwrap();
+            let kk = cin * k * k;
+            let n = ho * wo;
+            let nb = 512.min(n);
+            let mut raw = vec![0.0f32; nb.div_ceil(NR) * NR * KC_T + 16];
+            let off = (64 - (raw.as_ptr() as usize % 64)) % 64 / 4;
+            let buf = &mut raw[off..];
+            let mut best_p = f64::MAX;
+            let mut best_f = f64::MAX;
+            conv.forward(&x).unwrap();
+            for _ in 0..5 {
+                let t = std::time::Instant::now();
+                for n0 in (0..n).step_by(nb) {
+                    let nc = nb.min(n - n0);
+                    let mut k0 = 0;
+                    while k0 < kk {
+                        let kc = KC_T.min(kk - k0);
+                        im2col_pack(&ConvInput::dense(x.data(), 1, cin, h, w), &conv.geom(), wo, n, k0, kc, n0, nc, &mut buf[..nc.div_ceil(NR) * NR * kc]);
+                        k0 += kc;
+                    }
+                }
+                best_p = best_p.min(t.elapsed().as_secs_f64());
+                let t = std::time::Instant::now();
+                conv.forward(&x).unwrap();
+                best_f = best_f.min(t.elapsed().as_secs_f64());
+            }
+            let flops = 2.0 * (cout * kk * n) as f64;
+            println!("{cin}->{cout} k{k} s{s} {h}x{w}: forward {:.2} ms ({:.0} GFLOP/s), packing alone {:.2} ms ({:.0}%)", best_f * 1e3, flops / best_f / 1e9, best_p * 1e3, 100.0 * best_p / best_f);
+        }
+    }
+    const KC_T: usize = crate::ops::sgemm::KC;
 }

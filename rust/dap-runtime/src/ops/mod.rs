@@ -15,6 +15,7 @@ pub mod transformer;
 pub use activation::{leaky_relu, relu, softmax_in_place, softmax_last, Activation, LEAKY_SLOPE};
 pub use attention::{AttnMask, MultiheadAttention};
 pub use conv::{Conv1d, Conv2d, ConvGeom};
+pub(crate) use conv::ConvInput;
 pub use linear::Linear;
 pub use matmul::{matmul, matmul_into, RhsLayout};
 pub use norm::{BatchNorm, LayerNorm, NORM_EPS};

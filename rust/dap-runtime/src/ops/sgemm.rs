@@ -88,9 +88,19 @@ impl AlignedBuf {
     }
 }
 
-/// A left operand (m, k) packed in strips of [`MR`] rows: element (s*MR + i, kk) at
-/// `(s*k + kk)*MR + i`, zero rows past `m`. Conv weights (cout, cin*kh*kw) are packed
-/// once at load.
+/// Strip `s` of an m-row operand: (first row, rows). m is split into `ceil(m / MR)` strips
+/// of balanced height (64 = 11+11+11+11+10+10, not 5 x 12 + 4: a short strip streams B at
+/// the same cost for a fraction of the FMAs).
+#[inline]
+fn strip_rows(m: usize, s: usize) -> (usize, usize) {
+    let q = m.div_ceil(MR);
+    let (base, rem) = (m / q, m % q);
+    (s * base + s.min(rem), base + usize::from(s < rem))
+}
+
+/// A left operand (m, k) packed in strips (see `strip_rows`) of at most [`MR`] rows: row
+/// i of strip s, depth kk at `(s*k + kk)*MR + i`, zero-padded to MR rows. Conv weights
+/// (cout, cin*kh*kw) are packed once at load.
 #[derive(Clone)]
 pub struct PackedLhs {
     buf: AlignedBuf,
@@ -110,7 +120,7 @@ impl PackedLhs {
         assert_eq!(a.len(), m * k, "PackedLhs: {} elements for {m}x{k}", a.len());
         let strips = m.div_ceil(MR);
         let mut buf = AlignedBuf::with_len(strips * k * MR);
-        pack_lhs_rows(a, k, 0, m, 0, k, buf.as_mut_slice());
+        pack_lhs_rows(a, k, m, 0, strips, 0, k, buf.as_mut_slice());
         Self { buf, m, k }
     }
 
@@ -159,18 +169,18 @@ impl PackedRhs {
     }
 }
 
-/// Fills packed A strips for rows `r0..r1` (strip-relative: strip 0 = rows r0..r0+MR) and
-/// depth `k0..k0+kc` of row-major `a` with row stride `lda`: `dst[(s*kc + kk)*MR + i]`.
-fn pack_lhs_rows(a: &[f32], lda: usize, r0: usize, r1: usize, k0: usize, kc: usize, dst: &mut [f32]) {
-    let strips = (r1 - r0).div_ceil(MR);
-    for s in 0..strips {
-        let d = &mut dst[s * kc * MR..(s + 1) * kc * MR];
-        let rows = MR.min(r1 - r0 - s * MR);
+/// Fills packed A strips `s0..s1` of an m-row operand, depth `k0..k0+kc`, from row-major
+/// `a` with row stride `lda`: row i of strip s at `dst[((s - s0)*kc + kk)*MR + i]`.
+#[allow(clippy::too_many_arguments)]
+fn pack_lhs_rows(a: &[f32], lda: usize, m: usize, s0: usize, s1: usize, k0: usize, kc: usize, dst: &mut [f32]) {
+    for s in s0..s1 {
+        let d = &mut dst[(s - s0) * kc * MR..(s - s0 + 1) * kc * MR];
+        let (r0, rows) = strip_rows(m, s);
         if rows < MR {
             d.fill(0.0);
         }
         for i in 0..rows {
-            let src = &a[(r0 + s * MR + i) * lda + k0..][..kc];
+            let src = &a[(r0 + i) * lda + k0..][..kc];
             for (kk, &v) in src.iter().enumerate() {
                 d[kk * MR + i] = v;
             }
@@ -369,10 +379,10 @@ pub unsafe fn gemm(m: usize, n: usize, k: usize, lhs: Lhs, rhs: Rhs, out: Out, e
 /// Row strips s0..s1, column strips q0..q1, all of k.
 #[allow(clippy::too_many_arguments)]
 unsafe fn run_block(m: usize, n: usize, k: usize, lhs: Lhs, rhs: Rhs, out: Out, epi: &Epilogue, s0: usize, s1: usize, q0: usize, q1: usize) {
-    let kc_max = KC.min(k);
+    // Balanced k-blocks (294 = 147 + 147, not 256 + 38).
+    let kc_max = k.div_ceil(k.div_ceil(KC));
     let a_len = if matches!(lhs, Lhs::Packed(_)) { 0 } else { (s1 - s0) * MR * kc_max };
     let b_len = if matches!(rhs, Rhs::Packed(_)) { 0 } else { (q1 - q0) * NR * kc_max };
-    let (r0, r1) = (s0 * MR, (s1 * MR).min(m));
     let (c0, c1) = (q0 * NR, (q1 * NR).min(n));
     with_pack(a_len, b_len, |abuf, bbuf| {
         let mut k0 = 0;
@@ -382,7 +392,7 @@ unsafe fn run_block(m: usize, n: usize, k: usize, lhs: Lhs, rhs: Rhs, out: Out, 
             let (a_base, a_stride) = match lhs {
                 Lhs::Packed(p) => (p.buf.as_slice().as_ptr().add((s0 * k + k0) * MR), k * MR),
                 Lhs::RowMajor { data, lda } => {
-                    pack_lhs_rows(data, lda, r0, r1, k0, kc, abuf);
+                    pack_lhs_rows(data, lda, m, s0, s1, k0, kc, abuf);
                     (abuf.as_ptr(), kc * MR)
                 }
             };
@@ -412,8 +422,7 @@ unsafe fn run_block(m: usize, n: usize, k: usize, lhs: Lhs, rhs: Rhs, out: Out, 
             let first = k0 == 0;
             let last = k0 + kc == k;
             for s in s0..s1 {
-                let i0 = s * MR;
-                let mr = MR.min(m - i0);
+                let (i0, mr) = strip_rows(m, s);
                 for q in q0..q1 {
                     let j0 = q * NR;
                     let nr = NR.min(n - j0);
@@ -491,22 +500,107 @@ mod avx512 {
     const PF_B: usize = 32 * NR;
     use crate::ops::activation::Activation;
 
-    /// `dst[t] = src[2t]`; `src.len() >= 2 * dst.len() - 1`.
-    #[target_feature(enable = "avx512f")]
-    pub(super) unsafe fn copy_stride2(dst: &mut [f32], src: &[f32]) {
-        let n = dst.len();
-        let idx = _mm512_set_epi32(30, 28, 26, 24, 22, 20, 18, 16, 14, 12, 10, 8, 6, 4, 2, 0);
-        let mut t = 0;
-        // Full vectors while 32 source floats are readable.
-        while t + 16 <= n && 2 * t + 32 <= src.len() {
-            let lo = _mm512_loadu_ps(src.as_ptr().add(2 * t));
-            let hi = _mm512_loadu_ps(src.as_ptr().add(2 * t + 16));
-            _mm512_storeu_ps(dst.as_mut_ptr().add(t), _mm512_permutex2var_ps(lo, idx, hi));
-            t += 16;
+    /// Lanes `[a, b)` of a 16-lane mask (clamped to 0..16).
+    #[inline(always)]
+    fn lanes(a: isize, b: isize) -> __mmask16 {
+        let a = a.clamp(0, 16) as u32;
+        let b = b.clamp(0, 16) as u32;
+        if b <= a {
+            0
+        } else {
+            (((1u32 << b) - 1) & !((1u32 << a) - 1)) as __mmask16
         }
-        while t < n {
-            *dst.get_unchecked_mut(t) = *src.get_unchecked(2 * t);
-            t += 1;
+    }
+
+    /// `dst[t] = row[ix0 + t * stride]` for t < len (<= 32), 0 where the index is outside
+    /// `[0, w)` (zero padding); stride 1 or 2. Only in-row addresses are dereferenced
+    /// (masked lanes are never read).
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn pack_run(dst: *mut f32, row: *const f32, w: usize, ix0: isize, len: usize, stride: usize, shift: f32) {
+        let w = w as isize;
+        let mut t0 = 0usize;
+        while t0 < len {
+            let n = (len - t0).min(16) as isize;
+            let store = lanes(0, n);
+            let (mut v, valid) = if stride == 1 {
+                let base = ix0 + t0 as isize;
+                let m = lanes(-base, (w - base).min(n));
+                (_mm512_maskz_loadu_ps(m, row.wrapping_offset(base)), m)
+            } else {
+                let base = ix0 + 2 * t0 as isize;
+                let need = 2 * n - 1; // source elements 0..need of the 32 loaded
+                let lo = _mm512_maskz_loadu_ps(lanes(-base, (w - base).min(need)), row.wrapping_offset(base));
+                let hi = _mm512_maskz_loadu_ps(lanes(-base - 16, (w - base - 16).min(need - 16)), row.wrapping_offset(base + 16));
+                let idx = _mm512_set_epi32(30, 28, 26, 24, 22, 20, 18, 16, 14, 12, 10, 8, 6, 4, 2, 0);
+                // output lane t is valid iff 0 <= base + 2t < w
+                let t_lo = if base >= 0 { 0 } else { (1 - base) / 2 };
+                let t_hi = if w > base { (w - base + 1) / 2 } else { 0 };
+                (_mm512_permutex2var_ps(lo, idx, hi), lanes(t_lo, t_hi.min(n)))
+            };
+            if shift != 0.0 {
+                // x + shift on real pixels only: padding stays 0 (torch pads after `x - 0.5`)
+                v = _mm512_mask_add_ps(v, valid, v, _mm512_set1_ps(shift));
+            }
+            _mm512_mask_storeu_ps(dst.add(t0), store, v);
+            t0 += 16;
+        }
+    }
+
+    /// One segment of im2col columns for rows `k0..k0+kc` of the kernel (see
+    /// [`super::Im2colSegment`]): row kk goes to `dst + kk * NR`.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn im2col_segment(p: &super::Im2colSegment, dst: *mut f32) {
+        let (mut ci, mut ky, mut kx) = (p.k0 / (p.kh * p.kw), (p.k0 / p.kw) % p.kh, p.k0 % p.kw);
+        let iy0 = (p.oy * p.sh) as isize - p.ph as isize;
+        let zero = _mm512_setzero_ps();
+        let even = _mm512_set_epi32(30, 28, 26, 24, 22, 20, 18, 16, 14, 12, 10, 8, 6, 4, 2, 0);
+        // A full strip starts on a 64-byte boundary of the (aligned) packed block.
+        let full = p.len == NR && (dst as usize) % 64 == 0;
+        let shift = _mm512_set1_ps(p.shift);
+        let shifted = p.shift != 0.0;
+        for kk in 0..p.kc {
+            let d = dst.add(kk * NR);
+            let iy = iy0 + ky as isize;
+            if iy < 0 || iy >= p.h as isize {
+                let m = lanes(0, p.len as isize);
+                _mm512_mask_storeu_ps(d, m, zero);
+                if p.len > 16 {
+                    _mm512_mask_storeu_ps(d.add(16), lanes(0, p.len as isize - 16), zero);
+                }
+            } else {
+                let row = p.img.add((ci * p.h + iy as usize) * p.w);
+                let base = p.ix_base + kx as isize;
+                if full && base >= 0 && base as usize + NR * p.sw <= p.w {
+                    // interior run of a full strip: plain loads and stores
+                    let src = row.add(base as usize);
+                    let (mut v0, mut v1) = if p.sw == 1 {
+                        (_mm512_loadu_ps(src), _mm512_loadu_ps(src.add(16)))
+                    } else {
+                        (
+                            _mm512_permutex2var_ps(_mm512_loadu_ps(src), even, _mm512_loadu_ps(src.add(16))),
+                            _mm512_permutex2var_ps(_mm512_loadu_ps(src.add(32)), even, _mm512_loadu_ps(src.add(48))),
+                        )
+                    };
+                    if shifted {
+                        v0 = _mm512_add_ps(v0, shift);
+                        v1 = _mm512_add_ps(v1, shift);
+                    }
+                    _mm512_store_ps(d, v0);
+                    _mm512_store_ps(d.add(16), v1);
+                } else {
+                    pack_run(d, row, p.w, base, p.len, p.sw, p.shift);
+                }
+            }
+            kx += 1;
+            if kx == p.kw {
+                kx = 0;
+                ky += 1;
+                if ky == p.kh {
+                    ky = 0;
+                    ci += 1;
+                }
+            }
         }
     }
 
@@ -581,23 +675,58 @@ mod avx512 {
     }
 }
 
-/// `dst[t] = src[t * stride]` for every t < dst.len(); `src` must hold
-/// `(dst.len() - 1) * stride + 1` elements. Vectorised for stride 2 (the strided convs).
+/// `dst[t] = row[ix0 + t * stride]` for t < dst.len() (<= 32), zero where `ix0 + t * stride`
+/// is outside the row (a conv's zero padding).
 #[inline]
-pub(crate) fn strided_copy(dst: &mut [f32], src: &[f32], stride: usize) {
-    if dst.is_empty() {
+pub(crate) fn pack_run(dst: &mut [f32], row: &[f32], ix0: isize, stride: usize, shift: f32) {
+    #[cfg(target_arch = "x86_64")]
+    if (stride == 1 || stride == 2) && dst.len() <= 32 && enabled() {
+        // SAFETY: AVX-512F available; dst holds len elements; pack_run reads only indices
+        // in [0, row.len()).
+        unsafe { avx512::pack_run(dst.as_mut_ptr(), row.as_ptr(), row.len(), ix0, dst.len(), stride, shift) };
         return;
     }
-    assert!(src.len() > (dst.len() - 1) * stride, "strided_copy: source too short");
-    match stride {
-        1 => dst.copy_from_slice(&src[..dst.len()]),
-        #[cfg(target_arch = "x86_64")]
-        2 if enabled() => {
-            // SAFETY: AVX-512F is available (enabled()); bounds asserted above.
-            unsafe { avx512::copy_stride2(dst, src) }
-        }
-        _ => dst.iter_mut().zip(src.iter().step_by(stride)).for_each(|(d, s)| *d = *s),
+    for (t, d) in dst.iter_mut().enumerate() {
+        let ix = ix0 + (t * stride) as isize;
+        *d = if ix >= 0 && (ix as usize) < row.len() { row[ix as usize] + shift } else { 0.0 };
     }
+}
+
+/// One run of im2col columns: output row `oy`, `len` (<= NR) consecutive output columns
+/// whose first reads input column `ix_base + kx`, of one image `img` (c, h, w), for kernel
+/// rows `k0..k0+kc` (r = (ci, ky, kx)).
+pub(crate) struct Im2colSegment {
+    pub img: *const f32,
+    pub h: usize,
+    pub w: usize,
+    pub kh: usize,
+    pub kw: usize,
+    pub sh: usize,
+    pub sw: usize,
+    pub ph: usize,
+    pub oy: usize,
+    pub ix_base: isize,
+    /// Added to every real pixel (not to the zero padding): the visual encoder's -0.5.
+    pub shift: f32,
+    pub k0: usize,
+    pub kc: usize,
+    pub len: usize,
+}
+
+/// Writes the segment's kc rows to `dst[kk * NR..kk * NR + len]`; false (nothing written)
+/// when the AVX-512 path does not apply (then the caller packs it itself).
+///
+/// # Safety
+/// `img` must hold the whole image (rows `ci < (k0 + kc) / (kh * kw) + 1` of h x w) and
+/// `dst` at least `(kc - 1) * NR + len` floats.
+pub(crate) unsafe fn im2col_segment(seg: &Im2colSegment, dst: *mut f32) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    if (seg.sw == 1 || seg.sw == 2) && seg.len <= NR && enabled() {
+        avx512::im2col_segment(seg, dst);
+        return true;
+    }
+    let _ = (seg, dst);
+    false
 }
 
 #[cfg(test)]
@@ -664,6 +793,25 @@ mod tests {
                     let v = want[i * n + j] + c0[i * n + j] + br[i] + bc[j];
                     let v = if v < 0.0 { 0.1 * v } else { v };
                     assert!((c[i * n + j] - v).abs() < 1e-3);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn pack_run_matches_scalar() {
+        let row: Vec<f32> = (0..37).map(|i| i as f32 + 1.0).collect();
+        for stride in [1usize, 2] {
+            for len in [1usize, 5, 16, 17, 31, 32] {
+                for ix0 in -5isize..45 {
+                    let mut got = vec![f32::NAN; len];
+                    let shift = if len % 2 == 0 { -0.5 } else { 0.0 };
+                    pack_run(&mut got, &row, ix0, stride, shift);
+                    for (t, &g) in got.iter().enumerate() {
+                        let ix = ix0 + (t * stride) as isize;
+                        let want = if ix >= 0 && (ix as usize) < row.len() { row[ix as usize] + shift } else { 0.0 };
+                        assert_eq!(g, want, "stride {stride} len {len} ix0 {ix0} t {t}");
+                    }
                 }
             }
         }
@@ -750,5 +898,22 @@ mod kernel_timing {
         }
         let dt = t.elapsed().as_secs_f64();
         println!("kernel in L1: {:.1} GFLOP/s", 2.0 * (kc * MR * NR * reps) as f64 / dt / 1e9);
+        // B streamed through `strips` strips (L2), A in L1, C small / C far apart
+        for &(strips, ldc) in &[(4usize, 64usize), (16, 64), (16, 8192), (64, 64)] {
+            let mut bb = AlignedBuf::with_len(strips * kc * NR);
+            bb.as_mut_slice().iter_mut().enumerate().for_each(|(i, v)| *v = (i % 3) as f32);
+            let mut c = vec![0.0f32; MR * ldc * 2 + strips * NR];
+            let reps = 200_000 / strips;
+            let t = std::time::Instant::now();
+            for _ in 0..reps {
+                for q in 0..strips {
+                    let cq = if ldc == 64 { c.as_mut_ptr() } else { unsafe { c.as_mut_ptr().add(q * NR) } };
+                    let args = KernelArgs { kc, a: a.as_slice().as_ptr(), b: unsafe { bb.as_slice().as_ptr().add(q * kc * NR) }, c: cq, ldc, nr: NR, load_c: true, finish: false, bias_rows: std::ptr::null(), bias_cols: std::ptr::null(), act: Activation::Identity };
+                    unsafe { kernel(MR, &args) };
+                }
+            }
+            let dt = t.elapsed().as_secs_f64();
+            println!("B over {strips} strips ({} KiB), ldc {ldc}: {:.1} GFLOP/s", strips * kc * NR * 4 / 1024, 2.0 * (kc * MR * NR * reps * strips) as f64 / dt / 1e9);
+        }
     }
 }

@@ -1,0 +1,311 @@
+//! Benchmark worker for scripts/bench.py (docs/BENCHMARKS.md): times the Rust runtime on a
+//! DAP-Pose export, one task at a time, on request, so that the harness can interleave it
+//! with the PyTorch and ONNX Runtime workers on a shared machine.
+//!
+//! ```text
+//! cargo run --release -p dap-runtime --example bench -- MODEL.safetensors INPUTS.safetensors
+//! ```
+//!
+//! INPUTS holds `images` (1, S, 3, H, W), `imu` (1, N, J, L, 6), `gnss` (1, N, 4) (VIG) and
+//! `imu_valid` (1, N, J) U8/BOOL. The rayon pool has RAYON_NUM_THREADS threads (or
+//! `--threads T`). Protocol: one command per stdin line, one JSON object per stdout line:
+//!
+//! - `info`: load time, config name, thread count, tasks, RSS, whether the AVX-512 kernel runs
+//! - `run TASK REPS`: seconds of each of REPS runs of TASK (see `TASKS`)
+//! - `sgemm N REPS`: best GFLOP/s of an N x N x N product, own kernel and the gemm crate
+//! - `pose`: the window forward's pose (parity check against the other runtimes)
+//! - `rss`: VmHWM / VmRSS in KiB
+//! - `quit`
+//!
+//! The stream step is what a stream runtime computes per new frame with cached features of
+//! the older pairs: the new visual pair, the new pair's J IMU candidate windows, GNSS over
+//! the window, both DTA heads for the new pair, BCF and the decoder over the window.
+
+use std::io::{BufRead, Write};
+use std::time::Instant;
+
+use dap_runtime::model::DapPose;
+use dap_runtime::ops::sgemm;
+use dap_runtime::{Tensor, Weights};
+use serde_json::json;
+
+const TASKS: &[&str] = &[
+    "window",
+    "step",
+    "visual_pair",
+    "visual_window",
+    "inertial_pair",
+    "inertial_window",
+    "gnss",
+    "dta_pair",
+    "dta_window",
+    "bcf",
+    "decoder",
+];
+
+struct Inputs {
+    images: Tensor,
+    imu: Tensor,
+    gnss: Option<Tensor>,
+    valid: Vec<bool>,
+}
+
+/// Features of one window forward, the stream step's cache.
+struct Cache {
+    f_v: Tensor,
+    f_i: Tensor,
+    f_g: Option<Tensor>,
+    align_v: Tensor,
+    align_g: Tensor,
+    fused: Tensor,
+}
+
+struct Bench {
+    model: DapPose,
+    inp: Inputs,
+    cache: Cache,
+    n: usize,
+    j: usize,
+}
+
+fn die(msg: impl std::fmt::Display) -> ! {
+    eprintln!("bench: {msg}");
+    std::process::exit(1);
+}
+
+/// Pairs `start..start+len` of a (1, N, ...) tensor.
+fn pairs(t: &Tensor, start: usize, len: usize) -> Tensor {
+    t.narrow(1, start, len).unwrap_or_else(|e| die(e))
+}
+
+/// The (1, N, ...) window of `old` without its first pair, followed by `new` (1, 1, ...).
+fn slide(old: &Tensor, new: &Tensor) -> Tensor {
+    let n = old.shape()[1];
+    Tensor::cat(&[&pairs(old, 1, n - 1), new], 1).unwrap_or_else(|e| die(e))
+}
+
+impl Bench {
+    fn frame(&self, s: usize) -> Tensor {
+        let sh = self.inp.images.shape();
+        let plane = 3 * sh[3] * sh[4];
+        Tensor::new(self.inp.images.data()[s * plane..(s + 1) * plane].to_vec(), &[3, sh[3], sh[4]]).unwrap()
+    }
+
+    fn valid_pair(&self, k: usize) -> Vec<bool> {
+        self.inp.valid[k * self.j..(k + 1) * self.j].to_vec()
+    }
+
+    fn window(&self) -> Tensor {
+        let out = self.model.forward(&self.inp.images, &self.inp.imu, self.inp.gnss.as_ref(), Some(&self.inp.valid)).unwrap_or_else(|e| die(e));
+        out.pose
+    }
+
+    /// One stream step for the newest pair (N-1), the older pairs' features cached.
+    fn step(&self) -> Tensor {
+        let m = &self.model;
+        let k = self.n - 1;
+        let d_v = m.visual.feature_dim();
+        let f_v_new = m.encode_visual_pair(&self.frame(k), &self.frame(k + 1)).unwrap().reshape(&[1, 1, d_v]).unwrap();
+        let imu_new = pairs(&self.inp.imu, k, 1); // (1, 1, J, L, 6)
+        let f_i_new = m.encode_inertial(&imu_new).unwrap();
+        let f_g = self.inp.gnss.as_ref().map(|g| m.encode_gnss(g).unwrap());
+        let f_g_new = f_g.as_ref().map(|g| pairs(g, k, 1));
+        let valid = self.valid_pair(k);
+        let al = m.align(&f_v_new, &f_i_new, f_g_new.as_ref(), Some(&valid)).unwrap();
+        let f_v = slide(&self.cache.f_v, &f_v_new);
+        let align_v = slide(&self.cache.align_v, &al.align_v);
+        let align_g = slide(&self.cache.align_g, al.align_g_or_v());
+        let bcf = m.fuse(&f_v, &align_v, &align_g, f_g.as_ref()).unwrap();
+        m.decode(&bcf.fused).unwrap()
+    }
+
+    fn run(&self, task: &str) {
+        let m = &self.model;
+        let c = &self.cache;
+        let k = self.n - 1;
+        match task {
+            "window" => {
+                self.window();
+            }
+            "step" => {
+                self.step();
+            }
+            "visual_pair" => {
+                m.encode_visual_pair(&self.frame(k), &self.frame(k + 1)).unwrap();
+            }
+            "visual_window" => {
+                m.encode_visual(&self.inp.images).unwrap();
+            }
+            "inertial_pair" => {
+                m.encode_inertial(&pairs(&self.inp.imu, k, 1)).unwrap();
+            }
+            "inertial_window" => {
+                m.encode_inertial(&self.inp.imu).unwrap();
+            }
+            "gnss" => {
+                if let Some(g) = &self.inp.gnss {
+                    m.encode_gnss(g).unwrap();
+                }
+            }
+            "dta_pair" => {
+                let valid = self.valid_pair(k);
+                let f_g = c.f_g.as_ref().map(|g| pairs(g, k, 1));
+                m.align(&pairs(&c.f_v, k, 1), &pairs(&c.f_i, k, 1), f_g.as_ref(), Some(&valid)).unwrap();
+            }
+            "dta_window" => {
+                m.align(&c.f_v, &c.f_i, c.f_g.as_ref(), Some(&self.inp.valid)).unwrap();
+            }
+            "bcf" => {
+                m.fuse(&c.f_v, &c.align_v, &c.align_g, c.f_g.as_ref()).unwrap();
+            }
+            "decoder" => {
+                m.decode(&c.fused).unwrap();
+            }
+            other => die(format!("unknown task {other:?}")),
+        }
+    }
+}
+
+fn status_kib(key: &str) -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = text.lines().find(|l| l.starts_with(key))?;
+    line.split_whitespace().nth(1)?.parse().ok()
+}
+
+fn rss() -> serde_json::Value {
+    json!({"vm_hwm_kib": status_kib("VmHWM:"), "vm_rss_kib": status_kib("VmRSS:")})
+}
+
+/// Best-of-`reps` GFLOP/s of an n^3 product: the runtime's own AVX-512 kernel (when
+/// available) and the gemm crate, both on the global rayon pool.
+fn sgemm_peak(n: usize, reps: usize) -> serde_json::Value {
+    let a: Vec<f32> = (0..n * n).map(|i| ((i * 7) % 13) as f32 * 0.01).collect();
+    let b: Vec<f32> = (0..n * n).map(|i| ((i * 5) % 11) as f32 * 0.01).collect();
+    let mut c = vec![0.0f32; n * n];
+    let flops = 2.0 * (n as f64).powi(3);
+    let time = |f: &mut dyn FnMut()| {
+        f();
+        (0..reps)
+            .map(|_| {
+                let t = Instant::now();
+                f();
+                t.elapsed().as_secs_f64()
+            })
+            .fold(f64::MAX, f64::min)
+    };
+    let crate_s = time(&mut || {
+        // the gemm crate, as the runtime called it before its own kernel (and still does
+        // without AVX-512)
+        unsafe {
+            gemm::gemm(
+                n,
+                n,
+                n,
+                c.as_mut_ptr(),
+                1,
+                n as isize,
+                false,
+                a.as_ptr(),
+                1,
+                n as isize,
+                b.as_ptr(),
+                1,
+                n as isize,
+                1.0f32,
+                1.0f32,
+                false,
+                false,
+                false,
+                gemm::Parallelism::Rayon(rayon::current_num_threads()),
+            )
+        }
+    });
+    let own = sgemm::enabled().then(|| {
+        let pa = sgemm::PackedLhs::new(&a, n, n);
+        time(&mut || unsafe {
+            sgemm::gemm(
+                n,
+                n,
+                n,
+                sgemm::Lhs::Packed(&pa),
+                sgemm::Rhs::RowMajor { data: &b, ldb: n },
+                sgemm::Out::matrix(c.as_mut_ptr(), n),
+                &sgemm::Epilogue::default(),
+                true,
+            )
+        })
+    });
+    json!({
+        "n": n,
+        "gemm_crate_gflops": flops / crate_s / 1e9,
+        "own_avx512_gflops": own.map(|s| flops / s / 1e9),
+    })
+}
+
+fn main() {
+    let mut args: Vec<String> = std::env::args().skip(1).collect();
+    if let Some(i) = args.iter().position(|a| a == "--threads") {
+        let t: usize = args.get(i + 1).and_then(|v| v.parse().ok()).unwrap_or_else(|| die("--threads needs a number"));
+        rayon::ThreadPoolBuilder::new().num_threads(t).build_global().unwrap_or_else(|e| die(e));
+        args.drain(i..i + 2);
+    }
+    let [model_path, inputs_path] = args.as_slice() else {
+        die("usage: bench MODEL.safetensors INPUTS.safetensors [--threads T]");
+    };
+    let t0 = Instant::now();
+    let model = DapPose::load(model_path).unwrap_or_else(|e| die(e));
+    let load_s = t0.elapsed().as_secs_f64();
+    let rss_after_load = rss();
+    let w = Weights::open_any(inputs_path).unwrap_or_else(|e| die(e));
+    let images = w.get_any("images").unwrap_or_else(|e| die(e));
+    let imu = w.get_any("imu").unwrap_or_else(|e| die(e));
+    let gnss = w.contains("gnss").then(|| w.get_any("gnss").unwrap_or_else(|e| die(e)));
+    let (valid, _) = w.get_bool("imu_valid").unwrap_or_else(|e| die(e));
+    let (n, j) = (imu.shape()[1], imu.shape()[2]);
+    let inp = Inputs { images, imu, gnss, valid };
+    let out = model.forward(&inp.images, &inp.imu, inp.gnss.as_ref(), Some(&inp.valid)).unwrap_or_else(|e| die(e));
+    let cache = Cache {
+        f_v: out.visual.clone(),
+        f_i: out.inertial.clone(),
+        f_g: out.gnss.clone(),
+        align_v: out.alignment.align_v.clone(),
+        align_g: out.alignment.align_g_or_v().clone(),
+        fused: out.bcf.fused.clone(),
+    };
+    let bench = Bench { model, inp, cache, n, j };
+
+    let stdin = std::io::stdin();
+    let mut stdout = std::io::stdout().lock();
+    for line in stdin.lock().lines() {
+        let line = line.unwrap_or_else(|e| die(e));
+        let parts: Vec<&str> = line.split_whitespace().collect();
+        let reply = match parts.as_slice() {
+            ["info"] => json!({
+                "runtime": "rust",
+                "config": bench.model.config.name,
+                "load_s": load_s,
+                "threads": rayon::current_num_threads(),
+                "avx512_kernel": sgemm::enabled(),
+                "tasks": TASKS,
+                "rss_after_load": rss_after_load,
+            }),
+            ["run", task, reps] => {
+                let reps: usize = reps.parse().unwrap_or(1);
+                let times: Vec<f64> = (0..reps)
+                    .map(|_| {
+                        let t = Instant::now();
+                        bench.run(task);
+                        t.elapsed().as_secs_f64()
+                    })
+                    .collect();
+                json!({"task": task, "times": times})
+            }
+            ["sgemm", n, reps] => sgemm_peak(n.parse().unwrap_or(2048), reps.parse().unwrap_or(5)),
+            ["pose"] => json!({"window": bench.window().data(), "step": bench.step().data()}),
+            ["rss"] => rss(),
+            ["quit"] => break,
+            _ => json!({"error": format!("unknown command {line:?}")}),
+        };
+        writeln!(stdout, "{reply}").and_then(|_| stdout.flush()).unwrap_or_else(|e| die(e));
+    }
+}
