@@ -217,9 +217,9 @@ fn progress(total: Option<u64>, quiet: bool) -> ProgressBar {
         None => ProgressBar::with_draw_target(None, ProgressDrawTarget::stderr()),
     };
     let template = if total.is_some() {
-        "{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} frames ({per_sec}, ETA {eta}) {msg}"
+        "{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} frames (ETA {eta}) {msg}"
     } else {
-        "{spinner} [{elapsed_precise}] {pos} frames ({per_sec}) {msg}"
+        "{spinner} [{elapsed_precise}] {pos} frames {msg}"
     };
     pb.set_style(ProgressStyle::with_template(template).unwrap_or_else(|_| ProgressStyle::default_bar()));
     pb
