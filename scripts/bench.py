@@ -73,6 +73,17 @@ def rss() -> dict[str, int | None]:
     return {"vm_hwm_kib": status_kib("VmHWM:"), "vm_rss_kib": status_kib("VmRSS:")}
 
 
+def cpu_seconds() -> float:
+    """CPU seconds used so far by every thread of this process (schedstat, nanoseconds)."""
+    total = 0
+    for task in Path("/proc/self/task").iterdir():
+        try:
+            total += int((task / "schedstat").read_text().split()[0])
+        except (OSError, ValueError, IndexError):
+            pass
+    return total * 1e-9
+
+
 def read_inputs(path: Path) -> dict[str, Any]:
     """The inputs file as numpy arrays (no torch import: the bindings worker stays lean)."""
     from safetensors.numpy import load_file
@@ -95,12 +106,14 @@ def serve(handlers: dict[str, Any], info: dict[str, Any]) -> None:
         elif cmd == "run":
             task, reps = parts[1], int(parts[2])
             fn = handlers[task]
-            times = []
+            times, cpu = [], []
             for _ in range(reps):
+                c = cpu_seconds()
                 t = time.perf_counter()
                 fn()
                 times.append(time.perf_counter() - t)
-            reply = {"task": task, "times": times}
+                cpu.append(cpu_seconds() - c)
+            reply = {"task": task, "times": times, "cpu": cpu}
         elif cmd == "rss":
             reply = rss()
         elif cmd in handlers:  # pose, sgemm
@@ -422,6 +435,7 @@ def bench_config(config: str, args: argparse.Namespace) -> dict[str, Any]:
                     w.ask(f"run {task} {args.warmup}")
                     time.sleep(gap)
         times: dict[str, dict[str, list[float]]] = {t: {} for t in tasks}
+        cpus: dict[str, dict[str, list[float]]] = {t: {} for t in tasks}
         busy0, steal0 = cpu_busy_seconds()
         cpu0 = {n: w.cpu_seconds() for n, w in workers.items()}
         wall0 = time.perf_counter()
@@ -434,7 +448,9 @@ def bench_config(config: str, args: argparse.Namespace) -> dict[str, Any]:
                     w = workers[name]
                     if task not in w.info["tasks"]:
                         continue
-                    times[task].setdefault(name, []).extend(w.ask(f"run {task} 1")["times"])
+                    reply = w.ask(f"run {task} 1")
+                    times[task].setdefault(name, []).extend(reply["times"])
+                    cpus[task].setdefault(name, []).extend(reply.get("cpu", []))
                     time.sleep(gap)
             load_samples.append(os.getloadavg()[0])
             print(f"== {config}: round {r + 1}/{runs}", file=sys.stderr)
@@ -458,6 +474,9 @@ def bench_config(config: str, args: argparse.Namespace) -> dict[str, Any]:
                               "inputs": str(inputs), "tasks": {}}
     for task, per in times.items():
         result["tasks"][task] = {name: summarize(ts) for name, ts in per.items()}
+        for name, cs in cpus[task].items():
+            if cs:
+                result["tasks"][task][name]["cpu_median_ms"] = statistics.median(cs) * 1e3
         med = {name: s["median_ms"] for name, s in result["tasks"][task].items()}
         if "rust" in med:
             result["tasks"][task]["ratios"] = {f"rust/{p}": med["rust"] / med[p] for p in med if p != "rust"}

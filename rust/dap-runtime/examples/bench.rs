@@ -11,7 +11,8 @@
 //! `--threads T`). Protocol: one command per stdin line, one JSON object per stdout line:
 //!
 //! - `info`: load time, config name, thread count, tasks, RSS, whether the AVX-512 kernel runs
-//! - `run TASK REPS`: seconds of each of REPS runs of TASK (see `TASKS`)
+//! - `run TASK REPS`: wall seconds of each of REPS runs of TASK (see `TASKS`), and the CPU
+//!   seconds all threads of the process used during each
 //! - `sgemm N REPS`: best GFLOP/s of an N x N x N product, own kernel and the gemm crate
 //! - `pose`: the window forward's pose (parity check against the other runtimes)
 //! - `rss`: VmHWM / VmRSS in KiB
@@ -166,6 +167,16 @@ impl Bench {
     }
 }
 
+/// CPU seconds used so far by every thread of this process (schedstat: nanoseconds).
+fn cpu_seconds() -> f64 {
+    let Ok(dir) = std::fs::read_dir("/proc/self/task") else { return 0.0 };
+    dir.filter_map(|e| e.ok())
+        .filter_map(|e| std::fs::read_to_string(e.path().join("schedstat")).ok())
+        .filter_map(|t| t.split_whitespace().next().and_then(|v| v.parse::<u64>().ok()))
+        .sum::<u64>() as f64
+        * 1e-9
+}
+
 fn status_kib(key: &str) -> Option<u64> {
     let text = std::fs::read_to_string("/proc/self/status").ok()?;
     let line = text.lines().find(|l| l.starts_with(key))?;
@@ -291,16 +302,45 @@ fn main() {
             }),
             ["run", task, reps] => {
                 let reps: usize = reps.parse().unwrap_or(1);
+                let mut cpu = Vec::with_capacity(reps);
                 let times: Vec<f64> = (0..reps)
                     .map(|_| {
+                        let c = cpu_seconds();
                         let t = Instant::now();
                         bench.run(task);
-                        t.elapsed().as_secs_f64()
+                        let dt = t.elapsed().as_secs_f64();
+                        cpu.push(cpu_seconds() - c);
+                        dt
                     })
                     .collect();
-                json!({"task": task, "times": times})
+                json!({"task": task, "times": times, "cpu": cpu})
             }
             ["sgemm", n, reps] => sgemm_peak(n.parse().unwrap_or(2048), reps.parse().unwrap_or(5)),
+            ["layers", reps] => {
+                // the visual encoder of the window layer by layer (best of REPS, ms)
+                let v = &bench.model.visual;
+                let layers = [&v.conv1, &v.conv2, &v.conv3, &v.conv3_1, &v.conv4, &v.conv4_1, &v.conv5, &v.conv5_1, &v.conv6];
+                let sh = bench.inp.images.shape().to_vec();
+                let (s, h, w) = (sh[1], sh[3], sh[4]);
+                let mut pairs = Vec::new();
+                for k in 0..s - 1 {
+                    pairs.extend(bench.inp.images.data()[k * 3 * h * w..(k + 2) * 3 * h * w].iter().map(|x| x - 0.5));
+                }
+                let mut x = Tensor::new(pairs, &[s - 1, 6, h, w]).unwrap();
+                let mut ms = Vec::new();
+                for conv in layers {
+                    let mut best = f64::MAX;
+                    let mut y = None;
+                    for _ in 0..reps.parse().unwrap_or(3) {
+                        let t = Instant::now();
+                        y = Some(conv.forward(&x).unwrap());
+                        best = best.min(t.elapsed().as_secs_f64());
+                    }
+                    ms.push(best * 1e3);
+                    x = y.unwrap();
+                }
+                json!({"layers_ms": ms})
+            }
             ["pose"] => json!({"window": bench.window().data(), "step": bench.step().data()}),
             ["rss"] => rss(),
             ["quit"] => break,

@@ -718,4 +718,29 @@ mod pack_timing {
         }
     }
     const KC_T: usize = crate::ops::sgemm::KC;
+
+    /// Paper layers at batch DAP_B (default 10), best of 5, printed on one line.
+    #[test]
+    #[ignore]
+    fn paper_layers_batch() {
+        let b: usize = std::env::var("DAP_B").ok().and_then(|v| v.parse().ok()).unwrap_or(10);
+        let mut line = String::new();
+        let mut tot = 0.0;
+        for &(cin, cout, k, s, h, w) in &[(6, 64, 7, 2, 256, 512), (64, 128, 5, 2, 128, 256), (128, 256, 5, 2, 64, 128), (256, 256, 3, 1, 32, 64), (256, 512, 3, 2, 32, 64), (512, 512, 3, 1, 16, 32), (512, 512, 3, 2, 16, 32), (512, 512, 3, 1, 8, 16), (512, 1024, 3, 2, 8, 16)] {
+            let x = Tensor::from_fn(&[b, cin, h, w], |i| (i % 17) as f32 * 0.1);
+            let conv = Conv2d::new(Tensor::from_fn(&[cout, cin, k, k], |i| (i % 13) as f32 * 0.01), Some(vec![0.1; cout]), [s, s], [k / 2, k / 2]).unwrap().with_activation(Activation::LeakyRelu(0.1));
+            let mut out = Vec::new();
+            let inp = ConvInput::dense(x.data(), b, cin, h, w);
+            conv.forward_into(&inp, &mut out).unwrap();
+            let mut best = f64::MAX;
+            for _ in 0..5 {
+                let t = std::time::Instant::now();
+                conv.forward_into(&inp, &mut out).unwrap();
+                best = best.min(t.elapsed().as_secs_f64());
+            }
+            tot += best;
+            line += &format!(" {:7.1}", best * 1e3);
+        }
+        println!("rust   {line} total {:.0} ms", tot * 1e3);
+    }
 }

@@ -4,6 +4,7 @@
 pub mod activation;
 pub mod attention;
 pub mod conv;
+pub(crate) mod direct;
 pub mod linear;
 pub mod matmul;
 pub mod norm;

@@ -370,7 +370,9 @@ pub unsafe fn gemm(m: usize, n: usize, k: usize, lhs: Lhs, rhs: Rhs, out: Out, e
         unsafe { run_block(m, n, k, lhs, rhs, out, epi, s0, s1, q0, q1) };
     };
     if parallel && tm * tn > 1 {
-        (0..tm * tn).into_par_iter().for_each(task);
+        // One stealable job per task: a worker preempted by another process (shared
+        // machines) then holds up one task, not an unsplit half of the range.
+        (0..tm * tn).into_par_iter().with_max_len(1).for_each(task);
     } else {
         (0..tm * tn).for_each(task);
     }
