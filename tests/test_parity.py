@@ -338,3 +338,16 @@ def test_paper_window_timing(rt: Any, tmp_path: Path) -> None:
               f"RAYON_NUM_THREADS={os.environ.get('RAYON_NUM_THREADS', 'unset')}, torch threads 2")
     finally:
         torch.set_num_threads(threads)
+
+
+def test_shipped_trained_model(rt: Any) -> None:
+    """models/tiny-semireal.safetensors: trained weights (not random) agree across runtimes too."""
+    from dap.export import load_exported
+
+    path = Path(__file__).resolve().parents[1] / "models" / "tiny-semireal.safetensors"
+    model, cfg = load_exported(path)
+    assert cfg["name"] == "tiny" and cfg["modalities"] == "VIG" and cfg["use_dta"]
+    inputs = draw_inputs(model, 2, 0, MARGIN, require_mask_effect=False).inputs
+    m = rt.Model(str(path))
+    assert json.loads(m.config) == cfg
+    compare(torch_reference(model, inputs), rust_forward(m, inputs), "shipped tiny-semireal")
