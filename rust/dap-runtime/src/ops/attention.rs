@@ -11,8 +11,9 @@ use rayon::prelude::*;
 
 use crate::error::{Error, Result};
 use crate::ops::activation::softmax_in_place;
-use crate::ops::linear::{linear_rows, Linear};
+use crate::ops::linear::{linear_fast, linear_rows, Linear};
 use crate::ops::matmul::{matmul_into, RhsLayout};
+use crate::ops::sgemm::{self, LazyPacked};
 use crate::tensor::Tensor;
 use crate::weights::Scope;
 
@@ -76,6 +77,8 @@ pub struct MultiheadAttention {
     in_proj_weight: Tensor,
     in_proj_bias: Option<Vec<f32>>,
     out_proj: Linear,
+    /// Row ranges of `in_proj_weight` packed on first large-M use: qkv, q, kv, k, v.
+    packed: [LazyPacked; 5],
 }
 
 impl MultiheadAttention {
@@ -96,7 +99,7 @@ impl MultiheadAttention {
         if out_proj.in_features() != embed || out_proj.out_features() != embed {
             return Err(Error::shape("MultiheadAttention::new", format!("out_proj {:?}, expected [{embed}, {embed}]", out_proj.weight().shape())));
         }
-        Ok(Self { embed, heads, in_proj_weight, in_proj_bias, out_proj })
+        Ok(Self { embed, heads, in_proj_weight, in_proj_bias, out_proj, packed: Default::default() })
     }
 
     /// Reads torch's `in_proj_weight`, `in_proj_bias`, `out_proj.weight`, `out_proj.bias`.
@@ -121,7 +124,19 @@ impl MultiheadAttention {
         let w = &self.in_proj_weight.data()[r0 * e..r1 * e];
         let b = self.in_proj_bias.as_ref().map(|b| &b[r0..r1]);
         let mut y = vec![0.0f32; rows * (r1 - r0)];
-        linear_rows(x.data(), w, b, rows, e, r1 - r0, &mut y)?;
+        if sgemm::enabled() && x.numel() == rows * e {
+            let slot = match (r0 / e.max(1), r1 / e.max(1)) {
+                (0, 3) => Some(0),
+                (0, 1) => Some(1),
+                (1, 3) => Some(2),
+                (1, 2) => Some(3),
+                (2, 3) => Some(4),
+                _ => None,
+            };
+            linear_fast(x.data(), w, b, crate::ops::Activation::Identity, rows, e, r1 - r0, &mut y, slot.map(|i| &self.packed[i]));
+        } else {
+            linear_rows(x.data(), w, b, rows, e, r1 - r0, &mut y)?;
+        }
         Ok(y)
     }
 
@@ -196,7 +211,12 @@ impl MultiheadAttention {
             self.attend_loop(lq, lk, q, k, v, mask, key_padding, scale, &mut ctx);
         }
         let mut y = vec![0.0f32; b * lq * e];
-        linear_rows(&ctx, self.out_proj.weight().data(), self.out_proj.bias(), b * lq, e, e, &mut y)?;
+        if sgemm::enabled() {
+            let op = &self.out_proj;
+            linear_fast(&ctx, op.weight().data(), op.bias(), crate::ops::Activation::Identity, b * lq, e, e, &mut y, Some(&op.packed));
+        } else {
+            linear_rows(&ctx, self.out_proj.weight().data(), self.out_proj.bias(), b * lq, e, e, &mut y)?;
+        }
         Tensor::new(y, &[b, lq, e])
     }
 

@@ -4,6 +4,7 @@
 use crate::error::{Error, Result};
 use crate::ops::activation::Activation;
 use crate::ops::matmul::{matmul_into, RhsLayout};
+use crate::ops::sgemm::{self, Epilogue, LazyPacked, Lhs, Out, Rhs};
 use crate::tensor::Tensor;
 use crate::weights::Scope;
 
@@ -12,6 +13,9 @@ pub struct Linear {
     /// (out, in)
     weight: Tensor,
     bias: Option<Vec<f32>>,
+    /// The weight packed for the AVX-512 kernel, built on the first product with more
+    /// than `sgemm::SMALL_M` rows.
+    pub(crate) packed: LazyPacked,
 }
 
 impl Linear {
@@ -22,7 +26,7 @@ impl Linear {
                 return Err(Error::shape("Linear::new", format!("bias {} for {} outputs", b.len(), s[0])));
             }
         }
-        Ok(Self { weight, bias })
+        Ok(Self { weight, bias, packed: LazyPacked::default() })
     }
 
     /// Reads `weight` (out, in) and, when `bias`, `bias` (out,) from `scope`.
@@ -58,15 +62,40 @@ impl Linear {
         }
         let rows = x.num_rows();
         let mut y = vec![0.0f32; rows * out];
-        linear_rows(x.data(), self.weight.data(), self.bias.as_deref(), rows, inp, out, &mut y)?;
-        if act != Activation::Identity {
-            act.apply_slice(&mut y);
+        if sgemm::enabled() {
+            linear_fast(x.data(), self.weight.data(), self.bias.as_deref(), act, rows, inp, out, &mut y, Some(&self.packed));
+        } else {
+            linear_rows(x.data(), self.weight.data(), self.bias.as_deref(), rows, inp, out, &mut y)?;
+            if act != Activation::Identity {
+                act.apply_slice(&mut y);
+            }
         }
         let mut shape = x.shape().to_vec();
         if let Some(last) = shape.last_mut() {
             *last = out;
         }
         Tensor::new(y, &shape)
+    }
+}
+
+/// The AVX-512 form of [`linear_rows`] (requires `sgemm::enabled()`, lengths checked by
+/// the caller): few rows read `w` in place, more rows use `w` packed (once, in `packed`,
+/// or per call without it) with bias and activation in the kernel's epilogue.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn linear_fast(x: &[f32], w: &[f32], bias: Option<&[f32]>, act: Activation, rows: usize, inp: usize, out: usize, y: &mut [f32], packed: Option<&LazyPacked>) {
+    debug_assert!(sgemm::enabled() && x.len() == rows * inp && w.len() == out * inp && y.len() == rows * out);
+    let epi = Epilogue { bias_cols: bias, activation: act, ..Default::default() };
+    // SAFETY: enabled() holds; the slices have the extents stated above.
+    unsafe {
+        if rows <= sgemm::SMALL_M {
+            sgemm::gemm_nt_small(rows, out, inp, x, w, bias, act, y, out);
+        } else {
+            let rhs = match packed {
+                Some(p) => Rhs::Packed(p.get(w, out, inp)),
+                None => Rhs::Transposed { data: w, ldb: inp },
+            };
+            sgemm::gemm(rows, out, inp, Lhs::RowMajor { data: x, lda: inp }, rhs, Out::matrix(y.as_mut_ptr(), out), &epi, true);
+        }
     }
 }
 

@@ -4,7 +4,6 @@
 pub mod activation;
 pub mod attention;
 pub mod conv;
-pub(crate) mod direct;
 pub mod linear;
 pub mod matmul;
 pub mod norm;

@@ -502,6 +502,42 @@ mod avx512 {
     const PF_B: usize = 32 * NR;
     use crate::ops::activation::Activation;
 
+    /// `out[i][j] = dot(x[i], w[j])` over k for i < mm, j < nn (<= 4 each); rows of x and
+    /// w are k apart.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn dot_block(x: *const f32, w: *const f32, k: usize, mm: usize, nn: usize, out: &mut [[f32; 4]; 4]) {
+        let mut acc = [[_mm512_setzero_ps(); 4]; 4];
+        let mut p = 0;
+        // rows beyond mm / nn repeat row 0 (in bounds), their results are dropped
+        let xr: [*const f32; 4] = std::array::from_fn(|i| x.add(if i < mm { i * k } else { 0 }));
+        let wr: [*const f32; 4] = std::array::from_fn(|j| w.add(if j < nn { j * k } else { 0 }));
+        while p + 16 <= k {
+            let wv: [__m512; 4] = std::array::from_fn(|j| _mm512_loadu_ps(wr[j].add(p)));
+            for i in 0..4 {
+                let xv = _mm512_loadu_ps(xr[i].add(p));
+                for j in 0..4 {
+                    acc[i][j] = _mm512_fmadd_ps(xv, wv[j], acc[i][j]);
+                }
+            }
+            p += 16;
+        }
+        if p < k {
+            let m = lanes(0, (k - p) as isize);
+            let wv: [__m512; 4] = std::array::from_fn(|j| _mm512_maskz_loadu_ps(m, wr[j].add(p)));
+            for i in 0..4 {
+                let xv = _mm512_maskz_loadu_ps(m, xr[i].add(p));
+                for j in 0..4 {
+                    acc[i][j] = _mm512_fmadd_ps(xv, wv[j], acc[i][j]);
+                }
+            }
+        }
+        for i in 0..4 {
+            for j in 0..4 {
+                out[i][j] = _mm512_reduce_add_ps(acc[i][j]);
+            }
+        }
+    }
+
     /// Lanes `[a, b)` of a 16-lane mask (clamped to 0..16).
     #[inline(always)]
     fn lanes(a: isize, b: isize) -> __mmask16 {
@@ -674,6 +710,86 @@ mod avx512 {
             _mm512_mask_storeu_ps(row, m0, v0);
             _mm512_mask_storeu_ps(row.add(16), m1, v1);
         }
+    }
+}
+
+/// A (n, k) weight packed on first use ([`PackedRhs::from_transposed`]): `Linear` and the
+/// attention projections pack only if a large-M product needs it.
+#[derive(Default)]
+pub struct LazyPacked(OnceLock<PackedRhs>);
+
+impl LazyPacked {
+    pub fn get(&self, w: &[f32], n: usize, k: usize) -> &PackedRhs {
+        self.0.get_or_init(|| PackedRhs::from_transposed(w, n, k))
+    }
+}
+
+impl Clone for LazyPacked {
+    fn clone(&self) -> Self {
+        Self::default()
+    }
+}
+
+impl std::fmt::Debug for LazyPacked {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(if self.0.get().is_some() { "LazyPacked(packed)" } else { "LazyPacked(empty)" })
+    }
+}
+
+/// Up to this many rows a `x @ W^T` product reads W (n, k) in place with dot products
+/// ([`gemm_nt_small`]); more rows amortise packing W once.
+pub const SMALL_M: usize = 16;
+
+/// `y (m, n) = x (m, k) @ w^T + bias` with torch's (n, k) weight read in place: 4 x 4
+/// blocks of dot products over k (AVX-512), for few rows (the stream's single pair, the
+/// window's 10 pairs). Memory-bound on w, which is read once per 4 rows of x. `y` rows are
+/// `ldy` apart.
+///
+/// # Safety
+/// Requires [`enabled`]; slices hold (m, k), (n, k), (m, ldy >= n) and bias n elements.
+#[allow(clippy::too_many_arguments)]
+pub unsafe fn gemm_nt_small(m: usize, n: usize, k: usize, x: &[f32], w: &[f32], bias: Option<&[f32]>, act: Activation, y: &mut [f32], ldy: usize) {
+    debug_assert!(x.len() >= m * k && w.len() >= n * k && y.len() >= (m.max(1) - 1) * ldy + n);
+    let nb = n.div_ceil(4);
+    let yp = SendMut(y.as_mut_ptr());
+    let block = |j: usize| {
+        let n0 = j * 4;
+        let nn = 4.min(n - n0);
+        let mut i0 = 0;
+        while i0 < m {
+            let mm = 4.min(m - i0);
+            let mut out = [[0.0f32; 4]; 4];
+            // SAFETY: indices within the checked extents.
+            unsafe { avx512::dot_block(x.as_ptr().add(i0 * k), w.as_ptr().add(n0 * k), k, mm, nn, &mut out) };
+            for (i, row) in out.iter().enumerate().take(mm) {
+                for (jj, &v) in row.iter().enumerate().take(nn) {
+                    let v = v + bias.map_or(0.0, |b| b[n0 + jj]);
+                    // SAFETY: (i0 + i, n0 + jj) is inside y; blocks write disjoint columns.
+                    unsafe { *yp.ptr().add((i0 + i) * ldy + n0 + jj) = act.apply(v) };
+                }
+            }
+            i0 += 4;
+        }
+    };
+    // Parallel only when w is big (visual.fc: 64 MB): the dot blocks are memory-bound.
+    if n * k >= 1 << 20 && rayon::current_num_threads() > 1 && rayon::current_thread_index().is_none() {
+        let chunk = nb.div_ceil(8 * rayon::current_num_threads()).max(1);
+        (0..nb.div_ceil(chunk)).into_par_iter().with_max_len(1).for_each(|c| (c * chunk..((c + 1) * chunk).min(nb)).for_each(block));
+    } else {
+        (0..nb).for_each(block);
+    }
+}
+
+#[derive(Clone, Copy)]
+struct SendMut(*mut f32);
+// SAFETY: used for disjoint writes only.
+unsafe impl Send for SendMut {}
+unsafe impl Sync for SendMut {}
+
+impl SendMut {
+    /// Via a method so closures capture the `Send` wrapper, not its raw field.
+    fn ptr(self) -> *mut f32 {
+        self.0
     }
 }
 
