@@ -242,9 +242,9 @@ def worker_ort(onnx_path: Path, inputs_path: Path, threads: int) -> None:
 def worker_bindings(model_path: Path, inputs_path: Path, threads: int) -> None:
     import numpy as np
 
-    os.environ.setdefault("RAYON_NUM_THREADS", str(threads))
     import dap_runtime
 
+    dap_runtime.set_num_threads(threads)
     t0 = time.perf_counter()
     m = dap_runtime.Model(str(model_path))
     load_s = time.perf_counter() - t0
@@ -258,7 +258,7 @@ def worker_bindings(model_path: Path, inputs_path: Path, threads: int) -> None:
         return m.forward(images, imu, gnss, valid)["pose"]
 
     handlers = {"window": window, "pose": lambda: {"window": np.asarray(window()).flatten().tolist()}}
-    info = {"runtime": "bindings", "load_s": load_s, "threads": int(os.environ["RAYON_NUM_THREADS"]), "tasks": ["window"],
+    info = {"runtime": "bindings", "load_s": load_s, "threads": dap_runtime.num_threads(), "tasks": ["window"],
             "rss_after_load": rss_after_load}
     serve(handlers, info)
 

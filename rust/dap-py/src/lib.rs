@@ -15,7 +15,8 @@
 //! align_v, align_g, bcf.fused, decoder.pose, poses, step.*) plus the names python's
 //! `DAPPose.forward` uses (pose, sim_v, shift_v, sim_g, shift_g, fused). The GIL is released
 //! while the model runs. Every error (file, weights, config, input shape) is a ValueError
-//! carrying the runtime's message.
+//! carrying the runtime's message. `dap_runtime.set_num_threads(n)` (before the first
+//! forward) sizes the thread pool; default RAYON_NUM_THREADS, else one thread per CPU.
 
 use std::path::PathBuf;
 
@@ -187,10 +188,32 @@ impl Model {
     }
 }
 
+/// set_num_threads(n): size the runtime's thread pool (rayon's global pool). Call it before
+/// the first forward; afterwards the pool exists and this raises ValueError. Without it
+/// the pool has RAYON_NUM_THREADS threads, or one per CPU.
+#[pyfunction]
+fn set_num_threads(n: usize) -> PyResult<()> {
+    if n == 0 {
+        return Err(value_error("set_num_threads: n must be >= 1"));
+    }
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(n)
+        .build_global()
+        .map_err(|e| value_error(format!("set_num_threads: the thread pool already exists ({e}); call it before the first forward")))
+}
+
+/// num_threads(): threads of the runtime's pool (creates it with the default size if needed).
+#[pyfunction]
+fn num_threads() -> usize {
+    rayon::current_num_threads()
+}
+
 /// DAP-Pose Rust runtime (eval-mode forward pass of a dap.export model).
 #[pymodule(name = "dap_runtime")]
 fn dap_runtime_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Model>()?;
+    m.add_function(wrap_pyfunction!(set_num_threads, m)?)?;
+    m.add_function(wrap_pyfunction!(num_threads, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }

@@ -242,7 +242,7 @@ impl<'a> ConvInput<'a> {
     }
 
     /// The images as a dense (b, c, h, w) tensor with the shift applied (fallback path).
-    fn to_tensor(&self) -> Result<Tensor> {
+    fn to_tensor(self) -> Result<Tensor> {
         let mut data = Vec::with_capacity(self.b * self.c * self.h * self.w);
         for i in 0..self.b {
             data.extend(self.image(i).iter().map(|&v| v + self.shift));
@@ -457,7 +457,7 @@ impl Conv2d {
         let epi = Epilogue { bias_rows: self.bias.as_deref(), activation: self.activation, ..Default::default() };
         // Columns of all images go into one product when no NR strip crosses an image
         // (plane a multiple of NR, or one image); otherwise through a (cout, B*plane) buffer.
-        let merged = b == 1 || plane % NR == 0;
+        let merged = b == 1 || plane.is_multiple_of(NR);
         out.clear();
         out.reserve(b * cout * plane);
         if merged {
@@ -718,6 +718,36 @@ mod pack_timing {
         }
     }
     const KC_T: usize = crate::ops::sgemm::KC;
+
+    /// Interleaved A/B of gemm blocking settings on the paper layers (one pair), best of 6:
+    /// `cargo test -p dap-runtime --release --lib blocking_ab -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn blocking_ab() {
+        let settings = [(256usize, 16usize), (512, 8), (384, 8), (192, 16)];
+        let mut tot = vec![0.0f64; settings.len()];
+        for &(cin, cout, k, s, h, w) in &[(6, 64, 7, 2, 256, 512), (64, 128, 5, 2, 128, 256), (128, 256, 5, 2, 64, 128), (256, 256, 3, 1, 32, 64), (256, 512, 3, 2, 32, 64), (512, 512, 3, 1, 16, 32), (512, 512, 3, 2, 16, 32), (512, 512, 3, 1, 8, 16), (512, 1024, 3, 2, 8, 16)] {
+            let x = Tensor::from_fn(&[1, cin, h, w], |i| (i % 17) as f32 * 0.1 - 0.5);
+            let conv = Conv2d::new(Tensor::from_fn(&[cout, cin, k, k], |i| (i % 13) as f32 * 0.01 - 0.06), Some(vec![0.1; cout]), [s, s], [k / 2, k / 2]).unwrap().with_activation(Activation::LeakyRelu(0.1));
+            let inp = ConvInput::dense(x.data(), 1, cin, h, w);
+            let mut out = Vec::new();
+            conv.forward_into(&inp, &mut out).unwrap();
+            let mut best = vec![f64::MAX; settings.len()];
+            for _ in 0..6 {
+                for (i, &(kc, nc)) in settings.iter().enumerate() {
+                    crate::ops::sgemm::set_blocking(kc, nc);
+                    let t = std::time::Instant::now();
+                    conv.forward_into(&inp, &mut out).unwrap();
+                    best[i] = best[i].min(t.elapsed().as_secs_f64());
+                }
+            }
+            let line: Vec<String> = best.iter().map(|b| format!("{:.2}", b * 1e3)).collect();
+            println!("{cin}->{cout} k{k} s{s}: {}", line.join("  "));
+            best.iter().enumerate().for_each(|(i, b)| tot[i] += b);
+        }
+        crate::ops::sgemm::set_blocking(0, 0);
+        println!("settings {settings:?}: totals {:?} ms", tot.iter().map(|t| (t * 1e4).round() / 10.0).collect::<Vec<_>>());
+    }
 
     /// Paper layers at batch DAP_B (default 10), best of 5, printed on one line.
     #[test]

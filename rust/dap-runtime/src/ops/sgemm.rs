@@ -33,6 +33,36 @@ pub const NR: usize = 32;
 /// Depth of one k-block: a B micro-panel is KC x NR floats (32 KiB), L1-resident.
 pub const KC: usize = 256;
 
+/// Blocking in use: (k-block depth, column strips per B block). Defaults KC and 16
+/// (a 512 KiB B block); `DAP_SGEMM_KC` / `DAP_SGEMM_NC` override them (tuning on other
+/// machines), read once.
+static BLOCKING: [std::sync::atomic::AtomicUsize; 2] = [std::sync::atomic::AtomicUsize::new(0), std::sync::atomic::AtomicUsize::new(0)];
+
+fn tuned(i: usize, var: &str, default: usize) -> usize {
+    use std::sync::atomic::Ordering::Relaxed;
+    let v = BLOCKING[i].load(Relaxed);
+    if v != 0 {
+        return v;
+    }
+    let v = std::env::var(var).ok().and_then(|s| s.parse().ok()).filter(|&v: &usize| v > 0).unwrap_or(default);
+    BLOCKING[i].store(v, Relaxed);
+    v
+}
+
+fn kc_target() -> usize {
+    tuned(0, "DAP_SGEMM_KC", KC)
+}
+
+fn nc_target() -> usize {
+    tuned(1, "DAP_SGEMM_NC", 16)
+}
+
+#[cfg(test)]
+pub(crate) fn set_blocking(kc: usize, nc: usize) {
+    BLOCKING[0].store(kc, std::sync::atomic::Ordering::Relaxed);
+    BLOCKING[1].store(nc, std::sync::atomic::Ordering::Relaxed);
+}
+
 /// Below this many multiply-adds a product runs on the calling thread.
 const PARALLEL_MIN_MACS: usize = 1 << 20;
 
@@ -308,7 +338,7 @@ fn blocking(m: usize, n: usize, k: usize, parallel: bool) -> (usize, usize) {
     // A block of up to 32 strips (384 rows) stays in L2 next to the B block; columns in
     // blocks of 16 strips (512 columns, a 512 KiB B block at KC = 256).
     let mut mc = ms;
-    let mut nc = ns.min(16);
+    let mut nc = ns.min(nc_target());
     if parallel {
         let threads = rayon::current_num_threads().max(1);
         let want = 4 * threads;
@@ -340,7 +370,7 @@ pub unsafe fn gemm(m: usize, n: usize, k: usize, lhs: Lhs, rhs: Rhs, out: Out, e
     if m == 0 || n == 0 {
         return;
     }
-    debug_assert!(out.plane == usize::MAX || out.plane % NR == 0 || n <= out.plane);
+    debug_assert!(out.plane == usize::MAX || out.plane.is_multiple_of(NR) || n <= out.plane);
     if let Lhs::Packed(p) = lhs {
         debug_assert!(p.m == m && p.k == k);
     }
@@ -382,7 +412,7 @@ pub unsafe fn gemm(m: usize, n: usize, k: usize, lhs: Lhs, rhs: Rhs, out: Out, e
 #[allow(clippy::too_many_arguments)]
 unsafe fn run_block(m: usize, n: usize, k: usize, lhs: Lhs, rhs: Rhs, out: Out, epi: &Epilogue, s0: usize, s1: usize, q0: usize, q1: usize) {
     // Balanced k-blocks (294 = 147 + 147, not 256 + 38).
-    let kc_max = k.div_ceil(k.div_ceil(KC));
+    let kc_max = k.div_ceil(k.div_ceil(kc_target()));
     let a_len = if matches!(lhs, Lhs::Packed(_)) { 0 } else { (s1 - s0) * MR * kc_max };
     let b_len = if matches!(rhs, Rhs::Packed(_)) { 0 } else { (q1 - q0) * NR * kc_max };
     let (c0, c1) = (q0 * NR, (q1 * NR).min(n));
@@ -594,7 +624,7 @@ mod avx512 {
         let zero = _mm512_setzero_ps();
         let even = _mm512_set_epi32(30, 28, 26, 24, 22, 20, 18, 16, 14, 12, 10, 8, 6, 4, 2, 0);
         // A full strip starts on a 64-byte boundary of the (aligned) packed block.
-        let full = p.len == NR && (dst as usize) % 64 == 0;
+        let full = p.len == NR && (dst as usize).is_multiple_of(64);
         let shift = _mm512_set1_ps(p.shift);
         let shifted = p.shift != 0.0;
         for kk in 0..p.kc {
