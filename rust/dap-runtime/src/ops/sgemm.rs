@@ -392,6 +392,15 @@ pub unsafe fn gemm(m: usize, n: usize, k: usize, lhs: Lhs, rhs: Rhs, out: Out, e
     let (mc, nc) = blocking(m, n, k, parallel);
     let (ms, ns) = (m.div_ceil(MR), n.div_ceil(NR));
     let (tm, tn) = (ms.div_ceil(mc), ns.div_ceil(nc));
+    // Split over row blocks (few columns: a single pair's deep convs), every task would
+    // pack the same columns: pack B once, in parallel, and share it.
+    let shared;
+    let rhs = if parallel && tm > 1 && !matches!(rhs, Rhs::Packed(_)) {
+        shared = pack_rhs_shared(k, n, rhs);
+        Rhs::Packed(&shared)
+    } else {
+        rhs
+    };
     let task = |t: usize| {
         let (bi, bj) = (t / tn, t % tn);
         let (s0, s1) = (bi * mc, ((bi + 1) * mc).min(ms));
@@ -406,6 +415,29 @@ pub unsafe fn gemm(m: usize, n: usize, k: usize, lhs: Lhs, rhs: Rhs, out: Out, e
     } else {
         (0..tm * tn).for_each(task);
     }
+}
+
+/// All of B (k, n) in the [`PackedRhs`] layout, packed in parallel (strip x k-block jobs).
+fn pack_rhs_shared(k: usize, n: usize, rhs: Rhs) -> PackedRhs {
+    let ns = n.div_ceil(NR);
+    let kb = k.div_ceil(KC);
+    let mut buf = AlignedBuf::with_len(ns * k * NR);
+    let dst = SendMut(buf.as_mut_slice().as_mut_ptr());
+    (0..ns * kb).into_par_iter().with_max_len(1).for_each(|t| {
+        let (q, b) = (t / kb, t % kb);
+        let (k0, n0) = (b * KC, q * NR);
+        let kc = KC.min(k - k0);
+        let cnt = NR.min(n - n0);
+        // SAFETY: job (q, b) owns rows k0..k0+kc of strip q: a disjoint kc*NR range.
+        let d = unsafe { std::slice::from_raw_parts_mut(dst.ptr().add((q * k + k0) * NR), kc * NR) };
+        match rhs {
+            Rhs::RowMajor { data, ldb } => pack_rhs_rowmajor(data, ldb, k0, kc, n0, cnt, d),
+            Rhs::Transposed { data, ldb } => pack_rhs_transposed(data, ldb, n, k0, kc, n0, cnt, d),
+            Rhs::Packer(f) => f(k0, kc, n0, cnt, d),
+            Rhs::Packed(_) => unreachable!("already packed"),
+        }
+    });
+    PackedRhs { buf, k, n }
 }
 
 /// Row strips s0..s1, column strips q0..q1, all of k.
