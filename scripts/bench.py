@@ -12,6 +12,9 @@ of --gap-ms after each run lets spinning worker threads go to sleep):
 
     rust      the runtime's bench example (rust/dap-runtime/examples/bench.rs) on the
               safetensors export: no Python in the process
+    rust_gemm the same with DAP_SGEMM=gemm: the runtime's fallback path without its
+              AVX-512 kernels (im2col + the gemm crate, AVX2/FMA), i.e. the runtime as it
+              was before them
     bindings  the dap_runtime Python module (Model.forward on numpy arrays): the same Rust
               code plus the numpy copies in and the dict of numpy arrays out
     torch     PyTorch eager: eval(), torch.inference_mode(), hard DTA argmax
@@ -51,7 +54,7 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 BENCH_EXAMPLE = ROOT / "target" / "release" / "examples" / "bench"
-RUNTIMES = ("rust", "bindings", "torch", "ort")
+RUNTIMES = ("rust", "rust_gemm", "bindings", "torch", "ort")
 TASKS = ("window", "step", "visual_pair", "visual_window", "inertial_pair", "inertial_window",
          "gnss", "dta_pair", "dta_window", "bcf", "decoder")
 
@@ -413,6 +416,7 @@ def bench_config(config: str, args: argparse.Namespace) -> dict[str, Any]:
     common = ["--threads", str(args.threads)]
     specs = {
         "rust": ([str(BENCH_EXAMPLE), str(model), str(inputs)], rust_env),
+        "rust_gemm": ([str(BENCH_EXAMPLE), str(model), str(inputs)], dict(rust_env, DAP_SGEMM="gemm")),
         "bindings": (me + ["--worker", "bindings", str(model), str(inputs)] + common, rust_env),
         "torch": (me + ["--worker", "torch", str(model), str(inputs)] + common, torch_env),
         "ort": (me + ["--worker", "ort", str(onnx), str(inputs)] + common, base_env),
