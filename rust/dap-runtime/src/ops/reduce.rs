@@ -38,8 +38,13 @@ pub fn cosine_similarity_rows(target: &[f32], refs: &Tensor) -> Result<Vec<f32>>
 /// every number (the first NaN wins), which is what `torch.argmax` does, so a NaN
 /// similarity surfaces as a shift instead of being silently skipped. `None` if empty.
 pub fn argmax(values: &[f32]) -> Option<usize> {
+    first_max(values.iter().copied().enumerate())
+}
+
+/// The shared rule of [`argmax`] and [`argmax_masked`]: first maximum, NaN wins.
+fn first_max(entries: impl Iterator<Item = (usize, f32)>) -> Option<usize> {
     let mut best: Option<(usize, f32)> = None;
-    for (i, &v) in values.iter().enumerate() {
+    for (i, v) in entries {
         match best {
             None => best = Some((i, v)),
             Some((_, b)) if b.is_nan() => break,
@@ -56,19 +61,7 @@ pub fn argmax_masked(values: &[f32], valid: &[bool]) -> Option<usize> {
     if values.len() != valid.len() {
         return None;
     }
-    let mut best: Option<(usize, f32)> = None;
-    for (i, (&v, &ok)) in values.iter().zip(valid).enumerate() {
-        if !ok {
-            continue;
-        }
-        match best {
-            None => best = Some((i, v)),
-            Some((_, b)) if b.is_nan() => break,
-            Some((_, b)) if v.is_nan() || v > b => best = Some((i, v)),
-            _ => {}
-        }
-    }
-    best.map(|(i, _)| i)
+    first_max(values.iter().copied().enumerate().filter(|&(i, _)| valid[i]))
 }
 
 /// [`argmax`] of every row of the (rows, last_dim) view.
