@@ -371,7 +371,8 @@ def ensure_inputs(config: str, out: Path, seed: int) -> Path:
         import torch
 
         from dap.config import load_config
-        from dap.export import random_inputs, write_safetensors
+        from dap.golden import random_inputs
+        from dap.weights import write_safetensors
 
         cfg = load_config(config)
         tensors = random_inputs(cfg, 1, torch.Generator().manual_seed(seed))

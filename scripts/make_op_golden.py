@@ -4,16 +4,16 @@
 Each case stores its module's real `state_dict` under a prefix (e.g. `enc.self_attn.in_proj_weight`),
 so the Rust tests load weights through the same names and layouts a DAP-Pose export uses, plus
 inputs and outputs under `io.<case>.*`. CPU, fixed seed, no dropout: running it again gives the
-same bytes. Consumed by rust/dap-runtime/tests/ops_golden.rs.
+same bytes (dap.weights.write_safetensors fixes the byte layout). Consumed by
+rust/dap-runtime/tests/ops_golden.rs.
 
-    .venv/bin/python scripts/make_op_golden.py
+    .venv/bin/python scripts/make_op_golden.py [--out PATH]
 """
 
 from __future__ import annotations
 
-import json
+import argparse
 import math
-import struct
 from pathlib import Path
 
 import torch
@@ -21,38 +21,11 @@ import torch.nn as nn
 import torch.nn.functional as F
 from safetensors.torch import load_file
 
+from dap.weights import write_safetensors
+
 OUT = Path(__file__).resolve().parent.parent / "tests" / "fixtures" / "ops_golden.safetensors"
 
 E, H, FF = 16, 4, 32  # embed width, heads, feed-forward width of the attention cases
-
-
-DTYPES = {torch.float32: "F32", torch.int64: "I64", torch.bool: "BOOL"}
-
-
-def save_deterministic(tensors: dict[str, torch.Tensor], path: Path, metadata: dict[str, str]) -> None:
-    """safetensors writer with a fixed byte layout.
-
-    `safetensors.torch.save_file` serialises `__metadata__` from a hash map, so its key order
-    (and the file's bytes) change from run to run. Here: metadata keys sorted, tensors ordered
-    by (larger item size first, name) so every tensor stays aligned, header padded with spaces
-    to a multiple of 8, as the format allows.
-    """
-    order = sorted(tensors, key=lambda k: (-tensors[k].element_size(), k))
-    header: dict[str, object] = {"__metadata__": dict(sorted(metadata.items()))}
-    blobs, offset = [], 0
-    for name in order:
-        v = tensors[name].contiguous()
-        raw = v.numpy().tobytes() if v.dtype != torch.bool else v.to(torch.uint8).numpy().tobytes()
-        header[name] = {"dtype": DTYPES[v.dtype], "shape": list(v.shape), "data_offsets": [offset, offset + len(raw)]}
-        blobs.append(raw)
-        offset += len(raw)
-    text = json.dumps(header, separators=(",", ":")).encode()
-    text += b" " * (-len(text) % 8)
-    with open(path, "wb") as f:
-        f.write(struct.pack("<Q", len(text)))
-        f.write(text)
-        for raw in blobs:
-            f.write(raw)
 
 
 def causal(lq: int, lk: int, offset: int = 0) -> torch.Tensor:
@@ -63,6 +36,9 @@ def causal(lq: int, lk: int, offset: int = 0) -> torch.Tensor:
 
 
 def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--out", type=Path, default=OUT, help=f"output file (default {OUT})")
+    out = parser.parse_args().out
     torch.manual_seed(0)
     torch.use_deterministic_algorithms(True)
     torch.set_num_threads(1)
@@ -216,11 +192,10 @@ def main() -> None:
         io("argmax", input=v)
         t["io.argmax.output"] = torch.argmax(v, dim=-1)
 
-    OUT.parent.mkdir(parents=True, exist_ok=True)
-    save_deterministic(t, OUT, {"format": "dap-pose-ops-golden", "version": "1", "seed": "0"})
-    back = load_file(str(OUT))  # the official reader must accept the file
+    write_safetensors(out, t, {"format": "dap-pose-ops-golden", "version": "1", "seed": "0"})
+    back = load_file(str(out))  # the official reader must accept the file
     assert back.keys() == t.keys()
-    print(f"wrote {OUT} ({OUT.stat().st_size} bytes, {len(t)} tensors)")
+    print(f"wrote {out} ({out.stat().st_size} bytes, {len(t)} tensors)")
 
 
 if __name__ == "__main__":

@@ -15,7 +15,10 @@ import pytest
 import torch
 
 from dap import export as E
-from dap.config import config_from_json, config_to_json, load_config
+from dap import golden as G
+from dap import weights as W
+from dap.checkpoint import CheckpointError, load_checkpoint_model
+from dap.config import config_from_json, config_to_json, load_config, n_candidates
 from dap.geometry import euler_trans_to_pose
 from dap.model import DAPPose
 
@@ -35,7 +38,7 @@ def tiny_export(tmp_path_factory) -> Path:
 
 def fixture_config_file(tmp_path: Path, name: str = "tiny_vig") -> Path:
     path = tmp_path / f"{name}.json"
-    path.write_text(config_to_json(E.fixture_config(name), indent=2))
+    path.write_text(config_to_json(G.fixture_config(name), indent=2))
     return path
 
 
@@ -43,8 +46,8 @@ def fixture_config_file(tmp_path: Path, name: str = "tiny_vig") -> Path:
 
 
 def test_weights_round_trip(tiny_export: Path) -> None:
-    reference = E.random_model(load_config("tiny"), 3)
-    tensors, meta = E.read_safetensors(tiny_export / "model.safetensors")
+    reference = G.random_model(load_config("tiny"), 3)
+    tensors, meta = W.read_safetensors(tiny_export / "model.safetensors")
     expected = {k: v for k, v in reference.state_dict().items() if not k.endswith("num_batches_tracked")}
     assert set(tensors) == set(expected)
     assert any(k.endswith("num_batches_tracked") for k in reference.state_dict())  # there was something to drop
@@ -87,10 +90,10 @@ def test_write_safetensors_is_deterministic(tmp_path: Path) -> None:
     tensors = {"b": torch.arange(3, dtype=torch.float32), "a": torch.tensor([1, 2], dtype=torch.int64),
                "c": torch.tensor([1, 0], dtype=torch.uint8), "d": torch.eye(2, dtype=torch.float64)}
     meta = {"z": "1", "a": "2", "format": "x"}
-    E.write_safetensors(tmp_path / "1.safetensors", tensors, meta)
-    E.write_safetensors(tmp_path / "2.safetensors", tensors, dict(reversed(list(meta.items()))))
+    W.write_safetensors(tmp_path / "1.safetensors", tensors, meta)
+    W.write_safetensors(tmp_path / "2.safetensors", tensors, dict(reversed(list(meta.items()))))
     assert (tmp_path / "1.safetensors").read_bytes() == (tmp_path / "2.safetensors").read_bytes()
-    back, back_meta = E.read_safetensors(tmp_path / "1.safetensors")
+    back, back_meta = W.read_safetensors(tmp_path / "1.safetensors")
     assert back_meta == meta
     for k, v in tensors.items():
         assert back[k].dtype == v.dtype and torch.equal(back[k], v)
@@ -101,12 +104,12 @@ def test_load_exported_rejects_other_files(tiny_export: Path, tmp_path: Path) ->
         E.load_exported(tiny_export / "golden.safetensors")
     with pytest.raises(E.ExportError, match="not found"):
         E.load_exported(tmp_path / "missing.safetensors")
-    tensors, meta = E.read_safetensors(tiny_export / "model.safetensors")
-    E.write_safetensors(tmp_path / "v2.safetensors", tensors, {**meta, "version": "2"})
+    tensors, meta = W.read_safetensors(tiny_export / "model.safetensors")
+    W.write_safetensors(tmp_path / "v2.safetensors", tensors, {**meta, "version": "2"})
     with pytest.raises(E.ExportError, match="unsupported dap-pose version"):
         E.load_exported(tmp_path / "v2.safetensors")
     del tensors["decoder.head.bias"]
-    E.write_safetensors(tmp_path / "cut.safetensors", tensors, meta)
+    W.write_safetensors(tmp_path / "cut.safetensors", tensors, meta)
     with pytest.raises(E.ExportError, match="decoder.head.bias"):
         E.load_exported(tmp_path / "cut.safetensors")
 
@@ -135,7 +138,7 @@ def test_onnx_graph_and_parity_at_other_batches(tiny_export: Path) -> None:
 @pytest.mark.parametrize("name", ["tiny_vi", "tiny_nodta"])
 def test_onnx_variants(name: str, tmp_path: Path) -> None:
     """VI has no gnss input / shift_g; without DTA there is no imu_valid and no shift at all."""
-    model = E.random_model(E.fixture_config(name), 0)
+    model = G.random_model(G.fixture_config(name), 0)
     path = E.export_onnx(model, tmp_path / "model.onnx")
     inputs, outputs = E.onnx_io_names(model.config)
     proto = onnx.load(str(path))
@@ -166,13 +169,13 @@ def test_onnx_mismatch_fails_the_export(tmp_path: Path, monkeypatch, capsys) -> 
 
 
 def test_onnx_shift_mismatch_raises(tmp_path: Path, monkeypatch) -> None:
-    model = E.random_model(E.fixture_config("tiny_vig"), 0)
+    model = G.random_model(G.fixture_config("tiny_vig"), 0)
     path = E.export_onnx(model, tmp_path / "model.onnx")
     real_run = E.run_onnx
 
     def shifted(path, inputs):
         out = real_run(path, inputs)
-        out["shift_g"] = (out["shift_g"] + 1) % E.n_candidates(model.config)
+        out["shift_g"] = (out["shift_g"] + 1) % n_candidates(model.config)
         return out
 
     monkeypatch.setattr(E, "run_onnx", shifted)
@@ -194,12 +197,12 @@ def test_cli_rejects_bad_options(tmp_path: Path) -> None:
 
 
 def test_golden_matches_a_fresh_forward(tiny_export: Path) -> None:
-    golden, meta = E.load_golden(tiny_export / "golden.safetensors")
+    golden, meta = G.load_golden(tiny_export / "golden.safetensors")
     assert meta["seed"] == "0" and meta["batch"] == "1" and meta["align_mode"] == "hard"
     assert config_from_json(meta["config"]) == load_config("tiny")
 
     model, _ = E.load_exported(tiny_export / "model.safetensors")
-    again = E.golden_tensors(model, E.golden_inputs(golden))
+    again = G.golden_tensors(model, G.golden_inputs(golden))
     assert set(again) == set(golden)
     for name, value in golden.items():
         assert again[name].dtype == value.dtype and torch.equal(again[name], value), name
@@ -218,7 +221,7 @@ def test_golden_matches_a_fresh_forward(tiny_export: Path) -> None:
 
 
 def test_golden_semantics(tiny_export: Path) -> None:
-    golden, meta = E.load_golden(tiny_export / "golden.safetensors")
+    golden, meta = G.load_golden(tiny_export / "golden.safetensors")
     valid = golden["input.imu_valid"].bool()
     assert not valid.all() and not valid[0, 0, 0]        # a sequence start: most negative shift invalid
     assert valid[..., 25].all()                          # shift 0 (index -offset_min) always valid
@@ -227,12 +230,12 @@ def test_golden_semantics(tiny_export: Path) -> None:
         assert valid.gather(-1, idx[..., None]).all()    # never selects an invalid candidate
         sim = golden[f"dta_{branch}.sim"].masked_fill(~valid, -np.inf)
         top = sim.topk(2, dim=-1).values
-        assert (top[..., 0] - top[..., 1] >= E.DEFAULT_ARGMAX_MARGIN).all()  # no near tie
+        assert (top[..., 0] - top[..., 1] >= G.DEFAULT_ARGMAX_MARGIN).all()  # no near tie
         assert torch.equal(sim.argmax(-1), idx)
         aligned = golden["inertial"].gather(2, idx[..., None, None].expand(-1, -1, 1, 64)).squeeze(2)
         assert torch.equal(aligned, golden[f"align_{branch}"])
     assert int(meta["mask_changed_argmax"]) >= 1          # masking changed at least one choice
-    assert float(meta["argmax_margin"]) >= E.DEFAULT_ARGMAX_MARGIN
+    assert float(meta["argmax_margin"]) >= G.DEFAULT_ARGMAX_MARGIN
 
     poses, rel = golden["poses"].numpy(), golden["decoder.pose"].numpy().astype(np.float64)
     np.testing.assert_array_equal(poses[:, 0], np.eye(4)[None])
@@ -242,8 +245,8 @@ def test_golden_semantics(tiny_export: Path) -> None:
 
 
 def test_edge_validity_rules() -> None:
-    cfg = E.fixture_config("tiny_vig")           # shifts -7..5, N = 5, R = 10
-    valid = E.edge_validity(cfg, 3)
+    cfg = G.fixture_config("tiny_vig")           # shifts -7..5, N = 5, R = 10
+    valid = G.edge_validity(cfg, 3)
     assert valid[0, 0].tolist() == [False] * 7 + [True] * 6       # pair 0 at a sequence start
     assert valid[0, 1:].all()
     assert valid[1, -1].tolist() == [True] * 8 + [False] * 5      # last pair at the stream end
@@ -253,11 +256,11 @@ def test_edge_validity_rules() -> None:
 # ----------------------------------------------------------------------------- fixtures
 
 
-FIXTURE_NAMES = list(E.FIXTURES)
+FIXTURE_NAMES = list(G.FIXTURES)
 
 
 def test_committed_fixtures_exist_and_are_small() -> None:
-    files = [p for name in FIXTURE_NAMES for p in E.fixture_paths(name)]
+    files = [p for name in FIXTURE_NAMES for p in G.fixture_paths(name)]
     for path in files:
         assert path.is_file(), f"{path} missing: run python -m dap.export --write-test-fixtures"
     assert sum(p.stat().st_size for p in files) < 600 * 1024
@@ -266,11 +269,11 @@ def test_committed_fixtures_exist_and_are_small() -> None:
 def test_fixtures_regenerate_to_the_committed_content(tmp_path: Path) -> None:
     """Weights and inputs must match bit for bit; outputs to float round-off (the last bits of
     a float sum depend on the CPU's SIMD kernels, so another machine may differ there)."""
-    E.write_fixtures(tmp_path)
+    G.write_fixtures(tmp_path)
     for name in FIXTURE_NAMES:
-        for committed, fresh in zip(E.fixture_paths(name), E.fixture_paths(name, tmp_path)):
-            a, meta_a = E.read_safetensors(committed)
-            b, meta_b = E.read_safetensors(fresh)
+        for committed, fresh in zip(G.fixture_paths(name), G.fixture_paths(name, tmp_path)):
+            a, meta_a = W.read_safetensors(committed)
+            b, meta_b = W.read_safetensors(fresh)
             assert meta_a == meta_b, committed
             assert set(a) == set(b), committed
             for key in a:
@@ -280,20 +283,20 @@ def test_fixtures_regenerate_to_the_committed_content(tmp_path: Path) -> None:
                 else:
                     torch.testing.assert_close(b[key], a[key], rtol=1e-5, atol=1e-6, msg=f"{committed.name}: {key}")
     # Same machine, same bytes.
-    E.write_fixtures(tmp_path / "again")
+    G.write_fixtures(tmp_path / "again")
     for name in FIXTURE_NAMES:
-        for first, second in zip(E.fixture_paths(name, tmp_path), E.fixture_paths(name, tmp_path / "again")):
+        for first, second in zip(G.fixture_paths(name, tmp_path), G.fixture_paths(name, tmp_path / "again")):
             assert first.read_bytes() == second.read_bytes(), first.name
 
 
 @pytest.mark.parametrize("name", FIXTURE_NAMES)
 def test_committed_golden_matches_committed_weights(name: str) -> None:
     """What the Rust parity suite relies on: golden_<name> is the forward of model_<name>."""
-    weights, golden_path = E.fixture_paths(name)
+    weights, golden_path = G.fixture_paths(name)
     model, cfg = E.load_exported(weights)
-    golden, meta = E.load_golden(golden_path)
+    golden, meta = G.load_golden(golden_path)
     assert cfg["name"].startswith("tiny-fixture") and config_from_json(meta["config"]) == cfg
-    again = E.golden_tensors(model, E.golden_inputs(golden))
+    again = G.golden_tensors(model, G.golden_inputs(golden))
     assert set(again) == set(golden)
     for key, value in golden.items():
         if value.is_floating_point():
@@ -302,7 +305,7 @@ def test_committed_golden_matches_committed_weights(name: str) -> None:
             assert torch.equal(again[key], value), key
     if model.use_dta:
         assert not golden["input.imu_valid"].bool().all() and int(meta["mask_changed_argmax"]) >= 1
-        assert float(meta["argmax_margin"]) >= E.FIXTURE_ARGMAX_MARGIN
+        assert float(meta["argmax_margin"]) >= G.FIXTURE_ARGMAX_MARGIN
 
 
 # ----------------------------------------------------------------------------- checkpoints
@@ -315,7 +318,7 @@ def write_checkpoint(path: Path, model: DAPPose) -> None:
 
 
 def test_export_from_checkpoint(tmp_path: Path, capsys) -> None:
-    model = E.random_model(E.fixture_config("tiny_vig"), 7)
+    model = G.random_model(G.fixture_config("tiny_vig"), 7)
     run = tmp_path / "run"
     run.mkdir()
     write_checkpoint(run / "best.pt", model)
@@ -329,9 +332,9 @@ def test_export_from_checkpoint(tmp_path: Path, capsys) -> None:
     for key, value in model.state_dict().items():
         if not key.endswith("num_batches_tracked"):
             assert torch.equal(loaded.state_dict()[key], value), key
-    meta = E.read_safetensors(out / "model.safetensors")[1]
+    meta = W.read_safetensors(out / "model.safetensors")[1]
     assert meta["source"] == str(run / "best.pt")
-    golden, gmeta = E.load_golden(out / "golden.safetensors")
+    golden, gmeta = G.load_golden(out / "golden.safetensors")
     assert golden["input.images"].shape[0] == 2 and gmeta["batch"] == "2"
     assert (out / "model.onnx").is_file()
 
@@ -349,14 +352,17 @@ def test_checkpoint_errors(tmp_path: Path, capsys) -> None:
     assert "not a dap-pose training checkpoint" in capsys.readouterr().err
 
     (tmp_path / "garbage.pt").write_bytes(b"this is not a checkpoint")
-    with pytest.raises(E.ExportError, match="cannot be read as a PyTorch checkpoint"):
-        E.load_checkpoint(tmp_path / "garbage.pt")
+    assert E.main(["--checkpoint", str(tmp_path / "garbage.pt"), "--out", str(tmp_path / "o")]) == 1
+    err = capsys.readouterr().err
+    assert "cannot be read as a PyTorch checkpoint" in err and str(tmp_path / "garbage.pt") in err
+    assert len(err.strip().splitlines()) == 1
 
-    model = E.random_model(E.fixture_config("tiny_vig"), 0)
-    state = {"format": "dap-pose-checkpoint", "config": E.fixture_config("tiny_vi"), "model": model.state_dict()}
+    model = G.random_model(G.fixture_config("tiny_vig"), 0)
+    state = {"format": "dap-pose-checkpoint", "version": 1, "config": G.fixture_config("tiny_vi"),
+             "model": model.state_dict()}
     torch.save(state, tmp_path / "mismatch.pt")
-    with pytest.raises(E.ExportError, match="do not match"):
-        E.load_checkpoint(tmp_path / "mismatch.pt")
+    with pytest.raises(CheckpointError, match="do not match"):
+        load_checkpoint_model(tmp_path / "mismatch.pt")
     torch.save({**state, "config": {"name": "broken"}}, tmp_path / "badcfg.pt")
-    with pytest.raises(E.ExportError, match="invalid model config"):
-        E.load_checkpoint(tmp_path / "badcfg.pt")
+    with pytest.raises(CheckpointError, match="invalid model config"):
+        load_checkpoint_model(tmp_path / "badcfg.pt")

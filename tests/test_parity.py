@@ -30,8 +30,9 @@ import pytest
 import torch
 
 from dap.config import copy_config, load_config, n_candidates, n_pairs
-from dap.export import draw_inputs, golden_tensors, random_model, reference_mode, save_weights
+from dap.golden import draw_inputs, golden_tensors, random_model, reference_mode
 from dap.model import DAPPose
+from dap.weights import save_weights
 
 try:
     import dap_runtime

@@ -36,7 +36,9 @@ from dap.data.kitti import load_sequence
 from dap.data.to_mcap import convert_sequence
 from dap.data.windows import WindowDataset
 from dap.evaluate import predict_sequence
-from dap.export import load_exported, random_model, save_weights
+from dap.export import load_exported
+from dap.golden import random_model
+from dap.weights import save_weights
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = ROOT / "target" / "release" / "dap-pose"

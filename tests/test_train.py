@@ -37,7 +37,7 @@ def run_cli(args: list[str], timeout: float = 600) -> subprocess.CompletedProces
 
 
 def final_weights(run_dir: Path) -> dict[str, torch.Tensor]:
-    return torch.load(run_dir / "last.pt", map_location="cpu", weights_only=False)["model"]
+    return torch.load(run_dir / "last.pt", map_location="cpu", weights_only=True)["model"]
 
 
 def test_same_seed_same_loss_curve(data_root: Path, tmp_path: Path) -> None:
@@ -69,7 +69,7 @@ def test_resume_after_kill_matches_uninterrupted_run(data_root: Path, tmp_path: 
     while time.time() < deadline and proc.poll() is None:
         if (killed_dir / "last.pt").exists():
             try:
-                step = torch.load(killed_dir / "last.pt", map_location="cpu", weights_only=False)["global_step"]
+                step = torch.load(killed_dir / "last.pt", map_location="cpu", weights_only=True)["global_step"]
             except Exception:  # noqa: BLE001 - only a reader race; the writer renames atomically
                 step = 0
             if step >= 2:
@@ -80,7 +80,7 @@ def test_resume_after_kill_matches_uninterrupted_run(data_root: Path, tmp_path: 
     proc.wait()
     assert step >= 2
     # A kill mid-write may leave a temp file behind, but last.pt itself is always whole.
-    assert torch.load(killed_dir / "last.pt", map_location="cpu", weights_only=False)["global_step"] >= 2
+    assert torch.load(killed_dir / "last.pt", map_location="cpu", weights_only=True)["global_step"] >= 2
 
     resumed = run_cli([*TRAIN_ARGS, "--resume", str(killed_dir), "--no-eval"])
     assert resumed.returncode == 0, resumed.stderr
@@ -103,7 +103,7 @@ def test_ddp_two_cpu_processes_keep_identical_weights(data_root: Path, tmp_path:
     assert proc.returncode == 0, proc.stderr[-3000:]
     sums = json.loads((out / "ddp_check.json").read_text())["parameter_checksums"]
     assert len(sums) == 2 and sums[0] == sums[1]
-    assert torch.load(out / "last.pt", map_location="cpu", weights_only=False)["global_step"] == 3
+    assert torch.load(out / "last.pt", map_location="cpu", weights_only=True)["global_step"] == 3
 
 
 def test_dry_run_prints_parameter_count(capsys: pytest.CaptureFixture[str]) -> None:

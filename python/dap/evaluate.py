@@ -175,7 +175,7 @@ def format_summary(summary: dict[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from dap.train import load_checkpoint_model
+    from dap.checkpoint import load_checkpoint_model_or_exit as load_checkpoint_model
 
     parser = argparse.ArgumentParser(prog="python -m dap.evaluate", description=__doc__.split("\n")[0])
     source = parser.add_mutually_exclusive_group(required=True)

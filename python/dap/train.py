@@ -19,7 +19,6 @@ import json
 import math
 import os
 import random
-import subprocess
 import sys
 import time
 from dataclasses import dataclass
@@ -32,6 +31,8 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader, DistributedSampler
 from tqdm import tqdm
 
+from dap.checkpoint import (TRAINING_KEYS, CheckpointError, git_commit, load_checkpoint,
+                            load_checkpoint_model, rng_state, save_checkpoint, set_rng_state)
 from dap.config import load_config
 from dap.data.kitti import KittiSequence, load_sequence
 from dap.data.windows import WindowDataset, split_frame_range
@@ -39,7 +40,6 @@ from dap.losses import total_loss
 from dap.model import DAPPose, count_parameters
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
-CHECKPOINT_VERSION = 1
 
 # The embedded default: procedural sequences, tiny config, a few minutes on 2 CPU cores.
 DEFAULT_DATA_DIR = REPO_ROOT / "data" / "synthetic-default"
@@ -83,15 +83,6 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def git_commit() -> str:
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO_ROOT, capture_output=True, text=True, timeout=10)
-        dirty = subprocess.run(["git", "status", "--porcelain"], cwd=REPO_ROOT, capture_output=True, text=True, timeout=10)
-        return out.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "") if out.returncode == 0 else "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-
-
 def ensure_default_data(cfg: dict[str, Any], quiet: bool) -> Path:
     """Generate the embedded default data set once; later runs reuse it."""
     from dap.data.generate import generate_dataset
@@ -110,41 +101,6 @@ def ensure_default_data(cfg: dict[str, Any], quiet: bool) -> Path:
         quiet=quiet,
     )
     return out
-
-
-# ----------------------------------------------------------------------------- checkpoints
-
-
-def save_checkpoint_atomic(path: Path, state: dict[str, Any]) -> None:
-    """Write to a temp file in the same folder, fsync, then rename: a kill never leaves half a file."""
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
-        torch.save(state, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def load_checkpoint_model(path: Path, device: str = "cpu") -> tuple[DAPPose, dict[str, Any], dict[str, Any]]:
-    """Model (eval mode), config and run info from a checkpoint written by this module."""
-    state = torch.load(path, map_location=device, weights_only=False)
-    if state.get("format") != "dap-pose-checkpoint":
-        raise ValueError(f"{path}: not a dap-pose training checkpoint")
-    cfg = state["config"]
-    model = DAPPose(cfg).to(device)
-    model.load_state_dict(state["model"])
-    model.eval()
-    return model, cfg, state.get("run", {})
-
-
-def rng_state() -> dict[str, Any]:
-    return {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
-
-
-def set_rng_state(state: dict[str, Any]) -> None:
-    random.setstate(state["python"])
-    np.random.set_state(state["numpy"])
-    torch.set_rng_state(state["torch"])
 
 
 # ----------------------------------------------------------------------------- training
@@ -267,7 +223,10 @@ def main(argv: list[str] | None = None) -> int:
         ckpt = args.resume / "last.pt"
         if not ckpt.exists():
             raise SystemExit(f"--resume {args.resume}: no last.pt there")
-        resume_state = torch.load(ckpt, map_location="cpu", weights_only=False)
+        try:
+            resume_state = load_checkpoint(ckpt, require=("config", "model", *TRAINING_KEYS))
+        except CheckpointError as exc:
+            raise SystemExit(f"error: --resume: {exc}") from None
         run_info = resume_state["run"]
         cfg = resume_state["config"]
         run_dir = args.resume
@@ -280,7 +239,7 @@ def main(argv: list[str] | None = None) -> int:
         embedded = args.data is None
         run_info = {
             "seed": args.seed,
-            "git_commit": git_commit(),
+            "git_commit": git_commit() or "unknown",
             "data": None if embedded else str(args.data),
             "embedded_default": embedded,
             "train_sequences": args.train_sequences or (DEFAULT_TRAIN if embedded else KITTI_TRAIN),
@@ -358,11 +317,9 @@ def main(argv: list[str] | None = None) -> int:
             states = [None] * ddp.world
             dist.all_gather_object(states, rng_state())
         if ddp.main:
-            save_checkpoint_atomic(
+            save_checkpoint(
                 run_dir / name,
                 {
-                    "format": "dap-pose-checkpoint",
-                    "version": CHECKPOINT_VERSION,
                     "config": cfg,
                     "run": run_info,
                     "model": model.state_dict(),

@@ -1,0 +1,191 @@
+"""Training checkpoints: the one writer and the one reader (train --resume, evaluate, export).
+
+A checkpoint is a `torch.save` dict:
+
+    format "dap-pose-checkpoint", version 2, config (the model config, JSON types),
+    run (run.json's dict), model / optimizer / scheduler state_dicts, epoch, batches_done,
+    global_step, best_val, epoch_sums / epoch_count (the partial epoch's loss sums),
+    rng (one entry per rank: see `rng_state`)
+
+Everything in it is a tensor or a JSON type (dict, list, str, int, float, bool, None), so
+it is read with `torch.load(..., weights_only=True)`: a crafted file cannot run code, it
+is refused before any object is built. Version 1 stored numpy RNG objects and cannot be
+read that way; its model can still be exported by loading it in a trusted session.
+
+Writes are atomic (temp file in the same folder, fsync, rename), so a kill mid-write
+leaves the previous checkpoint whole.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import random
+import re
+import subprocess
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from .config import ConfigError, validate_config
+from .model import DAPPose
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+
+CHECKPOINT_FORMAT = "dap-pose-checkpoint"
+CHECKPOINT_VERSION = 2
+# What a resume needs beyond the model itself.
+TRAINING_KEYS = ("run", "optimizer", "scheduler", "epoch", "batches_done", "global_step", "best_val", "rng")
+_MAX_MESSAGE = 300  # characters of a library's exception text kept in our one-line errors
+
+
+class CheckpointError(ValueError):
+    """A checkpoint cannot be used; the message is one line and names the file."""
+
+
+def git_commit() -> str | None:
+    """HEAD of the repository this package lives in (with -dirty), or None outside git."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO_ROOT, capture_output=True, text=True, timeout=10)
+        if head.returncode != 0:
+            return None
+        dirty = subprocess.run(["git", "status", "--porcelain"], cwd=REPO_ROOT, capture_output=True, text=True,
+                               timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return head.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
+
+
+# ----------------------------------------------------------------------------- RNG state
+
+
+def rng_state() -> dict[str, Any]:
+    """Python, numpy and torch (and CUDA, when in use) generator states as tensors + JSON types."""
+    version, internal, gauss_next = random.getstate()
+    bit_generator, keys, pos, has_gauss, cached_gaussian = np.random.get_state()
+    state: dict[str, Any] = {
+        "python": {"version": int(version), "state": torch.tensor(internal, dtype=torch.int64),
+                   "gauss_next": gauss_next},
+        "numpy": {"bit_generator": str(bit_generator), "keys": torch.from_numpy(keys.astype(np.int64)),
+                  "pos": int(pos), "has_gauss": int(has_gauss), "cached_gaussian": float(cached_gaussian)},
+        "torch": torch.get_rng_state(),
+    }
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    """Inverse of `rng_state`."""
+    py = state["python"]
+    random.setstate((py["version"], tuple(int(x) for x in py["state"].tolist()), py["gauss_next"]))
+    npy = state["numpy"]
+    np.random.set_state((npy["bit_generator"], npy["keys"].numpy().astype(np.uint32), npy["pos"],
+                         npy["has_gauss"], npy["cached_gaussian"]))
+    torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+# ----------------------------------------------------------------------------- write / read
+
+
+def save_checkpoint(path: str | Path, state: dict[str, Any]) -> None:
+    """Write `state` plus format and version atomically: a kill never leaves half a file."""
+    path = Path(path)
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+    with open(tmp, "wb") as f:
+        torch.save({"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, **state}, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    text = text if len(text) <= _MAX_MESSAGE else text[: _MAX_MESSAGE - 3] + "..."
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+def resolve_checkpoint(path: str | Path, in_run_folder: str = "best.pt") -> Path:
+    """A checkpoint file, or a run folder meaning its `in_run_folder` file."""
+    path = Path(path)
+    return path / in_run_folder if path.is_dir() else path
+
+
+def load_checkpoint(path: str | Path, require: tuple[str, ...] = ("config", "model"),
+                    map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """The checkpoint dict, read with weights_only=True and checked; CheckpointError otherwise.
+
+    `require`: entries that must be present (TRAINING_KEYS too for a resume).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: checkpoint not found")
+    if path.stat().st_size == 0:
+        raise CheckpointError(f"{path}: empty file, not a checkpoint")
+    try:
+        state = torch.load(path, map_location=map_location, weights_only=True)
+    except pickle.UnpicklingError as exc:
+        # The weights-only unpickler refuses any global outside its allow-list before
+        # building it, so nothing in the file ran. torch's own text advises weights_only=False;
+        # keep only the reason.
+        found = re.search(r"GLOBAL ([\w.]+)", str(exc))
+        if found:
+            raise CheckpointError(f"{path}: refused: the file names {found.group(1)}, not a tensor or plain data "
+                                  "(a crafted file, another program's or a version-1 checkpoint); "
+                                  "nothing in it was run") from exc
+        opcode = re.search(r"Unsupported operand (\d+)", str(exc))
+        reason = f"pickle opcode {opcode.group(1)} not accepted" if opcode else _one_line(exc)
+        raise CheckpointError(f"{path}: cannot be read as a PyTorch checkpoint ({reason})") from exc
+    except Exception as exc:  # noqa: BLE001 - torch raises many types for a truncated or foreign file
+        raise CheckpointError(f"{path}: cannot be read as a PyTorch checkpoint, truncated or corrupt "
+                              f"({_one_line(exc)})") from exc
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+        found = state.get("format") if isinstance(state, dict) else type(state).__name__
+        raise CheckpointError(f"{path}: not a dap-pose training checkpoint "
+                              f"(expected format {CHECKPOINT_FORMAT!r}, found {found!r})")
+    version = state.get("version")
+    if not isinstance(version, int) or not 1 <= version <= CHECKPOINT_VERSION:
+        raise CheckpointError(f"{path}: unsupported checkpoint version {version!r} "
+                              f"(this code reads 1..{CHECKPOINT_VERSION})")
+    missing = [key for key in require if key not in state]
+    if missing:
+        raise CheckpointError(f"{path}: checkpoint has no {', '.join(repr(k) for k in missing)} entry")
+    if "config" in require:
+        try:
+            validate_config(state["config"])
+        except ConfigError as exc:
+            raise CheckpointError(f"{path}: invalid model config in checkpoint: {exc}") from exc
+    return state
+
+
+def model_from_state(path: str | Path, state: dict[str, Any], device: str | torch.device = "cpu") -> DAPPose:
+    """DAPPose (eval mode) built from a loaded checkpoint's config and weights."""
+    model = DAPPose(state["config"])
+    try:
+        model.load_state_dict(state["model"], strict=True)
+    except (RuntimeError, TypeError, AttributeError) as exc:
+        raise CheckpointError(f"{path}: weights do not match the checkpoint's config ({_one_line(exc)})") from exc
+    return model.to(device).eval()
+
+
+def load_checkpoint_model(path: str | Path, device: str | torch.device = "cpu"
+                          ) -> tuple[DAPPose, dict[str, Any], dict[str, Any]]:
+    """(model in eval mode, config, run info) of a checkpoint file or run folder (its best.pt)."""
+    path = resolve_checkpoint(path)
+    state = load_checkpoint(path)
+    run = state.get("run", {})
+    return model_from_state(path, state, device), state["config"], run if isinstance(run, dict) else {}
+
+
+def load_checkpoint_model_or_exit(path: str | Path, device: str | torch.device = "cpu"
+                                  ) -> tuple[DAPPose, dict[str, Any], dict[str, Any]]:
+    """`load_checkpoint_model` for command-line entry points: a bad file ends the program with
+    its one-line message (exit status 1) instead of a traceback."""
+    try:
+        return load_checkpoint_model(path, device)
+    except CheckpointError as exc:
+        raise SystemExit(f"error: {exc}") from None
