@@ -21,9 +21,9 @@ import os
 import random
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 import torch
@@ -213,207 +213,277 @@ def dry_run(cfg: dict[str, Any], batch_size: int, device: str) -> int:
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    if args.threads:
-        torch.set_num_threads(args.threads)
+# ----------------------------------------------------------------------------- the run's steps
 
-    resume_state: dict[str, Any] | None = None
+
+@dataclass
+class Run:
+    """A run: its config, run.json's info, its folder, and the checkpoint it resumes from."""
+
+    cfg: dict[str, Any]
+    info: dict[str, Any]
+    dir: Path
+    resume: dict[str, Any] | None = None
+
+
+@dataclass
+class Data:
+    root: Path
+    train_seqs: list[KittiSequence]
+    train_set: WindowDataset
+    val_set: WindowDataset
+
+
+@dataclass
+class Progress:
+    """Where training stands; all of it goes into every checkpoint."""
+
+    epoch: int = 0           # the epoch in progress
+    batches_done: int = 0    # batches of that epoch already trained (a mid-epoch checkpoint)
+    global_step: int = 0
+    best_val: float = math.inf
+    sums: dict[str, float] = field(default_factory=dict)  # the epoch's running loss sums ...
+    count: int = 0                                         # ... over this many batches
+
+
+@dataclass
+class Training:
+    model: DAPPose
+    net: torch.nn.Module     # the model, or its DistributedDataParallel wrapper
+    optimizer: torch.optim.Optimizer
+    scheduler: torch.optim.lr_scheduler.CosineAnnealingWarmRestarts
+    progress: Progress
+    sampler: DistributedSampler
+    val_loader: DataLoader
+    per_rank_batch: int
+    steps_per_epoch: int
+
+
+def prepare_run(args: argparse.Namespace, argv: list[str] | None) -> Run:
+    """A new run from the command line, or the run that --resume continues."""
     if args.resume is not None:
         ckpt = args.resume / "last.pt"
         if not ckpt.exists():
             raise SystemExit(f"--resume {args.resume}: no last.pt there")
         try:
-            resume_state = load_checkpoint(ckpt, require=("config", "model", *TRAINING_KEYS))
+            state = load_checkpoint(ckpt, require=("config", "model", *TRAINING_KEYS))
         except CheckpointError as exc:
             raise SystemExit(f"error: --resume: {exc}") from None
-        run_info = resume_state["run"]
-        cfg = resume_state["config"]
-        run_dir = args.resume
-    else:
-        cfg = load_config(args.config or "tiny")
-        tcfg = cfg["train"]
-        for key, value in (("epochs", args.epochs), ("batch_size", args.batch_size), ("lr", args.lr)):
-            if value is not None:
-                tcfg[key] = value
-        embedded = args.data is None
-        run_info = {
-            "seed": args.seed,
-            "git_commit": git_commit() or "unknown",
-            "data": None if embedded else str(args.data),
-            "embedded_default": embedded,
-            "train_sequences": args.train_sequences or (DEFAULT_TRAIN if embedded else KITTI_TRAIN),
-            "test_sequences": args.test_sequences or (DEFAULT_TEST if embedded else KITTI_TEST),
-            "val_fraction": args.val_fraction,
-            "stride": args.stride,
-            "device": args.device,
-            "command": " ".join([Path(sys.executable).name, "-m", "dap.train", *(argv if argv is not None else sys.argv[1:])]),
-            "started": time.strftime("%Y-%m-%d %H:%M:%S"),
-        }
-        run_dir = args.out or REPO_ROOT / "runs" / f"{cfg['name']}-{time.strftime('%Y%m%d-%H%M%S')}"
+        return Run(state["config"], state["run"], args.resume, state)
+    cfg = load_config(args.config or "tiny")
+    for key, value in (("epochs", args.epochs), ("batch_size", args.batch_size), ("lr", args.lr)):
+        if value is not None:
+            cfg["train"][key] = value
+    embedded = args.data is None
+    info = {
+        "seed": args.seed,
+        "git_commit": git_commit() or "unknown",
+        "data": None if embedded else str(args.data),
+        "embedded_default": embedded,
+        "train_sequences": args.train_sequences or (DEFAULT_TRAIN if embedded else KITTI_TRAIN),
+        "test_sequences": args.test_sequences or (DEFAULT_TEST if embedded else KITTI_TEST),
+        "val_fraction": args.val_fraction,
+        "stride": args.stride,
+        "device": args.device,
+        "command": " ".join([Path(sys.executable).name, "-m", "dap.train", *(argv if argv is not None else sys.argv[1:])]),
+        "started": time.strftime("%Y-%m-%d %H:%M:%S"),
+    }
+    run_dir = args.out or REPO_ROOT / "runs" / f"{cfg['name']}-{time.strftime('%Y%m%d-%H%M%S')}"
+    return Run(cfg, info, run_dir)
 
-    if args.dry_run:
-        return dry_run(cfg, args.batch_size or 1, args.device)
 
-    ddp = init_distributed(args.device)
-    device = f"cuda:{ddp.local_rank}" if args.device.startswith("cuda") else args.device
-    tcfg = cfg["train"]
-    seed = run_info["seed"]
-    seed_everything(seed)
-
-    data_root = Path(run_info["data"]) if run_info["data"] else ensure_default_data(cfg, args.quiet or not ddp.main)
-    if run_info["data"] is None:
-        run_info["data_generated"] = str(data_root)
-    train_seqs = [load_sequence(data_root, n) for n in run_info["train_sequences"]]
-    random_delay = bool(cfg["use_dta"])
-    # Validation = the tail of every training sequence; the test sequences select nothing.
-    ranges = {s.name: split_frame_range(s.num_frames, run_info["val_fraction"], cfg["seq_len"]) for s in train_seqs}
-    delays = {"random_delay": True} if random_delay else {"delay": 0}
+def load_data(run: Run, quiet: bool) -> Data:
+    """Training and validation windows; validation = the tail of every training sequence."""
+    cfg, info = run.cfg, run.info
+    root = Path(info["data"]) if info["data"] else ensure_default_data(cfg, quiet)
+    if info["data"] is None:
+        info["data_generated"] = str(root)
+    train_seqs = [load_sequence(root, n) for n in info["train_sequences"]]
+    ranges = {s.name: split_frame_range(s.num_frames, info["val_fraction"], cfg["seq_len"]) for s in train_seqs}
+    delays = {"random_delay": True} if cfg["use_dta"] else {"delay": 0}
+    seed = info["seed"]
     train_set = WindowDataset.from_config(train_seqs, cfg, frame_range={n: r[0] for n, r in ranges.items()},
-                                          stride=run_info.get("stride", 1), seed=seed, **delays)
+                                          stride=info.get("stride", 1), seed=seed, **delays)
     val_set = WindowDataset.from_config(train_seqs, cfg, frame_range={n: r[1] for n, r in ranges.items()},
                                         seed=seed + 1, **delays)
+    return Data(root, train_seqs, train_set, val_set)
 
-    if ddp.main:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / "config.json").write_text(json.dumps(cfg, indent=2))
-        (run_dir / "run.json").write_text(json.dumps(run_info, indent=2))
 
-    model = DAPPose(cfg).to(device)
+def write_run_files(run: Run) -> None:
+    run.dir.mkdir(parents=True, exist_ok=True)
+    (run.dir / "config.json").write_text(json.dumps(run.cfg, indent=2))
+    (run.dir / "run.json").write_text(json.dumps(run.info, indent=2))
+
+
+def build_training(run: Run, data: Data, device: str, ddp: Dist, workers: int) -> Training:
+    """Model, optimizer, scheduler and samplers, restored from run.resume when resuming."""
+    tcfg, seed = run.cfg["train"], run.info["seed"]
+    model = DAPPose(run.cfg).to(device)
     optimizer = torch.optim.AdamW(model.parameters(), lr=tcfg["lr"], weight_decay=tcfg.get("weight_decay", 0.01))
     scheduler = torch.optim.lr_scheduler.CosineAnnealingWarmRestarts(optimizer, T_0=tcfg["restart_period"])
-    start_epoch, skip_batches, global_step, best_val = 0, 0, 0, math.inf
-    resumed_sums: tuple[dict[str, float], int] = ({}, 0)
-    if resume_state is not None:
-        model.load_state_dict(resume_state["model"])
-        optimizer.load_state_dict(resume_state["optimizer"])
-        scheduler.load_state_dict(resume_state["scheduler"])
-        start_epoch, skip_batches = resume_state["epoch"], resume_state["batches_done"]
-        resumed_sums = (dict(resume_state.get("epoch_sums", {})), int(resume_state.get("epoch_count", 0)))
-        global_step, best_val = resume_state["global_step"], resume_state["best_val"]
-        set_rng_state(resume_state["rng"][ddp.rank] if ddp.world > 1 else resume_state["rng"][0])
+    progress = Progress()
+    if run.resume is not None:
+        state = run.resume
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        progress = Progress(state["epoch"], state["batches_done"], state["global_step"], state["best_val"],
+                            dict(state.get("epoch_sums", {})), int(state.get("epoch_count", 0)))
+        set_rng_state(state["rng"][ddp.rank] if ddp.world > 1 else state["rng"][0])
         if ddp.main:
-            print(f"resuming {run_dir} at epoch {start_epoch}, batch {skip_batches}, step {global_step}")
+            print(f"resuming {run.dir} at epoch {progress.epoch}, batch {progress.batches_done}, "
+                  f"step {progress.global_step}")
     net: torch.nn.Module = model
     if ddp.world > 1:
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[ddp.local_rank] if device.startswith("cuda") else None)
-
     per_rank_batch = max(1, tcfg["batch_size"] // ddp.world)
-    sampler = DistributedSampler(train_set, num_replicas=ddp.world, rank=ddp.rank, shuffle=True, seed=seed, drop_last=True)
-    val_loader = DataLoader(val_set, batch_size=per_rank_batch, shuffle=False, num_workers=args.workers,
+    sampler = DistributedSampler(data.train_set, num_replicas=ddp.world, rank=ddp.rank, shuffle=True, seed=seed,
+                                 drop_last=True)
+    val_loader = DataLoader(data.val_set, batch_size=per_rank_batch, shuffle=False, num_workers=workers,
                             generator=torch.Generator().manual_seed(seed))
-    steps_per_epoch = len(sampler) // per_rank_batch + (1 if len(sampler) % per_rank_batch else 0)
-    metrics_csv = run_dir / "metrics.csv"
-    if ddp.main:
-        print(
-            f"config {cfg['name']} ({count_parameters(model):,} parameters), data {data_root}, "
-            f"{len(train_set)} train / {len(val_set)} val windows, {ddp.world} process(es), run folder {run_dir}"
-        )
+    steps_per_epoch = math.ceil(len(sampler) / per_rank_batch)
+    return Training(model, net, optimizer, scheduler, progress, sampler, val_loader, per_rank_batch, steps_per_epoch)
 
-    def checkpoint(epoch: int, batches_done: int, name: str = "last.pt", running: tuple[dict, int] = ({}, 0)) -> None:
-        # Every rank's RNG state is gathered so a resumed DDP run continues each rank exactly.
-        states = [rng_state()]
-        if ddp.world > 1:
-            states = [None] * ddp.world
-            dist.all_gather_object(states, rng_state())
-        if ddp.main:
-            save_checkpoint(
-                run_dir / name,
-                {
-                    "config": cfg,
-                    "run": run_info,
-                    "model": model.state_dict(),
-                    "optimizer": optimizer.state_dict(),
-                    "scheduler": scheduler.state_dict(),
-                    "epoch": epoch,
-                    "batches_done": batches_done,
-                    "global_step": global_step,
-                    "best_val": best_val,
-                    "rng": states,
-                    # The partial epoch's loss sums, so a resumed epoch logs the same means.
-                    "epoch_sums": running[0],
-                    "epoch_count": running[1],
-                },
-            )
 
-    stopped = False
-    for epoch in range(start_epoch, tcfg["epochs"]):
-        epoch_start = time.time()
-        train_set.set_epoch(epoch)
-        batches = epoch_batches(sampler, per_rank_batch, epoch, skip_batches)
-        done_before = skip_batches
-        skip_batches = 0
-        # A private generator: creating a DataLoader iterator draws a seed from the global
-        # RNG otherwise, which would shift dropout / Gumbel noise after a mid-epoch resume.
-        loader = DataLoader(train_set, batch_sampler=batches, num_workers=args.workers,
-                            generator=torch.Generator().manual_seed(seed + epoch))
-        net.train()
-        sums, count = resumed_sums
-        resumed_sums = ({}, 0)
-        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{tcfg['epochs']}", disable=args.quiet or not ddp.main, initial=done_before, total=steps_per_epoch)
-        for i, batch in enumerate(bar, start=done_before):
-            batch = to_device(batch, device)
-            loss, parts = forward_loss(net, batch, cfg)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), tcfg.get("grad_clip", 5.0))
-            optimizer.step()
-            scheduler.step(epoch + (i + 1) / steps_per_epoch)
-            global_step += 1
-            for k, v in {"loss": float(loss.detach()), **parts}.items():
-                sums[k] = sums.get(k, 0.0) + v
-            count += 1
-            bar.set_postfix(loss=f"{float(loss.detach()):.4f}")
-            if args.checkpoint_every and global_step % args.checkpoint_every == 0:
-                checkpoint(epoch, i + 1, running=(sums, count))
-            if args.max_steps and global_step >= args.max_steps:
-                stopped = True
-                checkpoint(epoch, i + 1, running=(sums, count))
-                break
-        if stopped:
-            break
-        val = validation_loss(model, val_loader, cfg, device)
-        net.train()
-        row = {"epoch": epoch + 1, "lr": optimizer.param_groups[0]["lr"], "seconds": round(time.time() - epoch_start, 2)}
-        row.update({f"train_{k}": v / max(count, 1) for k, v in sums.items()})
-        row.update({f"val_{k}": v for k, v in val.items()})
-        if val["loss"] < best_val:
-            best_val = val["loss"]
-            checkpoint(epoch + 1, 0, "best.pt")
-        checkpoint(epoch + 1, 0)
-        if ddp.main:
-            new = not metrics_csv.exists() or epoch == 0
-            with open(metrics_csv, "w" if epoch == 0 else "a", newline="") as f:
-                writer = csv.DictWriter(f, fieldnames=list(row))
-                if new:
-                    writer.writeheader()
-                writer.writerow(row)
-            plot_curves(metrics_csv, run_dir / "curves.png")
-            print(f"epoch {epoch + 1}: train {row['train_loss']:.4f}  val {val['loss']:.4f}  ({row['seconds']} s)")
-
+def save_training(run: Run, t: Training, ddp: Dist, name: str = "last.pt") -> None:
+    """Checkpoint run.dir/name. Every rank's RNG state is gathered, so a resumed DDP run
+    continues each rank exactly; collective, so every rank must call it."""
+    states = [rng_state()]
     if ddp.world > 1:
-        # Sanity check that DDP kept every rank's weights identical.
-        sums_all = [None] * ddp.world
-        dist.all_gather_object(sums_all, parameter_checksum(model))
-        if ddp.main:
-            (run_dir / "ddp_check.json").write_text(json.dumps({"parameter_checksums": sums_all}))
-            if len(set(sums_all)) != 1:
-                raise RuntimeError(f"DDP ranks diverged: parameter checksums {sums_all}")
-        dist.barrier()
-        dist.destroy_process_group()
+        states = [None] * ddp.world
+        dist.all_gather_object(states, rng_state())
+    if not ddp.main:
+        return
+    p = t.progress
+    save_checkpoint(run.dir / name, {
+        "config": run.cfg, "run": run.info, "model": t.model.state_dict(), "optimizer": t.optimizer.state_dict(),
+        "scheduler": t.scheduler.state_dict(), "epoch": p.epoch, "batches_done": p.batches_done,
+        "global_step": p.global_step, "best_val": p.best_val, "rng": states,
+        # The partial epoch's loss sums, so a resumed epoch logs the same means.
+        "epoch_sums": p.sums, "epoch_count": p.count,
+    })
 
-    if stopped or args.no_eval or not ddp.main:
-        return 0
+
+def train_epoch(run: Run, t: Training, data: Data, ddp: Dist, device: str, args: argparse.Namespace) -> bool:
+    """Train the rest of epoch t.progress.epoch; True when --max-steps stopped it."""
+    p, cfg = t.progress, run.cfg
+    data.train_set.set_epoch(p.epoch)
+    batches = epoch_batches(t.sampler, t.per_rank_batch, p.epoch, p.batches_done)
+    # A private generator: creating a DataLoader iterator draws a seed from the global
+    # RNG otherwise, which would shift dropout / Gumbel noise after a mid-epoch resume.
+    loader = DataLoader(data.train_set, batch_sampler=batches, num_workers=args.workers,
+                        generator=torch.Generator().manual_seed(run.info["seed"] + p.epoch))
+    t.net.train()
+    bar = tqdm(loader, desc=f"epoch {p.epoch + 1}/{cfg['train']['epochs']}", disable=args.quiet or not ddp.main,
+               initial=p.batches_done, total=t.steps_per_epoch)
+    for batch in bar:
+        loss, parts = forward_loss(t.net, to_device(batch, device), cfg)
+        t.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(t.model.parameters(), cfg["train"].get("grad_clip", 5.0))
+        t.optimizer.step()
+        p.batches_done += 1
+        t.scheduler.step(p.epoch + p.batches_done / t.steps_per_epoch)
+        p.global_step += 1
+        for k, v in {"loss": float(loss.detach()), **parts}.items():
+            p.sums[k] = p.sums.get(k, 0.0) + v
+        p.count += 1
+        bar.set_postfix(loss=f"{float(loss.detach()):.4f}")
+        stop = bool(args.max_steps and p.global_step >= args.max_steps)
+        if stop or (args.checkpoint_every and p.global_step % args.checkpoint_every == 0):
+            save_training(run, t, ddp)
+        if stop:
+            return True
+    return False
+
+
+def finish_epoch(run: Run, t: Training, ddp: Dist, device: str, seconds: float) -> None:
+    """Validation loss, best / last checkpoints, a metrics.csv row and the curves."""
+    p = t.progress
+    val = validation_loss(t.model, t.val_loader, run.cfg, device)
+    t.net.train()
+    epoch = p.epoch
+    row = {"epoch": epoch + 1, "lr": t.optimizer.param_groups[0]["lr"], "seconds": round(seconds, 2)}
+    row.update({f"train_{k}": v / max(p.count, 1) for k, v in p.sums.items()})
+    row.update({f"val_{k}": v for k, v in val.items()})
+    p.epoch, p.batches_done, p.sums, p.count = epoch + 1, 0, {}, 0
+    if val["loss"] < p.best_val:
+        p.best_val = val["loss"]
+        save_training(run, t, ddp, "best.pt")
+    save_training(run, t, ddp)
+    if not ddp.main:
+        return
+    metrics_csv = run.dir / "metrics.csv"
+    with open(metrics_csv, "w" if epoch == 0 else "a", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(row))
+        if epoch == 0 or f.tell() == 0:
+            writer.writeheader()
+        writer.writerow(row)
+    plot_curves(metrics_csv, run.dir / "curves.png")
+    print(f"epoch {epoch + 1}: train {row['train_loss']:.4f}  val {val['loss']:.4f}  ({row['seconds']} s)")
+
+
+def check_ddp_replicas(run: Run, model: DAPPose, ddp: Dist) -> None:
+    """Sanity check that DDP kept every rank's weights identical; ends the process group."""
+    sums_all = [None] * ddp.world
+    dist.all_gather_object(sums_all, parameter_checksum(model))
+    if ddp.main:
+        (run.dir / "ddp_check.json").write_text(json.dumps({"parameter_checksums": sums_all}))
+        if len(set(sums_all)) != 1:
+            raise RuntimeError(f"DDP ranks diverged: parameter checksums {sums_all}")
+    dist.barrier()
+    dist.destroy_process_group()
+
+
+def evaluate_best(run: Run, data: Data, device: str, quiet: bool) -> None:
+    """The held-out test sequences, scored with the best checkpoint by validation loss."""
     from dap.evaluate import add_baselines, evaluate_sequences, format_summary
 
-    best_model, _, _ = load_checkpoint_model(run_dir / "best.pt", device=device)
-    test_seqs = [load_sequence(data_root, n) for n in run_info["test_sequences"]]
-    summary = evaluate_sequences(best_model, test_seqs, cfg, delay=0, out_dir=run_dir / "eval", device=device, progress=not args.quiet)
-    add_baselines(summary, cfg, test_seqs, train_seqs, seed, device)
-    (run_dir / "eval" / "metrics.json").write_text(json.dumps(summary, indent=2))
+    best_model, _, _ = load_checkpoint_model(run.dir / "best.pt", device=device)
+    test_seqs = [load_sequence(data.root, n) for n in run.info["test_sequences"]]
+    summary = evaluate_sequences(best_model, test_seqs, run.cfg, delay=0, out_dir=run.dir / "eval", device=device,
+                                 progress=not quiet)
+    add_baselines(summary, run.cfg, test_seqs, data.train_seqs, run.info["seed"], device)
+    (run.dir / "eval" / "metrics.json").write_text(json.dumps(summary, indent=2))
     print("held-out test sequences (best checkpoint by validation loss):")
     print(format_summary(summary))
-    print(f"run folder: {run_dir}")
+    print(f"run folder: {run.dir}")
+
+
+# ----------------------------------------------------------------------------- main
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    run = prepare_run(args, argv)
+    if args.dry_run:
+        return dry_run(run.cfg, args.batch_size or 1, args.device)
+
+    ddp = init_distributed(args.device)
+    device = f"cuda:{ddp.local_rank}" if args.device.startswith("cuda") else args.device
+    seed_everything(run.info["seed"])
+    data = load_data(run, quiet=args.quiet or not ddp.main)
+    if ddp.main:
+        write_run_files(run)
+    t = build_training(run, data, device, ddp, args.workers)
+    if ddp.main:
+        print(f"config {run.cfg['name']} ({count_parameters(t.model):,} parameters), data {data.root}, "
+              f"{len(data.train_set)} train / {len(data.val_set)} val windows, {ddp.world} process(es), "
+              f"run folder {run.dir}")
+
+    stopped = False
+    while not stopped and t.progress.epoch < run.cfg["train"]["epochs"]:
+        start = time.time()
+        stopped = train_epoch(run, t, data, ddp, device, args)
+        if not stopped:
+            finish_epoch(run, t, ddp, device, time.time() - start)
+
+    if ddp.world > 1:
+        check_ddp_replicas(run, t.model, ddp)
+    if not (stopped or args.no_eval or not ddp.main):
+        evaluate_best(run, data, device, args.quiet)
     return 0
 
 
