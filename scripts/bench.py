@@ -383,7 +383,8 @@ def ensure_inputs(config: str, out: Path, seed: int) -> Path:
 
 def visual_flops(cfg: dict[str, Any]) -> dict[str, Any]:
     """Multiply-add FLOPs (2 per MAC) of the visual encoder for one pair, per layer."""
-    from dap.model.visual import VISUAL_LAYOUT, conv_out_size
+    from dap.config import VISUAL_LAYOUT
+    from dap.model.layers import conv_out_size
 
     h, w, cin = int(cfg["image_height"]), int(cfg["image_width"]), 6
     layers = {}

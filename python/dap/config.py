@@ -58,7 +58,21 @@ _SECTIONS: dict[str, dict[str, Any]] = {
     "train": {"lr": _NUM, "epochs": int, "batch_size": int, "weight_decay": _NUM,
               "restart_period": int},
 }
-VISUAL_LAYERS = ("conv1", "conv2", "conv3", "conv3_1", "conv4", "conv4_1", "conv5", "conv5_1", "conv6")
+# The FlowNetS encoder (DESIGN.md section 3): (name, kernel, stride) of its nine convs;
+# visual.channels gives their output widths. Here, at the bottom of the package, because
+# the config is validated against it; dap.model.visual builds from it.
+VISUAL_LAYOUT: tuple[tuple[str, int, int], ...] = (
+    ("conv1", 7, 2),
+    ("conv2", 5, 2),
+    ("conv3", 5, 2),
+    ("conv3_1", 3, 1),
+    ("conv4", 3, 2),
+    ("conv4_1", 3, 1),
+    ("conv5", 3, 2),
+    ("conv5_1", 3, 1),
+    ("conv6", 3, 2),
+)
+VISUAL_LAYERS = tuple(name for name, _, _ in VISUAL_LAYOUT)
 
 
 class ConfigError(ValueError):

@@ -7,20 +7,22 @@
     bcf.BiLevelCrossModalFusion     bi-level causal cross-modal attention
     decoder.PoseDecoder             causal 1-D CNN -> (rx, ry, rz, tx, ty, tz)
     dap_pose.DAPPose                the assembled model; count_parameters
+    layers                          the shared blocks (conv-norm-act, transformer layers, masks, PE)
 """
 
 from .bcf import BiLevelCrossModalFusion
 from .dap_pose import DAPPose, count_parameters
 from .decoder import PoseDecoder
 from .dta import Alignment, DeepTemporalAlignment, cosine_similarity
-from .gnss import GnssEncoder, causal_mask, sinusoidal_position_encoding
+from .gnss import GnssEncoder
 from .inertial import InertialEncoder
-from .visual import ConvBlock, VisualEncoder, visual_feature_map_size
+from .layers import ConvNormAct, causal_mask, sinusoidal_position_encoding
+from .visual import VisualEncoder, visual_feature_map_size
 
 __all__ = [
     "Alignment",
     "BiLevelCrossModalFusion",
-    "ConvBlock",
+    "ConvNormAct",
     "DAPPose",
     "DeepTemporalAlignment",
     "GnssEncoder",

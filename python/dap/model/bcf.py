@@ -39,21 +39,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from .gnss import causal_mask, transformer_encoder_layer
-
-
-class MLP(nn.Module):
-    """fc1 -> ReLU -> Dropout -> fc2."""
-
-    def __init__(self, d_in: int, d_hidden: int, d_out: int, dropout: float) -> None:
-        super().__init__()
-        self.fc1 = nn.Linear(d_in, d_hidden)
-        self.act = nn.ReLU()
-        self.drop = nn.Dropout(dropout)
-        self.fc2 = nn.Linear(d_hidden, d_out)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.fc2(self.drop(self.act(self.fc1(x))))
+from .layers import MLP, attention, causal_mask, transformer_encoder_layer
 
 
 class BiLevelCrossModalFusion(nn.Module):
@@ -74,15 +60,15 @@ class BiLevelCrossModalFusion(nn.Module):
         self.self_i_g = transformer_encoder_layer(d, heads, ff, p)
         self.self_g = transformer_encoder_layer(d, heads, ff, p)
         # level 1
-        self.cross_vi = nn.MultiheadAttention(d, heads, dropout=p, batch_first=True)
+        self.cross_vi = attention(d, heads, p)
         self.mlp_vi = MLP(d, ff, d, p)
         self.norm_vi = nn.LayerNorm(d)
-        self.cross_gi = nn.MultiheadAttention(d, heads, dropout=p, batch_first=True)
+        self.cross_gi = attention(d, heads, p)
         self.mlp_gi = MLP(d, ff, d, p)
         self.norm_gi = nn.LayerNorm(d)
         # level 2
-        self.cross_giv = nn.MultiheadAttention(d, heads, dropout=p, batch_first=True)
-        self.cross_vig = nn.MultiheadAttention(d, heads, dropout=p, batch_first=True)
+        self.cross_giv = attention(d, heads, p)
+        self.cross_vig = attention(d, heads, p)
         self.mlp_fuse = MLP(2 * d, ff, self.fused_dim, p)
         self.norm_fuse = nn.LayerNorm(self.fused_dim)
         self.drop = nn.Dropout(p)

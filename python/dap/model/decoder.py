@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .visual import LEAKY_SLOPE
+from .layers import LEAKY_SLOPE
 
 POSE_DIM = 6
 

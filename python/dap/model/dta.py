@@ -41,6 +41,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .layers import transformer_decoder_layer
+
 MASK_VALUE = -1e9  # logit of an invalid candidate: exp() underflows to exactly 0
 COS_EPS = 1e-8
 ALIGN_MODES = ("gumbel", "softmax", "hard")
@@ -67,10 +69,7 @@ class DeepTemporalAlignment(nn.Module):
         self.tau = float(dcfg["tau"])
         self.target_proj = nn.Linear(target_dim, latent)
         self.ref_proj = nn.Linear(ref_dim, latent)
-        layer = nn.TransformerDecoderLayer(
-            latent, int(dcfg["heads"]), dim_feedforward=int(dcfg["ff_dim"]), dropout=float(dcfg["dropout"]),
-            activation="relu", layer_norm_eps=1e-5, batch_first=True, norm_first=False,
-        )
+        layer = transformer_decoder_layer(latent, int(dcfg["heads"]), int(dcfg["ff_dim"]), float(dcfg["dropout"]))
         self.decoder = nn.TransformerDecoder(layer, num_layers=int(dcfg["layers"]))
 
     def similarity(self, target: torch.Tensor, refs: torch.Tensor, valid: torch.Tensor | None) -> torch.Tensor:

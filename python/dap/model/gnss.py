@@ -20,36 +20,14 @@ Weight names: gnss.input_proj.*, gnss.encoder.layers.{l}.self_attn.in_proj_weigh
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import torch
 from torch import nn
 
+from .layers import causal_mask, sinusoidal_position_encoding, transformer_encoder_layer
+
 MAX_POSITIONS = 512  # longest sequence the buffer covers (windows have N = 10 pairs)
-
-
-def causal_mask(n: int, device: torch.device | None = None) -> torch.Tensor:
-    """(n, n) bool attention mask, True = may NOT attend: query k sees keys <= k only."""
-    return torch.ones(n, n, dtype=torch.bool, device=device).triu(diagonal=1)
-
-
-def sinusoidal_position_encoding(length: int, dim: int) -> torch.Tensor:
-    """(length, dim) Vaswani et al. sin/cos table (float32)."""
-    position = torch.arange(length, dtype=torch.float32).unsqueeze(1)
-    div_term = torch.exp(torch.arange(0, dim, 2, dtype=torch.float32) * (-math.log(10000.0) / dim))
-    pe = torch.zeros(length, dim, dtype=torch.float32)
-    pe[:, 0::2] = torch.sin(position * div_term)
-    pe[:, 1::2] = torch.cos(position * div_term)
-    return pe
-
-
-def transformer_encoder_layer(d_model: int, heads: int, ff_dim: int, dropout: float) -> nn.TransformerEncoderLayer:
-    """The one encoder-layer flavour used everywhere: batch_first, post-LN, ReLU, eps 1e-5."""
-    return nn.TransformerEncoderLayer(
-        d_model, heads, dim_feedforward=ff_dim, dropout=dropout, activation="relu",
-        layer_norm_eps=1e-5, batch_first=True, norm_first=False,
-    )
 
 
 class GnssEncoder(nn.Module):

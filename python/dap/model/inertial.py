@@ -17,21 +17,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from .visual import BN_EPS, LEAKY_SLOPE
-
-
-class Conv1dBlock(nn.Module):
-    """Conv1d(k3, p1, with bias, as in VIFT/Visual-Selective-VIO) -> BN1d -> LeakyReLU -> Dropout."""
-
-    def __init__(self, c_in: int, c_out: int, dropout: float) -> None:
-        super().__init__()
-        self.conv = nn.Conv1d(c_in, c_out, kernel_size=3, padding=1)
-        self.bn = nn.BatchNorm1d(c_out, eps=BN_EPS)
-        self.act = nn.LeakyReLU(LEAKY_SLOPE)
-        self.drop = nn.Dropout(dropout)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.drop(self.act(self.bn(self.conv(x))))
+from .layers import ConvNormAct
 
 
 class InertialEncoder(nn.Module):
@@ -45,7 +31,8 @@ class InertialEncoder(nn.Module):
         c_in = 6
         self.num_blocks = len(icfg["channels"])
         for i, c_out in enumerate(icfg["channels"], start=1):
-            self.add_module(f"block{i}", Conv1dBlock(c_in, int(c_out), float(icfg["dropout"])))
+            # Conv1d(k3, p1) keeps its bias, as in VIFT / Visual-Selective-VIO.
+            self.add_module(f"block{i}", ConvNormAct(c_in, int(c_out), 3, 1, float(icfg["dropout"]), dims=1, bias=True))
             c_in = int(c_out)
         self.flat_dim = c_in * self.window
         self.fc = nn.Linear(self.flat_dim, self.feature_dim)

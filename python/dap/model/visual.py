@@ -17,41 +17,8 @@ from typing import Any
 import torch
 from torch import nn
 
-# (name, kernel, stride) of the FlowNetS encoder; channel widths come from the config.
-VISUAL_LAYOUT: tuple[tuple[str, int, int], ...] = (
-    ("conv1", 7, 2),
-    ("conv2", 5, 2),
-    ("conv3", 5, 2),
-    ("conv3_1", 3, 1),
-    ("conv4", 3, 2),
-    ("conv4_1", 3, 1),
-    ("conv5", 3, 2),
-    ("conv5_1", 3, 1),
-    ("conv6", 3, 2),
-)
-
-BN_EPS = 1e-5  # nn.BatchNorm default; written down for the Rust side
-LEAKY_SLOPE = 0.1
-
-
-class ConvBlock(nn.Module):
-    """Conv2d (no bias: BN follows) -> BatchNorm2d -> LeakyReLU(0.1) -> Dropout."""
-
-    def __init__(self, c_in: int, c_out: int, kernel: int, stride: int, dropout: float) -> None:
-        super().__init__()
-        self.conv = nn.Conv2d(c_in, c_out, kernel, stride=stride, padding=(kernel - 1) // 2, bias=False)
-        self.bn = nn.BatchNorm2d(c_out, eps=BN_EPS)
-        self.act = nn.LeakyReLU(LEAKY_SLOPE)
-        self.drop = nn.Dropout(dropout)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.drop(self.act(self.bn(self.conv(x))))
-
-
-def conv_out_size(size: int, kernel: int, stride: int) -> int:
-    """Output length of a conv with padding (kernel - 1) // 2 (floor division, as PyTorch)."""
-    pad = (kernel - 1) // 2
-    return (size + 2 * pad - kernel) // stride + 1
+from ..config import VISUAL_LAYOUT
+from .layers import ConvNormAct, conv_out_size
 
 
 def visual_feature_map_size(height: int, width: int) -> tuple[int, int]:
@@ -75,7 +42,7 @@ class VisualEncoder(nn.Module):
         c_in = 6
         for (name, k, s), c_out in zip(VISUAL_LAYOUT, channels):
             # setattr keeps the FlowNetS names as direct children (visual.conv3_1...).
-            self.add_module(name, ConvBlock(c_in, c_out, k, s, float(vcfg["dropout"])))
+            self.add_module(name, ConvNormAct(c_in, c_out, k, s, float(vcfg["dropout"])))
             c_in = c_out
         fh, fw = visual_feature_map_size(self.image_height, self.image_width)
         self.flat_dim = c_in * fh * fw
