@@ -30,6 +30,8 @@ import os
 from pathlib import Path
 from typing import Any
 
+from .timing import index_of_shift
+
 CONFIG_NAMES = ("paper", "small", "tiny")
 
 # (key, type or tuple of types) per section; bool is checked before int because
@@ -210,4 +212,4 @@ def imu_window(cfg: dict[str, Any]) -> int:
 
 def zero_shift_index(cfg: dict[str, Any]) -> int:
     """Candidate index of shift 0 (used when use_dta is off)."""
-    return -cfg["offset_min"]
+    return index_of_shift(0, cfg["offset_min"])

@@ -24,7 +24,7 @@ from tqdm import tqdm
 from dap import geometry
 from dap.data.kitti import KittiSequence, load_sequence
 from dap.data.windows import WindowDataset
-IMU_RATE_HZ = 100.0  # DESIGN.md section 2: delays are counted in 10 ms IMU samples
+from dap.timing import IMU_RATE_HZ  # delays are counted in 10 ms IMU samples (docs/DESIGN.md section 2)
 
 from dap.metrics import kitti_errors, plot_trajectory, shift_accuracy, write_kitti_poses, write_tum_poses
 

@@ -46,9 +46,9 @@ from dap.data.imu_sim import ImuNoiseConfig, add_imu_noise, ideal_imu
 from dap.data.render import CameraIntrinsics, Renderer, WorldConfig, build_world
 from dap.data.trajectory import TrajectoryConfig, camera_poses_world, vehicle_trajectory
 from dap.geometry import poses_from_kitti_rows, poses_to_kitti_rows
+from dap.timing import IMU_PER_FRAME
 
 GENERATOR_VERSION = 1
-IMU_PER_FRAME = 10
 IMU_KEY = "imu_data_interp"
 DEFAULT_PROCEDURAL_SEQUENCES = ("00", "01", "02")
 

@@ -26,10 +26,10 @@ import cv2
 import numpy as np
 
 from dap import geometry
+from dap.timing import IMU_PER_FRAME  # 100 Hz IMU, 10 Hz camera (docs/DESIGN.md section 2)
 
 IMU_KEY = "imu_data_interp"
 IMU_CHANNELS = ("ax", "ay", "az", "wx", "wy", "wz")
-IMU_PER_FRAME = 10  # 100 Hz IMU, 10 Hz camera (DESIGN.md section 2)
 
 
 class KittiFormatError(ValueError):

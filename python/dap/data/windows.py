@@ -30,6 +30,7 @@ from torch.utils.data import Dataset
 
 from dap import geometry
 from dap.data.kitti import KittiSequence, gnss_enu, load_image, load_sequence
+from dap.timing import IMU_PER_FRAME, index_of_shift, shift_of_index
 
 FrameRange = tuple[int, int | None]
 EDGE_POLICIES = ("mask",)
@@ -143,7 +144,7 @@ class WindowDataset(Dataset):
         root: Path | str | None = None,
         names: Sequence[str] | None = None,
         seq_len: int = 11,
-        imu_per_frame: int = 10,
+        imu_per_frame: int = IMU_PER_FRAME,
         offset_min: int = -25,
         offset_max: int = 25,
         height: int = 64,
@@ -218,7 +219,7 @@ class WindowDataset(Dataset):
     @property
     def shifts(self) -> np.ndarray:
         """Candidate shifts j; candidate index i stands for j = offset_min + i."""
-        return np.arange(self.offset_min, self.offset_max + 1, dtype=np.int64)
+        return shift_of_index(np.arange(self.offset_max - self.offset_min + 1, dtype=np.int64), self.offset_min)
 
     def _segment(self, seq: KittiSequence, frame_range: FrameRange | None) -> _Segment:
         if seq.imu is None:
@@ -312,7 +313,7 @@ class WindowDataset(Dataset):
             "rel_euler": torch.from_numpy(seg.rel_euler[pairs].copy()),
             "rel_trans": torch.from_numpy(seg.rel_trans[pairs].copy()),
             "rel_rot": torch.from_numpy(seg.rel_rot[pairs].copy()),
-            "shift_index": torch.full((self.seq_len - 1,), d - self.offset_min, dtype=torch.int64),
+            "shift_index": torch.full((self.seq_len - 1,), index_of_shift(d, self.offset_min), dtype=torch.int64),
             "delay": torch.tensor(d, dtype=torch.int64),
             "frame_index": torch.tensor(f, dtype=torch.int64),
             "sequence": seg.seq.name,
