@@ -68,7 +68,7 @@ def test_weights_round_trip(tiny_export: Path) -> None:
 
 
 def test_weights_header_is_standard_and_aligned(tiny_export: Path) -> None:
-    """The raw layout DESIGN.md 6 promises: u64 LE length, JSON, data offsets aligned."""
+    """The raw layout docs/DESIGN.md section 6 promises: u64 LE length, JSON, data offsets aligned."""
     raw = (tiny_export / "model.safetensors").read_bytes()
     n = int.from_bytes(raw[:8], "little")
     assert n % 8 == 0

@@ -60,7 +60,7 @@ _SECTIONS: dict[str, dict[str, Any]] = {
     "train": {"lr": _NUM, "epochs": int, "batch_size": int, "weight_decay": _NUM,
               "restart_period": int},
 }
-# The FlowNetS encoder (DESIGN.md section 3): (name, kernel, stride) of its nine convs;
+# The FlowNetS encoder (docs/DESIGN.md section 3): (name, kernel, stride) of its nine convs;
 # visual.channels gives their output widths. Here, at the bottom of the package, because
 # the config is validated against it; dap.model.visual builds from it.
 VISUAL_LAYOUT: tuple[tuple[str, int, int], ...] = (

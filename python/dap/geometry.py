@@ -1,4 +1,4 @@
-"""Pose maths shared by data, losses, evaluation and export (DESIGN.md sections 2, 3, 5).
+"""Pose maths shared by data, losses, evaluation and export (docs/DESIGN.md sections 2, 3, 5).
 
 Conventions
 - Euler angles: R = Rz(rz) @ Ry(ry) @ Rx(rx); inverse rx = atan2(R21, R22),

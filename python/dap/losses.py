@@ -1,4 +1,4 @@
-"""Training losses of DAP-Pose (DESIGN.md section 4).
+"""Training losses of DAP-Pose (docs/DESIGN.md section 4).
 
     L_total = L_trans + lambda1 * L_rot + lambda2 * L_align
     L_trans = mean |dp - dp_gt|                                 (L1)
@@ -39,7 +39,7 @@ import torch.nn.functional as F
 
 from dap import geometry
 
-# Defaults for the `loss` section of a config. DESIGN.md fixes tau = 1/4 and
+# Defaults for the `loss` section of a config. docs/DESIGN.md fixes tau = 1/4 and
 # lambda = 0.01 (the RPMG paper / VIFT values). The DAP-Pose paper's lambda1, lambda2,
 # alpha and margin are not known to us: lambda1 = 100 is VIFT's angle weight for its RPMG
 # rotation loss (RPMGPoseLoss, angle_weight=100), the others are our choices.

@@ -1,4 +1,4 @@
-"""Trajectory metrics (DESIGN.md section 7), pose files and plots.
+"""Trajectory metrics (docs/DESIGN.md section 7), pose files and plots.
 
 KITTI odometry devkit (devkit_odometry, cpp/evaluate_odometry.cpp), reproduced function by
 function:

@@ -47,7 +47,7 @@ DEFAULT_TRAIN = ["00", "01", "02", "03"]
 DEFAULT_TEST = ["04", "05"]
 DEFAULT_FRAMES = 400
 
-# The KITTI odometry protocol (DESIGN.md section 5).
+# The KITTI odometry protocol (docs/DESIGN.md section 5).
 KITTI_TRAIN = ["00", "01", "02", "04", "06", "08", "09"]
 KITTI_TEST = ["05", "07", "10"]
 

@@ -1,6 +1,6 @@
 """Synthetic and semi-real sensor data sets in the KITTI layout: `python -m dap.data.generate`.
 
-Writes, per sequence XX (DESIGN.md section 5):
+Writes, per sequence XX (docs/DESIGN.md section 5):
 
     sequences/XX/image_2/%06d.png   RGB 8-bit PNG, one per frame
     sequences/XX/times.txt          seconds, one per image (~10 Hz)

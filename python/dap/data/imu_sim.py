@@ -1,6 +1,6 @@
 """IMU simulation from a continuous vehicle trajectory, and a strapdown integrator.
 
-Output channels follow DESIGN.md section 2: ax ay az (m/s^2, gravity included) wx wy wz
+Output channels follow docs/DESIGN.md section 2: ax ay az (m/s^2, gravity included) wx wy wz
 (rad/s) in the IMU body frame x forward, y left, z up. The accelerometer measures the
 specific force f = R_nav_body^T (a_nav - g_nav) with g_nav = (0, 0, -GRAVITY), so a level
 IMU at rest reads (0, 0, +GRAVITY, 0, 0, 0).

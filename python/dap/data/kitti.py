@@ -1,4 +1,4 @@
-"""KITTI-layout loader (DESIGN.md section 5).
+"""KITTI-layout loader (docs/DESIGN.md section 5).
 
 Layout under a data root::
 

@@ -15,7 +15,7 @@ of the sequence clock (times.txt), so recordings look like real ROS time
 (2020-09-13T12:26:40Z + t). Frame k (image and GNSS fix) is at t_k; IMU sample 10k + r
 (r = 0..9) is at t_k + r (t_(k+1) - t_k) / 10, the last sample (10 (F-1)) at t_(F-1); with
 --imu-delay d every IMU stamp is shifted by round(d * 1e9) ns (d > 0: the IMU stream is
-stamped late, DESIGN.md section 2). The MCAP log time and publish time equal the header
+stamped late, docs/DESIGN.md section 2). The MCAP log time and publish time equal the header
 stamp. Messages are written in log-time order; at equal stamps IMU first, then GNSS, then
 the image (the order `dap_runtime::input::kitti_dir` yields too).
 

@@ -4,7 +4,7 @@ One item is a window of S = seq_len frames starting at frame f: the S images, N 
 frame pairs of ground truth and GNSS, and for every pair the J = offset_max - offset_min + 1
 candidate IMU windows that Deep Temporal Alignment chooses from.
 
-Delay model (DESIGN.md section 2): the IMU really measured samples 0..L-1; under a delay
+Delay model (docs/DESIGN.md section 2): the IMU really measured samples 0..L-1; under a delay
 of d samples they carry stamps d..L-1+d. Candidate j of pair k covers stamps
 10(f+k)+j .. 10(f+k)+10+j, i.e. true samples 10(f+k)+j-d .. 10(f+k)+10+j-d. It is valid when
 all of those lie in 0..L-1; otherwise the sample index is clamped to that range (the nearest
@@ -49,7 +49,7 @@ def window_starts(
 
 
 def eval_window_starts(num_frames: int, seq_len: int = 11) -> np.ndarray:
-    """Evaluation protocol (DESIGN.md section 7): stride 1 over the whole sequence.
+    """Evaluation protocol (docs/DESIGN.md section 7): stride 1 over the whole sequence.
 
     The first window contributes its N poses, every later one its last pose, so these
     starts cover every frame pair of the sequence exactly once.

@@ -1,4 +1,4 @@
-"""DAP-Pose model: one paper module per file (DESIGN.md section 3).
+"""DAP-Pose model: one paper module per file (docs/DESIGN.md section 3).
 
     visual.VisualEncoder            FlowNetS convs over stacked frame pairs
     inertial.InertialEncoder        1-D CNN over IMU windows

@@ -1,4 +1,4 @@
-"""Bi-level Cross-modal Fusion (BCF), DESIGN.md 3.
+"""Bi-level Cross-modal Fusion (BCF), docs/DESIGN.md section 3.
 
 Inputs over the N pairs of a window: F_V (visual), F_Iv (inertial aligned by dta_v),
 F_Ig (inertial aligned by dta_g), F_G (GNSS). All attention is causal over the pair axis
@@ -14,7 +14,7 @@ F_Ig (inertial aligned by dta_g), F_G (GNSS). All attention is causal over the p
     F_VIG = F_VI + cross_vig(Q = F_VI, KV = F_GI)
     F_fuse = norm_fuse(mlp_fuse([F_GIV, F_VIG]))   -> fused_dim
 
-A fusion block is DESIGN's LN(MLP(CrossAttn(Q, KV))) with the residual connections of a
+A fusion block is docs/DESIGN.md's LN(MLP(CrossAttn(Q, KV))) with the residual connections of a
 standard transformer block, so the query modality survives the cross-attention:
 
     h   = Q + drop(cross(Q, KV, KV, causal))

@@ -1,4 +1,4 @@
-"""Pose decoder: a lightweight causal 1-D CNN over the pair sequence (DESIGN.md 3).
+"""Pose decoder: a lightweight causal 1-D CNN over the pair sequence (docs/DESIGN.md section 3).
 
 (B, N, fused_dim) -> (B, N, 6) = (rx, ry, rz, tx, ty, tz) per pair (Euler angles in
 radians, R = Rz Ry Rx; translation in metres, camera frame).

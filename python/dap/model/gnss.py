@@ -1,4 +1,4 @@
-"""GNSS encoder: per-pair GNSS displacements -> causal transformer features (DESIGN.md 3).
+"""GNSS encoder: per-pair GNSS displacements -> causal transformer features (docs/DESIGN.md section 3).
 
 Input (B, N, 4): (dx, dy, dz, norm) of consecutive GNSS positions in ENU metres (about a
 metre per pair at driving speed, so no input scaling). An outage pair is all zeros (see

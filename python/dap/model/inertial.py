@@ -1,4 +1,4 @@
-"""Inertial encoder: 1-D CNN over one IMU window of R + 1 = 11 samples (DESIGN.md 3).
+"""Inertial encoder: 1-D CNN over one IMU window of R + 1 = 11 samples (docs/DESIGN.md section 3).
 
 Input (..., L, 6) with L = imu_per_frame + 1 samples of (ax ay az wx wy wz), any number
 of leading dims: DAP-Pose encodes all candidate windows of all pairs at once,

@@ -1,4 +1,4 @@
-"""Visual encoder: FlowNetS-style convolutions over two stacked frames (DESIGN.md 3).
+"""Visual encoder: FlowNetS-style convolutions over two stacked frames (docs/DESIGN.md section 3).
 
 Input (B*, 6, H, W): frames k and k+1 stacked on channels, pixels in [0, 1]; the
 encoder subtracts 0.5 itself so every caller (trainer, ONNX, Rust) feeds to_tensor()
