@@ -108,6 +108,10 @@ def test_load_exported_rejects_other_files(tiny_export: Path, tmp_path: Path) ->
     W.write_safetensors(tmp_path / "v2.safetensors", tensors, {**meta, "version": "2"})
     with pytest.raises(E.ExportError, match="unsupported dap-pose version"):
         E.load_exported(tmp_path / "v2.safetensors")
+    raw = (tiny_export / "model.safetensors").read_bytes()
+    (tmp_path / "truncated.safetensors").write_bytes(raw[: len(raw) // 2])
+    with pytest.raises(E.ExportError, match="truncated.safetensors: cannot be read as safetensors"):
+        E.load_exported(tmp_path / "truncated.safetensors")
     del tensors["decoder.head.bias"]
     W.write_safetensors(tmp_path / "cut.safetensors", tensors, meta)
     with pytest.raises(E.ExportError, match="decoder.head.bias"):

@@ -52,7 +52,7 @@ class OnnxMismatchError(ExportError):
     """onnxruntime disagrees with PyTorch beyond the tolerance."""
 
 
-# Errors of the steps export drives: each message is one line and names the file.
+# Errors of the steps export drives that the user can act on; main prints them as `error: ...`.
 USER_ERRORS = (ExportError, CheckpointError, GoldenError, WeightsError)
 
 
@@ -78,7 +78,6 @@ def load_exported(path: str | Path) -> tuple[DAPPose, dict[str, Any]]:
     except RuntimeError as exc:
         raise ExportError(f"{path}: weights do not match the stored config: {exc}") from exc
     return model.eval(), cfg
-
 
 
 # ----------------------------------------------------------------------------- ONNX
@@ -202,7 +201,6 @@ def check_onnx(model: DAPPose, path: str | Path, batch: int = ONNX_CHECK_BATCH, 
         raise OnnxMismatchError(f"{path}: onnxruntime pose differs from PyTorch by {diff:.3g} (max abs) "
                                 f"at batch {batch}, above the tolerance {tolerance:g}")
     return result
-
 
 
 # ----------------------------------------------------------------------------- driver

@@ -46,7 +46,6 @@ GOLDEN_HOOKS = (
 )
 
 
-
 class GoldenError(ValueError):
     """No usable golden input draw, or a bad golden request."""
 
@@ -81,7 +80,6 @@ def random_model(cfg: dict[str, Any], seed: int) -> DAPPose:
     model = DAPPose(cfg)
     randomize_normalization(model, torch.Generator().manual_seed(seed))
     return model.eval()
-
 
 
 # ----------------------------------------------------------------------------- inputs
@@ -217,7 +215,6 @@ def draw_inputs(model: DAPPose, batch: int, seed: int, min_margin: float = DEFAU
         return fallback
     raise GoldenError(f"no input draw in {MAX_INPUT_DRAWS} met the DTA argmax margin {min_margin}; "
                       "lower the margin or change the seed")
-
 
 
 # ----------------------------------------------------------------------------- golden tensors

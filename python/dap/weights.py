@@ -75,12 +75,16 @@ def write_safetensors(path: str | Path, tensors: dict[str, torch.Tensor], metada
 
 
 def read_safetensors(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
-    """(tensors, metadata) of a safetensors file."""
-    from safetensors import safe_open
+    """(tensors, metadata) of a safetensors file; WeightsError naming the file if it is not one."""
+    from safetensors import SafetensorError, safe_open
 
-    with safe_open(str(path), framework="pt") as f:
-        metadata = dict(f.metadata() or {})
-        tensors = {name: f.get_tensor(name) for name in f.keys()}
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            metadata = dict(f.metadata() or {})
+            tensors = {name: f.get_tensor(name) for name in f.keys()}
+    except (SafetensorError, OSError) as exc:
+        reason = " ".join(str(exc).split()) or type(exc).__name__
+        raise WeightsError(f"{path}: cannot be read as safetensors ({reason})") from exc
     return tensors, metadata
 
 
@@ -121,7 +125,6 @@ def check_format(path: Path, metadata: dict[str, str], expected: str) -> None:
     version = metadata.get("version", "")
     if version.split(".")[0] != FORMAT_VERSION:
         raise WeightsError(f"{path}: unsupported {expected} version {version!r} (this code reads {FORMAT_VERSION}.x)")
-
 
 
 def read_weights(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, Any], dict[str, str]]:
