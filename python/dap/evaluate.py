@@ -22,11 +22,29 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from dap import geometry
+from dap.baselines import BASELINE_LABELS, baseline_relative_poses
 from dap.data.kitti import KittiSequence, load_sequence
 from dap.data.windows import WindowDataset
 IMU_RATE_HZ = 100.0  # DESIGN.md section 2: delays are counted in 10 ms IMU samples
 
 from dap.metrics import kitti_errors, plot_trajectory, shift_accuracy, write_kitti_poses, write_tum_poses
+
+
+def _shifts_in_samples(parts: list[np.ndarray], cfg: dict[str, Any], pairs: int) -> np.ndarray:
+    """Per-window (W, N) candidate indices -> (F-1,) shifts in samples (NaN if no branch)."""
+    if not parts:
+        return np.full(pairs, np.nan)
+    windows = np.concatenate(parts)
+    return np.concatenate([windows[0], windows[1:, -1]]).astype(np.float64) + cfg["offset_min"]
+
+
+def _finish(seq: KittiSequence, relative: np.ndarray, shifts: dict[str, np.ndarray], delay: int) -> dict[str, np.ndarray]:
+    result: dict[str, np.ndarray] = {"relative": relative, **shifts}
+    result["true_shift"] = np.full(len(relative), float(delay))
+    rel_poses = geometry.euler_trans_to_pose(relative[:, :3], relative[:, 3:])
+    result["poses"] = geometry.compose_poses(rel_poses, start=seq.poses[0])
+    assert len(relative) == len(seq.poses) - 1
+    return result
 
 
 @torch.inference_mode()
@@ -35,48 +53,104 @@ def predict_sequence(
     seq: KittiSequence,
     cfg: dict[str, Any],
     delay: int = 0,
-    batch_size: int = 16,
+    batch_size: int = 64,
     device: str = "cpu",
     progress: bool = True,
 ) -> dict[str, np.ndarray]:
-    """Run the sliding-window protocol; return per-pair relative poses and shift estimates.
+    """The sliding-window protocol, encoding every frame pair and its IMU candidates once.
+
+    A pair's visual feature and its candidates' inertial features are the same in each of
+    the N windows that hold it (as in the Rust stream engine), so they are computed once
+    per sequence and delay and gathered per window; the GNSS encoder, DTA, BCF, decoder
+    and prior then run per window. Same outputs as `predict_sequence_windowed` (tested).
 
     Returns `relative` (F-1, 6) network outputs, `shift_v`/`shift_g` (F-1,) estimated shifts
     in samples (NaN where the branch has none), `true_shift` (F-1,), `poses` (F, 4, 4).
     """
     model.eval()
-    dataset = WindowDataset.from_config([seq], cfg, stride=1, delay=delay)
-    loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=0)
-    n_pairs = cfg["seq_len"] - 1
+    dataset = WindowDataset.from_config([seq], cfg, stride=1, delay=delay, cache_images=False)
+    n = cfg["seq_len"] - 1
+    pairs = seq.num_frames - 1
+    windows = pairs - n + 1
+    if windows < 1:
+        raise ValueError(f"sequence {seq.name} has {seq.num_frames} frames, fewer than a window of {n + 1}")
+    segment = dataset.segments[0]
+    bar = tqdm(total=pairs + windows, desc=f"eval {seq.name}", disable=not progress, leave=False)
+
+    # Visual features of every pair, a chunk of frames at a time (bounded memory).
+    f_v = []
+    cache = dataset._caches[0]
+    for first in range(0, pairs, batch_size):
+        frames = np.arange(first, min(first + batch_size, pairs) + 1)
+        images = torch.from_numpy(cache.get(frames).transpose(0, 3, 1, 2).astype(np.float32) / 255.0)
+        stacked = torch.cat([images[:-1], images[1:]], dim=1)[None].to(device)  # (1, P_chunk, 6, H, W)
+        f_v.append(model.encode_visual_pairs(stacked)[0])
+        bar.update(len(frames) - 1)
+    f_v_all = torch.cat(f_v)  # (P, D_V)
+
+    imu_np, valid_np = dataset.pair_candidates(0, delay)
+    imu_all = torch.from_numpy(imu_np).to(device)  # (P, J, L, 6)
+    valid_all = torch.from_numpy(valid_np).to(device)
+    if not model.use_dta:
+        imu_all = imu_all[:, model.zero_index:model.zero_index + 1]
+    f_i_all = torch.cat([model.encode_inertial(imu_all[i:i + 256][None])[0] for i in range(0, pairs, 256)])
+    gnss_all = torch.from_numpy(segment.gnss).to(device)
+    dt_all = torch.from_numpy(segment.pair_dt).to(device)
+    rotvecs_all = model.prior_rotvecs(imu_all[None], dt_all[None]) if model.prior.enabled else None
+
     outputs: list[np.ndarray] = []
-    shifts: dict[str, list[np.ndarray]] = {"shift_v": [], "shift_g": []}
-    for batch in tqdm(loader, desc=f"eval {seq.name}", disable=not progress, leave=False):
-        out = model(
-            batch["images"].to(device),
-            batch["imu"].to(device),
-            batch["gnss"].to(device),
-            imu_valid=batch["imu_valid"].to(device),
-        )
-        outputs.append(out["pose"].float().cpu().numpy())
-        for key in shifts:
-            if key in out and out[key] is not None:
-                shifts[key].append(out[key].cpu().numpy())
+    shift_parts: dict[str, list[np.ndarray]] = {"shift_v": [], "shift_g": []}
+    for first in range(0, windows, batch_size):
+        starts = torch.arange(first, min(first + batch_size, windows), device=device)
+        idx = starts[:, None] + torch.arange(n, device=device)[None]  # (B, N) pair indices
+        f_v_w, f_i_w = f_v_all[idx], f_i_all[idx]
+        gnss_w = gnss_all[idx]
+        f_g = model.encode_gnss(gnss_w) if model.has_gnss else None
+        al = model.align(f_v_w, f_i_w, f_g, valid_all[idx] if model.use_dta else None)
+        pose = model.decode(model.fuse(f_v_w, al["align_v"], al["align_g"], f_g))
+        if model.prior.enabled:
+            rotvecs = None if rotvecs_all is None else rotvecs_all[0][idx]
+            pose = pose + model.prior_from_rotvecs(rotvecs, al.get("weights_v"), gnss_w)
+        outputs.append(pose.float().cpu().numpy())
+        for key in shift_parts:
+            if key in al:
+                shift_parts[key].append(al[key].cpu().numpy())
+        bar.update(len(starts))
+    bar.close()
     pose_windows = np.concatenate(outputs)  # (W, N, 6)
     # First window: all N pairs; every later window: only its newest pair.
     relative = np.concatenate([pose_windows[0], pose_windows[1:, -1]])
-    result: dict[str, np.ndarray] = {"relative": relative}
-    for key, parts in shifts.items():
-        if parts:
-            windows = np.concatenate(parts)
-            idx = np.concatenate([windows[0], windows[1:, -1]]).astype(np.float64)
-            result[key] = idx + cfg["offset_min"]
-        else:
-            result[key] = np.full(len(relative), np.nan)
-    result["true_shift"] = np.full(len(relative), float(delay))
-    rel_poses = geometry.euler_trans_to_pose(relative[:, :3], relative[:, 3:])
-    result["poses"] = geometry.compose_poses(rel_poses, start=seq.poses[0])
-    assert len(relative) == len(seq.poses) - 1 == (len(pose_windows) + n_pairs - 1)
-    return result
+    shifts = {key: _shifts_in_samples(parts, cfg, pairs) for key, parts in shift_parts.items()}
+    return _finish(seq, relative, shifts, delay)
+
+
+@torch.inference_mode()
+def predict_sequence_windowed(
+    model: torch.nn.Module,
+    seq: KittiSequence,
+    cfg: dict[str, Any],
+    delay: int = 0,
+    batch_size: int = 16,
+    device: str = "cpu",
+) -> dict[str, np.ndarray]:
+    """Reference for `predict_sequence`: the same protocol, every window run from its raw
+    inputs through the whole model (slow: each pair is encoded N times)."""
+    model.eval()
+    dataset = WindowDataset.from_config([seq], cfg, stride=1, delay=delay)
+    loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=0)
+    outputs: list[np.ndarray] = []
+    shift_parts: dict[str, list[np.ndarray]] = {"shift_v": [], "shift_g": []}
+    for batch in loader:
+        out = model(batch["images"].to(device), batch["imu"].to(device), batch["gnss"].to(device),
+                    imu_valid=batch["imu_valid"].to(device), pair_dt=batch["pair_dt"].to(device))
+        outputs.append(out["pose"].float().cpu().numpy())
+        for key in shift_parts:
+            if key in out:
+                shift_parts[key].append(out[key].cpu().numpy())
+    pose_windows = np.concatenate(outputs)
+    relative = np.concatenate([pose_windows[0], pose_windows[1:, -1]])
+    shifts = {key: _shifts_in_samples(parts, cfg, len(relative)) for key, parts in shift_parts.items()}
+    return _finish(seq, relative, shifts, delay)
 
 
 def evaluate_sequences(
@@ -157,6 +231,25 @@ def add_baselines(
     summary["untrained"] = evaluate_sequences(untrained, test_seqs, cfg, delay=summary["delay_samples"],
                                               device=device, progress=False)
     summary["constant_velocity"] = constant_velocity_errors(test_seqs, mean_motion(train_seqs))
+    summary.update(learning_free_errors(test_seqs, cfg, summary["delay_samples"]))
+
+
+def learning_free_errors(sequences: list[KittiSequence], cfg: dict[str, Any], delay: int) -> dict[str, Any]:
+    """KITTI metrics of the learning-free baselines (dap.baselines) at the same delay."""
+    rows: dict[str, dict[str, dict[str, float]]] = {}
+    for seq in sequences:
+        for name, rel in baseline_relative_poses(seq, cfg, delay).items():
+            err = kitti_errors(seq.poses, geometry.compose_poses(rel, start=seq.poses[0]))
+            rows.setdefault(name, {})[seq.name] = {"t_rel": float(err["t_rel"]), "r_rel": float(err["r_rel"])}
+    return {
+        name: {
+            "label": BASELINE_LABELS[name],
+            "sequences": per_seq,
+            "mean_t_rel": float(np.nanmean([r["t_rel"] for r in per_seq.values()])),
+            "mean_r_rel": float(np.nanmean([r["r_rel"] for r in per_seq.values()])),
+        }
+        for name, per_seq in rows.items()
+    }
 
 
 def format_summary(summary: dict[str, Any]) -> str:
@@ -171,6 +264,12 @@ def format_summary(summary: dict[str, Any]) -> str:
         if key in summary:
             b = summary[key]
             lines.append(f"  {label + ':':28s} t_rel {b['mean_t_rel']:7.3f} %  r_rel {b['mean_r_rel']:7.3f} deg/100m")
+    for key in BASELINE_LABELS:
+        if key in summary:
+            b = summary[key]
+            per = "  ".join(f"{name} {r['t_rel']:.2f}/{r['r_rel']:.2f}" for name, r in b["sequences"].items())
+            lines.append(f"  {b['label']}:")
+            lines.append(f"  {'':28s} t_rel {b['mean_t_rel']:7.3f} %  r_rel {b['mean_r_rel']:7.3f} deg/100m  ({per})")
     return "\n".join(lines)
 
 
@@ -186,7 +285,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--imu-delay", nargs="+", type=float, default=[0.0], help="IMU delays in seconds, e.g. 0 0.1 0.2")
     parser.add_argument("--out", type=Path, default=None, help="output folder (default: next to the checkpoint)")
     parser.add_argument("--baselines", action="store_true",
-                        help="also score an untrained model and the constant-velocity baseline (mean training motion)")
+                        help="also score an untrained model, the constant-velocity baseline (mean training motion) "
+                             "and the learning-free gyro / gyro + GNSS fusion at every delay")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)

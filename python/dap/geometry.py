@@ -155,3 +155,68 @@ def gnss_to_enu(lat_lon_alt: np.ndarray) -> np.ndarray:
     mx, my = latlon_to_mercator(lla[:, 0], lla[:, 1], scale)
     enu = np.stack([mx, my, lla[:, 2]], -1)
     return enu - enu[0]
+
+
+# --------------------------------------------------------------------------------------
+# Gyro integration (the learning-free rotation of a pair; the model's rotation prior)
+# --------------------------------------------------------------------------------------
+
+SMALL_ANGLE = 1e-6  # below this |phi| (rad) exp() uses its Taylor series (no 0/0)
+
+
+def so3_exp(phi: Any) -> Any:
+    """(..., 3) rotation vectors -> (..., 3, 3) matrices (Rodrigues), numpy or torch."""
+    xp = _backend(phi)
+    theta2 = (phi * phi).sum(-1)
+    theta = xp.sqrt(theta2)
+    small = theta < SMALL_ANGLE
+    safe = xp.where(small, xp.ones_like(theta), theta)
+    a = xp.where(small, 1.0 - theta2 / 6.0, xp.sin(safe) / safe)
+    b = xp.where(small, 0.5 - theta2 / 24.0, (1.0 - xp.cos(safe)) / (safe * safe))
+    zero = xp.zeros_like(phi[..., 0])
+    x, y, z = phi[..., 0], phi[..., 1], phi[..., 2]
+    k = xp.stack([xp.stack([zero, -z, y], -1), xp.stack([z, zero, -x], -1), xp.stack([-y, x, zero], -1)], -2)
+    eye = xp.eye(3, dtype=phi.dtype) if xp is np else xp.eye(3, dtype=phi.dtype, device=phi.device)
+    return eye + a[..., None, None] * k + b[..., None, None] * (k @ k)
+
+
+def so3_log(rot: Any) -> Any:
+    """(..., 3, 3) rotation matrices -> (..., 3) rotation vectors (angles below pi)."""
+    xp = _backend(rot)
+    trace = rot[..., 0, 0] + rot[..., 1, 1] + rot[..., 2, 2]
+    cos = xp.clip(0.5 * (trace - 1.0), -1.0, 1.0) if xp is np else xp.clamp(0.5 * (trace - 1.0), -1.0, 1.0)
+    theta = xp.arccos(cos) if xp is np else xp.acos(cos)
+    vee = xp.stack([rot[..., 2, 1] - rot[..., 1, 2], rot[..., 0, 2] - rot[..., 2, 0], rot[..., 1, 0] - rot[..., 0, 1]], -1)
+    small = theta < SMALL_ANGLE
+    sin = xp.sin(theta)
+    scale = xp.where(small, 0.5 + theta * theta / 12.0, theta / (2.0 * xp.where(small, xp.ones_like(sin), sin)))
+    return scale[..., None] * vee
+
+
+def integrate_gyro(imu: Any, pair_dt: Any, rot_cam_imu: Any = None) -> Any:
+    """Relative camera rotation of each IMU window by integrating its gyro.
+
+    imu (..., L, 6) samples (ax ay az wx wy wz) on the frame grid: L - 1 intervals span one
+    frame interval `pair_dt` (...,) seconds, so each interval lasts pair_dt / (L - 1). KITTI's
+    camera clock runs at ~10.36 Hz, so assuming 10 ms per sample underestimates every
+    rotation by ~3.6 %. Midpoint rule per interval, R = exp(phi_1) ... exp(phi_{L-1}) in the
+    IMU frame, returned in the camera frame: R_cam = C R C^T with C = rot_cam_imu
+    (default R_CAM_IMU). Computed in float64 (the Rust runtime does the same).
+    Returns (..., 3, 3) float64.
+    """
+    xp = _backend(imu)
+    if xp is np:
+        imu = np.asarray(imu, dtype=np.float64)
+        dt = np.asarray(pair_dt, dtype=np.float64)
+        c = np.asarray(R_CAM_IMU if rot_cam_imu is None else rot_cam_imu, dtype=np.float64)
+    else:
+        imu = imu.to(xp.float64)
+        dt = xp.as_tensor(pair_dt, dtype=xp.float64, device=imu.device)
+        c = xp.as_tensor(R_CAM_IMU if rot_cam_imu is None else rot_cam_imu, dtype=xp.float64, device=imu.device)
+    intervals = imu.shape[-2] - 1
+    omega = 0.5 * (imu[..., :-1, 3:6] + imu[..., 1:, 3:6])  # (..., L-1, 3) midpoint rates
+    steps = so3_exp(omega * (dt / intervals)[..., None, None])  # (..., L-1, 3, 3)
+    rot = steps[..., 0, :, :]
+    for i in range(1, intervals):
+        rot = rot @ steps[..., i, :, :]
+    return c @ rot @ xp.swapaxes(c, -1, -2) if xp is np else c @ rot @ c.transpose(-1, -2)

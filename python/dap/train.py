@@ -34,7 +34,7 @@ from tqdm import tqdm
 
 from dap.config import load_config
 from dap.data.kitti import KittiSequence, load_sequence
-from dap.data.windows import WindowDataset, split_frame_range
+from dap.data.windows import WindowDataset, imu_channel_statistics, split_frame_range
 from dap.losses import total_loss
 from dap.model import DAPPose, count_parameters
 
@@ -163,7 +163,7 @@ def to_device(batch: dict[str, Any], device: str) -> dict[str, Any]:
 
 
 def forward_loss(model: torch.nn.Module, batch: dict[str, Any], cfg: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
-    out = model(batch["images"], batch["imu"], batch["gnss"], imu_valid=batch["imu_valid"])
+    out = model(batch["images"], batch["imu"], batch["gnss"], imu_valid=batch["imu_valid"], pair_dt=batch.get("pair_dt"))
     loss, parts = total_loss(out, batch, cfg["loss"])
     return loss, {k: float(v) for k, v in parts.items()}
 
@@ -321,6 +321,10 @@ def main(argv: list[str] | None = None) -> int:
         (run_dir / "run.json").write_text(json.dumps(run_info, indent=2))
 
     model = DAPPose(cfg).to(device)
+    if model.inertial.normalize and resume_state is None:
+        mean, std = imu_channel_statistics(train_seqs, {n: r[0] for n, r in ranges.items()})
+        model.inertial.set_statistics(torch.from_numpy(mean), torch.from_numpy(std))
+        run_info["imu_statistics"] = {"mean": mean.tolist(), "std": std.tolist()}
     optimizer = torch.optim.AdamW(model.parameters(), lr=tcfg["lr"], weight_decay=tcfg.get("weight_decay", 0.01))
     scheduler = torch.optim.lr_scheduler.CosineAnnealingWarmRestarts(optimizer, T_0=tcfg["restart_period"])
     start_epoch, skip_batches, global_step, best_val = 0, 0, 0, math.inf

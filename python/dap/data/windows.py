@@ -82,6 +82,7 @@ class _Segment:
     rel_euler: np.ndarray  # (F-1, 3) float32
     rel_trans: np.ndarray  # (F-1, 3) float32
     rel_rot: np.ndarray  # (F-1, 3, 3) float32
+    pair_dt: np.ndarray  # (F-1,) float32 frame intervals (s) from times.txt
 
 
 def _gnss_pairs(seq: KittiSequence) -> tuple[np.ndarray, np.ndarray]:
@@ -250,6 +251,7 @@ class WindowDataset(Dataset):
             rel_euler=geometry.matrix_to_euler(rel[:, :3, :3]).astype(np.float32),
             rel_trans=rel[:, :3, 3].astype(np.float32),
             rel_rot=rel[:, :3, :3].astype(np.float32),
+            pair_dt=np.diff(seq.times).astype(np.float32),
         )
 
     def set_epoch(self, epoch: int) -> None:
@@ -292,6 +294,17 @@ class WindowDataset(Dataset):
         imu = seg.imu[np.clip(true, 0, last)]
         return imu.astype(np.float32), valid
 
+    def pair_candidates(self, segment: int, delay: int) -> tuple[np.ndarray, np.ndarray]:
+        """(P, J, R+1, 6) float32 candidate windows and (P, J) validity of every pair of a
+        segment (frames start..stop-1) under `delay`: pair p's candidates are the same in
+        every window that holds it, so a sequence needs them once (fast evaluation)."""
+        seg = self.segments[segment]
+        pairs = np.arange(seg.stop - 1 - seg.start)[:, None, None] * self.imu_per_frame
+        true = pairs + self.shifts[None, :, None] + np.arange(self.imu_per_frame + 1)[None, None, :] - delay
+        last = seg.imu.shape[0] - 1
+        valid = (true[..., 0] >= 0) & (true[..., -1] <= last)
+        return seg.imu[np.clip(true, 0, last)].astype(np.float32), valid
+
     def __getitem__(self, index: int) -> dict:
         s, f = self.locate(index)
         if index < 0:
@@ -312,11 +325,31 @@ class WindowDataset(Dataset):
             "rel_euler": torch.from_numpy(seg.rel_euler[pairs].copy()),
             "rel_trans": torch.from_numpy(seg.rel_trans[pairs].copy()),
             "rel_rot": torch.from_numpy(seg.rel_rot[pairs].copy()),
+            "pair_dt": torch.from_numpy(seg.pair_dt[pairs].copy()),
             "shift_index": torch.full((self.seq_len - 1,), d - self.offset_min, dtype=torch.int64),
             "delay": torch.tensor(d, dtype=torch.int64),
             "frame_index": torch.tensor(f, dtype=torch.int64),
             "sequence": seg.seq.name,
         }
+
+
+def imu_channel_statistics(
+    sequences: Sequence[KittiSequence], frame_range: Mapping[str, FrameRange] | None = None,
+    imu_per_frame: int = 10,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-channel mean and std (6,) float32 of the IMU samples of the given frame ranges
+    (the training split: validation frames never shape the input normalisation)."""
+    parts = []
+    for seq in sequences:
+        if seq.imu is None:
+            continue
+        start, stop = (0, None) if frame_range is None else frame_range[seq.name]
+        stop = seq.num_frames if stop is None else stop
+        parts.append(seq.imu[start * imu_per_frame:(stop - 1) * imu_per_frame + 1])
+    if not parts:
+        raise ValueError("no IMU samples to compute the normalisation statistics from")
+    samples = np.concatenate(parts).astype(np.float64)
+    return samples.mean(0).astype(np.float32), samples.std(0).astype(np.float32)
 
 
 def _resolve_sequences(

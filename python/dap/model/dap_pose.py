@@ -6,7 +6,10 @@
     dta_v(visual, inertial)  -> align_v (B, N, D_I), sim_v (B, N, J), shift_v (B, N)
     dta_g(gnss,   inertial)  -> align_g, sim_g, shift_g
     bcf(visual, align_v, align_g, gnss) -> fused (B, N, fused_dim)
-    decoder(fused) -> pose (B, N, 6) = (rx, ry, rz, tx, ty, tz)
+    decoder(fused) + prior(imu, pair_dt, DTA selection, gnss) -> pose (B, N, 6) = (rx, ry, rz, tx, ty, tz)
+
+The motion prior (motion_prior.py; config section "prior", absent = off) is the
+learning-free pose from the gyro and GNSS; with it on, the decoder learns a residual.
 
 Output dict (CONVENTIONS.md "Model outputs"): pose always; sim_v/sim_g raw cosine
 similarities and shift_v/shift_g argmax candidate indices (int64) when use_dta is on and
@@ -45,6 +48,7 @@ from .decoder import PoseDecoder
 from .dta import Alignment, DeepTemporalAlignment
 from .gnss import GnssEncoder
 from .inertial import InertialEncoder
+from .motion_prior import MotionPrior, candidate_rotvecs
 from .visual import VisualEncoder
 
 
@@ -71,6 +75,11 @@ class DAPPose(nn.Module):
                 self.dta_g = DeepTemporalAlignment(d_g, d_i, cfg)
         self.bcf = BiLevelCrossModalFusion(d_v, d_i, d_g, cfg)
         self.decoder = PoseDecoder(self.bcf.fused_dim, cfg)
+        self.prior = MotionPrior(cfg)
+        if self.prior.enabled:
+            # The decoder starts as a zero residual: the untrained model is the prior.
+            nn.init.zeros_(self.decoder.head.weight)
+            nn.init.zeros_(self.decoder.head.bias)
 
     @classmethod
     def from_config(cls, name_or_path: str) -> "DAPPose":
@@ -129,7 +138,7 @@ class DAPPose(nn.Module):
         if f_i.shape[2] != self.num_candidates:
             raise ValueError(f"inertial features have {f_i.shape[2]} candidates, expected {self.num_candidates}")
         av: Alignment = self.dta_v(f_v, f_i, imu_valid, mode)
-        out.update(align_v=av.aligned, sim_v=av.sim, shift_v=av.shift)
+        out.update(align_v=av.aligned, sim_v=av.sim, shift_v=av.shift, weights_v=av.weights)
         if self.has_gnss:
             assert f_g is not None
             ag: Alignment = self.dta_g(f_g, f_i, imu_valid, mode)
@@ -144,15 +153,38 @@ class DAPPose(nn.Module):
         return self.bcf(f_v, align_v, align_g, f_g if self.has_gnss else f_v)
 
     def decode(self, fused: torch.Tensor) -> torch.Tensor:
-        """(B, N, fused_dim) -> (B, N, 6)."""
+        """(B, N, fused_dim) -> (B, N, 6) (the residual when the prior is on)."""
         return self.decoder(fused)
+
+    def default_pair_dt(self, b: int, n: int, device: torch.device | str = "cpu") -> torch.Tensor:
+        """Nominal frame intervals (B, N): imu_per_frame samples of 10 ms."""
+        return torch.full((b, n), self.config["imu_per_frame"] * 0.01, dtype=torch.float32, device=device)
+
+    def prior_rotvecs(self, imu: torch.Tensor, pair_dt: torch.Tensor) -> torch.Tensor | None:
+        """Per-candidate gyro rotation vectors (B, N, J or 1, 3) float64, or None when the
+        rotation prior is off (a stream computes them once per pair)."""
+        if self.prior.rotation == "none":
+            return None
+        return candidate_rotvecs(imu if self.use_dta else self.shift0_imu(imu), pair_dt)
+
+    def prior_from_rotvecs(self, rotvecs: torch.Tensor | None, weights: torch.Tensor | None,
+                           gnss: torch.Tensor | None) -> torch.Tensor:
+        """Motion prior (B, N, 6) from prior_rotvecs, the dta_v selection weights (B, N, J)
+        (None without DTA: the shift-0 candidate) and the GNSS input."""
+        return self.prior(rotvecs, weights if self.use_dta else None, gnss if self.has_gnss else None)
+
+    def prior_pose(self, imu: torch.Tensor, pair_dt: torch.Tensor, weights: torch.Tensor | None,
+                   gnss: torch.Tensor | None) -> torch.Tensor:
+        """Motion prior (B, N, 6) from the raw inputs (imu as given to forward)."""
+        return self.prior_from_rotvecs(self.prior_rotvecs(imu, pair_dt), weights, gnss)
 
     # --- the whole model ----------------------------------------------------------------
 
     def forward(self, images: torch.Tensor, imu: torch.Tensor, gnss: torch.Tensor | None = None,
                 imu_valid: torch.Tensor | None = None, align_mode: str | None = None,
-                return_intermediates: bool = False) -> dict[str, torch.Tensor]:
-        """images (B, S, 3, H, W), imu (B, N, J, 11, 6), gnss (B, N, 4), imu_valid (B, N, J) bool.
+                return_intermediates: bool = False, pair_dt: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """images (B, S, 3, H, W), imu (B, N, J, 11, 6), gnss (B, N, 4), imu_valid (B, N, J) bool,
+        pair_dt (B, N) frame intervals in seconds (default imu_per_frame x 10 ms; used by the prior).
 
         align_mode: None = gumbel when training, hard argmax in eval; or "gumbel" |
         "softmax" | "hard" explicitly.
@@ -178,7 +210,14 @@ class DAPPose(nn.Module):
                 raise ValueError(f"imu_valid must be {tuple(f_i.shape[:3])}, got {tuple(imu_valid.shape)}")
         al = self.align(f_v, f_i, f_g, imu_valid if self.use_dta else None, align_mode)
         fused = self.fuse(f_v, al["align_v"], al["align_g"], f_g)
-        out: dict[str, torch.Tensor] = {"pose": self.decode(fused)}
+        pose = self.decode(fused)
+        prior = None
+        if self.prior.enabled:
+            if pair_dt is None:
+                pair_dt = self.default_pair_dt(b, n, imu.device)
+            prior = self.prior_pose(imu, pair_dt, al.get("weights_v"), gnss)
+            pose = pose + prior
+        out: dict[str, torch.Tensor] = {"pose": pose}
         for key in ("sim_v", "sim_g", "shift_v", "shift_g"):
             if key in al:
                 out[key] = al[key]
@@ -191,6 +230,8 @@ class DAPPose(nn.Module):
             if self.has_gnss:
                 out["align_g"] = al["align_g"]
             out["fused"] = fused
+            if prior is not None:
+                out["prior"] = prior
         return out
 
 

@@ -50,6 +50,10 @@ class Alignment(NamedTuple):
     aligned: torch.Tensor  # (B, N, D_I) selected / mixed inertial feature
     sim: torch.Tensor      # (B, N, J) raw cosine similarity (unmasked; mask in the loss)
     shift: torch.Tensor    # (B, N) int64 argmax of the masked logits (candidate index)
+    weights: torch.Tensor  # (B, N, J) selection weights: one-hot (hard) or the soft P
+
+
+CONTEXTS = ("pair", "window")
 
 
 def cosine_similarity(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -65,6 +69,9 @@ class DeepTemporalAlignment(nn.Module):
         dcfg = cfg["dta"]
         latent = int(dcfg["latent_dim"])
         self.tau = float(dcfg["tau"])
+        self.context = str(dcfg.get("context", "pair"))
+        if self.context not in CONTEXTS:
+            raise ValueError(f"dta.context must be one of {CONTEXTS}, got {self.context!r}")
         self.target_proj = nn.Linear(target_dim, latent)
         self.ref_proj = nn.Linear(ref_dim, latent)
         layer = nn.TransformerDecoderLayer(
@@ -82,7 +89,10 @@ class DeepTemporalAlignment(nn.Module):
         if valid is not None:
             pad = ~_guard_valid(valid).reshape(b * n, j)
         out = self.decoder(q, mem, memory_key_padding_mask=pad)  # (B*N, 1, D_l)
-        return cosine_similarity(out, mem).reshape(b, n, j)
+        sim = cosine_similarity(out, mem).reshape(b, n, j)
+        if self.context == "window":
+            sim = window_context(sim)
+        return sim
 
     def select(self, sim: torch.Tensor, refs: torch.Tensor, valid: torch.Tensor | None, mode: str) -> Alignment:
         """Turn similarities into an aligned feature (see module doc for the modes)."""
@@ -93,6 +103,7 @@ class DeepTemporalAlignment(nn.Module):
         if mode == "hard":
             idx = shift[..., None, None].expand(-1, -1, 1, refs.shape[-1])
             aligned = torch.gather(refs, 2, idx).squeeze(2)
+            p = torch.nn.functional.one_hot(shift, refs.shape[2]).to(refs.dtype)
         elif mode in ("gumbel", "softmax"):
             if mode == "gumbel":
                 p = F.gumbel_softmax(logits, tau=1.0, hard=False, dim=-1)
@@ -101,7 +112,7 @@ class DeepTemporalAlignment(nn.Module):
             aligned = torch.einsum("bnj,bnjd->bnd", p, refs)
         else:
             raise ValueError(f"unknown alignment mode {mode!r}; expected one of {ALIGN_MODES}")
-        return Alignment(aligned, sim, shift)
+        return Alignment(aligned, sim, shift, p)
 
     def forward(self, target: torch.Tensor, refs: torch.Tensor, valid: torch.Tensor | None = None,
                 mode: str | None = None) -> Alignment:
@@ -113,6 +124,17 @@ class DeepTemporalAlignment(nn.Module):
             mode = "gumbel" if self.training else "hard"
         sim = self.similarity(target, refs, valid)
         return self.select(sim, refs, valid, mode)
+
+
+def window_context(sim: torch.Tensor) -> torch.Tensor:
+    """(B, N, J) per-pair similarities -> their causal running mean over the pairs.
+
+    The IMU delay is one constant for a whole window, while one 0.1 s pair under smooth
+    motion hardly tells nearby shifts apart; averaging pairs 0..k gives pair k the
+    evidence of the window so far (still causal: pair k sees pairs <= k only).
+    """
+    count = torch.arange(1, sim.shape[1] + 1, dtype=sim.dtype, device=sim.device)
+    return torch.cumsum(sim, dim=1) / count[None, :, None]
 
 
 def _guard_valid(valid: torch.Tensor) -> torch.Tensor:

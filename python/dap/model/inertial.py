@@ -49,11 +49,27 @@ class InertialEncoder(nn.Module):
             c_in = int(c_out)
         self.flat_dim = c_in * self.window
         self.fc = nn.Linear(self.flat_dim, self.feature_dim)
+        # Per-channel standardisation with training-set statistics (set by dap.train,
+        # exported as inertial.imu_mean / inertial.imu_std): the gyro is ~100x smaller than
+        # gravity, and without it the first conv hardly sees the rotation.
+        self.normalize = bool(icfg.get("normalize", False))
+        if self.normalize:
+            self.register_buffer("imu_mean", torch.zeros(6))
+            self.register_buffer("imu_std", torch.ones(6))
+
+    def set_statistics(self, mean: torch.Tensor, std: torch.Tensor) -> None:
+        """Store the training set's per-channel mean / std (std floored at 1e-6)."""
+        if not self.normalize:
+            raise RuntimeError("this inertial encoder was built without inertial.normalize")
+        self.imu_mean.copy_(torch.as_tensor(mean, dtype=torch.float32))
+        self.imu_std.copy_(torch.as_tensor(std, dtype=torch.float32).clamp(min=1e-6))
 
     def forward(self, imu: torch.Tensor) -> torch.Tensor:
         if imu.shape[-2:] != (self.window, 6):
             raise ValueError(f"inertial encoder expects (..., {self.window}, 6), got {tuple(imu.shape)}")
         lead = imu.shape[:-2]
+        if self.normalize:
+            imu = (imu - self.imu_mean) / self.imu_std
         x = imu.reshape(-1, self.window, 6).transpose(1, 2)  # (B*, 6, L): channels first for Conv1d
         for i in range(1, self.num_blocks + 1):
             x = getattr(self, f"block{i}")(x)

@@ -1,0 +1,102 @@
+"""Learning-free fusion of the sensors the model is fed: what a learned model must beat.
+
+Both baselines see exactly what the model sees under an injected IMU delay: the IMU as
+stamped (the shift-0 candidate of every pair, i.e. the samples whose stamps fall in the
+pair's frame interval, edge-clamped like the windows), the frame times and the GNSS fixes.
+
+- `gyro`: rotation of every pair by integrating the stamped gyro over the pair's frame
+  interval (dap.geometry.integrate_gyro: midpoint rule, interval = pair_dt / 10, fixed
+  camera-from-IMU rotation R_CAM_IMU); the translation is the ground truth, so the
+  t_rel of this row is not an estimate (it isolates the rotation): labelled as such.
+- `gyro_gnss`: the same rotation, and the translation from consecutive GNSS fixes: the
+  ENU step d_k is rotated into camera k with the gyro-integrated orientation (started at
+  the ground-truth pose of frame 0, as the evaluator starts every trajectory) and a
+  world-from-ENU rotation. That rotation is not known to a user: camera 0 is taken as
+  level (ENU up = -y of the world) and the one unknown, the heading, is fitted by least
+  squares so that the GNSS steps point along the camera's forward axis (a vehicle moves
+  along its heading). Pairs without a fix hold the last camera-frame step (zero before
+  the first fix).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from dap import geometry
+from dap.data.kitti import KittiSequence, gnss_enu
+from dap.data.windows import WindowDataset
+
+# World (camera 0: x right, y down, z forward) -> ENU before the fitted heading: east = x,
+# north = z, up = -y (camera 0 level and looking north).
+WORLD_TO_ENU_LEVEL = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+
+
+def stamped_imu_windows(seq: KittiSequence, cfg: dict[str, Any], delay: int) -> np.ndarray:
+    """(F-1, L, 6) the IMU samples stamped in each frame interval under `delay` samples."""
+    dataset = WindowDataset.from_config([seq], cfg, stride=1, delay=delay, cache_images=False)
+    imu, _ = dataset.pair_candidates(0, delay)
+    return imu[:, -cfg["offset_min"]].astype(np.float64)
+
+
+def gyro_rotations(seq: KittiSequence, cfg: dict[str, Any], delay: int) -> np.ndarray:
+    """(F-1, 3, 3) relative camera rotations from the stamped gyro."""
+    rot_cam_imu = getattr(seq, "cam_imu_rotation", None)
+    return geometry.integrate_gyro(stamped_imu_windows(seq, cfg, delay), np.diff(seq.times), rot_cam_imu)
+
+
+def fit_enu_heading(orient: np.ndarray, steps: np.ndarray, valid: np.ndarray) -> float:
+    """Heading psi (rad) of the world-from-ENU rotation that best lines the GNSS steps up
+    with the camera's forward axis (horizontal components, weighted by step length)."""
+    forward = (orient @ np.array([0.0, 0.0, 1.0])) @ WORLD_TO_ENU_LEVEL.T  # (K, 3) in level ENU
+    forward = forward * np.linalg.norm(steps, axis=1, keepdims=True)
+    f, d = forward[valid], steps[valid]
+    cross = np.sum(f[:, 0] * d[:, 1] - f[:, 1] * d[:, 0])
+    dot = np.sum(f[:, 0] * d[:, 0] + f[:, 1] * d[:, 1])
+    return float(np.arctan2(cross, dot))
+
+
+def gyro_gnss_translations(seq: KittiSequence, rotations: np.ndarray) -> np.ndarray | None:
+    """(F-1, 3) camera-frame steps from the GNSS fixes (None without a GNSS file)."""
+    enu = gnss_enu(seq)
+    if enu is None:
+        return None
+    steps = enu[1:] - enu[:-1]
+    valid = np.isfinite(steps).all(axis=1)
+    steps = np.where(valid[:, None], steps, 0.0)
+    orient = np.empty((len(rotations) + 1, 3, 3))
+    orient[0] = seq.poses[0, :3, :3]
+    for k, rot in enumerate(rotations):
+        orient[k + 1] = orient[k] @ rot
+    if not valid.any():
+        return np.zeros((len(rotations), 3))
+    psi = fit_enu_heading(orient[:-1], steps, valid)
+    c, s = np.cos(psi), np.sin(psi)
+    enu_from_world = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ WORLD_TO_ENU_LEVEL
+    world_steps = steps @ enu_from_world  # rows: enu_from_world^T d
+    trans = np.einsum("kji,kj->ki", orient[:-1], world_steps)  # orient_k^T (world step)
+    last = np.zeros(3)
+    for k in range(len(trans)):
+        if valid[k]:
+            last = trans[k]
+        else:
+            trans[k] = last
+    return trans
+
+
+def baseline_relative_poses(seq: KittiSequence, cfg: dict[str, Any], delay: int) -> dict[str, np.ndarray]:
+    """{'gyro': (F-1, 4, 4), 'gyro_gnss': (F-1, 4, 4) when the sequence has GNSS}."""
+    rel_gt = geometry.relative_poses(seq.poses)
+    rot = gyro_rotations(seq, cfg, delay)
+    out = {"gyro": geometry.make_pose(rot, rel_gt[:, :3, 3])}
+    trans = gyro_gnss_translations(seq, rot)
+    if trans is not None:
+        out["gyro_gnss"] = geometry.make_pose(rot, trans)
+    return out
+
+
+BASELINE_LABELS = {
+    "gyro": "gyro integration (rotation only; translation = ground truth)",
+    "gyro_gnss": "gyro + GNSS steps (learning-free fusion)",
+}

@@ -1,0 +1,105 @@
+"""Motion prior: the learning-free pose of every pair from the sensors the model is fed.
+
+The network does not have to rediscover strapdown integration. For every pair k it is
+given a prior pose computed from its raw inputs, and the decoder's output is a learned
+residual on top of it (the decoder head starts at zero, so an untrained model already
+scores like the learning-free fusion and training can only start from there):
+
+    rotation    "gyro": R_k = C exp(phi_1) ... exp(phi_10) C^T, phi_i the midpoint gyro rate
+                of the selected IMU candidate times pair_dt / 10 (dap.geometry.integrate_gyro;
+                C = R_CAM_IMU); its Euler angles are added to the decoder's (rx, ry, rz).
+    translation "gnss_speed": t_k = s_k exp(phi_k / 2) e_z, i.e. a chord of length s_k
+                along the camera's forward axis turned by half the prior rotation (a
+                vehicle moving along its heading). s_k = |mean of the valid GNSS steps of
+                pairs 0..k of the window| (causal, like the rest of the model); pairs
+                without a fix (gnss rows that are exactly zero) are left out of the mean;
+                s_k = 0 while none is valid.
+
+With DTA the rotation prior follows the DTA's selection: in "hard" mode the argmax
+candidate's prior, in the soft modes the selection-weighted mean of the candidates'
+prior rotation vectors, so the pose loss also tells DTA which candidate explains the
+motion. The prior is computed in float64 and has no weights; the Rust twin is
+rust/dap-runtime/src/model/motion_prior.rs.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import nn
+
+from dap import geometry
+
+ROTATION_PRIORS = ("none", "gyro")
+TRANSLATION_PRIORS = ("none", "gnss_speed")
+
+
+def prior_options(cfg: dict[str, Any]) -> tuple[str, str]:
+    """(rotation, translation) prior names of a config; absent section = no prior (old models)."""
+    section = cfg.get("prior") or {}
+    return str(section.get("rotation", "none")), str(section.get("translation", "none"))
+
+
+def candidate_rotvecs(imu: torch.Tensor, pair_dt: torch.Tensor) -> torch.Tensor:
+    """(B, N, J, L, 6) candidate windows, (B, N) frame intervals -> (B, N, J, 3) float64
+    camera-frame rotation vectors of the integrated gyro."""
+    dt = pair_dt.to(torch.float64)[:, :, None].expand(imu.shape[:3])
+    return geometry.so3_log(geometry.integrate_gyro(imu, dt))
+
+
+def gnss_speed(gnss: torch.Tensor) -> torch.Tensor:
+    """(B, N, 4) GNSS steps (dx, dy, dz, norm) -> (B, N) float64 causal mean step length."""
+    steps = gnss[..., :3].to(torch.float64)
+    valid = (gnss[..., 3] > 0).to(torch.float64)
+    total = torch.cumsum(steps * valid[..., None], dim=1)
+    count = torch.cumsum(valid, dim=1)
+    mean = total / count.clamp(min=1.0)[..., None]
+    return torch.linalg.vector_norm(mean, dim=-1)
+
+
+class MotionPrior(nn.Module):
+    """Prior pose (B, N, 6) = (rx, ry, rz, tx, ty, tz) from the raw IMU and GNSS inputs."""
+
+    def __init__(self, cfg: dict[str, Any]) -> None:
+        super().__init__()
+        self.rotation, self.translation = prior_options(cfg)
+        if self.rotation not in ROTATION_PRIORS:
+            raise ValueError(f"prior.rotation must be one of {ROTATION_PRIORS}, got {self.rotation!r}")
+        if self.translation not in TRANSLATION_PRIORS:
+            raise ValueError(f"prior.translation must be one of {TRANSLATION_PRIORS}, got {self.translation!r}")
+
+    @property
+    def enabled(self) -> bool:
+        return self.rotation != "none" or self.translation != "none"
+
+    def forward(self, rotvecs: torch.Tensor | None, weights: torch.Tensor | None,
+                gnss: torch.Tensor | None) -> torch.Tensor:
+        """rotvecs (B, N, J, 3) per-candidate gyro rotation vectors (or None when the
+        rotation prior is off); weights (B, N, J) selection weights (one-hot when hard;
+        None with J = 1); gnss (B, N, 4) or None. Returns (B, N, 6) float32."""
+        if rotvecs is not None:
+            b, n = rotvecs.shape[:2]
+        elif gnss is not None:
+            b, n = gnss.shape[:2]
+        else:
+            raise ValueError("the motion prior needs the IMU candidates or the GNSS input")
+        phi = torch.zeros(b, n, 3, dtype=torch.float64, device=(rotvecs if rotvecs is not None else gnss).device)
+        if self.rotation == "gyro":
+            if rotvecs is None:
+                raise ValueError("the gyro rotation prior needs the IMU candidates")
+            if weights is None:
+                phi = rotvecs[:, :, 0]
+            else:
+                phi = torch.einsum("bnj,bnjc->bnc", weights.to(torch.float64), rotvecs)
+        euler = geometry.matrix_to_euler(geometry.so3_exp(phi))
+        trans = torch.zeros_like(phi)
+        if self.translation == "gnss_speed":
+            if gnss is None:
+                raise ValueError("the gnss_speed translation prior needs the GNSS input")
+            forward = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64, device=phi.device)
+            chord = geometry.so3_exp(0.5 * phi) @ forward
+            trans = gnss_speed(gnss)[..., None] * chord
+        if self.rotation == "none":
+            euler = torch.zeros_like(euler)
+        return torch.cat([euler, trans], dim=-1).to(torch.float32)
