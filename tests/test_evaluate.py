@@ -13,7 +13,15 @@ from conftest import make_kitti_sequence
 from dap import geometry
 from dap.config import load_config
 from dap.data.kitti import load_sequence
-from dap.evaluate import constant_velocity_errors, evaluate_sequences, mean_motion, predict_sequence
+from dap.evaluate import (
+    constant_velocity_errors,
+    evaluate_sequences,
+    learning_free_errors,
+    mean_motion,
+    predict_sequence,
+    predict_sequence_windowed,
+)
+from dap.model import DAPPose
 
 
 class ReplayModel(torch.nn.Module):
@@ -30,7 +38,7 @@ class ReplayModel(torch.nn.Module):
         self.shift_index = shift_index
         self.window = 0
 
-    def forward(self, images, imu, gnss, imu_valid=None):  # noqa: ANN001 - mimics DAPPose
+    def forward(self, images, imu, gnss, imu_valid=None, pair_dt=None):  # noqa: ANN001 - mimics DAPPose
         batch = images.shape[0]
         poses = torch.stack([self.relative[w : w + self.n_pairs] for w in range(self.window, self.window + batch)])
         poses[1 if self.window == 0 else 0 :, :-1] += 1.0
@@ -54,7 +62,7 @@ def gt_relative(seq) -> np.ndarray:
 def test_sliding_window_uses_first_window_then_newest_pair(sequence) -> None:
     cfg = load_config("tiny")
     model = ReplayModel(gt_relative(sequence), cfg["seq_len"] - 1, shift_index=7 - cfg["offset_min"])
-    pred = predict_sequence(model, sequence, cfg, delay=7, batch_size=4, progress=False)
+    pred = predict_sequence_windowed(model, sequence, cfg, delay=7, batch_size=4)
     assert pred["relative"].shape == (len(sequence.poses) - 1, 6)
     np.testing.assert_allclose(pred["poses"], sequence.poses, atol=1e-4)
     np.testing.assert_array_equal(pred["shift_v"], np.full(len(sequence.poses) - 1, 7.0))
@@ -63,7 +71,8 @@ def test_sliding_window_uses_first_window_then_newest_pair(sequence) -> None:
 def test_evaluate_writes_poses_and_plots(sequence, tmp_path: Path) -> None:
     cfg = load_config("tiny")
     model = ReplayModel(gt_relative(sequence), cfg["seq_len"] - 1, shift_index=-cfg["offset_min"])
-    summary = evaluate_sequences(model, [sequence], cfg, delay=0, out_dir=tmp_path, progress=False, tag="_d0")
+    summary = evaluate_sequences(model, [sequence], cfg, delay=0, out_dir=tmp_path, progress=False, tag="_d0",
+                                 windowed=True)
     row = summary["sequences"]["00"]
     assert row["t_rel"] < 1e-3 and row["r_rel"] < 1e-2
     assert row["shift_v_acc"] == 1.0
@@ -96,3 +105,50 @@ def test_cli_on_exported_weights_matches_the_pose_file_score(sequence, tmp_path:
     assert metrics_main(["--gt", str(gt), "--est", str(out / "00_delay10.txt")]) == 0
     printed = capsys.readouterr().out
     assert f"t_rel {metrics['sequences']['00']['t_rel']:.3f} %" in printed
+
+
+def _small(cfg: dict, **changes) -> dict:
+    """tiny at 32x64 with a narrower shift range (fast), plus the given top-level changes."""
+    cfg = json.loads(json.dumps(cfg))
+    cfg.update(image_height=32, image_width=64, offset_min=-6, offset_max=6, **changes)
+    return cfg
+
+
+@pytest.mark.parametrize("variant", ["tiny", "pair_dta", "no_dta", "no_prior", "vi"])
+def test_cached_evaluation_equals_the_windowed_protocol(sequence, variant: str) -> None:
+    """Encoding each pair once per sequence gives the poses and shifts of running every
+    window through the whole model."""
+    cfg = load_config("tiny")
+    changes = {
+        "tiny": {},
+        "pair_dta": {"dta": {**cfg["dta"], "context": "pair"}},
+        "no_dta": {"use_dta": False},
+        "no_prior": {"prior": {"rotation": "none", "translation": "none"}},
+        "vi": {"modalities": "VI", "prior": {"rotation": "gyro", "translation": "none"}},
+    }[variant]
+    cfg = _small(cfg, **changes)
+    torch.manual_seed(3)
+    model = DAPPose(cfg).eval()
+    # A non-zero residual head, so the decoder's part is compared too.
+    torch.nn.init.normal_(model.decoder.head.weight, std=0.05)
+    short = type(sequence)(**{**sequence.__dict__, "times": sequence.times[:40], "poses": sequence.poses[:40],
+                              "imu": sequence.imu[:391], "gnss_lla": sequence.gnss_lla[:40],
+                              "image_paths": sequence.image_paths[:40]})
+    fast = predict_sequence(model, short, cfg, delay=3, batch_size=5, progress=False)
+    ref = predict_sequence_windowed(model, short, cfg, delay=3, batch_size=4)
+    np.testing.assert_allclose(fast["relative"], ref["relative"], atol=2e-6)
+    for key in ("shift_v", "shift_g"):
+        np.testing.assert_array_equal(np.nan_to_num(fast[key], nan=-99), np.nan_to_num(ref[key], nan=-99))
+
+
+def test_untrained_model_with_the_prior_scores_like_the_learning_free_fusion(sequence) -> None:
+    """The decoder starts as a zero residual: with DTA off the model is the gyro rotation
+    plus the GNSS-speed chord, and its rotation equals the gyro baseline's."""
+    cfg = _small(load_config("tiny"), use_dta=False)
+    model = DAPPose(cfg).eval()
+    pred = predict_sequence(model, sequence, cfg, delay=0, progress=False)
+    baselines = learning_free_errors([sequence], cfg, delay=0)
+    from dap.metrics import kitti_errors
+
+    err = kitti_errors(sequence.poses, pred["poses"])
+    assert err["r_rel"] == pytest.approx(baselines["gyro"]["mean_r_rel"], rel=1e-3)

@@ -26,7 +26,7 @@ import numpy as np
 
 from dap import geometry
 from dap.data.kitti import KittiSequence, gnss_enu
-from dap.data.windows import WindowDataset
+from dap.data.windows import pair_candidate_imu
 
 # World (camera 0: x right, y down, z forward) -> ENU before the fitted heading: east = x,
 # north = z, up = -y (camera 0 level and looking north).
@@ -35,9 +35,10 @@ WORLD_TO_ENU_LEVEL = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0
 
 def stamped_imu_windows(seq: KittiSequence, cfg: dict[str, Any], delay: int) -> np.ndarray:
     """(F-1, L, 6) the IMU samples stamped in each frame interval under `delay` samples."""
-    dataset = WindowDataset.from_config([seq], cfg, stride=1, delay=delay, cache_images=False)
-    imu, _ = dataset.pair_candidates(0, delay)
-    return imu[:, -cfg["offset_min"]].astype(np.float64)
+    if seq.imu is None:
+        raise ValueError(f"sequence {seq.name} has no IMU data; the gyro baseline needs it")
+    imu, _ = pair_candidate_imu(seq.imu, seq.num_frames - 1, np.array([0]), cfg["imu_per_frame"], delay)
+    return imu[:, 0].astype(np.float64)
 
 
 def gyro_rotations(seq: KittiSequence, cfg: dict[str, Any], delay: int) -> np.ndarray:

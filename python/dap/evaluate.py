@@ -162,11 +162,18 @@ def evaluate_sequences(
     device: str = "cpu",
     progress: bool = True,
     tag: str = "",
+    windowed: bool = False,
 ) -> dict[str, Any]:
-    """Metrics per sequence and averaged; writes poses and plots under out_dir when given."""
+    """Metrics per sequence and averaged; writes poses and plots under out_dir when given.
+
+    windowed: run every window through model.forward (predict_sequence_windowed) instead of
+    the cached stages (for models that only offer forward)."""
     per_seq: dict[str, dict[str, float]] = {}
     for seq in sequences:
-        pred = predict_sequence(model, seq, cfg, delay=delay, device=device, progress=progress)
+        if windowed:
+            pred = predict_sequence_windowed(model, seq, cfg, delay=delay, device=device)
+        else:
+            pred = predict_sequence(model, seq, cfg, delay=delay, device=device, progress=progress)
         errors = kitti_errors(seq.poses, pred["poses"])
         row = {"t_rel": float(errors["t_rel"]), "r_rel": float(errors["r_rel"]), "frames": len(seq.poses)}
         for key in ("shift_v", "shift_g"):

@@ -299,11 +299,7 @@ class WindowDataset(Dataset):
         segment (frames start..stop-1) under `delay`: pair p's candidates are the same in
         every window that holds it, so a sequence needs them once (fast evaluation)."""
         seg = self.segments[segment]
-        pairs = np.arange(seg.stop - 1 - seg.start)[:, None, None] * self.imu_per_frame
-        true = pairs + self.shifts[None, :, None] + np.arange(self.imu_per_frame + 1)[None, None, :] - delay
-        last = seg.imu.shape[0] - 1
-        valid = (true[..., 0] >= 0) & (true[..., -1] <= last)
-        return seg.imu[np.clip(true, 0, last)].astype(np.float32), valid
+        return pair_candidate_imu(seg.imu, seg.stop - 1 - seg.start, self.shifts, self.imu_per_frame, delay)
 
     def __getitem__(self, index: int) -> dict:
         s, f = self.locate(index)
@@ -331,6 +327,20 @@ class WindowDataset(Dataset):
             "frame_index": torch.tensor(f, dtype=torch.int64),
             "sequence": seg.seq.name,
         }
+
+
+def pair_candidate_imu(
+    imu: np.ndarray, pairs: int, shifts: np.ndarray, imu_per_frame: int, delay: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """(P, J, R+1, 6) float32 candidate windows of P consecutive pairs and (P, J) validity.
+
+    imu: the true samples (pairs * R + 1, 6) of the frames; candidate j of pair p covers
+    the stamps R p + j .. R p + R + j, i.e. true samples R p + j - d .. (module doc)."""
+    stamps = np.arange(pairs)[:, None, None] * imu_per_frame + shifts[None, :, None]
+    true = stamps + np.arange(imu_per_frame + 1)[None, None, :] - delay
+    last = imu.shape[0] - 1
+    valid = (true[..., 0] >= 0) & (true[..., -1] <= last)
+    return imu[np.clip(true, 0, last)].astype(np.float32), valid
 
 
 def imu_channel_statistics(

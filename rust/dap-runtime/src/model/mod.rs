@@ -10,6 +10,7 @@ pub mod decoder;
 pub mod dta;
 pub mod gnss;
 pub mod inertial;
+pub mod motion_prior;
 pub mod visual;
 
 pub use bcf::{BcfOutput, BiLevelCrossModalFusion, Mlp};
