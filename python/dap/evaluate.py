@@ -97,6 +97,12 @@ def predict_sequence(
     gnss_all = torch.from_numpy(segment.gnss).to(device)
     dt_all = torch.from_numpy(segment.pair_dt).to(device)
     rotvecs_all = model.prior_rotvecs(imu_all[None], dt_all[None]) if model.prior.enabled else None
+    sim_v_all = None
+    if model.use_dta:
+        sim_v_all = torch.cat([
+            model.dta_v.pair_similarity(f_v_all[None, i:i + 256], f_i_all[None, i:i + 256], valid_all[None, i:i + 256])[0]
+            for i in range(0, pairs, 256)
+        ])
 
     outputs: list[np.ndarray] = []
     shift_parts: dict[str, list[np.ndarray]] = {"shift_v": [], "shift_g": []}
@@ -106,7 +112,8 @@ def predict_sequence(
         f_v_w, f_i_w = f_v_all[idx], f_i_all[idx]
         gnss_w = gnss_all[idx]
         f_g = model.encode_gnss(gnss_w) if model.has_gnss else None
-        al = model.align(f_v_w, f_i_w, f_g, valid_all[idx] if model.use_dta else None)
+        al = model.align(f_v_w, f_i_w, f_g, valid_all[idx] if model.use_dta else None,
+                         pair_sim_v=None if sim_v_all is None else sim_v_all[idx])
         pose = model.decode(model.fuse(f_v_w, al["align_v"], al["align_g"], f_g))
         if model.prior.enabled:
             rotvecs = None if rotvecs_all is None else rotvecs_all[0][idx]
@@ -153,6 +160,29 @@ def predict_sequence_windowed(
     return _finish(seq, relative, shifts, delay)
 
 
+STREAM_MEDIAN_FRAMES = 50  # dap-pose run's running median window (stream/offset.rs)
+
+
+def shift_metrics(shifts: np.ndarray, delay: int, times: np.ndarray, key: str) -> dict[str, float]:
+    """Per-frame DTA shift accuracy (within 1 and 3 samples), mean absolute error, the
+    sequence median, and the stream-level estimate dap-pose run reports (median of the last
+    50 per-frame shifts) after 10, 30 and 60 s of the sequence (NaN when it is shorter)."""
+    err = np.abs(shifts - delay)
+    out = {
+        f"{key}_acc": float(shift_accuracy(shifts, delay, tol=1)),
+        f"{key}_acc3": float(shift_accuracy(shifts, delay, tol=3)),
+        f"{key}_mae": float(np.mean(err)),
+        f"{key}_median": float(np.median(shifts)),
+    }
+    for seconds in (10, 30, 60):
+        # pair k is known once frame k+1 has arrived
+        known = int(np.searchsorted(times[1:] - times[0], seconds, side="right"))
+        out[f"{key}_stream_{seconds}s"] = (
+            float(np.median(shifts[max(0, known - STREAM_MEDIAN_FRAMES):known])) if known >= 1 and seconds <= times[-1] - times[0] else math.nan
+        )
+    return out
+
+
 def evaluate_sequences(
     model: torch.nn.Module,
     sequences: list[KittiSequence],
@@ -178,8 +208,7 @@ def evaluate_sequences(
         row = {"t_rel": float(errors["t_rel"]), "r_rel": float(errors["r_rel"]), "frames": len(seq.poses)}
         for key in ("shift_v", "shift_g"):
             if not np.all(np.isnan(pred[key])):
-                row[f"{key}_acc"] = float(shift_accuracy(pred[key], pred["true_shift"], tol=1))
-                row[f"{key}_median"] = float(np.median(pred[key]))
+                row.update(shift_metrics(pred[key], delay, seq.times, key))
         per_seq[seq.name] = row
         if out_dir is not None:
             out_dir.mkdir(parents=True, exist_ok=True)
@@ -264,6 +293,10 @@ def format_summary(summary: dict[str, Any]) -> str:
     for name, row in summary["sequences"].items():
         extra = "".join(
             f"  {k} {row[k]:.3f}" for k in ("shift_v_acc", "shift_g_acc") if k in row and not math.isnan(row[k])
+        )
+        extra += "".join(
+            f"  {b} offset@30s {row[f'{b}_stream_30s']:+.1f}" for b in ("shift_v", "shift_g")
+            if f"{b}_stream_30s" in row and not math.isnan(row[f"{b}_stream_30s"])
         )
         lines.append(f"  seq {name}: t_rel {row['t_rel']:7.3f} %  r_rel {row['r_rel']:7.3f} deg/100m{extra}")
     lines.append(f"  mean:   t_rel {summary['mean_t_rel']:7.3f} %  r_rel {summary['mean_r_rel']:7.3f} deg/100m")

@@ -124,10 +124,13 @@ class DAPPose(nn.Module):
         return imu[:, :, self.zero_index:self.zero_index + 1]
 
     def align(self, f_v: torch.Tensor, f_i: torch.Tensor, f_g: torch.Tensor | None,
-              imu_valid: torch.Tensor | None = None, mode: str | None = None) -> dict[str, torch.Tensor]:
+              imu_valid: torch.Tensor | None = None, mode: str | None = None,
+              pair_sim_v: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """DTA on both branches: -> align_v, align_g, and (use_dta) sim_*, shift_*.
 
         f_i is (B, N, J, D_I) with use_dta, else (B, N, 1, D_I). mode: see dta.py.
+        pair_sim_v: dta_v's per-pair similarities when already computed (a stream / the
+        cached evaluator scores each pair once).
         In the VI variant align_g is align_v (the second visual branch uses it).
         """
         out: dict[str, torch.Tensor] = {}
@@ -137,7 +140,7 @@ class DAPPose(nn.Module):
             return out
         if f_i.shape[2] != self.num_candidates:
             raise ValueError(f"inertial features have {f_i.shape[2]} candidates, expected {self.num_candidates}")
-        av: Alignment = self.dta_v(f_v, f_i, imu_valid, mode)
+        av: Alignment = self.dta_v(f_v, f_i, imu_valid, mode, pair_sim=pair_sim_v)
         out.update(align_v=av.aligned, sim_v=av.sim, shift_v=av.shift, weights_v=av.weights)
         if self.has_gnss:
             assert f_g is not None

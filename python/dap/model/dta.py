@@ -81,7 +81,14 @@ class DeepTemporalAlignment(nn.Module):
         self.decoder = nn.TransformerDecoder(layer, num_layers=int(dcfg["layers"]))
 
     def similarity(self, target: torch.Tensor, refs: torch.Tensor, valid: torch.Tensor | None) -> torch.Tensor:
-        """(B, N, D_t), (B, N, J, D_I), (B, N, J) bool -> raw similarity (B, N, J)."""
+        """(B, N, D_t), (B, N, J, D_I), (B, N, J) bool -> similarity (B, N, J), with the
+        window context applied when dta.context is "window"."""
+        sim = self.pair_similarity(target, refs, valid)
+        return window_context(sim) if self.context == "window" else sim
+
+    def pair_similarity(self, target: torch.Tensor, refs: torch.Tensor, valid: torch.Tensor | None) -> torch.Tensor:
+        """Each pair scored alone: (B, N, D_t), (B, N, J, D_I), (B, N, J) -> (B, N, J) cosines
+        (a pair's value is the same in every window that holds it)."""
         b, n, j, _ = refs.shape
         q = self.target_proj(target).reshape(b * n, 1, -1)
         mem = self.ref_proj(refs).reshape(b * n, j, -1)
@@ -89,10 +96,7 @@ class DeepTemporalAlignment(nn.Module):
         if valid is not None:
             pad = ~_guard_valid(valid).reshape(b * n, j)
         out = self.decoder(q, mem, memory_key_padding_mask=pad)  # (B*N, 1, D_l)
-        sim = cosine_similarity(out, mem).reshape(b, n, j)
-        if self.context == "window":
-            sim = window_context(sim)
-        return sim
+        return cosine_similarity(out, mem).reshape(b, n, j)
 
     def select(self, sim: torch.Tensor, refs: torch.Tensor, valid: torch.Tensor | None, mode: str) -> Alignment:
         """Turn similarities into an aligned feature (see module doc for the modes)."""
@@ -115,14 +119,18 @@ class DeepTemporalAlignment(nn.Module):
         return Alignment(aligned, sim, shift, p)
 
     def forward(self, target: torch.Tensor, refs: torch.Tensor, valid: torch.Tensor | None = None,
-                mode: str | None = None) -> Alignment:
+                mode: str | None = None, pair_sim: torch.Tensor | None = None) -> Alignment:
         """target (B, N, D_t), refs (B, N, J, D_I), valid (B, N, J) bool or None.
 
-        mode None = "gumbel" in training, "hard" in eval.
+        mode None = "gumbel" in training, "hard" in eval. pair_sim: precomputed
+        pair_similarity (B, N, J) (then target is not used).
         """
         if mode is None:
             mode = "gumbel" if self.training else "hard"
-        sim = self.similarity(target, refs, valid)
+        if pair_sim is None:
+            sim = self.similarity(target, refs, valid)
+        else:
+            sim = window_context(pair_sim) if self.context == "window" else pair_sim
         return self.select(sim, refs, valid, mode)
 
 
