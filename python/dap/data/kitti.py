@@ -9,6 +9,9 @@ Layout under a data root::
                                          ((frames-1)*10+1, 6) = ax ay az wx wy wz, 100 Hz
     ROOT/gnss/XX.txt                     optional: `lat lon alt` per image, `nan nan nan`
                                          marks an outage
+    ROOT/sequences/XX/calib_imu.txt      optional: `R_cam_imu: 9 numbers` (IMU -> rectified
+                                         camera 0, row-major) and `T_cam_imu: 12 numbers`
+                                         (3x4); absent: dap.geometry.R_CAM_IMU applies
 
 The loader reads the real KITTI odometry files as they are (e.g. the ground truth, times
 and IMU in ../shared/kitti, which has no images) and validates everything it reads: a bad
@@ -30,6 +33,8 @@ from dap import geometry
 IMU_KEY = "imu_data_interp"
 IMU_CHANNELS = ("ax", "ay", "az", "wx", "wy", "wz")
 IMU_PER_FRAME = 10  # 100 Hz IMU, 10 Hz camera (DESIGN.md section 2)
+CAM_IMU_CALIB_FILE = "calib_imu.txt"  # written by dap.data.import_kitti (docs/CONVENTIONS.md)
+ROTATION_TOLERANCE = 1e-3  # max |R R^T - I| of a calibrated rotation
 
 
 class KittiFormatError(ValueError):
@@ -47,6 +52,8 @@ class KittiSequence:
     imu: np.ndarray | None  # (M, 6) with M = (F-1)*10+1, or None when absent and allowed
     gnss_lla: np.ndarray | None  # (F, 3) lat lon alt, NaN rows are outages; None when absent
     image_paths: list[Path] = field(default_factory=list)  # empty when images are absent
+    # (3, 3) p_cam = R p_imu from sequences/XX/calib_imu.txt; None: dap.geometry.R_CAM_IMU applies
+    cam_imu_rotation: np.ndarray | None = None
 
     @property
     def num_frames(self) -> int:
@@ -182,6 +189,59 @@ def read_imu(path: Path) -> np.ndarray:
     return imu
 
 
+def load_cam_imu_calibration(seq_dir: Path | str) -> np.ndarray | None:
+    """SEQ_DIR/calib_imu.txt -> (3, 3) float64 R_cam_imu (p_cam = R p_imu), None when absent.
+
+    KITTI calibration style, one `key: numbers` per line: `R_cam_imu` (9 numbers, row-major,
+    required) and `T_cam_imu` (12 numbers, row-major 3x4, optional; its rotation must equal
+    R_cam_imu). Other keys (e.g. `calib_time`) are ignored. The camera is rectified camera 0,
+    the frame of poses/XX.txt. R must be finite and a rotation to within ROTATION_TOLERANCE.
+    """
+    path = Path(seq_dir) / CAM_IMU_CALIB_FILE
+    if not path.exists():
+        return None
+    if not path.is_file():
+        raise KittiFormatError(f"{path}: not a file")
+    entries: dict[str, tuple[int, list[str]]] = {}
+    for i, line in enumerate(path.read_text().splitlines()):
+        if not line.strip():
+            continue
+        key, sep, rest = line.partition(":")
+        if not sep:
+            raise KittiFormatError(f"{path}:{i + 1}: expected 'key: values', found {line.strip()!r}")
+        key = key.strip()
+        if key in entries:
+            raise KittiFormatError(f"{path}:{i + 1}: {key} given twice")
+        entries[key] = (i + 1, rest.split())
+
+    def numbers(key: str, count: int) -> np.ndarray:
+        line, fields = entries[key]
+        if len(fields) != count:
+            raise KittiFormatError(f"{path}:{line}: {key} needs {count} numbers, found {len(fields)}")
+        try:
+            values = np.array([float(x) for x in fields], dtype=np.float64)
+        except ValueError:
+            raise KittiFormatError(f"{path}:{line}: not a number in {key}") from None
+        if not np.isfinite(values).all():
+            raise KittiFormatError(f"{path}:{line}: non-finite value in {key}")
+        return values
+
+    if "R_cam_imu" not in entries:
+        raise KittiFormatError(f"{path}: no R_cam_imu line")
+    rot = numbers("R_cam_imu", 9).reshape(3, 3)
+    error = float(np.abs(rot @ rot.T - np.eye(3)).max())
+    if error > ROTATION_TOLERANCE or np.linalg.det(rot) <= 0:
+        raise KittiFormatError(
+            f"{path}:{entries['R_cam_imu'][0]}: R_cam_imu is not a rotation "
+            f"(max |R R^T - I| = {error:.2e}, det = {np.linalg.det(rot):.6f})"
+        )
+    if "T_cam_imu" in entries:
+        full = numbers("T_cam_imu", 12).reshape(3, 4)
+        if np.abs(full[:, :3] - rot).max() > 1e-6:
+            raise KittiFormatError(f"{path}:{entries['T_cam_imu'][0]}: T_cam_imu's rotation differs from R_cam_imu")
+    return rot
+
+
 # ---------------------------------------------------------------------------------------
 # images
 
@@ -276,7 +336,8 @@ def load_sequence(
         _check_frames(g_path, "GNSS fixes", gnss.shape[0], frames, t_path)
 
     images = _image_paths(root, name, frames, require_images)
-    return KittiSequence(name, root, times, poses, imu, gnss, images)
+    cam_imu = load_cam_imu_calibration(sequence_dir(root, name))
+    return KittiSequence(name, root, times, poses, imu, gnss, images, cam_imu)
 
 
 def load_sequences(root: Path | str, names: list[str] | None = None, **kwargs) -> list[KittiSequence]:
