@@ -15,7 +15,6 @@ import json
 import os
 import shutil
 import subprocess
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -32,7 +31,11 @@ from dap.data.import_kitti import KittiImportError, MissingInputError, import_se
 from dap.data.to_mcap import imu_times
 
 REPO = Path(__file__).resolve().parents[1]
-DAP_POSE = Path("/work/main/target/release/dap-pose")
+# the runtime binary: $DAP_POSE_BIN, this checkout's release build, or the main checkout's
+DAP_POSE = next((p for p in (Path(os.environ.get("DAP_POSE_BIN", "/nonexistent")),
+                             REPO / "target" / "release" / "dap-pose",
+                             Path("/work/main/target/release/dap-pose")) if p.is_file()),
+                REPO / "target" / "release" / "dap-pose")
 GRAVITY = 9.81
 START = dt.datetime(2011, 9, 30, 12, 37, 43)  # wall clock of the first OXTS packet
 
@@ -110,6 +113,7 @@ def write_downloads(
     drop: tuple[int, ...] = (),
     duplicate: tuple[int, ...] = (),
     seed: int = 0,
+    raw_images: tuple[int, int] | None = None,
 ) -> Downloads:
     """One odometry sequence = frames start..end of a fabricated synced raw drive."""
     end = raw_frames - 1 if end is None else end
@@ -139,6 +143,10 @@ def write_downloads(
     cam_dir = date_dir / f"{drive}_sync" / "image_02"
     cam_dir.mkdir(parents=True)
     (cam_dir / "timestamps.txt").write_text("".join(stamp_text(t) + "\n" for t in cam_ns))
+    if raw_images is not None:  # the synced drive's rectified colour images
+        (cam_dir / "data").mkdir()
+        for i in range(raw_frames):
+            cv2.imwrite(str(cam_dir / "data" / f"{i:010d}.png"), rng.integers(0, 256, (*raw_images, 3), dtype=np.uint8))
     (date_dir / "calib_imu_to_velo.txt").write_text(
         f"calib_time: 25-May-2012 16:47:16\nR: {_fmt(R_VELO_IMU)}\nT: {_fmt(T_VELO_IMU)}\n")
     (date_dir / "calib_velo_to_cam.txt").write_text(
@@ -379,7 +387,7 @@ def test_malformed_and_missing_files_are_named(tmp_path):
     with pytest.raises(MissingInputError, match=r"calib_velo_to_cam\.txt: missing calibration file"):
         run_import(d, out, images="none")
     calib.write_text(text.replace("R: 1 ", "R: ", 1))
-    with pytest.raises(MissingInputError, match=r"image_2: missing odometry image directory"):
+    with pytest.raises(MissingInputError, match=r"image_2: missing image directory \(data_odometry_color"):
         run_import(d, out)
     assert not out.exists()  # nothing is written before every input is read
     shutil.rmtree(d.raw / "2011_09_30" / f"{d.drive}_sync")
@@ -409,7 +417,51 @@ def test_cli_exit_codes_and_skip_missing(tmp_path, capsys):
     assert ik.main(["--odometry", str(d.odometry), "--raw", str(d.raw), "--out", str(out),
                     "--sequences", "05", "--skip-missing"]) == 2
     assert "skipped 05: " in capsys.readouterr().err
-    assert ik.main(["--odometry", str(d.odometry), "--raw", str(d.raw), "--out", str(d.odometry)]) == 2
+    with pytest.raises(SystemExit):
+        ik.main(["--odometry", str(d.odometry), "--raw", str(d.raw), "--out", str(d.odometry)])
+    assert "--out must differ from --odometry" in capsys.readouterr().err
+
+
+def test_cli_imports_with_the_devkit_mapping(tmp_path, capsys):
+    d = write_downloads(tmp_path, raw_frames=271, image_size=None)  # 04 = drive 0016 frames 0-270
+    out = tmp_path / "out"
+    assert ik.main(["--odometry", str(d.odometry), "--raw", str(d.raw), "--out", str(out), "--images", "none"]) == 0
+    text = capsys.readouterr().out
+    assert "04: 2011_09_30_drive_0016 frames 0-270 -> 271 frames, 2701 IMU samples" in text
+    assert "gyro vs poses best at +0.00 samples" in text and "imported 1 sequence(s)" in text
+    assert json.loads((out / ik.REPORT_NAME).read_text())["04"]["imu_samples"] == 2701
+
+
+def test_raw_drive_with_poses_from_oxts(tmp_path, capsys):
+    d = write_downloads(tmp_path, seq="05", drive="2011_09_26_drive_0005", raw_frames=30, image_size=None,
+                        raw_images=(20, 36))
+    out = tmp_path / "out"
+    assert ik.main(["--drive", d.drive, "--frames", "3-22", "--raw", str(d.raw), "--out", str(out),
+                    "--name", "r5"]) == 0
+    assert "r5: 2011_09_26_drive_0005 frames 3-22 -> 20 frames, 191 IMU samples" in capsys.readouterr().out
+    seq = kitti.load_sequence(out, "r5")
+    # the devkit's OXTS -> pose conversion, through the calibration, gives the drive's camera poses
+    pos, _, rot = _trajectory(d.camera_ns[3:23] / 1e9, 0)
+    world_cam = geometry.make_pose(rot, pos) @ geometry.invert_pose(T_CAM_IMU)
+    truth = geometry.invert_pose(world_cam[0]) @ world_cam
+    np.testing.assert_allclose(seq.poses[:, :3, 3], truth[:, :3, 3], rtol=0, atol=1e-3)
+    np.testing.assert_allclose(seq.poses[:, :3, :3], truth[:, :3, :3], rtol=0, atol=1e-5)
+    np.testing.assert_allclose(seq.times, (d.camera_ns[3:23] - d.camera_ns[3]) / 1e9, atol=1e-6)
+    assert seq.image_paths[0].resolve().name == "0000000003.png"
+    np.testing.assert_allclose(seq.imu, expected_imu(ik_range(d, 3, 22))[0][:, :], rtol=0, atol=2e-3)
+    # whole drive by default; argument errors
+    assert ik.main(["--drive", d.drive, "--raw", str(d.raw), "--out", str(out), "--images", "none"]) == 0
+    assert kitti.load_sequence(out, d.drive, require_images=False).num_frames == 30
+    for bad in (["--frames", "5"], ["--frames", "9-4"]):
+        with pytest.raises((SystemExit, KittiImportError)):
+            if ik.main(["--drive", d.drive, "--raw", str(d.raw), "--out", str(out), *bad]) == 2:
+                raise KittiImportError("exit 2")
+    with pytest.raises(SystemExit):
+        ik.main(["--drive", d.drive, "--raw", str(d.raw), "--out", str(out), "--sequences", "04"])
+
+
+def ik_range(d: Downloads, start: int, end: int) -> Downloads:
+    return Downloads(d.odometry, d.raw, d.seq, d.drive, d.camera_ns, d.oxts_ns, d.oxts, ik.RawRange(d.drive, start, end))
 
 
 # -- the loader's side of calib_imu.txt -----------------------------------------------------
@@ -502,7 +554,9 @@ def test_real_imu_reproduced_from_equivalent_oxts_rows(real_04, tmp_path):
 # -- round trip through the project's commands -----------------------------------------------
 
 
-def test_imported_drive_trains_evaluates_converts_and_streams(tmp_path):
+# a 20 m drive has no 100 m KITTI segment: the evaluator warns that t_rel / r_rel are NaN
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+def test_imported_drive_trains_evaluates_converts_and_streams(tmp_path, capsys):
     """A fabricated drive at the tiny config's 64x128 -> dap.train (2 steps), dap.evaluate,
     dap.data.to_mcap and `dap-pose run` on the MCAP (the binary of /work/main, when built)."""
     d = write_downloads(tmp_path, raw_frames=24, image_size=(64, 128))
@@ -510,27 +564,23 @@ def test_imported_drive_trains_evaluates_converts_and_streams(tmp_path):
     assert ik.main(["--odometry", str(d.odometry), "--raw", str(d.raw), "--out", str(data),
                     "--sequences", "04", "--images", "copy"]) == 2  # the devkit range 0-270 does not fit
     run_import(d, data, images="copy")
-    env = {**os.environ, "PYTHONPATH": str(REPO / "python"), "OMP_NUM_THREADS": "1"}
-
-    def cli(*args: str) -> str:
-        proc = subprocess.run([sys.executable, "-m", *args], cwd=tmp_path, env=env, capture_output=True,
-                              text=True, timeout=300)
-        assert proc.returncode == 0, f"{args[0]} failed:\n{proc.stdout}\n{proc.stderr}"
-        return proc.stdout
+    from dap.evaluate import main as evaluate_main
+    from dap.data.to_mcap import main as to_mcap_main
+    from dap.train import main as train_main
 
     run = tmp_path / "run"
-    cli("dap.train", "--config", "tiny", "--data", str(data), "--train-sequences", "04", "--test-sequences", "04",
-        "--epochs", "1", "--max-steps", "2", "--batch-size", "2", "--val-fraction", "0.5", "--no-eval", "--quiet",
-        "--out", str(run), "--device", "cpu")
+    assert train_main(["--config", "tiny", "--data", str(data), "--train-sequences", "04", "--test-sequences", "04",
+                       "--epochs", "1", "--max-steps", "2", "--batch-size", "2", "--val-fraction", "0.5", "--no-eval",
+                       "--quiet", "--out", str(run), "--device", "cpu"]) == 0
     checkpoints = sorted(run.glob("*.pt"))
     assert checkpoints, f"no checkpoint in {run}"
-    out = cli("dap.evaluate", "--checkpoint", str(checkpoints[0]), "--data", str(data), "--sequences", "04",
-              "--out", str(tmp_path / "eval"), "--quiet")
-    assert "t_rel" in out and (tmp_path / "eval" / "metrics.json").is_file()
-    cli("dap.data.to_mcap", "--sequence", str(data), "04", "--out", str(tmp_path / "04.mcap"))
+    assert evaluate_main(["--checkpoint", str(checkpoints[0]), "--data", str(data), "--sequences", "04",
+                          "--out", str(tmp_path / "eval"), "--quiet"]) == 0
+    assert "t_rel" in capsys.readouterr().out and (tmp_path / "eval" / "metrics.json").is_file()
+    assert to_mcap_main(["--sequence", str(data), "04", "--out", str(tmp_path / "04.mcap")]) == 0
     assert (tmp_path / "04.mcap").stat().st_size > 0
     if not DAP_POSE.is_file():
-        pytest.skip(f"dap-pose run not checked: {DAP_POSE} not built")
+        pytest.skip(f"train, evaluate and to_mcap passed; dap-pose run not checked: {DAP_POSE} not built")
     weights = REPO / "models" / "tiny-semireal.safetensors"
     for source in (tmp_path / "04.mcap", data / "sequences" / "04"):
         proc = subprocess.run([str(DAP_POSE), "run", "--weights", str(weights), "--input", str(source),

@@ -125,6 +125,8 @@ DEFAULT_MAX_INTERP_GAP_S = 0.1  # one camera interval
 DEFAULT_MAX_TIME_MISMATCH_S = 0.01  # odometry times.txt vs raw camera stamps
 IMAGE_MODES = ("symlink", "copy", "hardlink", "none")
 REPORT_NAME = "import_kitti.json"
+UNPUBLISHED_DRIVES = {"2011_09_26_drive_0067"}  # odometry 03: its raw recording is not public
+_DRIVE_RE = re.compile(r"\d{4}_\d{2}_\d{2}_drive_\d{4}")
 
 _STAMP_RE = re.compile(r"(\d{4})-(\d{2})-(\d{2}) (\d{2}):(\d{2}):(\d{2})(?:\.(\d{1,9}))?")
 
@@ -258,6 +260,7 @@ def clean_oxts(log: OxtsLog) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[i
 class Resampled:
     imu: np.ndarray  # (M, 6)
     gnss: np.ndarray  # (F, 3), NaN rows at frames inside long gaps (allow_long_gaps only)
+    attitude: np.ndarray  # (F, 3) roll pitch yaw at the frames (yaw unwrapped), never NaN
     gaps: list[Gap]  # every gap that overlaps the sequence's time span
     flagged_imu: list[list[int]] = field(default_factory=list)  # [first, last] sample ranges
     edge_s: tuple[float, float] = (0.0, 0.0)  # grid time before the first / after the last packet
@@ -293,6 +296,9 @@ def resample(
     grid = imu_times(camera_s, (frames - 1) * kitti.IMU_PER_FRAME + 1)
     imu = np.stack([np.interp(grid, oxts_s, values[:, c]) for c in IMU_COLUMNS], -1)
     gnss = np.stack([np.interp(camera_s, oxts_s, values[:, c]) for c in GNSS_COLUMNS], -1)
+    angles = values[:, 3:6].copy()
+    angles[:, 2] = np.unwrap(angles[:, 2])  # yaw wraps at +-pi
+    attitude = np.stack([np.interp(camera_s, oxts_s, angles[:, c]) for c in range(3)], -1)
 
     steps = np.diff(oxts_s)
     gaps = []
@@ -326,7 +332,7 @@ def resample(
             + "; ".join(problems) + " (pass --allow-long-gaps to interpolate and flag it)"
         )
     gnss[bad_gnss] = np.nan
-    return Resampled(imu, gnss, gaps, _ranges(bad_imu), edge)
+    return Resampled(imu, gnss, attitude, gaps, _ranges(bad_imu), edge)
 
 
 # ---------------------------------------------------------------------------------------
@@ -391,6 +397,21 @@ def format_calib_imu(t_cam_imu: np.ndarray) -> str:
     rot = " ".join(f"{x:.9e}" for x in t_cam_imu[:3, :3].reshape(-1))
     full = " ".join(f"{x:.9e}" for x in t_cam_imu[:3, :4].reshape(-1))
     return f"R_cam_imu: {rot}\nT_cam_imu: {full}\n"
+
+
+def oxts_poses(lla: np.ndarray, attitude: np.ndarray, t_cam_imu: np.ndarray) -> np.ndarray:
+    """OXTS lat lon alt and roll pitch yaw per frame -> (F, 4, 4) camera poses, KITTI style.
+
+    The raw devkit's convertOxtsToPose: Mercator metres with scale cos(lat of frame 0),
+    altitude up, R_world_imu = Rz(yaw) Ry(pitch) Rx(roll) (yaw 0 = east); then the
+    rectified camera 0: T_world_cam = T_world_imu inv(T_cam_imu), relative to frame 0, as
+    poses/XX.txt are (how KITTI made the odometry ground truth from the same unit).
+    """
+    scale = geometry.mercator_scale(float(lla[0, 0]))
+    mx, my = geometry.latlon_to_mercator(lla[:, 0], lla[:, 1], scale)
+    world_imu = geometry.make_pose(geometry.euler_to_matrix(attitude), np.stack([mx, my, lla[:, 2]], -1))
+    world_cam = world_imu @ geometry.invert_pose(t_cam_imu)
+    return geometry.invert_pose(world_cam[0]) @ world_cam
 
 
 # ---------------------------------------------------------------------------------------
@@ -475,13 +496,13 @@ def _mat_bytes(imu: np.ndarray) -> bytes:
     return bytes(raw)
 
 
-def _image_sources(src: Path, frames: int) -> list[Path]:
-    paths = [src / f"{i:06d}.png" for i in range(frames)]
+def _image_sources(src: Path, names: list[str], what: str) -> list[Path]:
     if not src.is_dir():
-        raise MissingInputError(f"{src}: missing odometry image directory (data_odometry_color; or --images none)")
+        raise MissingInputError(f"{src}: missing image directory ({what}; or --images none)")
+    paths = [src / n for n in names]
     for path in paths:
         if not path.is_file():
-            raise MissingInputError(f"{path}: missing image (the sequence has {frames} frames)")
+            raise MissingInputError(f"{path}: missing image (the sequence has {len(names)} frames)")
     return paths
 
 
@@ -491,8 +512,8 @@ def _place_images(paths: list[Path], dst: Path, mode: str) -> None:
     dst.mkdir(parents=True, exist_ok=True)
     for old in dst.glob("*.png"):
         old.unlink()
-    for path in paths:
-        target = dst / path.name
+    for i, path in enumerate(paths):
+        target = dst / f"{i:06d}.png"
         if mode == "symlink":
             target.symlink_to(path.resolve())
         elif mode == "hardlink":
@@ -507,36 +528,26 @@ def _check_text_rows(path: Path, frames: int, what: str) -> None:
         raise KittiImportError(f"{path}: {rows} {what} but the raw mapping gives {frames} frames")
 
 
-def import_sequence(
-    name: str,
-    odometry: Path,
-    raw: Path,
-    out: Path,
-    *,
-    raw_range: RawRange | None = None,
-    images: str = "symlink",
-    max_interp_gap: float = DEFAULT_MAX_INTERP_GAP_S,
-    allow_long_gaps: bool = False,
-    max_time_mismatch: float = DEFAULT_MAX_TIME_MISMATCH_S,
-) -> dict:
-    """Import odometry sequence `name`; returns its report (also merged into import_kitti.json)."""
-    odometry, raw, out = Path(odometry), Path(raw), Path(out)
-    if raw_range is None:
-        if name not in ODOMETRY_TO_RAW:
-            raise KittiImportError(f"sequence {name}: not in the odometry-to-raw mapping ({sorted(ODOMETRY_TO_RAW)})")
-        raw_range = ODOMETRY_TO_RAW[name]
-    frames = raw_range.frames
+@dataclass
+class _RawData:
+    """What one import reads from the raw drive, checked."""
+
+    raw_range: RawRange
+    cam_path: Path
+    camera_s: np.ndarray  # (F,) s from the first frame's stamp
+    oxts_dir: Path
+    packets: int
+    duplicates: list[int]
+    res: Resampled
+    t_cam_imu: np.ndarray
+
+
+def _read_raw(raw: Path, raw_range: RawRange, where: str, max_interp_gap: float, allow_long_gaps: bool) -> _RawData:
     date_dir = raw / raw_range.date
-    where = f"sequence {name} ({raw_range.drive} frames {raw_range.start}-{raw_range.end})"
-
-    pose_src = kitti.poses_path(odometry, name)
-    if not pose_src.is_file():
-        raise MissingInputError(f"{pose_src}: missing poses file (data_odometry_poses)")
-    _check_text_rows(pose_src, frames, "poses")
-
     cam_path = date_dir / f"{raw_range.drive}_sync" / "image_02" / "timestamps.txt"
     if not cam_path.is_file():
-        raise MissingInputError(f"{cam_path}: missing camera timestamps of {where} ({raw_range.drive}_sync.zip)")
+        note = " (this drive is not in the public raw data)" if raw_range.drive in UNPUBLISHED_DRIVES else ""
+        raise MissingInputError(f"{cam_path}: missing camera timestamps of {where} ({raw_range.drive}_sync.zip){note}")
     cam_all = read_timestamps(cam_path)
     if len(cam_all) <= raw_range.end:
         raise KittiImportError(f"{cam_path}: {len(cam_all)} frames, {where} needs frame {raw_range.end}")
@@ -546,63 +557,50 @@ def import_sequence(
         line = raw_range.start + int(bad[0]) + 2
         raise KittiImportError(f"{cam_path}:{line}: camera timestamps must increase")
     origin = int(cam_ns[0])
-    camera_s = (cam_ns - origin) / 1e9
-
-    odo_times = kitti.times_path(odometry, name)
-    mismatch = None
-    if odo_times.is_file():
-        times = kitti.read_times(odo_times)
-        if len(times) != frames:
-            raise KittiImportError(f"{odo_times}: {len(times)} times but the raw mapping gives {frames} frames")
-        mismatch = float(np.max(np.abs((times - times[0]) - camera_s)))
-        if mismatch > max_time_mismatch:
-            k = int(np.argmax(np.abs((times - times[0]) - camera_s)))
-            raise KittiImportError(
-                f"{odo_times}: frame {k} is {mismatch:.4f} s away from the raw camera stamp "
-                f"({cam_path} line {raw_range.start + k + 1}); wrong raw drive or frame range? "
-                f"(--max-time-mismatch {max_time_mismatch})"
-            )
-
     oxts_dir = date_dir / f"{raw_range.drive}_extract" / "oxts"
     log = read_oxts(oxts_dir)
     oxts_ns, values, lines, duplicates = clean_oxts(log)
-    oxts_s = (oxts_ns - origin) / 1e9
-    res = resample(oxts_s, values, lines, camera_s, max_interp_gap=max_interp_gap,
+    camera_s = (cam_ns - origin) / 1e9
+    res = resample((oxts_ns - origin) / 1e9, values, lines, camera_s, max_interp_gap=max_interp_gap,
                    allow_long_gaps=allow_long_gaps, where=f"{oxts_dir} ({where})")
-    t_cam_imu = cam_imu_transform(date_dir)
-    image_paths = _image_sources(kitti.image_dir(odometry, name), frames) if images != "none" else []
+    return _RawData(raw_range, cam_path, camera_s, oxts_dir, len(log.times_ns), duplicates, res,
+                    cam_imu_transform(date_dir))
 
-    # everything is read and checked: write
+
+def _write_sequence(
+    name: str, out: Path, data: _RawData, *, images: str, image_paths: list[Path], poses_text: bytes,
+    times_text: bytes | None, extra: dict[str, bytes], report: dict,
+) -> dict:
+    """Write one sequence, load it back with dap.data.kitti, add the checks to the report."""
+    res = data.res
     seq_dir = kitti.sequence_dir(out, name)
     seq_dir.mkdir(parents=True, exist_ok=True)
     for sub in ("poses", "imus", "gnss"):
         (out / sub).mkdir(parents=True, exist_ok=True)
     if images != "none":
         _place_images(image_paths, kitti.image_dir(out, name), images)
-    if odo_times.is_file():
-        _write_atomic(kitti.times_path(out, name), odo_times.read_bytes())
-    else:
-        _write_atomic(kitti.times_path(out, name), "".join(f"{t:.6e}\n" for t in camera_s))
-    odo_calib = kitti.sequence_dir(odometry, name) / "calib.txt"
-    if odo_calib.is_file():
-        _write_atomic(seq_dir / "calib.txt", odo_calib.read_bytes())
-    _write_atomic(kitti.poses_path(out, name), pose_src.read_bytes())
+    if times_text is None:
+        times_text = "".join(f"{t:.6e}\n" for t in data.camera_s).encode()
+    _write_atomic(kitti.times_path(out, name), times_text)
+    for file_name, content in extra.items():
+        _write_atomic(seq_dir / file_name, content)
+    _write_atomic(kitti.poses_path(out, name), poses_text)
     _write_atomic(kitti.imu_path(out, name), _mat_bytes(res.imu))
     _write_atomic(kitti.gnss_path(out, name), format_gnss(res.gnss))
-    _write_atomic(seq_dir / kitti.CAM_IMU_CALIB_FILE, format_calib_imu(t_cam_imu))
+    _write_atomic(seq_dir / kitti.CAM_IMU_CALIB_FILE, format_calib_imu(data.t_cam_imu))
 
     # the result must be what the loader accepts; then the checks
     seq = kitti.load_sequence(out, name, require_images=images != "none", require_imu=True)
     r_cam_imu = seq.cam_imu_rotation if seq.cam_imu_rotation is not None else geometry.R_CAM_IMU
     gaps = [g.to_dict() for g in res.gaps]
+    steps = np.diff(data.camera_s)
     report = {
-        "drive": raw_range.drive, "raw_frames": [raw_range.start, raw_range.end], "frames": frames,
-        "imu_samples": int(res.imu.shape[0]), "oxts_packets": int(len(log.times_ns)),
-        "camera_timestamps": str(cam_path), "oxts": str(oxts_dir),
-        "times_source": str(odo_times) if odo_times.is_file() else str(cam_path),
-        "times_max_mismatch_s": mismatch,
-        "camera_interval_s": {"median": float(np.median(np.diff(camera_s))), "max": float(np.max(np.diff(camera_s)))},
-        "oxts_duplicate_lines": duplicates,
+        "drive": data.raw_range.drive, "raw_frames": [data.raw_range.start, data.raw_range.end],
+        "frames": data.raw_range.frames, "imu_samples": int(res.imu.shape[0]), "oxts_packets": data.packets,
+        "camera_timestamps": str(data.cam_path), "oxts": str(data.oxts_dir),
+        **report,
+        "camera_interval_s": {"median": float(np.median(steps)), "max": float(np.max(steps))},
+        "oxts_duplicate_lines": data.duplicates,
         "gaps": gaps,
         "dropped_packets": int(sum(g["dropped_packets"] for g in gaps)),
         "long_gaps_flagged": [g for g in gaps if not g["interpolated"]],
@@ -615,6 +613,113 @@ def import_sequence(
     }
     _merge_report(out, name, report)
     return report
+
+
+def import_sequence(
+    name: str,
+    odometry: Path,
+    raw: Path,
+    out: Path,
+    *,
+    raw_range: RawRange | None = None,
+    images: str = "symlink",
+    max_interp_gap: float = DEFAULT_MAX_INTERP_GAP_S,
+    allow_long_gaps: bool = False,
+    max_time_mismatch: float = DEFAULT_MAX_TIME_MISMATCH_S,
+) -> dict:
+    """Import odometry sequence `name`; returns its report (also merged into import_kitti.json).
+
+    Everything is read and checked before anything is written.
+    """
+    odometry, raw, out = Path(odometry), Path(raw), Path(out)
+    if raw_range is None:
+        if name not in ODOMETRY_TO_RAW:
+            raise KittiImportError(f"sequence {name}: not in the odometry-to-raw mapping ({sorted(ODOMETRY_TO_RAW)})")
+        raw_range = ODOMETRY_TO_RAW[name]
+    frames = raw_range.frames
+    where = f"sequence {name} ({raw_range.drive} frames {raw_range.start}-{raw_range.end})"
+
+    pose_src = kitti.poses_path(odometry, name)
+    if not pose_src.is_file():
+        raise MissingInputError(f"{pose_src}: missing poses file (data_odometry_poses)")
+    _check_text_rows(pose_src, frames, "poses")
+    data = _read_raw(raw, raw_range, where, max_interp_gap, allow_long_gaps)
+
+    odo_times = kitti.times_path(odometry, name)
+    mismatch = None
+    if odo_times.is_file():
+        times = kitti.read_times(odo_times)
+        if len(times) != frames:
+            raise KittiImportError(f"{odo_times}: {len(times)} times but the raw mapping gives {frames} frames")
+        diff = np.abs((times - times[0]) - data.camera_s)
+        mismatch = float(diff.max())
+        if mismatch > max_time_mismatch:
+            k = int(np.argmax(diff))
+            raise KittiImportError(
+                f"{odo_times}: frame {k} is {mismatch:.4f} s away from the raw camera stamp "
+                f"({data.cam_path} line {raw_range.start + k + 1}); wrong raw drive or frame range? "
+                f"(--max-time-mismatch {max_time_mismatch})"
+            )
+    image_paths = []
+    if images != "none":
+        image_paths = _image_sources(kitti.image_dir(odometry, name), [f"{i:06d}.png" for i in range(frames)],
+                                     "data_odometry_color")
+    odo_calib = kitti.sequence_dir(odometry, name) / "calib.txt"
+    extra = {"calib.txt": odo_calib.read_bytes()} if odo_calib.is_file() else {}
+    report = {
+        "poses_source": str(pose_src),
+        "times_source": str(odo_times) if odo_times.is_file() else str(data.cam_path),
+        "times_max_mismatch_s": mismatch,
+    }
+    return _write_sequence(name, out, data, images=images, image_paths=image_paths, poses_text=pose_src.read_bytes(),
+                           times_text=odo_times.read_bytes() if odo_times.is_file() else None, extra=extra,
+                           report=report)
+
+
+def import_drive(
+    drive: str,
+    raw: Path,
+    out: Path,
+    *,
+    name: str | None = None,
+    start: int = 0,
+    end: int | None = None,
+    images: str = "symlink",
+    max_interp_gap: float = DEFAULT_MAX_INTERP_GAP_S,
+    allow_long_gaps: bool = False,
+) -> dict:
+    """Import frames start..end (default: all) of any synced raw drive as sequence `name`.
+
+    Images: the drive's rectified colour camera (DRIVE_sync/image_02/data); poses from the
+    OXTS solution at the camera stamps (`oxts_poses`), the ground truth KITTI's odometry
+    benchmark derives from the same unit; times from the camera stamps.
+    """
+    raw, out = Path(raw), Path(out)
+    if not _DRIVE_RE.fullmatch(drive):
+        raise KittiImportError(f"drive {drive!r}: expected a name like 2011_09_26_drive_0005")
+    name = name or drive
+    cam_path = raw / drive[:10] / f"{drive}_sync" / "image_02" / "timestamps.txt"
+    if end is None:
+        end = len(read_timestamps(cam_path)) - 1 if cam_path.is_file() else start
+    if not 0 <= start < end:
+        raise KittiImportError(f"drive {drive}: frame range {start}-{end} needs 0 <= start < end")
+    raw_range = RawRange(drive, start, end)
+    data = _read_raw(raw, raw_range, f"drive {drive} frames {start}-{end}", max_interp_gap, allow_long_gaps)
+    image_paths = []
+    if images != "none":
+        image_paths = _image_sources(cam_path.parent / "data", [f"{i:010d}.png" for i in range(start, end + 1)],
+                                     f"{drive}_sync")
+    valid_lla = data.res.gnss.copy()
+    nan = np.isnan(valid_lla).any(axis=1)
+    if nan.any():  # long gaps (allow_long_gaps): the poses use the interpolated position
+        frames_s = data.camera_s
+        ok = ~nan
+        valid_lla = np.stack([np.interp(frames_s, frames_s[ok], valid_lla[ok, c]) for c in range(3)], -1)
+    poses = oxts_poses(valid_lla, data.res.attitude, data.t_cam_imu)
+    poses_text = "".join(" ".join(f"{x:.9e}" for x in row) + "\n" for row in geometry.poses_to_kitti_rows(poses))
+    report = {"poses_source": f"OXTS ({data.oxts_dir})", "times_source": str(cam_path), "times_max_mismatch_s": None}
+    return _write_sequence(name, out, data, images=images, image_paths=image_paths, poses_text=poses_text.encode(),
+                           times_text=None, extra={}, report=report)
 
 
 def _merge_report(out: Path, name: str, report: dict) -> None:
@@ -653,16 +758,22 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m dap.data.import_kitti",
         description="Build the KITTI training layout (images, poses, 100 Hz IMU, GNSS, IMU-camera calibration) "
-                    "from the KITTI odometry and raw downloads.",
+                    "from the KITTI odometry and raw downloads, or from one raw drive (--drive).",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    p.add_argument("--odometry", type=Path, required=True,
+    p.add_argument("--odometry", type=Path, default=None,
                    help="odometry 'dataset' folder holding sequences/XX/image_2 and poses/XX.txt")
     p.add_argument("--raw", type=Path, required=True,
                    help="raw-data folder holding DATE/calib_*.txt, DATE/DRIVE_extract/oxts, DATE/DRIVE_sync/image_02")
     p.add_argument("--out", type=Path, required=True, help="output data root")
     p.add_argument("--sequences", nargs="+", default=None,
-                   help="odometry sequences (default: every mapped one with odometry poses, 03 excepted: its raw drive is not public)")
+                   help="odometry sequences (default: every mapped one with odometry poses, 03 excepted: "
+                        "its raw drive is not public)")
+    p.add_argument("--drive", default=None,
+                   help="instead of odometry sequences: one synced raw drive (e.g. 2011_09_26_drive_0005), "
+                        "images from DRIVE_sync/image_02, poses from the OXTS solution")
+    p.add_argument("--frames", default=None, metavar="START-END", help="with --drive: raw frame range (default all)")
+    p.add_argument("--name", default=None, help="with --drive: sequence name (default the drive name)")
     p.add_argument("--images", choices=IMAGE_MODES, default="symlink", help="how image_2 is populated")
     p.add_argument("--max-interp-gap", type=float, default=DEFAULT_MAX_INTERP_GAP_S,
                    help="longest OXTS interval (s) interpolated over; longer gaps stop the import")
@@ -671,30 +782,53 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-time-mismatch", type=float, default=DEFAULT_MAX_TIME_MISMATCH_S,
                    help="largest allowed difference (s) between odometry times.txt and the raw camera stamps")
     p.add_argument("--skip-missing", action="store_true",
-                   help="skip (with a message) sequences whose raw drive or calibration is missing")
+                   help="skip (with a message) sequences whose downloads are incomplete")
     return p
 
 
+def _frame_range(text: str | None) -> tuple[int, int | None]:
+    if text is None:
+        return 0, None
+    m = re.fullmatch(r"(\d+)-(\d+)", text.strip())
+    if m is None:
+        raise KittiImportError(f"--frames {text!r}: expected START-END, e.g. 0-153")
+    return int(m.group(1)), int(m.group(2))
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     if not math.isfinite(args.max_interp_gap) or args.max_interp_gap < 0:
-        print("error: --max-interp-gap must be a finite number >= 0", file=sys.stderr)
-        return 2
-    if args.out.resolve() == args.odometry.resolve():
-        print("error: --out must differ from --odometry (the import copies files out of it)", file=sys.stderr)
-        return 2
-    names = args.sequences
-    if names is None:
-        names = [n for n in ODOMETRY_TO_RAW if n != "03" and kitti.poses_path(args.odometry, n).is_file()]
-        if not names:
-            print(f"error: no poses/XX.txt for sequences 00-10 under {args.odometry}", file=sys.stderr)
-            return 2
-    done, skipped = 0, []
-    for name in names:
+        parser.error("--max-interp-gap must be a finite number >= 0")
+    if args.drive is None and args.odometry is None:
+        parser.error("--odometry is required (or --drive for one raw drive)")
+    if args.drive is not None and (args.odometry is not None or args.sequences is not None):
+        parser.error("--drive imports one raw drive: do not combine it with --odometry / --sequences")
+    if args.drive is None and (args.frames is not None or args.name is not None):
+        parser.error("--frames and --name go with --drive")
+    if args.odometry is not None and args.out.resolve() == args.odometry.resolve():
+        parser.error("--out must differ from --odometry (the import copies files out of it)")
+    common = dict(images=args.images, max_interp_gap=args.max_interp_gap, allow_long_gaps=args.allow_long_gaps)
+    if args.drive is not None:
         try:
-            report = import_sequence(name, args.odometry, args.raw, args.out, images=args.images,
-                                     max_interp_gap=args.max_interp_gap, allow_long_gaps=args.allow_long_gaps,
-                                     max_time_mismatch=args.max_time_mismatch)
+            start, end = _frame_range(args.frames)
+        except KittiImportError as exc:
+            parser.error(str(exc))
+        jobs = [(args.name or args.drive, lambda: import_drive(
+            args.drive, args.raw, args.out, name=args.name, start=start, end=end, **common))]
+    else:
+        names = args.sequences
+        if names is None:
+            names = [n for n in ODOMETRY_TO_RAW if n != "03" and kitti.poses_path(args.odometry, n).is_file()]
+            if not names:
+                print(f"error: no poses/XX.txt for sequences 00-10 under {args.odometry}", file=sys.stderr)
+                return 2
+        jobs = [(n, lambda n=n: import_sequence(n, args.odometry, args.raw, args.out,
+                                                max_time_mismatch=args.max_time_mismatch, **common)) for n in names]
+    done, skipped = 0, []
+    for name, job in jobs:
+        try:
+            report = job()
         except (KittiImportError, kitti.KittiFormatError) as exc:
             if args.skip_missing and isinstance(exc, MissingInputError):
                 print(f"skipped {name}: {exc}", file=sys.stderr)
