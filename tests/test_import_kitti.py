@@ -287,6 +287,19 @@ def test_gyro_lag_check_finds_a_delay(tmp_path):
     assert ik.gyro_pose_lag(seq.poses, seq.times, delayed, seq.cam_imu_rotation)["lag_samples"] == 4.0
 
 
+def test_camera_clock_offset_is_reported(tmp_path):
+    d = write_downloads(tmp_path, image_size=None)
+    stamps = d.raw / "2011_09_30" / f"{d.drive}_sync" / "image_02" / "timestamps.txt"
+    stamps.write_text("".join(stamp_text(t + 40_000_000) + "\n" for t in d.camera_ns))  # 40 ms late
+    report = run_import(d, tmp_path / "out", images="none")
+    # the IMU grid now leads the poses by 40 ms = 3.86 grid samples of 10.36 ms
+    assert report["gyro_pose_lag"]["lag_samples"] in (-4.0, -3.75)
+    assert "warning: the IMU looks -3.75 samples off the poses" in ik.format_report("04", report) or \
+        "warning: the IMU looks -4.00 samples off the poses" in ik.format_report("04", report)
+    assert "warning" not in ik.format_report("04", run_import(write_downloads(tmp_path / "b", image_size=None),
+                                                              tmp_path / "b" / "out", images="none"))
+
+
 def test_mercator_fixes_match_dap_geometry(tmp_path):
     d = write_downloads(tmp_path, image_size=None)
     run_import(d, tmp_path / "out", images="none")
@@ -323,6 +336,7 @@ def test_short_gaps_interpolated_and_reported(tmp_path):
     assert gaps[0]["oxts_lines"] == [100, 101]  # lines of timestamps.txt around the gap
     assert report["dropped_packets"] == 5 and report["oxts_duplicate_lines"] == [148]
     assert report["long_gaps_flagged"] == [] and report["gnss_outage_frames"] == 0
+    assert report["drive_gaps"]["gaps"] == 3 and report["drive_gaps"]["dropped_packets"] == 5
     seq = kitti.load_sequence(tmp_path / "out", "04", require_images=False)
     np.testing.assert_allclose(seq.imu, expected_imu(d, linear=True)[0], rtol=0, atol=1e-9)
 

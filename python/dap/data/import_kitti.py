@@ -28,6 +28,13 @@ Outputs (the layout `dap.data.kitti` loads):
     DATA/gnss/XX.txt                     OXTS lat lon alt at each image
     DATA/import_kitti.json               per sequence: sources, gaps, checks
 
+With `--drive DRIVE [--frames START-END] [--name NAME]` any synced raw drive becomes a
+sequence instead: images from DRIVE_sync/image_02/data/%010d.png (rectified colour camera
+2), times from its camera stamps, poses from the OXTS solution at those stamps
+(`oxts_poses`, the raw devkit's convertOxtsToPose through the calibration), so that
+`dap.data.to_mcap`, `dap.evaluate` and `dap-pose run` work on drives outside the odometry
+benchmark.
+
 Resampling: sample 10k + r (r = 0..9) lies at t_k + r (t_(k+1) - t_k) / 10, t_k the raw
 camera stamp of odometry frame k (`dap.data.to_mcap.imu_times`, the convention of the
 layout and of the stream converter: sample 10k is at image k); each OXTS channel is
@@ -125,6 +132,7 @@ DEFAULT_MAX_INTERP_GAP_S = 0.1  # one camera interval
 DEFAULT_MAX_TIME_MISMATCH_S = 0.01  # odometry times.txt vs raw camera stamps
 IMAGE_MODES = ("symlink", "copy", "hardlink", "none")
 REPORT_NAME = "import_kitti.json"
+LAG_WARNING_SAMPLES = 2.0  # gyro-vs-pose lag that the summary warns about
 UNPUBLISHED_DRIVES = {"2011_09_26_drive_0067"}  # odometry 03: its raw recording is not public
 _DRIVE_RE = re.compile(r"\d{4}_\d{2}_\d{2}_drive_\d{4}")
 
@@ -201,7 +209,7 @@ def read_oxts(oxts_dir: Path) -> OxtsLog:
             values[i] = [float(x) for x in fields]
         except ValueError:
             raise KittiImportError(f"{path}: not a number in {text.strip()!r}") from None
-    used = list(IMU_COLUMNS + GNSS_COLUMNS)
+    used = list(IMU_COLUMNS + GNSS_COLUMNS) + [3, 4, 5]  # + roll pitch yaw (--drive poses)
     bad = np.argwhere(~np.isfinite(values[:, used]))
     if bad.size:
         row, col = (int(v) for v in bad[0])
@@ -514,12 +522,15 @@ def _place_images(paths: list[Path], dst: Path, mode: str) -> None:
         old.unlink()
     for i, path in enumerate(paths):
         target = dst / f"{i:06d}.png"
-        if mode == "symlink":
-            target.symlink_to(path.resolve())
-        elif mode == "hardlink":
-            os.link(path, target)
-        else:
-            shutil.copyfile(path, target)
+        try:
+            if mode == "symlink":
+                target.symlink_to(path.resolve())
+            elif mode == "hardlink":
+                os.link(path, target)
+            else:
+                shutil.copyfile(path, target)
+        except OSError as exc:
+            raise KittiImportError(f"{target}: cannot {mode} {path} ({exc}); try another --images mode") from exc
 
 
 def _check_text_rows(path: Path, frames: int, what: str) -> None:
@@ -540,6 +551,7 @@ class _RawData:
     duplicates: list[int]
     res: Resampled
     t_cam_imu: np.ndarray
+    drive_gaps: dict  # over the whole OXTS log, not only the sequence's span
 
 
 def _read_raw(raw: Path, raw_range: RawRange, where: str, max_interp_gap: float, allow_long_gaps: bool) -> _RawData:
@@ -563,8 +575,13 @@ def _read_raw(raw: Path, raw_range: RawRange, where: str, max_interp_gap: float,
     camera_s = (cam_ns - origin) / 1e9
     res = resample((oxts_ns - origin) / 1e9, values, lines, camera_s, max_interp_gap=max_interp_gap,
                    allow_long_gaps=allow_long_gaps, where=f"{oxts_dir} ({where})")
+    steps = np.diff(oxts_ns) / 1e9
+    long_steps = steps[steps > GAP_FACTOR * OXTS_PERIOD_S]
+    drive_gaps = {"gaps": int(long_steps.size),
+                  "dropped_packets": int(np.maximum(np.rint(long_steps / OXTS_PERIOD_S) - 1, 1).sum()),
+                  "longest_s": float(long_steps.max()) if long_steps.size else 0.0}
     return _RawData(raw_range, cam_path, camera_s, oxts_dir, len(log.times_ns), duplicates, res,
-                    cam_imu_transform(date_dir))
+                    cam_imu_transform(date_dir), drive_gaps)
 
 
 def _write_sequence(
@@ -603,6 +620,7 @@ def _write_sequence(
         "oxts_duplicate_lines": data.duplicates,
         "gaps": gaps,
         "dropped_packets": int(sum(g["dropped_packets"] for g in gaps)),
+        "drive_gaps": data.drive_gaps,
         "long_gaps_flagged": [g for g in gaps if not g["interpolated"]],
         "flagged_imu_samples": res.flagged_imu,
         "gnss_outage_frames": int(np.isnan(res.gnss).any(axis=1).sum()),
@@ -747,6 +765,9 @@ def format_report(name: str, r: dict) -> str:
         f"    R_cam_imu {r['cam_imu_angle_to_default_deg']:.2f} deg from dap.geometry.R_CAM_IMU; "
         f"gyro vs poses best at {lag_text}; GNSS vs pose travel rms "
         + ("n/a" if step is None else f"{step:.3f} m/frame")
+        + (f"\n    warning: the IMU looks {lag['lag_samples']:+.2f} samples off the poses "
+           "(clock offset, or the wrong drive / frame range?)"
+           if lag["lag_samples"] is not None and abs(lag["lag_samples"]) >= LAG_WARNING_SAMPLES else "")
     )
 
 
@@ -829,7 +850,7 @@ def main(argv: list[str] | None = None) -> int:
     for name, job in jobs:
         try:
             report = job()
-        except (KittiImportError, kitti.KittiFormatError) as exc:
+        except (KittiImportError, kitti.KittiFormatError, OSError) as exc:
             if args.skip_missing and isinstance(exc, MissingInputError):
                 print(f"skipped {name}: {exc}", file=sys.stderr)
                 skipped.append(name)
