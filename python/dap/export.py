@@ -43,6 +43,7 @@ from . import geometry
 from .config import (ConfigError, config_from_json, config_to_json, copy_config, load_config, n_candidates,
                      n_pairs)
 from .model import DAPPose
+from .model.motion_prior import MotionPrior
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 FIXTURES_DIR = REPO_ROOT / "tests" / "fixtures"
@@ -110,7 +111,15 @@ def random_model(cfg: dict[str, Any], seed: int) -> DAPPose:
     `randomize_normalization` from a generator seeded with `seed`. Eval mode."""
     torch.manual_seed(seed)
     model = DAPPose(cfg)
-    randomize_normalization(model, torch.Generator().manual_seed(seed))
+    generator = torch.Generator().manual_seed(seed)
+    randomize_normalization(model, generator)
+    with torch.no_grad():
+        if model.prior.enabled:
+            # The trainer starts the residual head at zero; parity must see the decoder.
+            model.decoder.head.reset_parameters()
+        if model.inertial.normalize:
+            model.inertial.set_statistics(torch.randn(6, generator=generator) * 0.5,
+                                          torch.rand(6, generator=generator) * 2.0 + 0.05)
     return model.eval()
 
 
@@ -313,6 +322,9 @@ def random_inputs(cfg: dict[str, Any], batch: int, generator: torch.Generator) -
             gnss[0, 2] = 0.0
         out["gnss"] = gnss
     out["imu_valid"] = edge_validity(cfg, batch)
+    if MotionPrior(cfg).enabled:
+        # KITTI's frame clock: ~0.0965 s intervals with jitter
+        out["pair_dt"] = 0.09 + 0.02 * torch.rand(batch, n, generator=generator)
     return out
 
 
@@ -336,7 +348,7 @@ def argmax_margin(sim: torch.Tensor, valid: torch.Tensor) -> float:
 
 def _forward(model: DAPPose, inputs: dict[str, torch.Tensor], intermediates: bool = False) -> dict[str, torch.Tensor]:
     return model(inputs["images"], inputs["imu"], inputs.get("gnss"), inputs["imu_valid"],
-                 align_mode="hard", return_intermediates=intermediates)
+                 align_mode="hard", return_intermediates=intermediates, pair_dt=inputs.get("pair_dt"))
 
 
 @contextlib.contextmanager
@@ -412,6 +424,7 @@ def onnx_io_names(cfg: dict[str, Any]) -> tuple[list[str], list[str]]:
     """Graph input and output names for a config, in order (docs/EXPORT.md)."""
     use_dta, vig = bool(cfg["use_dta"]), cfg["modalities"] == "VIG"
     inputs = ["images", "imu"] + (["gnss"] if vig else []) + (["imu_valid"] if use_dta else [])
+    inputs += ["pair_dt"] if MotionPrior(cfg).enabled else []
     outputs = ["pose"] + (["shift_v"] if use_dta else []) + (["shift_g"] if use_dta and vig else [])
     return inputs, outputs
 
@@ -426,7 +439,8 @@ class InferenceGraph(nn.Module):
 
     def forward(self, *args: torch.Tensor) -> tuple[torch.Tensor, ...]:
         named = dict(zip(self.input_names, args))
-        out = self.model(named["images"], named["imu"], named.get("gnss"), named.get("imu_valid"), align_mode="hard")
+        out = self.model(named["images"], named["imu"], named.get("gnss"), named.get("imu_valid"), align_mode="hard",
+                         pair_dt=named.get("pair_dt"))
         return tuple(out[k] for k in self.output_names)
 
 
@@ -563,6 +577,8 @@ def golden_tensors(model: DAPPose, inputs: dict[str, torch.Tensor]) -> dict[str,
     }
     if "gnss" in inputs:
         g["input.gnss"] = inputs["gnss"]
+    if "pair_dt" in inputs:
+        g["input.pair_dt"] = inputs["pair_dt"]
     g["visual"] = out["visual"]
     g["inertial"] = out["inertial"]
     if "gnss" in out:
@@ -575,6 +591,8 @@ def golden_tensors(model: DAPPose, inputs: dict[str, torch.Tensor]) -> dict[str,
     if "align_g" in out:
         g["align_g"] = out["align_g"]
     g["bcf.fused"] = out["fused"]
+    if "prior" in out:
+        g["prior"] = out["prior"]
     g["decoder.pose"] = out["pose"]
     g["poses"] = torch.from_numpy(compose_batch_poses(out["pose"]))
     for name, value in captured.items():
@@ -623,6 +641,8 @@ def golden_inputs(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
            "imu_valid": tensors["input.imu_valid"].to(torch.bool)}
     if "input.gnss" in tensors:
         out["gnss"] = tensors["input.gnss"]
+    if "input.pair_dt" in tensors:
+        out["pair_dt"] = tensors["input.pair_dt"]
     return out
 
 

@@ -18,8 +18,11 @@ scores like the learning-free fusion and training can only start from there):
 With DTA the rotation prior follows the DTA's selection: in "hard" mode the argmax
 candidate's prior, in the soft modes the selection-weighted mean of the candidates'
 prior rotation vectors, so the pose loss also tells DTA which candidate explains the
-motion. The prior is computed in float64 and has no weights; the Rust twin is
-rust/dap-runtime/src/model/motion_prior.rs.
+motion. The prior has no weights and is computed in float64, except for its two inverse
+trigonometric steps (the angle in `rotation_log`, the Euler angles), which run in float32
+because ONNX Runtime has no double Atan/Acos kernel; float32 atan2 of well-conditioned
+arguments is accurate to an ulp, far below the model's own float32 error. The Rust twin is
+rust/dap-runtime/src/model/motion_prior.rs and follows the same steps.
 """
 
 from __future__ import annotations
@@ -41,11 +44,26 @@ def prior_options(cfg: dict[str, Any]) -> tuple[str, str]:
     return str(section.get("rotation", "none")), str(section.get("translation", "none"))
 
 
+def rotation_log(rot: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) float64 rotations -> (..., 3) float64 rotation vectors (angles < pi).
+
+    theta = atan2(|vee| / 2, (trace - 1) / 2) (better conditioned than acos for the small
+    angles of a 0.1 s pair), evaluated in float32 (see the module doc)."""
+    vee = torch.stack([rot[..., 2, 1] - rot[..., 1, 2], rot[..., 0, 2] - rot[..., 2, 0],
+                       rot[..., 1, 0] - rot[..., 0, 1]], -1)
+    sin = 0.5 * torch.linalg.vector_norm(vee, dim=-1)
+    cos = 0.5 * (rot[..., 0, 0] + rot[..., 1, 1] + rot[..., 2, 2] - 1.0)
+    theta = torch.atan2(sin.to(torch.float32), cos.to(torch.float32)).to(torch.float64)
+    small = theta < geometry.SMALL_ANGLE
+    scale = torch.where(small, 0.5 + theta * theta / 12.0, theta / (2.0 * torch.where(small, torch.ones_like(sin), sin)))
+    return scale[..., None] * vee
+
+
 def candidate_rotvecs(imu: torch.Tensor, pair_dt: torch.Tensor) -> torch.Tensor:
     """(B, N, J, L, 6) candidate windows, (B, N) frame intervals -> (B, N, J, 3) float64
     camera-frame rotation vectors of the integrated gyro."""
     dt = pair_dt.to(torch.float64)[:, :, None].expand(imu.shape[:3])
-    return geometry.so3_log(geometry.integrate_gyro(imu, dt))
+    return rotation_log(geometry.integrate_gyro(imu, dt))
 
 
 def gnss_speed(gnss: torch.Tensor) -> torch.Tensor:
@@ -92,7 +110,7 @@ class MotionPrior(nn.Module):
                 phi = rotvecs[:, :, 0]
             else:
                 phi = torch.einsum("bnj,bnjc->bnc", weights.to(torch.float64), rotvecs)
-        euler = geometry.matrix_to_euler(geometry.so3_exp(phi))
+        euler = geometry.matrix_to_euler(geometry.so3_exp(phi).to(torch.float32))
         trans = torch.zeros_like(phi)
         if self.translation == "gnss_speed":
             if gnss is None:
@@ -102,4 +120,4 @@ class MotionPrior(nn.Module):
             trans = gnss_speed(gnss)[..., None] * chord
         if self.rotation == "none":
             euler = torch.zeros_like(euler)
-        return torch.cat([euler, trans], dim=-1).to(torch.float32)
+        return torch.cat([euler, trans.to(torch.float32)], dim=-1)
