@@ -49,7 +49,8 @@ def test_rng_state_round_trip_restores_every_generator() -> None:
 def test_save_load_round_trip_with_training_state(tmp_path: Path) -> None:
     model = random_model(fixture_config("tiny_vi"), 0)
     optimizer = torch.optim.AdamW(model.parameters(), lr=1e-3)
-    model(**{"images": torch.rand(1, 11, 3, 16, 32), "imu": torch.randn(1, 10, 8, 11, 6)})["pose"].sum().backward()
+    for param in model.parameters():  # one step gives AdamW per-parameter state to save
+        param.grad = torch.full_like(param, 0.1)
     optimizer.step()
     scheduler = torch.optim.lr_scheduler.CosineAnnealingWarmRestarts(optimizer, T_0=3)
     scheduler.step(0.5)

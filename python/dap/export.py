@@ -35,6 +35,7 @@ from .config import ConfigError, load_config, n_pairs
 from .golden import (FIXTURES_DIR, GoldenError, draw_inputs, forward_reference, random_inputs, random_model,
                      reference_mode, write_fixtures, write_golden)
 from .model import DAPPose
+from .model.motion_prior import MotionPrior
 from .weights import WeightsError, is_dropped_key, read_weights, save_weights, weights_metadata
 
 ONNX_OPSET = 17
@@ -87,6 +88,7 @@ def onnx_io_names(cfg: dict[str, Any]) -> tuple[list[str], list[str]]:
     """Graph input and output names for a config, in order (docs/EXPORT.md)."""
     use_dta, vig = bool(cfg["use_dta"]), cfg["modalities"] == "VIG"
     inputs = ["images", "imu"] + (["gnss"] if vig else []) + (["imu_valid"] if use_dta else [])
+    inputs += ["pair_dt"] if MotionPrior(cfg).enabled else []
     outputs = ["pose"] + (["shift_v"] if use_dta else []) + (["shift_g"] if use_dta and vig else [])
     return inputs, outputs
 
@@ -101,7 +103,8 @@ class InferenceGraph(nn.Module):
 
     def forward(self, *args: torch.Tensor) -> tuple[torch.Tensor, ...]:
         named = dict(zip(self.input_names, args))
-        out = self.model(named["images"], named["imu"], named.get("gnss"), named.get("imu_valid"), align_mode="hard")
+        out = self.model(named["images"], named["imu"], named.get("gnss"), named.get("imu_valid"), align_mode="hard",
+                         pair_dt=named.get("pair_dt"))
         return tuple(out[k] for k in self.output_names)
 
 

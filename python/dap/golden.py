@@ -24,6 +24,7 @@ from torch import nn
 from . import geometry
 from .config import config_to_json, copy_config, load_config, n_candidates, n_pairs
 from .model import DAPPose
+from .model.motion_prior import MotionPrior
 from .weights import FORMAT_VERSION, check_format, read_safetensors, save_weights, write_safetensors
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -78,7 +79,15 @@ def random_model(cfg: dict[str, Any], seed: int) -> DAPPose:
     `randomize_normalization` from a generator seeded with `seed`. Eval mode."""
     torch.manual_seed(seed)
     model = DAPPose(cfg)
-    randomize_normalization(model, torch.Generator().manual_seed(seed))
+    generator = torch.Generator().manual_seed(seed)
+    randomize_normalization(model, generator)
+    with torch.no_grad():
+        if model.prior.enabled:
+            # The trainer starts the residual head at zero; parity must see the decoder.
+            model.decoder.head.reset_parameters()
+        if model.inertial.normalize:
+            model.inertial.set_statistics(torch.randn(6, generator=generator) * 0.5,
+                                          torch.rand(6, generator=generator) * 2.0 + 0.05)
     return model.eval()
 
 
@@ -125,6 +134,9 @@ def random_inputs(cfg: dict[str, Any], batch: int, generator: torch.Generator) -
             gnss[0, 2] = 0.0
         out["gnss"] = gnss
     out["imu_valid"] = edge_validity(cfg, batch)
+    if MotionPrior(cfg).enabled:
+        # KITTI's frame clock: ~0.0965 s intervals with jitter
+        out["pair_dt"] = 0.09 + 0.02 * torch.rand(batch, n, generator=generator)
     return out
 
 
@@ -148,7 +160,7 @@ def argmax_margin(sim: torch.Tensor, valid: torch.Tensor) -> float:
 
 def forward_reference(model: DAPPose, inputs: dict[str, torch.Tensor], intermediates: bool = False) -> dict[str, torch.Tensor]:
     return model(inputs["images"], inputs["imu"], inputs.get("gnss"), inputs["imu_valid"],
-                 align_mode="hard", return_intermediates=intermediates)
+                 align_mode="hard", return_intermediates=intermediates, pair_dt=inputs.get("pair_dt"))
 
 
 @contextlib.contextmanager
@@ -252,6 +264,8 @@ def golden_tensors(model: DAPPose, inputs: dict[str, torch.Tensor]) -> dict[str,
     }
     if "gnss" in inputs:
         g["input.gnss"] = inputs["gnss"]
+    if "pair_dt" in inputs:
+        g["input.pair_dt"] = inputs["pair_dt"]
     g["visual"] = out["visual"]
     g["inertial"] = out["inertial"]
     if "gnss" in out:
@@ -264,6 +278,8 @@ def golden_tensors(model: DAPPose, inputs: dict[str, torch.Tensor]) -> dict[str,
     if "align_g" in out:
         g["align_g"] = out["align_g"]
     g["bcf.fused"] = out["fused"]
+    if "prior" in out:
+        g["prior"] = out["prior"]
     g["decoder.pose"] = out["pose"]
     g["poses"] = torch.from_numpy(compose_batch_poses(out["pose"]))
     for name, value in captured.items():
@@ -312,6 +328,8 @@ def golden_inputs(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
            "imu_valid": tensors["input.imu_valid"].to(torch.bool)}
     if "input.gnss" in tensors:
         out["gnss"] = tensors["input.gnss"]
+    if "input.pair_dt" in tensors:
+        out["pair_dt"] = tensors["input.pair_dt"]
     return out
 
 

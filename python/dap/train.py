@@ -35,7 +35,7 @@ from dap.checkpoint import (TRAINING_KEYS, CheckpointError, git_commit, load_che
                             load_checkpoint_model, rng_state, save_checkpoint, set_rng_state)
 from dap.config import load_config
 from dap.data.kitti import KittiSequence, load_sequence
-from dap.data.windows import WindowDataset, split_frame_range
+from dap.data.windows import WindowDataset, imu_channel_statistics, split_frame_range
 from dap.losses import total_loss
 from dap.model import DAPPose, count_parameters
 
@@ -119,7 +119,7 @@ def to_device(batch: dict[str, Any], device: str) -> dict[str, Any]:
 
 
 def forward_loss(model: torch.nn.Module, batch: dict[str, Any], cfg: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
-    out = model(batch["images"], batch["imu"], batch["gnss"], imu_valid=batch["imu_valid"])
+    out = model(batch["images"], batch["imu"], batch["gnss"], imu_valid=batch["imu_valid"], pair_dt=batch.get("pair_dt"))
     loss, parts = total_loss(out, batch, cfg["loss"])
     return loss, {k: float(v) for k, v in parts.items()}
 
@@ -230,6 +230,7 @@ class Run:
 class Data:
     root: Path
     train_seqs: list[KittiSequence]
+    train_ranges: dict[str, tuple[int, int | None]]  # each training sequence's training frames
     train_set: WindowDataset
     val_set: WindowDataset
 
@@ -302,11 +303,12 @@ def load_data(run: Run, quiet: bool) -> Data:
     ranges = {s.name: split_frame_range(s.num_frames, info["val_fraction"], cfg["seq_len"]) for s in train_seqs}
     delays = {"random_delay": True} if cfg["use_dta"] else {"delay": 0}
     seed = info["seed"]
-    train_set = WindowDataset.from_config(train_seqs, cfg, frame_range={n: r[0] for n, r in ranges.items()},
+    train_ranges = {n: r[0] for n, r in ranges.items()}
+    train_set = WindowDataset.from_config(train_seqs, cfg, frame_range=train_ranges,
                                           stride=info.get("stride", 1), seed=seed, **delays)
     val_set = WindowDataset.from_config(train_seqs, cfg, frame_range={n: r[1] for n, r in ranges.items()},
                                         seed=seed + 1, **delays)
-    return Data(root, train_seqs, train_set, val_set)
+    return Data(root, train_seqs, train_ranges, train_set, val_set)
 
 
 def write_run_files(run: Run) -> None:
@@ -319,6 +321,11 @@ def build_training(run: Run, data: Data, device: str, ddp: Dist, workers: int) -
     """Model, optimizer, scheduler and samplers, restored from run.resume when resuming."""
     tcfg, seed = run.cfg["train"], run.info["seed"]
     model = DAPPose(run.cfg).to(device)
+    if model.inertial.normalize and run.resume is None:
+        # Input normalisation from the training frames only (a resume restores it).
+        mean, std = imu_channel_statistics(data.train_seqs, data.train_ranges)
+        model.inertial.set_statistics(torch.from_numpy(mean), torch.from_numpy(std))
+        run.info["imu_statistics"] = {"mean": mean.tolist(), "std": std.tolist()}
     optimizer = torch.optim.AdamW(model.parameters(), lr=tcfg["lr"], weight_decay=tcfg.get("weight_decay", 0.01))
     scheduler = torch.optim.lr_scheduler.CosineAnnealingWarmRestarts(optimizer, T_0=tcfg["restart_period"])
     progress = Progress()
