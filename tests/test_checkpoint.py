@@ -98,10 +98,10 @@ def _bad_files(tmp_path: Path, marker: Path) -> dict[str, Path]:
     out["crafted_pickle"] = tmp_path / "crafted_pickle.pt"
     with open(out["crafted_pickle"], "wb") as f:
         pickle.dump(_RunsCode(marker), f, protocol=2)
-    # What dap.train wrote before version 2: numpy RNG objects in the pickle.
-    out["version1"] = tmp_path / "version1.pt"
-    torch.save({**_model_state(), "format": C.CHECKPOINT_FORMAT, "version": 1,
-                "rng": [{"numpy": np.random.get_state()}]}, out["version1"])
+    # The numpy allow-list of version-1 files must not let anything else through.
+    out["crafted_numpy"] = tmp_path / "crafted_numpy.pt"
+    torch.save({"format": C.CHECKPOINT_FORMAT, "version": 1, "rng": [{"numpy": np.random.get_state()}],
+                "config": _RunsCode(marker), "model": {}}, out["crafted_numpy"])
     return out
 
 
@@ -114,7 +114,7 @@ EXPECTED = {
     "future": "unsupported checkpoint version 99",
     "crafted_zip": "refused: the file names posix.mkdir",
     "crafted_pickle": "refused: the file names posix.mkdir",
-    "version1": "refused: the file names numpy.",
+    "crafted_numpy": "refused: the file names posix.mkdir",
 }
 
 
@@ -148,3 +148,19 @@ def test_every_entry_point_reports_bad_checkpoints_in_one_line(tmp_path: Path, c
         err = capsys.readouterr().err.strip()
         assert err.startswith(f"error: {path}") and len(err.splitlines()) == 1, err
         assert not marker.exists()
+
+
+def test_version_1_checkpoints_still_load_and_resume_their_rng(tmp_path: Path) -> None:
+    """What dap.train wrote before version 2: the raw getstate() tuples, a numpy array inside."""
+    random.seed(5), np.random.seed(6), torch.manual_seed(7)
+    legacy_rng = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+    want = (random.random(), float(np.random.rand()), torch.rand(2))
+    path = tmp_path / "v1.pt"
+    torch.save({"format": C.CHECKPOINT_FORMAT, "version": 1, **_model_state(), "rng": [legacy_rng]}, path)
+    model, cfg, _ = C.load_checkpoint_model(path)
+    assert cfg == fixture_config("tiny_vi") and not model.training
+    state = C.load_checkpoint(path, require=("config", "model", "rng"))
+    random.seed(0), np.random.seed(0), torch.manual_seed(0)
+    C.set_rng_state(state["rng"][0])
+    got = (random.random(), float(np.random.rand()), torch.rand(2))
+    assert got[:2] == want[:2] and torch.equal(got[2], want[2])

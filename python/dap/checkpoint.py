@@ -9,8 +9,10 @@ A checkpoint is a `torch.save` dict:
 
 Everything in it is a tensor or a JSON type (dict, list, str, int, float, bool, None), so
 it is read with `torch.load(..., weights_only=True)`: a crafted file cannot run code, it
-is refused before any object is built. Version 1 stored numpy RNG objects and cannot be
-read that way; its model can still be exported by loading it in a trusted session.
+is refused before any object is built. Version 1 (written before) also held numpy's RNG
+key array as a numpy object; for those files, and only the globals that rebuild a numpy
+array from its bytes are added to torch's allow-list (torch's documented route), so they
+still load, evaluate, export and resume.
 
 Writes are atomic (temp file in the same folder, fsync, rename), so a kill mid-write
 leaves the previous checkpoint whole.
@@ -78,12 +80,18 @@ def rng_state() -> dict[str, Any]:
 
 
 def set_rng_state(state: dict[str, Any]) -> None:
-    """Inverse of `rng_state`."""
+    """Inverse of `rng_state` (also takes version 1's raw getstate() tuples)."""
     py = state["python"]
-    random.setstate((py["version"], tuple(int(x) for x in py["state"].tolist()), py["gauss_next"]))
+    if isinstance(py, dict):
+        random.setstate((py["version"], tuple(int(x) for x in py["state"].tolist()), py["gauss_next"]))
+    else:
+        random.setstate(py)
     npy = state["numpy"]
-    np.random.set_state((npy["bit_generator"], npy["keys"].numpy().astype(np.uint32), npy["pos"],
-                         npy["has_gauss"], npy["cached_gaussian"]))
+    if isinstance(npy, dict):
+        np.random.set_state((npy["bit_generator"], npy["keys"].numpy().astype(np.uint32), npy["pos"],
+                             npy["has_gauss"], npy["cached_gaussian"]))
+    else:
+        np.random.set_state(npy)
     torch.set_rng_state(state["torch"])
     if "cuda" in state and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
@@ -101,6 +109,34 @@ def save_checkpoint(path: str | Path, state: dict[str, Any]) -> None:
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+def _numpy_array_globals() -> list[Any]:
+    """What pickling version 1's uint32 RNG key array names: the reconstructor, ndarray, dtype
+    and the uint32 dtype class. They build an array from bytes and call nothing else."""
+    try:
+        from numpy._core import multiarray  # numpy >= 2
+    except ImportError:  # pragma: no cover - numpy 1.x
+        from numpy.core import multiarray
+    return [multiarray._reconstruct, np.ndarray, np.dtype, type(np.dtype(np.uint32))]
+
+
+def _named_global(exc: BaseException) -> str | None:
+    # torch names the object either as "GLOBAL module.name" or as "but got <class '...'>".
+    found = re.search(r"GLOBAL ([\w.]+)|but got <class '([\w.]+)'>", str(exc))
+    return (found.group(1) or found.group(2)) if found else None
+
+
+def _load_weights_only(path: Path, map_location: str | torch.device) -> Any:
+    try:
+        return torch.load(path, map_location=map_location, weights_only=True)
+    except pickle.UnpicklingError as exc:
+        name = _named_global(exc)
+        if name is None or not name.startswith("numpy."):
+            raise
+    # A version-1 checkpoint (numpy RNG state): still weights_only, with numpy arrays allowed.
+    with torch.serialization.safe_globals(_numpy_array_globals()):
+        return torch.load(path, map_location=map_location, weights_only=True)
 
 
 def _one_line(exc: BaseException) -> str:
@@ -127,16 +163,15 @@ def load_checkpoint(path: str | Path, require: tuple[str, ...] = ("config", "mod
     if path.stat().st_size == 0:
         raise CheckpointError(f"{path}: empty file, not a checkpoint")
     try:
-        state = torch.load(path, map_location=map_location, weights_only=True)
+        state = _load_weights_only(path, map_location)
     except pickle.UnpicklingError as exc:
         # The weights-only unpickler refuses any global outside its allow-list before
         # building it, so nothing in the file ran. torch's own text advises weights_only=False;
         # keep only the reason.
-        found = re.search(r"GLOBAL ([\w.]+)", str(exc))
-        if found:
-            raise CheckpointError(f"{path}: refused: the file names {found.group(1)}, not a tensor or plain data "
-                                  "(a crafted file, another program's or a version-1 checkpoint); "
-                                  "nothing in it was run") from exc
+        name = _named_global(exc)
+        if name:
+            raise CheckpointError(f"{path}: refused: the file names {name}, not a tensor or plain data "
+                                  "(a crafted file or another program's checkpoint); nothing in it was run") from exc
         opcode = re.search(r"Unsupported operand (\d+)", str(exc))
         reason = f"pickle opcode {opcode.group(1)} not accepted" if opcode else _one_line(exc)
         raise CheckpointError(f"{path}: cannot be read as a PyTorch checkpoint ({reason})") from exc
