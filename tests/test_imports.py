@@ -21,7 +21,7 @@ FORBIDDEN = [
     ("dap.weights", "dap.model"),
 ]
 LOWER = ("dap.config", "dap.geometry", "dap.weights", "dap.checkpoint", "dap.golden", "dap.losses", "dap.metrics",
-         "dap.timing", "dap.data", "dap.model")
+         "dap.timing", "dap.data", "dap.model", "dap.baselines")
 ENTRY_POINTS = ("dap.train", "dap.evaluate", "dap.export")
 
 
