@@ -70,6 +70,7 @@ def test_item_keys_shapes_dtypes(seq):
         "rel_euler": (torch.float32, (N, 3)),
         "rel_trans": (torch.float32, (N, 3)),
         "rel_rot": (torch.float32, (N, 3, 3)),
+        "pair_dt": (torch.float32, (N,)),
         "shift_index": (torch.int64, (N,)),
         "delay": (torch.int64, ()),
         "frame_index": (torch.int64, ()),
@@ -350,3 +351,19 @@ def test_invalid_arguments(seq, kitti_factory):
     root = kitti_factory("09", frames=15, height=H, width=W, with_imu=False)
     with pytest.raises(ValueError, match="09 has no IMU"):
         WindowDataset([load_sequence(root, "09", require_imu=False)], height=H, width=W)
+
+
+def test_imu_lag_moves_the_target_and_the_random_delays(seq):
+    """With the IMU's own lag L the true shift of an item is d + L: shift_index points
+    there, and random delays are drawn so that d + L covers the candidate range."""
+    ds = WindowDataset([seq], offset_min=-4, offset_max=4, random_delay=True, seed=3, imu_lag={seq.name: 2},
+                       height=32, width=64)
+    totals = []
+    for i in range(len(ds)):
+        item = ds[i]
+        d = int(item["delay"])
+        assert int(item["shift_index"][0]) == d + 2 + 4
+        totals.append(d + 2)
+    assert min(totals) >= -4 and max(totals) <= 4
+    fixed = WindowDataset([seq], offset_min=-4, offset_max=4, delay=3, imu_lag=2, height=32, width=64)
+    assert int(fixed[0]["shift_index"][0]) == 8  # 3 + 2 clamped to offset_max 4 -> index 8

@@ -22,7 +22,7 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from dap import geometry
-from dap.baselines import BASELINE_LABELS, baseline_relative_poses
+from dap.baselines import BASELINE_LABELS, baseline_relative_poses, measure_imu_lag
 from dap.data.kitti import KittiSequence, load_sequence
 from dap.data.windows import WindowDataset
 IMU_RATE_HZ = 100.0  # DESIGN.md section 2: delays are counted in 10 ms IMU samples
@@ -160,6 +160,10 @@ def predict_sequence_windowed(
     return _finish(seq, relative, shifts, delay)
 
 
+def model_uses_dta(model: torch.nn.Module) -> bool:
+    return bool(getattr(model, "use_dta", False))
+
+
 STREAM_MEDIAN_FRAMES = 50  # dap-pose run's running median window (stream/offset.rs)
 
 
@@ -206,9 +210,13 @@ def evaluate_sequences(
             pred = predict_sequence(model, seq, cfg, delay=delay, device=device, progress=progress)
         errors = kitti_errors(seq.poses, pred["poses"])
         row = {"t_rel": float(errors["t_rel"]), "r_rel": float(errors["r_rel"]), "frames": len(seq.poses)}
+        lag = measure_imu_lag(seq) if model_uses_dta(model) else 0
+        row["imu_lag"] = lag
         for key in ("shift_v", "shift_g"):
             if not np.all(np.isnan(pred[key])):
-                row.update(shift_metrics(pred[key], delay, seq.times, key))
+                # Judged against the IMU's real offset: the injected delay plus the data
+                # set's own lag (from this sequence's ground truth; reporting only).
+                row.update(shift_metrics(pred[key], delay + lag, seq.times, key))
         per_seq[seq.name] = row
         if out_dir is not None:
             out_dir.mkdir(parents=True, exist_ok=True)

@@ -33,6 +33,7 @@ from torch.utils.data import DataLoader, DistributedSampler
 from tqdm import tqdm
 
 from dap.config import load_config
+from dap.baselines import measure_imu_lag
 from dap.data.kitti import KittiSequence, load_sequence
 from dap.data.windows import WindowDataset, imu_channel_statistics, split_frame_range
 from dap.losses import total_loss
@@ -310,6 +311,12 @@ def main(argv: list[str] | None = None) -> int:
     # Validation = the tail of every training sequence; the test sequences select nothing.
     ranges = {s.name: split_frame_range(s.num_frames, run_info["val_fraction"], cfg["seq_len"]) for s in train_seqs}
     delays = {"random_delay": True} if random_delay else {"delay": 0}
+    if random_delay:
+        # The DTA's target is the IMU's real offset: the injected delay plus the lag the
+        # data set's IMU already has (measured on the training frames' ground truth).
+        if "imu_lag" not in run_info:
+            run_info["imu_lag"] = {s.name: measure_imu_lag(s, ranges[s.name][0]) for s in train_seqs}
+        delays["imu_lag"] = run_info["imu_lag"]
     train_set = WindowDataset.from_config(train_seqs, cfg, frame_range={n: r[0] for n, r in ranges.items()},
                                           stride=run_info.get("stride", 1), seed=seed, **delays)
     val_set = WindowDataset.from_config(train_seqs, cfg, frame_range={n: r[1] for n, r in ranges.items()},

@@ -127,6 +127,11 @@ class WindowDataset(Dataset):
     """Windows of `seq_len` frames with candidate IMU windows, per docs/CONVENTIONS.md.
 
     sequences: loaded KittiSequence objects, or pass root + names to load them here.
+    imu_lag: the IMU's own lag behind the images in samples (per sequence name, or one
+        value), e.g. ~6 for the deep-VIO KITTI IMU files (measured against the ground truth
+        with dap.data.import_kitti.gyro_pose_lag). The true shift of an item is then
+        d + imu_lag: `shift_index` points there (clamped to the candidates), and random
+        delays are drawn so that d + imu_lag covers the candidate range uniformly.
     delay: fixed injected IMU delay d (samples; default 0). random_delay: draw d uniformly
         from [offset_min, offset_max] per item, deterministically from (seed, epoch, index);
         call set_epoch() each epoch for fresh draws.
@@ -152,6 +157,7 @@ class WindowDataset(Dataset):
         stride: int = 1,
         delay: int | None = None,
         random_delay: bool = False,
+        imu_lag: int | Mapping[str, int] = 0,
         seed: int = 0,
         edge: str = "mask",
         cache_images: bool = True,
@@ -177,6 +183,7 @@ class WindowDataset(Dataset):
         self.width = width
         self.stride = stride
         self.random_delay = random_delay
+        self.imu_lag = imu_lag
         self.seed = seed
         self.epoch = 0
         self.edge = edge
@@ -282,7 +289,15 @@ class WindowDataset(Dataset):
         if not self.random_delay:
             return self.fixed_delay
         rng = np.random.default_rng([self.seed, self.epoch, index])
-        return int(rng.integers(self.offset_min, self.offset_max + 1))
+        lag = self.lag_of(self.segments[self.locate(index)[0]].seq.name) if isinstance(self.imu_lag, Mapping) \
+            else int(self.imu_lag)
+        return int(rng.integers(self.offset_min, self.offset_max + 1)) - lag
+
+    def lag_of(self, name: str) -> int:
+        """The IMU's own lag (samples) of sequence `name` (0 unless given)."""
+        if isinstance(self.imu_lag, Mapping):
+            return int(self.imu_lag.get(name, 0))
+        return int(self.imu_lag)
 
     def candidate_imu(self, segment: int, frame: int, delay: int) -> tuple[np.ndarray, np.ndarray]:
         """(N, J, R+1, 6) float32 candidate windows and (N, J) validity under `delay`."""
@@ -322,7 +337,11 @@ class WindowDataset(Dataset):
             "rel_trans": torch.from_numpy(seg.rel_trans[pairs].copy()),
             "rel_rot": torch.from_numpy(seg.rel_rot[pairs].copy()),
             "pair_dt": torch.from_numpy(seg.pair_dt[pairs].copy()),
-            "shift_index": torch.full((self.seq_len - 1,), d - self.offset_min, dtype=torch.int64),
+            "shift_index": torch.full(
+                (self.seq_len - 1,),
+                int(np.clip(d + self.lag_of(seg.seq.name), self.offset_min, self.offset_max)) - self.offset_min,
+                dtype=torch.int64,
+            ),
             "delay": torch.tensor(d, dtype=torch.int64),
             "frame_index": torch.tensor(f, dtype=torch.int64),
             "sequence": seg.seq.name,
