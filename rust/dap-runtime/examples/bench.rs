@@ -25,7 +25,8 @@
 use std::io::{BufRead, Write};
 use std::time::Instant;
 
-use dap_runtime::model::DapPose;
+use dap_runtime::model::dta::gather_candidates;
+use dap_runtime::model::{DapPose, Window};
 use dap_runtime::ops::sgemm;
 use dap_runtime::{Tensor, Weights};
 use serde_json::json;
@@ -58,6 +59,8 @@ struct Cache {
     f_g: Option<Tensor>,
     align_v: Tensor,
     align_g: Tensor,
+    /// (1, N, L, 6) the raw IMU window of each pair's V-I candidate.
+    imu_sel: Tensor,
     fused: Tensor,
 }
 
@@ -116,8 +119,14 @@ impl Bench {
         let f_v = slide(&self.cache.f_v, &f_v_new);
         let align_v = slide(&self.cache.align_v, &al.align_v);
         let align_g = slide(&self.cache.align_g, al.align_g_or_v());
-        let bcf = m.fuse(&f_v, &align_v, &align_g, f_g.as_ref()).unwrap();
-        m.decode(&bcf.fused).unwrap()
+        let w = self.window_inputs(&f_v, &align_v, &align_g, f_g.as_ref());
+        let bcf = m.fuse(&w).unwrap();
+        m.decode(&w, &bcf.fused).unwrap()
+    }
+
+    fn window_inputs<'a>(&'a self, f_v: &'a Tensor, align_v: &'a Tensor, align_g: &'a Tensor, f_g: Option<&'a Tensor>) -> Window<'a> {
+        let gnss = if self.model.has_gnss() { self.inp.gnss.as_ref() } else { None };
+        Window { visual: f_v, gnss_features: f_g, align_v, align_g, imu: &self.cache.imu_sel, gnss }
     }
 
     fn run(&self, task: &str) {
@@ -157,10 +166,10 @@ impl Bench {
                 m.align(&c.f_v, &c.f_i, c.f_g.as_ref(), Some(&self.inp.valid)).unwrap();
             }
             "bcf" => {
-                m.fuse(&c.f_v, &c.align_v, &c.align_g, c.f_g.as_ref()).unwrap();
+                m.fuse(&self.window_inputs(&c.f_v, &c.align_v, &c.align_g, c.f_g.as_ref())).unwrap();
             }
             "decoder" => {
-                m.decode(&c.fused).unwrap();
+                m.decode(&self.window_inputs(&c.f_v, &c.align_v, &c.align_g, c.f_g.as_ref()), &c.fused).unwrap();
             }
             other => die(format!("unknown task {other:?}")),
         }
@@ -275,12 +284,16 @@ fn main() {
     let (n, j) = (imu.shape()[1], imu.shape()[2]);
     let inp = Inputs { images, imu, gnss, valid };
     let out = model.forward(&inp.images, &inp.imu, inp.gnss.as_ref(), Some(&inp.valid)).unwrap_or_else(|e| die(e));
+    // the shift-0 candidate without DTA (index 0 when only that one is given)
+    let shift0 = vec![if j == 1 { 0 } else { model.config.zero_shift_index() }; inp.imu.shape()[0] * n];
+    let imu_sel = gather_candidates(&inp.imu, out.shift_v().unwrap_or(&shift0)).unwrap_or_else(|e| die(e));
     let cache = Cache {
         f_v: out.visual.clone(),
         f_i: out.inertial.clone(),
         f_g: out.gnss.clone(),
         align_v: out.alignment.align_v.clone(),
         align_g: out.alignment.align_g_or_v().clone(),
+        imu_sel,
         fused: out.bcf.fused.clone(),
     };
     let bench = Bench { model, inp, cache, n, j };

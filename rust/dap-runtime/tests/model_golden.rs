@@ -8,7 +8,7 @@
 use std::collections::HashMap;
 use std::path::PathBuf;
 
-use dap_runtime::model::{DapPose, NamedTensor};
+use dap_runtime::model::{DapPose, NamedTensor, Window};
 use dap_runtime::{Tensor, Weights};
 
 const TOL: f64 = 1e-4;
@@ -159,12 +159,55 @@ fn stages_equal_forward() {
     let al = model.align(&f_v, &f_i, Some(&f_g), Some(&v1)).unwrap();
     let sv = full.shift_v().unwrap();
     for bi in 0..b {
-        assert_eq!(al.dta_v.as_ref().unwrap().argmax[bi], sv[bi * n + 3]);
+        assert_eq!(al.dta_v.as_ref().unwrap().shift[bi], sv[bi * n + 3]);
     }
-    // fuse + decode on the full alignment
-    let bcf = model.fuse(&full.visual, &full.alignment.align_v, full.alignment.align_g_or_v(), full.gnss.as_ref()).unwrap();
+    // the stream's steps, one pair / one window at a time, give the forward's numbers
+    let l = model.config.imu_window();
+    assert_eq!(model.encoded_shifts().len(), j);
+    for bi in 0..b {
+        for k in 0..n {
+            let cand = imu.get0(bi).unwrap().get0(k).unwrap(); // (J, L, 6)
+            let fi = model.encode_imu_candidates(&cand).unwrap();
+            assert!(fi.max_abs_diff(&full.inertial.get0(bi).unwrap().get0(k).unwrap()).unwrap() <= 1e-6);
+            let flags = &valid[(bi * n + k) * j..(bi * n + k + 1) * j];
+            let fv = full.visual.get0(bi).unwrap().get0(k).unwrap();
+            let fik = full.inertial.get0(bi).unwrap().get0(k).unwrap();
+            let a = model.align_pair(&fv, &fik, flags).unwrap().unwrap();
+            assert_eq!(a.shift, vec![sv[bi * n + k]], "align_pair ({bi}, {k})");
+        }
+    }
+    assert!(model.encode_imu_candidates(&imu.get0(0).unwrap()).is_err(), "(N, J, L, 6) is not one pair's candidates");
+    assert!(model.align_pair(&full.visual.get0(0).unwrap().get0(0).unwrap(), &full.inertial.get0(0).unwrap().get0(0).unwrap(), &[true]).is_err());
+    let branch = model.align_gnss(&full.inertial, &gnss, Some(&valid)).unwrap();
+    let sg = full.shift_g().unwrap();
+    assert_eq!(branch.alignment.as_ref().unwrap().shift, sg);
+    assert_eq!(branch.features.as_ref().unwrap().max_abs_diff(full.gnss.as_ref().unwrap()).unwrap(), 0.0);
+    let sel = model.select(&full.inertial, &imu, sv, Some(sg)).unwrap();
+    assert_eq!(sel.align_v.max_abs_diff(&full.alignment.align_v).unwrap(), 0.0);
+    assert_eq!(sel.align_g.as_ref().unwrap().max_abs_diff(full.alignment.align_g_or_v()).unwrap(), 0.0);
+    assert_eq!(sel.imu.shape(), &[b, n, l, 6]);
+    for (p, &i) in sv.iter().enumerate() {
+        let want = &imu.data()[(p * j + i) * l * 6..(p * j + i + 1) * l * 6];
+        assert_eq!(&sel.imu.data()[p * l * 6..(p + 1) * l * 6], want, "raw window of pair {p}");
+    }
+    // fuse + decode on the window
+    let window = Window {
+        visual: &full.visual,
+        gnss_features: full.gnss.as_ref(),
+        align_v: &sel.align_v,
+        align_g: sel.align_g.as_ref().unwrap(),
+        imu: &sel.imu,
+        gnss: Some(&gnss),
+    };
+    let bcf = model.fuse(&window).unwrap();
     assert_eq!(bcf.fused.max_abs_diff(&full.bcf.fused).unwrap(), 0.0);
-    assert_eq!(model.decode(&bcf.fused).unwrap().max_abs_diff(&full.pose).unwrap(), 0.0);
+    assert_eq!(model.decode(&window, &bcf.fused).unwrap().max_abs_diff(&full.pose).unwrap(), 0.0);
+    // the decode step checks the window inputs it reads
+    let short_imu = sel.imu.narrow(2, 0, l - 1).unwrap();
+    let e = model.decode(&Window { imu: &short_imu, ..window }, &bcf.fused).unwrap_err().to_string();
+    assert!(e.contains("window imu"), "{e}");
+    let e = model.decode(&Window { gnss: None, ..window }, &bcf.fused).unwrap_err().to_string();
+    assert!(e.contains("gnss rows are required"), "{e}");
 }
 
 #[test]

@@ -6,16 +6,56 @@
 //! Only what the forward pass needs is read: the top-level sizes and the `visual`,
 //! `inertial`, `gnss`, `dta`, `bcf` and `decoder` sections. The trainer-only `loss` and
 //! `train` sections, comment keys (`_doc*`) and unknown extra keys are ignored. The
-//! original JSON text is kept ([`ModelConfig::json`]) so tools can show it verbatim.
+//! original JSON text is kept ([`ModelConfig::json`]) so tools can show it verbatim. A
+//! module's own layer table is checked by that module when the model is built
+//! (`visual::check_config`: the FlowNetS layers), so the table lives in one place.
+//!
+//! The shift vocabulary (one place for every conversion): candidate index `i` <-> shift
+//! `offset_min + i` IMU samples ([`CandidateShifts`]) <-> seconds (samples / [`IMU_RATE_HZ`]).
 
 use serde_json::{Map, Value};
 
 use crate::error::{Error, Result};
 
-/// FlowNetS layer names, in order (`visual.channels` gives their output widths).
-pub const VISUAL_LAYERS: [&str; 9] = ["conv1", "conv2", "conv3", "conv3_1", "conv4", "conv4_1", "conv5", "conv5_1", "conv6"];
-/// (kernel, stride) of each FlowNetS layer; padding is (kernel - 1) / 2.
-pub const VISUAL_KERNELS: [(usize, usize); 9] = [(7, 2), (5, 2), (5, 2), (3, 1), (3, 2), (3, 1), (3, 2), (3, 1), (3, 2)];
+/// The IMU rate the model is trained at (DESIGN.md section 2): one shift step is one sample.
+pub const IMU_RATE_HZ: f64 = 100.0;
+/// One IMU sample period in ns (the stream engine's nominal rate).
+pub const IMU_PERIOD_NS: i64 = (1e9 / IMU_RATE_HZ) as i64;
+
+/// A contiguous range of candidate shifts (IMU samples): candidate index `i` is shift
+/// `min + i` (python's `dap.config` vocabulary: index 0 is `offset_min`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct CandidateShifts {
+    pub min: i64,
+    pub max: i64,
+}
+
+impl CandidateShifts {
+    /// Number of candidates (0 for an empty range).
+    pub fn len(self) -> usize {
+        usize::try_from(self.max.saturating_sub(self.min).saturating_add(1)).unwrap_or(0)
+    }
+
+    pub fn is_empty(self) -> bool {
+        self.len() == 0
+    }
+
+    /// The shift (samples) of candidate `index`.
+    pub fn shift(self, index: usize) -> i64 {
+        self.min.saturating_add(index as i64)
+    }
+
+    /// The candidate index of `shift`, None outside the range.
+    pub fn index(self, shift: i64) -> Option<usize> {
+        (self.min..=self.max).contains(&shift).then(|| (shift - self.min) as usize)
+    }
+
+    /// Seconds of a shift in samples (fractional for a running median).
+    pub fn seconds(samples: f64) -> f64 {
+        // one multiplication by the period (0.01 exactly as a literal would give)
+        samples * (1.0 / IMU_RATE_HZ)
+    }
+}
 
 /// `modalities`: "VIG" (visual + inertial + GNSS) or "VI" (Ours-VI, no GNSS branch).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -215,15 +255,8 @@ impl ModelConfig {
         };
 
         let v = top.section("visual", "visual.")?;
+        // the count of visual.channels is the FlowNetS table's: checked by visual::check_config
         let visual = VisualConfig { channels: v.positive_list("channels")?, dropout: v.dropout()?, feature_dim: v.positive("feature_dim")? };
-        if visual.channels.len() != VISUAL_LAYERS.len() {
-            return Err(err(format!(
-                "visual.channels must be {} positive ints (output widths of {}), got {}",
-                VISUAL_LAYERS.len(),
-                VISUAL_LAYERS.join(", "),
-                visual.channels.len()
-            )));
-        }
         let i = top.section("inertial", "inertial.")?;
         let inertial = InertialConfig { channels: i.positive_list("channels")?, dropout: i.dropout()?, feature_dim: i.positive("feature_dim")? };
         if inertial.channels.is_empty() {
@@ -314,9 +347,14 @@ impl ModelConfig {
         self.seq_len - 1
     }
 
+    /// The candidate shifts offset_min..=offset_max.
+    pub fn candidates(&self) -> CandidateShifts {
+        CandidateShifts { min: self.offset_min, max: self.offset_max }
+    }
+
     /// J = offset_max - offset_min + 1 candidate shifts.
     pub fn n_candidates(&self) -> usize {
-        (self.offset_max - self.offset_min + 1) as usize
+        self.candidates().len()
     }
 
     /// R + 1 IMU samples per pair window.
@@ -326,28 +364,28 @@ impl ModelConfig {
 
     /// Candidate index of shift 0 (the window used when `use_dta` is off).
     pub fn zero_shift_index(&self) -> usize {
-        (-self.offset_min) as usize
+        // the range contains 0 (checked at parse)
+        self.candidates().index(0).unwrap_or(0)
     }
 
     /// The shift in IMU samples of candidate index `i` (offset_min + i).
     pub fn shift_of_index(&self, i: usize) -> i64 {
-        self.offset_min + i as i64
+        self.candidates().shift(i)
+    }
+
+    /// The candidate index of a shift in IMU samples (None outside the offset range).
+    pub fn index_of_shift(&self, shift: i64) -> Option<usize> {
+        self.candidates().index(shift)
+    }
+
+    /// Seconds of a shift in IMU samples ([`CandidateShifts::seconds`]).
+    pub fn shift_seconds(samples: f64) -> f64 {
+        CandidateShifts::seconds(samples)
     }
 
     pub fn has_gnss(&self) -> bool {
         self.modalities == Modalities::Vig
     }
-}
-
-/// Output length of a conv with padding (kernel - 1) / 2, as PyTorch computes it.
-pub fn conv_out_size(size: usize, kernel: usize, stride: usize) -> usize {
-    let pad = (kernel - 1) / 2;
-    (size + 2 * pad - kernel) / stride + 1
-}
-
-/// Spatial size of conv6's output for an (H, W) input (paper 256x512 -> 4x8).
-pub fn visual_feature_map_size(height: usize, width: usize) -> (usize, usize) {
-    VISUAL_KERNELS.iter().fold((height, width), |(h, w), &(k, s)| (conv_out_size(h, k, s), conv_out_size(w, k, s)))
 }
 
 #[cfg(test)]
@@ -366,7 +404,29 @@ mod tests {
             assert_eq!(cfg.n_candidates(), 51);
             assert_eq!(cfg.zero_shift_index(), 25);
         }
-        assert_eq!(visual_feature_map_size(256, 512), (4, 8));
+    }
+
+    #[test]
+    fn shift_vocabulary() {
+        let cfg = ModelConfig::from_file(models_dir().join("tiny.json")).unwrap();
+        let c = cfg.candidates();
+        assert_eq!(c.len(), cfg.n_candidates());
+        for i in 0..c.len() {
+            assert_eq!(cfg.index_of_shift(cfg.shift_of_index(i)), Some(i));
+        }
+        assert_eq!(cfg.shift_of_index(0), cfg.offset_min);
+        assert_eq!(cfg.shift_of_index(cfg.zero_shift_index()), 0);
+        assert_eq!(cfg.index_of_shift(cfg.offset_max + 1), None);
+        assert_eq!(cfg.index_of_shift(cfg.offset_min - 1), None);
+        // the literal the stream log used before the helper existed, bit for bit
+        assert_eq!(IMU_PERIOD_NS, 10_000_000);
+        for s in [-25i64, -7, -1, 0, 1, 3, 25] {
+            assert_eq!(ModelConfig::shift_seconds(s as f64).to_bits(), (s as f64 * 0.01).to_bits());
+        }
+        assert!((ModelConfig::shift_seconds(2.5) - 0.025).abs() < 1e-15);
+        let empty = CandidateShifts { min: 1, max: 0 };
+        assert!(empty.is_empty());
+        assert_eq!(empty.index(0), None);
     }
 
     fn tiny_value() -> Value {
@@ -386,7 +446,6 @@ mod tests {
         reject(|v| v["visual"]["feature_dim"] = serde_json::json!(64.0), "visual.feature_dim: expected an integer");
         reject(|v| v["use_dta"] = serde_json::json!(1), "use_dta: expected true or false");
         reject(|v| v["modalities"] = serde_json::json!("VG"), "modalities must be 'VIG' or 'VI'");
-        reject(|v| v["visual"]["channels"] = serde_json::json!([8, 16]), "visual.channels must be 9");
         reject(|v| v["bcf"]["heads"] = serde_json::json!(3), "bcf.d_model=64 must be divisible by bcf.heads=3");
         reject(|v| v["offset_min"] = serde_json::json!(1), "offset range must contain 0");
         reject(|v| v["dta"]["tau"] = serde_json::json!(0), "dta.tau must be > 0");

@@ -13,17 +13,20 @@
 //! candidate (imu may then carry J = 1 or all J windows); `modalities = "VI"` = no gnss /
 //! dta_g, BCF's G branch takes the visual features and align_v.
 //!
-//! The stages are public one by one (`encode_visual_pair`, `encode_inertial`,
-//! `encode_gnss`, `align`, `fuse`, `decode`), so a stream runtime can cache per-pair
-//! features and recompute only what a new frame changes.
+//! The stages are public one by one, under python's names (`encode_visual`,
+//! `encode_inertial`, `encode_gnss`, `align`, `fuse`, `decode`), and so are the steps of a
+//! stream (`stream::Engine` schedules them, the model computes them): per pair
+//! `encode_visual_pair`, `encode_imu_candidates`, `align_pair`; per window `align_gnss`,
+//! `select`, then `fuse` and `decode` on a [`Window`], the one struct both the window forward
+//! and the stream hand to the fusion and decode steps.
 
 use std::path::Path;
 
 use crate::error::{Error, Result};
 use crate::model::bcf::{BcfOutput, BiLevelCrossModalFusion};
-use crate::model::config::ModelConfig;
+use crate::model::config::{CandidateShifts, ModelConfig};
 use crate::model::decoder::{PoseDecoder, POSE_DIM};
-use crate::model::dta::{DeepTemporalAlignment, DtaOutput};
+use crate::model::dta::{gather_candidates, Alignment, DeepTemporalAlignment};
 use crate::model::gnss::GnssEncoder;
 use crate::model::inertial::InertialEncoder;
 use crate::model::visual::VisualEncoder;
@@ -44,23 +47,64 @@ pub struct DapPose {
     pub decoder: PoseDecoder,
 }
 
-/// What `align` produced: the inertial sequences of both BCF branches and the DTA outputs.
+/// What `align` produced for a window (python's `DAPPose.align` dict): the inertial
+/// sequences of both BCF branches and each DTA's [`Alignment`] (`sim_*`, `shift_*`).
 #[derive(Clone, Debug)]
-pub struct Alignment {
+pub struct WindowAlignment {
     /// (B, N, D_I) inertial sequence of the V-I branch.
     pub align_v: Tensor,
     /// (B, N, D_I) inertial sequence of the G-I branch; `None` in the VI variant, where
-    /// that branch reuses `align_v` (see [`Alignment::align_g_or_v`]).
+    /// that branch reuses `align_v` (see [`WindowAlignment::align_g_or_v`]).
     pub align_g: Option<Tensor>,
-    pub dta_v: Option<DtaOutput>,
-    pub dta_g: Option<DtaOutput>,
+    pub dta_v: Option<Alignment>,
+    pub dta_g: Option<Alignment>,
 }
 
-impl Alignment {
+impl WindowAlignment {
     /// The sequence BCF's G-I branch reads.
     pub fn align_g_or_v(&self) -> &Tensor {
         self.align_g.as_ref().unwrap_or(&self.align_v)
     }
+}
+
+/// What [`DapPose::align_gnss`] produced for a window: the GNSS features and dta_g's
+/// alignment (None in VI / without DTA).
+#[derive(Clone, Debug)]
+pub struct GnssBranch {
+    /// (B, N, D_G), VIG only.
+    pub features: Option<Tensor>,
+    pub alignment: Option<Alignment>,
+}
+
+/// What [`DapPose::select`] gathered for chosen candidates.
+#[derive(Clone, Debug)]
+pub struct Selection {
+    /// (B, N, D_I) the inertial features of the V-I branch's candidates.
+    pub align_v: Tensor,
+    /// (B, N, D_I) those of the G-I branch (None when it reuses `align_v`).
+    pub align_g: Option<Tensor>,
+    /// (B, N, L, 6) the raw IMU window of each pair's V-I candidate.
+    pub imu: Tensor,
+}
+
+/// One window with every branch aligned: what the fusion and decode steps read. The window
+/// forward and the stream engine both build it, so whatever those steps compute from the
+/// window's inputs (features, or the raw aligned IMU and the GNSS rows) is computed once,
+/// here in the model.
+#[derive(Clone, Copy, Debug)]
+pub struct Window<'a> {
+    /// (B, N, D_V) visual features.
+    pub visual: &'a Tensor,
+    /// (B, N, D_G) GNSS features (VIG only; BCF's G branch takes `visual` in VI).
+    pub gnss_features: Option<&'a Tensor>,
+    /// (B, N, D_I) inertial sequences of BCF's V-I and G-I branches (the same tensor when the
+    /// G-I branch reuses the V-I one).
+    pub align_v: &'a Tensor,
+    pub align_g: &'a Tensor,
+    /// (B, N, L, 6) the raw IMU samples of each pair's V-I candidate.
+    pub imu: &'a Tensor,
+    /// (B, N, 4) the pairs' GNSS input rows (VIG only).
+    pub gnss: Option<&'a Tensor>,
 }
 
 /// A tensor of the golden naming scheme (docs/EXPORT.md), in its golden dtype.
@@ -89,7 +133,7 @@ pub struct Output {
     pub inertial: Tensor,
     /// (B, N, D_G), VIG only.
     pub gnss: Option<Tensor>,
-    pub alignment: Alignment,
+    pub alignment: WindowAlignment,
     pub bcf: BcfOutput,
     /// (B, N, 6) = (rx, ry, rz, tx, ty, tz).
     pub pose: Tensor,
@@ -108,12 +152,12 @@ impl Output {
 
     /// dta_v's selected candidate indices, (B * N) (use_dta only).
     pub fn shift_v(&self) -> Option<&[usize]> {
-        self.alignment.dta_v.as_ref().map(|d| d.argmax.as_slice())
+        self.alignment.dta_v.as_ref().map(|d| d.shift.as_slice())
     }
 
     /// dta_g's selected candidate indices, (B * N) (use_dta and VIG only).
     pub fn shift_g(&self) -> Option<&[usize]> {
-        self.alignment.dta_g.as_ref().map(|d| d.argmax.as_slice())
+        self.alignment.dta_g.as_ref().map(|d| d.shift.as_slice())
     }
 
     /// Every tensor under its golden name (docs/EXPORT.md "golden.safetensors"), only those
@@ -133,7 +177,7 @@ impl Output {
             if let Some(d) = d {
                 f32(&format!("dta_{branch}.sim"), &d.sim);
                 f32(&format!("step.dta_{branch}.decoder"), &d.decoder);
-                dta.push((branch, d.argmax.iter().map(|&i| i as i64).collect::<Vec<i64>>()));
+                dta.push((branch, d.shift.iter().map(|&i| i as i64).collect::<Vec<i64>>()));
             }
         }
         f32("align_v", &self.alignment.align_v);
@@ -149,6 +193,7 @@ impl Output {
         f32("step.bcf.norm_gi", &self.bcf.norm_gi);
         f32("decoder.pose", &self.pose);
         for (branch, idx) in dta {
+            // golden key of python's `shift_*` (docs/EXPORT.md)
             out.push((format!("dta_{branch}.argmax"), NamedTensor::I64(idx, vec![b, n])));
         }
         out.push(("poses".to_string(), NamedTensor::F64(self.poses.clone(), vec![b, n + 1, 4, 4])));
@@ -217,19 +262,27 @@ impl DapPose {
         self.config.n_candidates()
     }
 
+    /// The candidate shifts the inertial encoder sees per pair: all J with DTA, shift 0
+    /// alone without (index i of a stream's per-pair candidates is shift `min + i`).
+    pub fn encoded_shifts(&self) -> CandidateShifts {
+        if self.use_dta() {
+            self.config.candidates()
+        } else {
+            CandidateShifts { min: 0, max: 0 }
+        }
+    }
+
     // --- stages -----------------------------------------------------------------------
 
     /// (B, S, 3, H, W) frames in [0, 1] -> (B, S-1, D_V); pair k = [frame k, frame k+1] on
     /// channels. All B * (S-1) pairs go through the encoder as one batch.
     pub fn encode_visual(&self, images: &Tensor) -> Result<Tensor> {
-        let (b, s, plane) = match *images.shape() {
-            [b, s, 3, h, w] if s >= 2 => (b, s, 3 * h * w),
+        let (b, n) = match *images.shape() {
+            [b, s, 3, _, _] if s >= 2 => (b, s - 1),
             _ => {
                 return Err(Error::shape("encode_visual", format!("images {:?}, expected (B, S >= 2, 3, H, W)", images.shape())))
             }
         };
-        let n = s - 1;
-        let _ = plane;
         self.visual.forward_frames(images)?.reshape(&[b, n, self.visual.feature_dim()])
     }
 
@@ -264,6 +317,16 @@ impl DapPose {
         self.inertial.forward(imu)
     }
 
+    /// A stream's inertial step: one pair's candidate windows (J', L, 6), J' =
+    /// [`DapPose::encoded_shifts`]`.len()` -> (J', D_I).
+    pub fn encode_imu_candidates(&self, imu: &Tensor) -> Result<Tensor> {
+        let (jn, l) = (self.encoded_shifts().len(), self.config.imu_window());
+        if imu.shape() != [jn, l, 6] {
+            return Err(Error::shape("encode_imu_candidates", format!("imu {:?}, expected (J', L, 6) = ({jn}, {l}, 6)", imu.shape())));
+        }
+        self.inertial.forward(imu)
+    }
+
     /// The shift-0 candidate windows (B, N, 1, L, 6) of `imu` with J candidates or J = 1.
     pub fn shift0_imu(&self, imu: &Tensor) -> Result<Tensor> {
         let j = match *imu.shape() {
@@ -287,9 +350,57 @@ impl DapPose {
         }
     }
 
+    /// A stream's alignment step for one pair: dta_v of visual (D_V,) against the pair's
+    /// candidate features (J', D_I) with J' validity flags; its target is the pair's own
+    /// visual feature, so each pair is aligned once. None without DTA.
+    pub fn align_pair(&self, visual: &Tensor, inertial: &Tensor, valid: &[bool]) -> Result<Option<Alignment>> {
+        let Some(dta_v) = &self.dta_v else { return Ok(None) };
+        let (dv, di) = (self.visual.feature_dim(), self.inertial.feature_dim());
+        let jn = self.encoded_shifts().len();
+        if visual.shape() != [dv] || inertial.shape() != [jn, di] || valid.len() != jn {
+            return Err(Error::shape(
+                "align_pair",
+                format!(
+                    "visual {:?}, inertial {:?}, {} flags; expected ({dv}), ({jn}, {di}), {jn}",
+                    visual.shape(),
+                    inertial.shape(),
+                    valid.len()
+                ),
+            ));
+        }
+        let target = visual.reshaped(&[1, 1, dv])?;
+        let refs = inertial.reshaped(&[1, 1, jn, di])?;
+        dta_v.forward(&target, &refs, Some(valid)).map(Some)
+    }
+
+    /// A stream's GNSS step over a window: the GNSS encoder on gnss (B, N, 4) and dta_g of
+    /// its features against inertial (B, N, J', D_I) (`valid`: B*N*J' flags). Per window,
+    /// as the causal GNSS transformer's features depend on the window start.
+    pub fn align_gnss(&self, inertial: &Tensor, gnss: &Tensor, valid: Option<&[bool]>) -> Result<GnssBranch> {
+        if !self.has_gnss() {
+            return Ok(GnssBranch { features: None, alignment: None });
+        }
+        let features = self.encode_gnss(gnss)?;
+        let alignment = match &self.dta_g {
+            Some(dta_g) => Some(dta_g.forward(&features, inertial, valid)?),
+            None => None,
+        };
+        Ok(GnssBranch { features: Some(features), alignment })
+    }
+
+    /// The chosen candidate of every pair: inertial (B, N, J', D_I) and the raw windows imu
+    /// (B, N, J', L, 6) at `index_v` (B*N indices), and the G-I branch's inertial features
+    /// at `index_g` (None = it reuses the V-I branch's).
+    pub fn select(&self, inertial: &Tensor, imu: &Tensor, index_v: &[usize], index_g: Option<&[usize]>) -> Result<Selection> {
+        let align_v = gather_candidates(inertial, index_v)?;
+        let align_g = index_g.map(|i| gather_candidates(inertial, i)).transpose()?;
+        let imu = gather_candidates(imu, index_v)?;
+        Ok(Selection { align_v, align_g, imu })
+    }
+
     /// DTA on both branches (hard argmax). `f_i` is (B, N, J, D_I) with DTA, else
     /// (B, N, 1, D_I); `valid` holds B*N*J flags (None = all valid; ignored without DTA).
-    pub fn align(&self, f_v: &Tensor, f_i: &Tensor, f_g: Option<&Tensor>, valid: Option<&[bool]>) -> Result<Alignment> {
+    pub fn align(&self, f_v: &Tensor, f_i: &Tensor, f_g: Option<&Tensor>, valid: Option<&[bool]>) -> Result<WindowAlignment> {
         let Some(dta_v) = &self.dta_v else {
             if f_i.rank() != 4 || f_i.shape()[2] != 1 {
                 return Err(Error::shape("align", format!("inertial features {:?}, expected (B, N, 1, D_I) without DTA", f_i.shape())));
@@ -297,7 +408,7 @@ impl DapPose {
             let (b, n, d) = (f_i.shape()[0], f_i.shape()[1], f_i.shape()[3]);
             let align_v = f_i.reshaped(&[b, n, d])?;
             let align_g = self.has_gnss().then(|| align_v.clone());
-            return Ok(Alignment { align_v, align_g, dta_v: None, dta_g: None });
+            return Ok(WindowAlignment { align_v, align_g, dta_v: None, dta_g: None });
         };
         if f_i.rank() != 4 || f_i.shape()[2] != self.num_candidates() {
             return Err(Error::shape(
@@ -313,22 +424,39 @@ impl DapPose {
         };
         let align_v = v.aligned.clone();
         let align_g = g.as_ref().map(|g| g.aligned.clone());
-        Ok(Alignment { align_v, align_g, dta_v: Some(v), dta_g: g })
+        Ok(WindowAlignment { align_v, align_g, dta_v: Some(v), dta_g: g })
     }
 
-    /// BCF. In the VI variant the G branch gets `f_v` (pass `f_g = None`) and `align_g`
-    /// should be `align_v`.
-    pub fn fuse(&self, f_v: &Tensor, align_v: &Tensor, align_g: &Tensor, f_g: Option<&Tensor>) -> Result<BcfOutput> {
+    /// BCF over a window -> fused (B, N, fused_dim). In the VI variant the G branch gets
+    /// the visual features (and `align_g` should be `align_v`).
+    pub fn fuse(&self, window: &Window) -> Result<BcfOutput> {
         let g = if self.has_gnss() {
-            f_g.ok_or_else(|| Error::invalid("fuse", "gnss features are required for modalities 'VIG'"))?
+            window.gnss_features.ok_or_else(|| Error::invalid("fuse", "gnss features are required for modalities 'VIG'"))?
         } else {
-            f_v
+            window.visual
         };
-        self.bcf.forward(f_v, align_v, align_g, g)
+        self.bcf.forward(window.visual, window.align_v, window.align_g, g)
     }
 
-    /// (B, N, fused_dim) -> (B, N, 6).
-    pub fn decode(&self, fused: &Tensor) -> Result<Tensor> {
+    /// The pose of every pair of a window: the decoder on `fused` (B, N, fused_dim) ->
+    /// (B, N, 6). The window is checked here as this step's input: the raw aligned IMU
+    /// (B, N, L, 6) and, in VIG, the GNSS rows (B, N, 4).
+    pub fn decode(&self, window: &Window, fused: &Tensor) -> Result<Tensor> {
+        let (b, n) = match *fused.shape() {
+            [b, n, _] => (b, n),
+            _ => return Err(Error::shape("decode", format!("fused {:?}, expected (B, N, F)", fused.shape()))),
+        };
+        let l = self.config.imu_window();
+        if window.imu.shape() != [b, n, l, 6] {
+            return Err(Error::shape("decode", format!("window imu {:?}, expected ({b}, {n}, {l}, 6)", window.imu.shape())));
+        }
+        match window.gnss {
+            Some(g) if g.shape() != [b, n, 4] => {
+                return Err(Error::shape("decode", format!("window gnss {:?}, expected ({b}, {n}, 4)", g.shape())))
+            }
+            None if self.has_gnss() => return Err(Error::invalid("decode", "gnss rows are required for modalities 'VIG'")),
+            _ => {}
+        }
         self.decoder.forward(fused)
     }
 
@@ -384,7 +512,9 @@ impl DapPose {
             }
         }
         let f_v = self.encode_visual(images)?;
-        let f_i = if self.use_dta() { self.encode_inertial(imu)? } else { self.encode_inertial(&self.shift0_imu(imu)?)? };
+        let shift0 = if self.use_dta() { None } else { Some(self.shift0_imu(imu)?) };
+        let imu_enc = shift0.as_ref().unwrap_or(imu);
+        let f_i = self.encode_inertial(imu_enc)?;
         let f_g = if self.has_gnss() {
             let g = gnss.ok_or_else(|| Error::invalid("forward", "gnss is required for modalities 'VIG'"))?;
             if g.shape() != [b, n, 4] {
@@ -401,8 +531,26 @@ impl DapPose {
             }
         }
         let alignment = self.align(&f_v, &f_i, f_g.as_ref(), valid)?;
-        let bcf = self.fuse(&f_v, &alignment.align_v, alignment.align_g_or_v(), f_g.as_ref())?;
-        let pose = self.decode(&bcf.fused)?;
+        // the raw window of each pair's V-I candidate (the one shift-0 candidate without DTA)
+        let shift0_index;
+        let index_v: &[usize] = match &alignment.dta_v {
+            Some(d) => &d.shift,
+            None => {
+                shift0_index = vec![0; b * n];
+                &shift0_index
+            }
+        };
+        let imu_sel = gather_candidates(imu_enc, index_v)?;
+        let window = Window {
+            visual: &f_v,
+            gnss_features: f_g.as_ref(),
+            align_v: &alignment.align_v,
+            align_g: alignment.align_g_or_v(),
+            imu: &imu_sel,
+            gnss: if self.has_gnss() { gnss } else { None },
+        };
+        let bcf = self.fuse(&window)?;
+        let pose = self.decode(&window, &bcf.fused)?;
         let poses = Self::compose_poses(&pose)?;
         Ok(Output { visual: f_v, inertial: f_i, gnss: f_g, alignment, bcf, pose, poses })
     }

@@ -26,17 +26,19 @@ use crate::weights::Scope;
 /// Logit of an invalid candidate (python's `MASK_VALUE`).
 pub const MASK_VALUE: f32 = -1e9;
 
-/// What one DTA produced for a (B, N) batch of pairs.
+/// What one DTA produced for a (B, N) batch of pairs: python's `Alignment` (dta.py), the
+/// same fields, plus the decoder output the goldens check step by step.
 #[derive(Clone, Debug)]
-pub struct DtaOutput {
+pub struct Alignment {
+    /// (B, N, D_I) the selected inertial features (golden `align_v` / `align_g`).
+    pub aligned: Tensor,
     /// (B, N, J) raw cosine similarities (unmasked), golden `dta_X.sim`.
     pub sim: Tensor,
-    /// (B * N) selected candidate indices (argmax of the masked logits), golden `dta_X.argmax`.
-    pub argmax: Vec<usize>,
+    /// (B * N) selected candidate indices (argmax of the masked logits), golden
+    /// `dta_X.argmax` (python's forward: `shift_v` / `shift_g`).
+    pub shift: Vec<usize>,
     /// (B, N, D_L) decoder output F_out, golden `step.dta_X.decoder`.
     pub decoder: Tensor,
-    /// (B, N, D_I) the selected inertial features.
-    pub aligned: Tensor,
 }
 
 /// `DeepTemporalAlignment`.
@@ -151,29 +153,33 @@ impl DeepTemporalAlignment {
     }
 
     /// Similarity, selection and the selected features `refs[b, n, argmax]`.
-    pub fn forward(&self, target: &Tensor, refs: &Tensor, valid: Option<&[bool]>) -> Result<DtaOutput> {
+    pub fn forward(&self, target: &Tensor, refs: &Tensor, valid: Option<&[bool]>) -> Result<Alignment> {
         let (sim, decoder) = self.similarity(target, refs, valid)?;
-        let argmax = self.select(&sim, valid)?;
-        let aligned = gather_candidates(refs, &argmax)?;
-        Ok(DtaOutput { sim, argmax, decoder, aligned })
+        let shift = self.select(&sim, valid)?;
+        let aligned = gather_candidates(refs, &shift)?;
+        Ok(Alignment { aligned, sim, shift, decoder })
     }
 }
 
-/// `refs` (B, N, J, D) and one index per (b, n) -> (B, N, D).
+/// `refs` (B, N, J, ...) and one index per (b, n) -> (B, N, ...): the chosen candidate of
+/// every pair (inertial features (B, N, J, D), or raw IMU windows (B, N, J, L, 6)).
 pub fn gather_candidates(refs: &Tensor, index: &[usize]) -> Result<Tensor> {
-    let (b, n, j, d) = match *refs.shape() {
-        [b, n, j, d] => (b, n, j, d),
-        _ => return Err(Error::shape("gather", format!("refs {:?}, expected (B, N, J, D)", refs.shape()))),
+    let (b, n, j, rest) = match refs.shape() {
+        [b, n, j, rest @ ..] if !rest.is_empty() => (*b, *n, *j, rest),
+        _ => return Err(Error::shape("gather", format!("refs {:?}, expected (B, N, J, D, ...)", refs.shape()))),
     };
     if index.len() != b * n || index.iter().any(|&i| i >= j) {
         return Err(Error::shape("gather", format!("{} indices (max {:?}) for refs {:?}", index.len(), index.iter().max(), refs.shape())));
     }
+    let d: usize = rest.iter().product();
     let mut data = Vec::with_capacity(b * n * d);
     for (p, &i) in index.iter().enumerate() {
         let start = (p * j + i) * d;
         data.extend_from_slice(&refs.data()[start..start + d]);
     }
-    Tensor::new(data, &[b, n, d])
+    let mut shape = vec![b, n];
+    shape.extend_from_slice(rest);
+    Tensor::new(data, &shape)
 }
 
 #[cfg(test)]
@@ -191,5 +197,10 @@ mod tests {
         let g = gather_candidates(&refs, &[2, 0]).unwrap();
         assert_eq!(g.data(), &[4.0, 5.0, 6.0, 7.0]);
         assert!(gather_candidates(&refs, &[3, 0]).is_err());
+        // trailing dims are carried: (1, 2, 3, 2, 1) windows
+        let w = gather_candidates(&refs.reshaped(&[1, 2, 3, 2, 1]).unwrap(), &[1, 2]).unwrap();
+        assert_eq!(w.shape(), &[1, 2, 2, 1]);
+        assert_eq!(w.data(), &[2.0, 3.0, 10.0, 11.0]);
+        assert!(gather_candidates(&Tensor::zeros(&[1, 2, 3]), &[0, 0]).is_err());
     }
 }

@@ -1,6 +1,6 @@
 //! DAP-Pose model modules, one file per PyTorch module file of python/dap/model/ with the
 //! same name; struct and field names follow the torch module names, which are the weight
-//! names (DESIGN.md section 3). Eval mode only: BatchNorm folded at load, dropout off,
+//! names (docs/DESIGN.md section 3). Eval mode only: BatchNorm folded at load, dropout off,
 //! DTA selects by hard argmax.
 
 pub mod bcf;
@@ -13,10 +13,10 @@ pub mod inertial;
 pub mod visual;
 
 pub use bcf::{BcfOutput, BiLevelCrossModalFusion, Mlp};
-pub use config::{Modalities, ModelConfig};
-pub use dap_pose::{Alignment, DapPose, NamedTensor, Output};
+pub use config::{CandidateShifts, Modalities, ModelConfig, IMU_PERIOD_NS, IMU_RATE_HZ};
+pub use dap_pose::{DapPose, GnssBranch, NamedTensor, Output, Selection, Window, WindowAlignment};
 pub use decoder::PoseDecoder;
-pub use dta::{DeepTemporalAlignment, DtaOutput};
+pub use dta::{Alignment, DeepTemporalAlignment};
 pub use gnss::GnssEncoder;
 pub use inertial::InertialEncoder;
 pub use visual::VisualEncoder;

@@ -10,10 +10,66 @@
 use std::sync::Mutex;
 
 use crate::error::{Error, Result};
-use crate::model::config::{visual_feature_map_size, ModelConfig, VISUAL_KERNELS};
-use crate::ops::{Activation, BatchNorm, Conv2d, ConvInput, Linear, LEAKY_SLOPE, NORM_EPS};
+use crate::model::config::ModelConfig;
+use crate::ops::{Activation, BatchNorm, Conv2d, ConvGeom, ConvInput, Linear, LEAKY_SLOPE, NORM_EPS};
 use crate::tensor::Tensor;
 use crate::weights::Scope;
+
+/// One FlowNetS layer: weight name, kernel, stride (padding (kernel - 1) / 2).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Layer {
+    pub name: &'static str,
+    pub kernel: usize,
+    pub stride: usize,
+}
+
+impl Layer {
+    const fn new(name: &'static str, kernel: usize, stride: usize) -> Self {
+        Self { name, kernel, stride }
+    }
+
+    pub fn padding(self) -> usize {
+        (self.kernel - 1) / 2
+    }
+
+    pub fn geom(self) -> ConvGeom {
+        let (k, s, p) = (self.kernel, self.stride, self.padding());
+        ConvGeom { kernel: [k, k], stride: [s, s], padding: [p, p] }
+    }
+}
+
+/// The FlowNetS layers in order (`visual.channels` gives their output widths).
+pub const LAYERS: [Layer; 9] = [
+    Layer::new("conv1", 7, 2),
+    Layer::new("conv2", 5, 2),
+    Layer::new("conv3", 5, 2),
+    Layer::new("conv3_1", 3, 1),
+    Layer::new("conv4", 3, 2),
+    Layer::new("conv4_1", 3, 1),
+    Layer::new("conv5", 3, 2),
+    Layer::new("conv5_1", 3, 1),
+    Layer::new("conv6", 3, 2),
+];
+
+/// Spatial size of conv6's output for an (H, W) input (paper 256x512 -> 4x8), with the
+/// conv op's own output-size rule.
+pub fn feature_map_size(height: usize, width: usize) -> Result<(usize, usize)> {
+    LAYERS.iter().try_fold((height, width), |(h, w), layer| layer.geom().output_hw(h, w))
+}
+
+/// The config's visual section against the layer table: one width per layer.
+pub fn check_config(cfg: &ModelConfig) -> Result<()> {
+    let n = cfg.visual.channels.len();
+    if n != LAYERS.len() {
+        let names: Vec<&str> = LAYERS.iter().map(|l| l.name).collect();
+        return Err(Error::Config(format!(
+            "visual.channels must be {} positive ints (output widths of {}), got {n}",
+            LAYERS.len(),
+            names.join(", ")
+        )));
+    }
+    Ok(())
+}
 
 /// Pixels are centred by `x - 0.5` before conv1 (python: `pair - 0.5`).
 const PIXEL_SHIFT: f32 = -0.5;
@@ -37,9 +93,9 @@ impl std::fmt::Debug for Scratch {
 }
 
 /// torch's `ConvBlock` with its BatchNorm folded in: one conv with a fused LeakyReLU.
-fn conv_block(scope: &Scope, cin: usize, cout: usize, kernel: usize, stride: usize) -> Result<Conv2d> {
+fn conv_block(scope: &Scope, cin: usize, cout: usize, layer: &Layer) -> Result<Conv2d> {
     let bn = BatchNorm::load(&scope.pp("bn"), cout, NORM_EPS)?;
-    Ok(Conv2d::load(&scope.pp("conv"), cin, cout, kernel, stride, (kernel - 1) / 2, false)?
+    Ok(Conv2d::load(&scope.pp("conv"), cin, cout, layer.kernel, layer.stride, layer.padding(), false)?
         .fold_batch_norm(&bn)?
         .with_activation(Activation::LeakyRelu(LEAKY_SLOPE)))
 }
@@ -64,14 +120,14 @@ pub struct VisualEncoder {
 
 impl VisualEncoder {
     pub fn load(scope: &Scope, cfg: &ModelConfig) -> Result<Self> {
-        let ch = &cfg.visual.channels;
+        check_config(cfg)?;
         let mut cin = 6;
-        let mut convs = Vec::with_capacity(9);
-        for (i, (&(k, s), &cout)) in VISUAL_KERNELS.iter().zip(ch).enumerate() {
-            convs.push(conv_block(&scope.pp(crate::model::config::VISUAL_LAYERS[i]), cin, cout, k, s)?);
+        let mut convs = Vec::with_capacity(LAYERS.len());
+        for (layer, &cout) in LAYERS.iter().zip(&cfg.visual.channels) {
+            convs.push(conv_block(&scope.pp(layer.name), cin, cout, layer)?);
             cin = cout;
         }
-        let (fh, fw) = visual_feature_map_size(cfg.image_height, cfg.image_width);
+        let (fh, fw) = feature_map_size(cfg.image_height, cfg.image_width)?;
         let fc = Linear::load(&scope.pp("fc"), cin * fh * fw, cfg.visual.feature_dim, true)?;
         let mut it = convs.into_iter();
         let mut next = || it.next().ok_or_else(|| Error::invalid("VisualEncoder", "visual.channels needs 9 entries"));
@@ -147,5 +203,31 @@ impl VisualEncoder {
             pool.push((x, y));
         }
         out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tiny() -> ModelConfig {
+        ModelConfig::from_file(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/tiny.json")).unwrap()
+    }
+
+    #[test]
+    fn feature_map_sizes() {
+        assert_eq!(feature_map_size(256, 512).unwrap(), (4, 8));
+        // every layer pads (kernel - 1) / 2, so even a 1x1 input gives a 1x1 map
+        assert_eq!(feature_map_size(1, 1).unwrap(), (1, 1));
+        assert_eq!(LAYERS.iter().map(|l| l.padding()).collect::<Vec<_>>(), vec![3, 2, 2, 1, 1, 1, 1, 1, 1]);
+    }
+
+    #[test]
+    fn channel_count_is_checked_against_the_table() {
+        let mut cfg = tiny();
+        assert!(check_config(&cfg).is_ok());
+        cfg.visual.channels = vec![8, 16];
+        let e = check_config(&cfg).unwrap_err().to_string();
+        assert!(e.contains("visual.channels must be 9 positive ints (output widths of conv1, conv2"), "{e}");
     }
 }

@@ -1,12 +1,13 @@
-//! Bounded buffers of the stream engine: a ring of recent items ([`Ring`]), the camera frame
-//! grid ([`FrameGrid`]) and the IMU sample buffer with resampling onto that grid
-//! ([`ImuBuffer`]).
+//! Bounded buffers of the stream engine: a ring of recent items ([`Ring`]), a buffer of
+//! timestamped items with the pruning and caps every sensor buffer shares
+//! ([`StampedBuffer`]), the camera frame grid ([`FrameGrid`]) and the IMU sample buffer with
+//! resampling onto that grid ([`ImuBuffer`]; the GNSS fix buffer is `super::gnss`).
 //!
 //! Times inside the engine are nanoseconds relative to the stream's first event (`i64`; as
 //! `f64` for grid times, exact to far below a nanosecond for months of stream), so absolute
 //! ROS stamps (~1.6e18 ns, beyond f64's 2^53) never lose precision.
 //!
-//! The grid (DESIGN.md section 2, docs/STREAMS.md "Stamps"): IMU grid index m = R k + r
+//! The grid (docs/DESIGN.md section 2, docs/STREAMS.md "Stamps"): IMU grid index m = R k + r
 //! (r = 0..R-1) lies at t_k + (r (t_(k+1) - t_k)) / R, t_k the stamp of camera frame k. Beyond
 //! the newest known frame (and before frame 0) the grid is extrapolated with the nearest known
 //! frame interval. The IMU stream is read at grid times by linear interpolation between the
@@ -105,6 +106,113 @@ impl<T> Ring<T> {
 
     pub fn clear(&mut self) {
         self.items.clear();
+    }
+}
+
+/// An item with a stamp (relative ns).
+pub trait Stamped {
+    fn stamp(&self) -> i64;
+}
+
+/// Why [`StampedBuffer::push`] refused an item.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Refused {
+    /// Same stamp as the newest item.
+    Duplicate,
+    /// Older than the newest item.
+    OutOfOrder,
+}
+
+/// Items in strictly increasing stamp order, pruned from the front, with their peak length.
+#[derive(Clone, Debug)]
+pub struct StampedBuffer<T> {
+    items: VecDeque<T>,
+    peak: usize,
+}
+
+impl<T> Default for StampedBuffer<T> {
+    fn default() -> Self {
+        Self { items: VecDeque::new(), peak: 0 }
+    }
+}
+
+impl<T: Stamped> StampedBuffer<T> {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    pub fn len(&self) -> usize {
+        self.items.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.items.is_empty()
+    }
+
+    /// The largest length ever reached.
+    pub fn peak(&self) -> usize {
+        self.peak
+    }
+
+    pub fn newest(&self) -> Option<&T> {
+        self.items.back()
+    }
+
+    pub fn newest_stamp(&self) -> Option<i64> {
+        self.items.back().map(Stamped::stamp)
+    }
+
+    pub fn get(&self, i: usize) -> Option<&T> {
+        self.items.get(i)
+    }
+
+    /// Whether an item stamped `stamp` would be accepted (stamps strictly increase).
+    pub fn check(&self, stamp: i64) -> Result<(), Refused> {
+        match self.newest_stamp() {
+            Some(last) if stamp == last => Err(Refused::Duplicate),
+            Some(last) if stamp < last => Err(Refused::OutOfOrder),
+            _ => Ok(()),
+        }
+    }
+
+    /// Append `item` unless [`StampedBuffer::check`] refuses its stamp.
+    pub fn push(&mut self, item: T) -> Result<(), Refused> {
+        self.check(item.stamp())?;
+        self.items.push_back(item);
+        self.peak = self.peak.max(self.items.len());
+        Ok(())
+    }
+
+    /// Index of the first item with `pred(item)` false (items ordered so that `pred` holds
+    /// for a prefix).
+    pub fn partition_point(&self, pred: impl FnMut(&T) -> bool) -> usize {
+        self.items.partition_point(pred)
+    }
+
+    /// Drop what no reader at times >= `t` needs: keeps the last item at or before `t` and
+    /// everything after it.
+    pub fn prune_before(&mut self, t: i64) {
+        while self.items.len() >= 2 && self.items.get(1).is_some_and(|x| x.stamp() <= t) {
+            self.items.pop_front();
+        }
+    }
+
+    /// Drop everything older than `keep_ns` before the newest item (bounds a sensor's buffer
+    /// while no camera frame arrives).
+    pub fn prune_older_than(&mut self, keep_ns: i64) {
+        if let Some(newest) = self.newest_stamp() {
+            self.prune_before(newest.saturating_sub(keep_ns));
+        }
+    }
+
+    /// Keep at most the newest `max` items (at least 2); returns how many were dropped.
+    pub fn cap_len(&mut self, max: usize) -> usize {
+        let mut dropped = 0;
+        while self.items.len() > max.max(2) {
+            self.items.pop_front();
+            dropped += 1;
+        }
+        dropped
     }
 }
 
@@ -210,6 +318,12 @@ pub struct ImuSample {
     pub values: [f64; 6],
 }
 
+impl Stamped for ImuSample {
+    fn stamp(&self) -> i64 {
+        self.stamp
+    }
+}
+
 /// A hole in the IMU stream, found when the sample after it arrives.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ImuGap {
@@ -264,12 +378,11 @@ impl Lookup {
 /// IMU samples in stamp order, pruned from the front by the engine.
 #[derive(Clone, Debug)]
 pub struct ImuBuffer {
-    samples: VecDeque<ImuSample>,
+    samples: StampedBuffer<ImuSample>,
     first: Option<ImuSample>,
     period_ns: i64,
     /// Consecutive stamps further apart than this are a gap that is not interpolated.
     large_gap_ns: i64,
-    peak: usize,
 }
 
 impl ImuBuffer {
@@ -278,7 +391,7 @@ impl ImuBuffer {
     pub fn new(period_ns: i64, max_missing: usize) -> Self {
         let period_ns = period_ns.max(1);
         let large_gap_ns = (max_missing as i64 + 1) * period_ns + period_ns / 2;
-        Self { samples: VecDeque::new(), first: None, period_ns, large_gap_ns, peak: 0 }
+        Self { samples: StampedBuffer::new(), first: None, period_ns, large_gap_ns }
     }
 
     pub fn len(&self) -> usize {
@@ -290,7 +403,7 @@ impl ImuBuffer {
     }
 
     pub fn peak(&self) -> usize {
-        self.peak
+        self.samples.peak()
     }
 
     pub fn first_stamp(&self) -> Option<i64> {
@@ -298,7 +411,7 @@ impl ImuBuffer {
     }
 
     pub fn newest_stamp(&self) -> Option<i64> {
-        self.samples.back().map(|s| s.stamp)
+        self.samples.newest_stamp()
     }
 
     /// Largest interval (ns) between consecutive stamps that is still interpolated.
@@ -311,58 +424,51 @@ impl ImuBuffer {
         if !sample.values.iter().all(|v| v.is_finite()) {
             return ImuPush::NonFinite;
         }
+        match self.samples.check(sample.stamp) {
+            Err(Refused::Duplicate) => return ImuPush::Duplicate,
+            Err(Refused::OutOfOrder) => return ImuPush::OutOfOrder,
+            Ok(()) => {}
+        }
         let mut gap = None;
-        if let Some(last) = self.samples.back() {
-            if sample.stamp == last.stamp {
-                return ImuPush::Duplicate;
-            }
-            if sample.stamp < last.stamp {
-                return ImuPush::OutOfOrder;
-            }
+        if let Some(last) = self.samples.newest() {
             let dt = sample.stamp - last.stamp;
             if 2 * dt > 3 * self.period_ns {
                 let missing = ((dt as f64 / self.period_ns as f64).round() as usize).saturating_sub(1).max(1);
                 gap = Some(ImuGap { from: last.stamp, to: sample.stamp, missing, interpolated: dt <= self.large_gap_ns });
             }
         }
+        if self.samples.push(sample).is_err() {
+            // unreachable: the stamp was checked above
+            return ImuPush::OutOfOrder;
+        }
         if self.first.is_none() {
             self.first = Some(sample);
         }
-        self.samples.push_back(sample);
-        self.peak = self.peak.max(self.samples.len());
         ImuPush::Accepted(gap)
     }
 
     /// Drop samples no grid time >= `t` needs: keeps the last sample at or before `t` and
     /// everything after it.
     pub fn prune_before(&mut self, t: f64) {
-        while self.samples.len() >= 2 && (self.samples[1].stamp as f64) <= t {
-            self.samples.pop_front();
-        }
+        // integer stamps: stamp <= t exactly when stamp <= floor(t)
+        self.samples.prune_before(t.floor() as i64);
     }
 
     /// Keep at most the newest `max` samples (at least 2); returns how many were dropped.
     pub fn cap_len(&mut self, max: usize) -> usize {
-        let mut dropped = 0;
-        while self.samples.len() > max.max(2) {
-            self.samples.pop_front();
-            dropped += 1;
-        }
-        dropped
+        self.samples.cap_len(max)
     }
 
     /// Drop everything older than `keep_ns` before the newest sample (used before the grid
     /// exists, so that an IMU stream without camera frames stays bounded).
     pub fn prune_older_than(&mut self, keep_ns: i64) {
-        if let Some(newest) = self.newest_stamp() {
-            self.prune_before((newest - keep_ns) as f64);
-        }
+        self.samples.prune_older_than(keep_ns);
     }
 
     /// The stream's value at time `t` (relative ns) and how it was found; values outside the
     /// observed stream repeat the first / newest sample (the trainer's clamped index).
     pub fn lookup(&self, t: f64) -> ([f64; 6], Lookup) {
-        let (Some(first), Some(newest)) = (self.first, self.samples.back()) else {
+        let (Some(first), Some(newest)) = (self.first, self.samples.newest()) else {
             return ([0.0; 6], Lookup::Empty);
         };
         if t < first.stamp as f64 - GRID_SNAP_NS {
@@ -381,7 +487,9 @@ impl ImuBuffer {
         if i == 0 {
             return (b.values, Lookup::Pruned);
         }
-        let a = self.samples[i - 1];
+        let Some(&a) = self.samples.get(i - 1) else {
+            return (b.values, Lookup::Pruned);
+        };
         let span = (b.stamp - a.stamp) as f64;
         let w = ((t - a.stamp as f64) / span).clamp(0.0, 1.0);
         let mut v = [0.0; 6];
@@ -412,6 +520,34 @@ mod tests {
         assert_eq!(r.peak(), 3);
         assert_eq!(r.evicted(), 7);
         assert_eq!(r.iter().copied().collect::<Vec<_>>(), vec![7, 8, 9]);
+    }
+
+    #[test]
+    fn stamped_buffer_prunes_and_caps() {
+        let mut b = StampedBuffer::new();
+        for t in [0, 10, 20, 30, 40] {
+            assert_eq!(b.push(s(t, 0.0)), Ok(()));
+        }
+        assert_eq!(b.push(s(40, 0.0)), Err(Refused::Duplicate));
+        assert_eq!(b.push(s(35, 0.0)), Err(Refused::OutOfOrder));
+        // keeps the last item at or before t: a reader at 25 still interpolates from 20
+        b.prune_before(25);
+        assert_eq!((b.get(0).map(|x| x.stamp), b.len()), (Some(20), 3));
+        b.prune_before(20);
+        assert_eq!(b.len(), 3);
+        b.prune_older_than(5);
+        assert_eq!((b.get(0).map(|x| x.stamp), b.len()), (Some(30), 2));
+        // the newest item always stays
+        b.prune_before(1_000_000_000);
+        assert_eq!((b.get(0).map(|x| x.stamp), b.len()), (Some(40), 1));
+        for t in [50, 60, 70] {
+            b.push(s(t, 0.0)).unwrap();
+        }
+        assert_eq!(b.cap_len(3), 1);
+        assert_eq!(b.get(0).map(|x| x.stamp), Some(50));
+        // a cap keeps at least two
+        assert_eq!(b.cap_len(0), 1);
+        assert_eq!((b.len(), b.peak(), b.newest_stamp()), (2, 5, Some(70)));
     }
 
     #[test]

@@ -1,6 +1,11 @@
 //! The stream engine: sensor [`Event`]s in, one pose per camera frame out, with the numbers
 //! of the offline stride-1 protocol (`python/dap/evaluate.py`) in `--offset-mode argmax`.
 //!
+//! The engine schedules, the model computes: every model step is a [`DapPose`] method
+//! (`encode_visual_pair`, `encode_imu_candidates`, `align_pair`, `align_gnss`, `select`,
+//! `fuse`, `decode`); the engine owns the buffering, the caching, the choice of candidate
+//! (argmax or robust) and the pose composition.
+//!
 //! Per accepted camera frame f (index from 0, in arrival order):
 //! 1. on arrival: decode, INTER_AREA resize to the model input, encode the visual pair
 //!    (f-1, f) (cached);
@@ -18,7 +23,6 @@
 //! oldest grid time still needed, GNSS fixes from the last resolved frame, the offset window.
 
 use std::collections::{BTreeMap, VecDeque};
-use std::fmt;
 use std::time::Instant;
 
 use nalgebra::Isometry3;
@@ -26,294 +30,20 @@ use nalgebra::Isometry3;
 use super::buffers::{FrameGrid, ImuBuffer, ImuGap, ImuPush, ImuSample, Lookup, Ring, GRID_SNAP_NS};
 use super::gnss::{pair_feature, GnssAt, GnssBuffer, GnssPush};
 use super::offset::{nearest_candidate, RunningMedian};
+use super::types::{
+    BufferLens, EngineOptions, EngineStats, FrameOutput, Lookahead, OffsetMode, StageTimes, StreamError, StreamResult, Warning,
+    WarningKind,
+};
 use crate::error::Error;
 use crate::input::image::{self, ImageError};
 use crate::input::Event;
-use crate::model::dta::gather_candidates;
-use crate::model::DapPose;
+use crate::model::{CandidateShifts, DapPose, Window};
 use crate::pose;
 use crate::tensor::Tensor;
 
-/// Nominal camera frame interval (DESIGN.md section 2: ~10 Hz).
+/// Nominal camera frame interval (docs/DESIGN.md section 2: ~10 Hz).
 pub const NOMINAL_FRAME_NS: i64 = 100_000_000;
-/// One IMU sample in seconds (100 Hz): shifts are reported as samples and samples * this.
-pub const IMU_SAMPLE_S: f64 = 0.01;
 
-/// Which IMU candidate each DTA head's branch uses.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum OffsetMode {
-    /// The per-pair hard argmax, as the model and the offline protocol do.
-    Argmax,
-    /// The candidate nearest to the running median of the per-frame shifts (per head),
-    /// among the pair's valid candidates.
-    Robust,
-}
-
-/// When a frame's IMU window counts as complete.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Lookahead {
-    /// Wait until the grid times of the newest pair's most positive candidate are final
-    /// (the frames defining them have arrived) and the IMU covers them: equals the offline
-    /// protocol on any frame timing; latency ceil(offset_max / R) frames.
-    Exact,
-    /// Complete once the IMU covers offset_max samples past the frame, extrapolating the grid
-    /// beyond the newest frame with its last interval: offset_max x 10 ms of latency, equal
-    /// to the offline protocol when the camera runs at a constant rate.
-    Extrapolate,
-}
-
-/// Engine settings (defaults in brackets).
-#[derive(Clone, Debug)]
-pub struct EngineOptions {
-    /// [Argmax]
-    pub offset_mode: OffsetMode,
-    /// Frames in the running offset median [50].
-    pub offset_window: usize,
-    /// [Exact]
-    pub lookahead: Lookahead,
-    /// Nominal IMU sample period [10 ms]; sets the gap rule.
-    pub imu_period_ns: i64,
-    /// Gaps of up to this many missing IMU samples are interpolated [5].
-    pub max_interpolated_gap: usize,
-    /// GNSS fixes further apart are not interpolated [1 s].
-    pub gnss_max_interval_ns: i64,
-    /// A frame waits at most this long (stream time, past its look-ahead) for IMU / frames;
-    /// then it completes with what is there, later samples counting as missing [1 s].
-    pub input_timeout_ns: i64,
-    /// At most this many frames wait for look-ahead; the oldest is completed beyond [64].
-    pub max_pending_frames: usize,
-    /// Warnings kept for [`Engine::take_warnings`] (older ones dropped; counts stay) [1024].
-    pub max_queued_warnings: usize,
-    /// Hard caps of the IMU and GNSS buffers (samples / fixes; the oldest go first). Only a
-    /// stream whose camera stops while the other sensors go on reaches them [12000, 2400].
-    pub max_imu_samples: usize,
-    pub max_gnss_fixes: usize,
-}
-
-impl Default for EngineOptions {
-    fn default() -> Self {
-        Self {
-            offset_mode: OffsetMode::Argmax,
-            offset_window: 50,
-            lookahead: Lookahead::Exact,
-            imu_period_ns: 10_000_000,
-            max_interpolated_gap: 5,
-            gnss_max_interval_ns: 1_000_000_000,
-            input_timeout_ns: 1_000_000_000,
-            max_pending_frames: 64,
-            max_queued_warnings: 1024,
-            max_imu_samples: 12_000,
-            max_gnss_fixes: 2_400,
-        }
-    }
-}
-
-/// Kinds of input problems the engine works around (each counted in [`EngineStats`]).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
-pub enum WarningKind {
-    ImuDuplicate,
-    ImuOutOfOrder,
-    ImuNonFinite,
-    ImuGapInterpolated,
-    ImuGap,
-    ImuLate,
-    CandidateInGap,
-    NoValidCandidate,
-    FrameOutOfOrder,
-    FrameUndecodable,
-    GnssDuplicate,
-    GnssOutOfOrder,
-    PendingOverflow,
-    ShortStream,
-}
-
-impl WarningKind {
-    pub const ALL: [WarningKind; 14] = [
-        WarningKind::ImuDuplicate,
-        WarningKind::ImuOutOfOrder,
-        WarningKind::ImuNonFinite,
-        WarningKind::ImuGapInterpolated,
-        WarningKind::ImuGap,
-        WarningKind::ImuLate,
-        WarningKind::CandidateInGap,
-        WarningKind::NoValidCandidate,
-        WarningKind::FrameOutOfOrder,
-        WarningKind::FrameUndecodable,
-        WarningKind::GnssDuplicate,
-        WarningKind::GnssOutOfOrder,
-        WarningKind::PendingOverflow,
-        WarningKind::ShortStream,
-    ];
-
-    /// Stable snake_case name (summary keys).
-    pub fn name(self) -> &'static str {
-        match self {
-            WarningKind::ImuDuplicate => "imu_duplicate",
-            WarningKind::ImuOutOfOrder => "imu_out_of_order",
-            WarningKind::ImuNonFinite => "imu_non_finite",
-            WarningKind::ImuGapInterpolated => "imu_gap_interpolated",
-            WarningKind::ImuGap => "imu_gap",
-            WarningKind::ImuLate => "imu_late",
-            WarningKind::CandidateInGap => "candidate_in_gap",
-            WarningKind::NoValidCandidate => "no_valid_candidate",
-            WarningKind::FrameOutOfOrder => "frame_out_of_order",
-            WarningKind::FrameUndecodable => "frame_undecodable",
-            WarningKind::GnssDuplicate => "gnss_duplicate",
-            WarningKind::GnssOutOfOrder => "gnss_out_of_order",
-            WarningKind::PendingOverflow => "pending_overflow",
-            WarningKind::ShortStream => "short_stream",
-        }
-    }
-}
-
-impl fmt::Display for WarningKind {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.name())
-    }
-}
-
-/// One warning: what, at which (absolute) stamp, in words.
-#[derive(Clone, Debug, PartialEq)]
-pub struct Warning {
-    pub kind: WarningKind,
-    pub stamp_ns: i64,
-    pub message: String,
-}
-
-/// Compute time per stage (ms) spent on one frame.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
-pub struct StageTimes {
-    /// Image decode + resize + conversion.
-    pub decode_ms: f64,
-    /// Visual encoder of the pair ending at this frame.
-    pub visual_ms: f64,
-    /// IMU resampling + inertial encoder of the pair's J candidates.
-    pub inertial_ms: f64,
-    /// dta_v of the pair.
-    pub dta_v_ms: f64,
-    /// GNSS encoder + dta_g over the window.
-    pub gnss_ms: f64,
-    /// BCF over the window.
-    pub bcf_ms: f64,
-    /// Pose decoder over the window.
-    pub decoder_ms: f64,
-}
-
-impl StageTimes {
-    pub fn total_ms(&self) -> f64 {
-        self.decode_ms + self.visual_ms + self.inertial_ms + self.dta_v_ms + self.gnss_ms + self.bcf_ms + self.decoder_ms
-    }
-}
-
-/// The engine's result for one camera frame.
-#[derive(Clone, Debug)]
-pub struct FrameOutput {
-    /// Frame index (accepted frames from 0).
-    pub frame: usize,
-    /// The frame's stamp as the input gave it (ns).
-    pub stamp_ns: i64,
-    /// Absolute pose: identity at frame 0, then the composed relative poses.
-    pub pose: Isometry3<f64>,
-    /// Pair (frame-1, frame) as the decoder gave it: (rx, ry, rz, tx, ty, tz); None at frame 0.
-    pub relative: Option<[f32; 6]>,
-    /// dta_v / dta_g argmax shift of this pair (IMU samples) in the window that emitted it.
-    pub shift_v: Option<i64>,
-    pub shift_g: Option<i64>,
-    /// The shift whose candidate each branch used (= argmax in argmax mode).
-    pub selected_v: Option<i64>,
-    pub selected_g: Option<i64>,
-    /// Running medians of the per-frame shifts (samples), as of this pair.
-    pub robust_v: Option<f64>,
-    pub robust_g: Option<f64>,
-    /// False when the pair's GNSS input was zeros (outage at either end).
-    pub gnss_valid: bool,
-    /// Valid IMU candidates of the pair (of J).
-    pub valid_candidates: usize,
-    /// First pair of the emitting window.
-    pub window_start: usize,
-    /// Compute spent on this frame; the frame that runs a window carries its cost.
-    pub times: StageTimes,
-    /// Whether this frame ran the window (the pose's latency is `times.total_ms()`).
-    pub ran_window: bool,
-}
-
-/// Current lengths of the engine's buffers.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
-pub struct BufferLens {
-    pub imu: usize,
-    pub gnss: usize,
-    pub pending_frames: usize,
-    pub pairs: usize,
-    pub grid_frames: usize,
-    pub offset_window: usize,
-}
-
-impl BufferLens {
-    fn max(self, o: BufferLens) -> BufferLens {
-        BufferLens {
-            imu: self.imu.max(o.imu),
-            gnss: self.gnss.max(o.gnss),
-            pending_frames: self.pending_frames.max(o.pending_frames),
-            pairs: self.pairs.max(o.pairs),
-            grid_frames: self.grid_frames.max(o.grid_frames),
-            offset_window: self.offset_window.max(o.offset_window),
-        }
-    }
-}
-
-/// Counters over the whole stream.
-#[derive(Clone, Debug, Default)]
-pub struct EngineStats {
-    pub frames_in: u64,
-    pub frames_dropped: u64,
-    pub imu_in: u64,
-    pub imu_accepted: u64,
-    pub imu_dropped: u64,
-    pub gnss_in: u64,
-    pub gnss_dropped: u64,
-    pub pairs: u64,
-    pub windows: u64,
-    pub poses_out: u64,
-    /// Pairs whose GNSS input was zeros.
-    pub gnss_outage_pairs: u64,
-    /// Pairs with at least one candidate invalid because of a large IMU gap.
-    pub pairs_with_gap: u64,
-    /// Frames completed by the input timeout or the pending cap rather than by look-ahead.
-    pub forced_completions: u64,
-    /// Peak buffer lengths.
-    pub peak: BufferLens,
-}
-
-/// What can stop the engine.
-#[derive(Debug)]
-pub enum StreamError {
-    Model(Error),
-    /// A frame that cannot be brought to the model's input size (smaller than the input:
-    /// upscaling is not supported).
-    Image { stamp_ns: i64, source: ImageError },
-    /// `push` after `finish`.
-    Finished,
-}
-
-impl fmt::Display for StreamError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            StreamError::Model(e) => write!(f, "model: {e}"),
-            StreamError::Image { stamp_ns, source } => write!(f, "camera frame at stamp {stamp_ns} ns: {source}"),
-            StreamError::Finished => write!(f, "the stream has already been finished"),
-        }
-    }
-}
-
-impl std::error::Error for StreamError {}
-
-impl From<Error> for StreamError {
-    fn from(e: Error) -> Self {
-        StreamError::Model(e)
-    }
-}
-
-pub type StreamResult<T> = std::result::Result<T, StreamError>;
 
 struct PendingFrame {
     index: usize,
@@ -328,10 +58,13 @@ struct PairState {
     /// Stamp (relative) of frame k+1.
     stamp: i64,
     visual: Vec<f32>,
+    /// (J', L, 6) raw IMU windows of the encoded candidates.
+    imu: Vec<f32>,
     /// (J', D_I) inertial features of the encoded candidates.
     inertial: Vec<f32>,
     valid: Vec<bool>,
-    argmax_v: Option<usize>,
+    /// dta_v's choice (candidate index).
+    shift_v: Option<usize>,
     robust_v: Option<f64>,
     robust_sel_v: Option<usize>,
     robust_g: Option<f64>,
@@ -351,9 +84,8 @@ pub struct Engine<'m> {
     opts: EngineOptions,
     per_frame: usize,
     n_pairs: usize,
-    /// Candidate shifts encoded: jmin..=jmax (only 0 without DTA).
-    jmin: i64,
-    jmax: i64,
+    /// Candidate shifts encoded per pair (only 0 without DTA): index i is shift min + i.
+    shifts: CandidateShifts,
     height: usize,
     width: usize,
     origin: Option<i64>,
@@ -383,14 +115,12 @@ pub struct Engine<'m> {
 impl<'m> Engine<'m> {
     pub fn new(model: &'m DapPose, opts: EngineOptions) -> Self {
         let c = &model.config;
-        let (jmin, jmax) = if model.use_dta() { (c.offset_min, c.offset_max) } else { (0, 0) };
         let per_frame = c.imu_per_frame;
         Self {
             model,
             per_frame,
             n_pairs: c.n_pairs(),
-            jmin,
-            jmax,
+            shifts: model.encoded_shifts(),
             height: c.image_height,
             width: c.image_width,
             origin: None,
@@ -460,7 +190,7 @@ impl<'m> Engine<'m> {
     /// Stream time of the IMU look-ahead a frame waits for (offset_max samples; `Exact`
     /// waits for the frame that fixes those grid times, up to one frame more).
     pub fn lookahead_ns(&self) -> i64 {
-        self.jmax.max(0) * self.opts.imu_period_ns
+        self.shifts.max.max(0) * self.opts.imu_period_ns
     }
 
     fn warn(&mut self, kind: WarningKind, rel_stamp: i64, message: String) {
@@ -552,7 +282,7 @@ impl<'m> Engine<'m> {
         }
         if self.grid.is_empty() {
             // no frame yet: keep what the first pair's most negative candidates may need
-            let keep = (self.jmin.abs() + 2 * self.per_frame as i64 + 2) * 2 * self.opts.imu_period_ns;
+            let keep = (self.shifts.min.abs() + 2 * self.per_frame as i64 + 2) * 2 * self.opts.imu_period_ns;
             self.imu.prune_older_than(keep);
         }
         self.imu.cap_len(self.opts.max_imu_samples);
@@ -648,7 +378,7 @@ impl<'m> Engine<'m> {
         if self.ended {
             return Some(false);
         }
-        let m = (self.per_frame * f) as i64 + self.jmax;
+        let m = (self.per_frame * f) as i64 + self.shifts.max;
         let (t, exact) = self.grid.time(m)?;
         let covered = self.imu.newest_stamp().is_some_and(|s| s as f64 >= t - GRID_SNAP_NS);
         if covered && (exact || self.opts.lookahead == Lookahead::Extrapolate) {
@@ -695,13 +425,13 @@ impl<'m> Engine<'m> {
     fn candidates(&self, k: usize) -> StreamResult<(Vec<f32>, Vec<bool>, Vec<bool>)> {
         let r = self.per_frame as i64;
         let base = r * k as i64;
-        let (lo, hi) = (base + self.jmin, base + r + self.jmax);
+        let (lo, hi) = (base + self.shifts.min, base + r + self.shifts.max);
         let mut samples = Vec::with_capacity((hi - lo + 1) as usize);
         for m in lo..=hi {
             samples.push(self.imu.lookup(self.grid_time(m)?));
         }
-        let jn = (self.jmax - self.jmin + 1) as usize;
-        let l = self.per_frame + 1;
+        let jn = self.shifts.len();
+        let l = self.model.config.imu_window();
         let mut data = Vec::with_capacity(jn * l * 6);
         let mut valid = vec![true; jn];
         let mut in_gap = vec![false; jn];
@@ -722,18 +452,14 @@ impl<'m> Engine<'m> {
         }
     }
 
-    fn shift(&self, index: usize) -> i64 {
-        self.jmin + index as i64
-    }
-
     fn complete(&mut self, frame: PendingFrame, forced: bool) -> StreamResult<Vec<FrameOutput>> {
         let k = frame.index - 1;
         let mut times = frame.times;
         let start = Instant::now();
         let (imu, valid, in_gap) = self.candidates(k)?;
         let jn = valid.len();
-        let l = self.per_frame + 1;
-        let inertial = self.model.encode_inertial(&Tensor::new(imu, &[jn, l, 6])?)?;
+        let imu = Tensor::new(imu, &[jn, self.model.config.imu_window(), 6])?;
+        let inertial = self.model.encode_imu_candidates(&imu)?;
         times.inertial_ms = ms(start);
         let n_valid = valid.iter().filter(|&&v| v).count();
         if forced && n_valid < jn {
@@ -748,28 +474,20 @@ impl<'m> Engine<'m> {
 
         // dta_v: its target is the pair's own visual feature, so it runs once per pair
         let start = Instant::now();
-        let (dv, di) = (self.model.visual.feature_dim(), self.model.inertial.feature_dim());
-        let argmax_v = match &self.model.dta_v {
-            Some(dta) => {
-                let target = frame.visual.reshaped(&[1, 1, dv])?;
-                let refs = inertial.reshaped(&[1, 1, jn, di])?;
-                dta.forward(&target, &refs, Some(&valid))?.argmax.first().copied()
-            }
-            None => None,
-        };
+        let shift_v = self.model.align_pair(&frame.visual, &inertial, &valid)?.and_then(|a| a.shift.first().copied());
         times.dta_v_ms = ms(start);
 
         // candidates the IMU could not supply
         if in_gap.iter().any(|&g| g) {
             self.stats.pairs_with_gap += 1;
             let expected = self.robust_now.0.or(self.robust_now.1).unwrap_or(0.0);
-            let ei = nearest_candidate(expected, self.jmin, &vec![true; jn]);
+            let ei = nearest_candidate(expected, self.shifts, &vec![true; jn]);
             if in_gap[ei] {
                 let msg = format!(
                     "pair {k} (frame {}): a large IMU gap covers the expected candidate (shift {}); the pose uses the {n_valid} \
                      valid candidate(s)",
                     frame.index,
-                    self.shift(ei)
+                    self.shifts.shift(ei)
                 );
                 self.warn(WarningKind::CandidateInGap, frame.stamp, msg);
             }
@@ -782,11 +500,11 @@ impl<'m> Engine<'m> {
             self.warn(WarningKind::NoValidCandidate, frame.stamp, msg);
         }
 
-        let (robust_v, robust_sel_v) = match argmax_v {
+        let (robust_v, robust_sel_v) = match shift_v {
             Some(a) => {
-                let med = self.history_v.push(self.shift(a));
+                let med = self.history_v.push(self.shifts.shift(a));
                 self.robust_now.0 = Some(med);
-                (Some(med), Some(nearest_candidate(med, self.jmin, &valid)))
+                (Some(med), Some(nearest_candidate(med, self.shifts, &valid)))
             }
             None => (None, None),
         };
@@ -810,9 +528,10 @@ impl<'m> Engine<'m> {
             index: k,
             stamp: frame.stamp,
             visual: frame.visual.into_data(),
+            imu: imu.into_data(),
             inertial: inertial.into_data(),
             valid,
-            argmax_v,
+            shift_v,
             robust_v,
             robust_sel_v,
             robust_g: None,
@@ -823,8 +542,8 @@ impl<'m> Engine<'m> {
         });
         self.stats.pairs += 1;
 
-        // what the next pair needs: grid indices from R (k+1) + jmin, positions after this frame
-        let next_lo = (self.per_frame * (k + 1)) as i64 + self.jmin;
+        // what the next pair needs: grid indices from R (k+1) + shifts.min, positions after this frame
+        let next_lo = (self.per_frame * (k + 1)) as i64 + self.shifts.min;
         let t_next = self.grid_time(next_lo)?;
         self.imu.prune_before(t_next - GRID_SNAP_NS);
         self.grid.prune_before(next_lo.div_euclid(self.per_frame as i64).max(0) as usize);
@@ -841,64 +560,65 @@ impl<'m> Engine<'m> {
         let model = self.model;
         let n = self.pairs.len();
         let (dv, di) = (model.visual.feature_dim(), model.inertial.feature_dim());
-        let jn = (self.jmax - self.jmin + 1) as usize;
+        let (jn, l) = (self.shifts.len(), model.config.imu_window());
         let first_window = !self.emitted_window;
         let mut f_v = Vec::with_capacity(n * dv);
         let mut f_i = Vec::with_capacity(n * jn * di);
+        let mut imu = Vec::with_capacity(n * jn * l * 6);
         let mut valid = Vec::with_capacity(n * jn);
         let mut gnss = Vec::with_capacity(n * 4);
         for p in self.pairs.iter() {
             f_v.extend_from_slice(&p.visual);
             f_i.extend_from_slice(&p.inertial);
+            imu.extend_from_slice(&p.imu);
             valid.extend_from_slice(&p.valid);
             gnss.extend_from_slice(&p.gnss);
         }
         let f_v = Tensor::new(f_v, &[1, n, dv])?;
         let f_i = Tensor::new(f_i, &[1, n, jn, di])?;
+        let imu = Tensor::new(imu, &[1, n, jn, l, 6])?;
+        let gnss = Tensor::new(gnss, &[1, n, 4])?;
 
         // GNSS features and dta_g: per window
         let start = Instant::now();
-        let (f_g, argmax_g) = if model.has_gnss() {
-            let fg = model.encode_gnss(&Tensor::new(gnss, &[1, n, 4])?)?;
-            let am = match &model.dta_g {
-                Some(dta) => Some(dta.forward(&fg, &f_i, Some(&valid))?.argmax),
-                None => None,
-            };
-            (Some(fg), am)
-        } else {
-            (None, None)
-        };
+        let branch = model.align_gnss(&f_i, &gnss, Some(&valid))?;
         let gnss_ms = ms(start);
-        if let Some(am) = &argmax_g {
+        let shift_g = branch.alignment.as_ref().map(|a| a.shift.as_slice());
+        if let Some(am) = shift_g {
             let from = if first_window { 0 } else { n - 1 };
             for (i, &a) in am.iter().enumerate().skip(from) {
-                let shift = self.jmin + a as i64;
-                let med = self.history_g.push(shift);
+                let med = self.history_g.push(self.shifts.shift(a));
                 self.robust_now.1 = Some(med);
                 if let Some(p) = self.pairs.get_mut(i) {
                     p.robust_g = Some(med);
-                    p.robust_sel_g = Some(nearest_candidate(med, self.jmin, &p.valid));
+                    p.robust_sel_g = Some(nearest_candidate(med, self.shifts, &p.valid));
                 }
             }
         }
 
+        // the candidate each branch uses: the model's argmax, or the running median's
         let robust = self.opts.offset_mode == OffsetMode::Robust;
         let sel_v: Vec<usize> = self
             .pairs
             .iter()
-            .map(|p| if robust { p.robust_sel_v.or(p.argmax_v) } else { p.argmax_v }.unwrap_or(0))
+            .map(|p| if robust { p.robust_sel_v.or(p.shift_v) } else { p.shift_v }.unwrap_or(0))
             .collect();
-        let sel_g: Vec<usize> = match &argmax_g {
-            Some(am) => self.pairs.iter().zip(am).map(|(p, &a)| if robust { p.robust_sel_g.unwrap_or(a) } else { a }).collect(),
-            None => sel_v.clone(),
-        };
+        let sel_g: Option<Vec<usize>> = shift_g
+            .map(|am| self.pairs.iter().zip(am).map(|(p, &a)| if robust { p.robust_sel_g.unwrap_or(a) } else { a }).collect());
         let start = Instant::now();
-        let align_v = gather_candidates(&f_i, &sel_v)?;
-        let align_g = if argmax_g.is_some() { Some(gather_candidates(&f_i, &sel_g)?) } else { None };
-        let bcf = model.fuse(&f_v, &align_v, align_g.as_ref().unwrap_or(&align_v), f_g.as_ref())?;
+        let selection = model.select(&f_i, &imu, &sel_v, sel_g.as_deref())?;
+        let window = Window {
+            visual: &f_v,
+            gnss_features: branch.features.as_ref(),
+            align_v: &selection.align_v,
+            align_g: selection.align_g.as_ref().unwrap_or(&selection.align_v),
+            imu: &selection.imu,
+            gnss: model.has_gnss().then_some(&gnss),
+        };
+        let bcf = model.fuse(&window)?;
         let bcf_ms = ms(start);
         let start = Instant::now();
-        let pose_out = model.decode(&bcf.fused)?;
+        let pose_out = model.decode(&window, &bcf.fused)?;
         let decoder_ms = ms(start);
         let rel = pose_out.data();
         if rel.len() != n * 6 {
@@ -939,16 +659,16 @@ impl<'m> Engine<'m> {
                 times.bcf_ms = bcf_ms;
                 times.decoder_ms = decoder_ms;
             }
-            let shift = |idx: usize| self.jmin + idx as i64;
+            let shift = |idx: usize| self.shifts.shift(idx);
             out.push(FrameOutput {
                 frame: p.index + 1,
                 stamp_ns: self.origin.unwrap_or(0).saturating_add(p.stamp),
                 pose: self.pose,
                 relative: Some(r),
-                shift_v: p.argmax_v.map(shift),
-                shift_g: argmax_g.as_ref().map(|am| shift(am[i])),
+                shift_v: p.shift_v.map(shift),
+                shift_g: shift_g.map(|am| shift(am[i])),
                 selected_v: use_dta.then(|| shift(sel_v[i])),
-                selected_g: argmax_g.as_ref().map(|_| shift(sel_g[i])),
+                selected_g: sel_g.as_ref().map(|sg| shift(sg[i])),
                 robust_v: p.robust_v,
                 robust_g: p.robust_g,
                 gnss_valid: p.gnss_valid,

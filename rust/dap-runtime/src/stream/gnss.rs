@@ -13,9 +13,7 @@
 //! - Pair k: `(dx, dy, dz, |d|)` of position(k+1) - position(k) in f64, then f32; zeros and
 //!   `valid = false` when either position is an outage (what the trainer feeds the model).
 
-use std::collections::VecDeque;
-
-use super::buffers::GRID_SNAP_NS;
+use super::buffers::{Refused, Stamped, StampedBuffer, GRID_SNAP_NS};
 
 /// The Earth radius of KITTI's devkit (m).
 pub const EARTH_RADIUS_M: f64 = 6378137.0;
@@ -60,6 +58,12 @@ pub struct GnssFix {
     pub enu: Option<[f64; 3]>,
 }
 
+impl Stamped for GnssFix {
+    fn stamp(&self) -> i64 {
+        self.stamp
+    }
+}
+
 /// What [`GnssBuffer::push`] did with a fix.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum GnssPush {
@@ -92,15 +96,14 @@ impl GnssAt {
 /// projection).
 #[derive(Clone, Debug)]
 pub struct GnssBuffer {
-    fixes: VecDeque<GnssFix>,
+    fixes: StampedBuffer<GnssFix>,
     projection: Option<Mercator>,
     max_interval_ns: i64,
-    peak: usize,
 }
 
 impl GnssBuffer {
     pub fn new(max_interval_ns: i64) -> Self {
-        Self { fixes: VecDeque::new(), projection: None, max_interval_ns, peak: 0 }
+        Self { fixes: StampedBuffer::new(), projection: None, max_interval_ns }
     }
 
     pub fn projection(&self) -> Option<Mercator> {
@@ -116,22 +119,20 @@ impl GnssBuffer {
     }
 
     pub fn peak(&self) -> usize {
-        self.peak
+        self.fixes.peak()
     }
 
     pub fn newest_stamp(&self) -> Option<i64> {
-        self.fixes.back().map(|f| f.stamp)
+        self.fixes.newest_stamp()
     }
 
     /// Add a fix; `outage` for NO_FIX status or non-finite coordinates.
     pub fn push(&mut self, stamp: i64, lat: f64, lon: f64, alt: f64, outage: bool) -> GnssPush {
-        if let Some(last) = self.fixes.back() {
-            if stamp == last.stamp {
-                return GnssPush::Duplicate;
-            }
-            if stamp < last.stamp {
-                return GnssPush::OutOfOrder;
-            }
+        // checked before the fix can set the projection
+        match self.fixes.check(stamp) {
+            Err(Refused::Duplicate) => return GnssPush::Duplicate,
+            Err(Refused::OutOfOrder) => return GnssPush::OutOfOrder,
+            Ok(()) => {}
         }
         let usable = !outage && lat.is_finite() && lon.is_finite() && alt.is_finite();
         let enu = if usable {
@@ -140,33 +141,26 @@ impl GnssBuffer {
         } else {
             None
         };
-        self.fixes.push_back(GnssFix { stamp, enu });
-        self.peak = self.peak.max(self.fixes.len());
-        GnssPush::Accepted
+        match self.fixes.push(GnssFix { stamp, enu }) {
+            Ok(()) => GnssPush::Accepted,
+            Err(Refused::Duplicate) => GnssPush::Duplicate,
+            Err(Refused::OutOfOrder) => GnssPush::OutOfOrder,
+        }
     }
 
     /// Keep the last fix at or before `t` and everything after.
     pub fn prune_before(&mut self, t: i64) {
-        while self.fixes.len() >= 2 && self.fixes[1].stamp <= t {
-            self.fixes.pop_front();
-        }
+        self.fixes.prune_before(t);
     }
 
     /// Keep at most the newest `max` fixes (at least 2); returns how many were dropped.
     pub fn cap_len(&mut self, max: usize) -> usize {
-        let mut dropped = 0;
-        while self.fixes.len() > max.max(2) {
-            self.fixes.pop_front();
-            dropped += 1;
-        }
-        dropped
+        self.fixes.cap_len(max)
     }
 
     /// Drop fixes older than `keep_ns` before the newest (bounded without camera frames).
     pub fn prune_older_than(&mut self, keep_ns: i64) {
-        if let Some(n) = self.newest_stamp() {
-            self.prune_before(n - keep_ns);
-        }
+        self.fixes.prune_older_than(keep_ns);
     }
 
     /// Position at camera stamp `t` (relative ns), see the module docs.

@@ -1,9 +1,12 @@
 //! The stream runtime: sensor events ([`crate::input::Event`]) in, one pose per camera frame
 //! out, with bounded memory (docs/STREAMS.md, "Stream engine").
 //!
-//! - [`engine::Engine`]: buffering, IMU resampling onto the frame grid, per-pair feature
+//! - [`engine::Engine`]: scheduling the model's steps ([`crate::model::DapPose`] computes),
+//!   buffering, IMU resampling onto the frame grid, per-pair feature
 //!   caching, the sliding window, pose composition, offset estimates, degradations.
-//! - [`buffers`]: the bounded ring, the frame grid, the IMU buffer and its resampling.
+//! - [`types`]: options, warnings, per-frame outputs, counters, errors.
+//! - [`buffers`]: the bounded ring, the timestamped buffer, the frame grid, the IMU buffer
+//!   and its resampling.
 //! - [`gnss`]: KITTI Mercator, GNSS fixes, positions at camera stamps, the pair input.
 //! - [`offset`]: the running (median) offset estimate.
 //! - [`output`]: KITTI / TUM pose files, the JSON-lines log, the PoseStamped MCAP writer,
@@ -14,9 +17,11 @@ pub mod engine;
 pub mod gnss;
 pub mod offset;
 pub mod output;
+pub mod types;
 
-pub use engine::{
-    BufferLens, Engine, EngineOptions, EngineStats, FrameOutput, Lookahead, OffsetMode, StageTimes, StreamError, StreamResult,
-    Warning, WarningKind,
+pub use engine::Engine;
+pub use types::{
+    BufferLens, EngineOptions, EngineStats, FrameOutput, Lookahead, OffsetMode, StageTimes, StreamError, StreamResult, Warning,
+    WarningKind,
 };
 pub use output::{LatencyStats, PoseFormat, PoseMcapWriter, PoseWriter};

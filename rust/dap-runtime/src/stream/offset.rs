@@ -2,12 +2,13 @@
 //! candidate it selects in `--offset-mode robust`.
 //!
 //! Per frame each DTA head gives the argmax shift of the newest pair (in IMU samples, 10 ms
-//! each). [`RunningMedian`] keeps the last `window` of them (default 50 frames, 5 s at
+//! each at `model::IMU_RATE_HZ`). [`RunningMedian`] keeps the last `window` of them (default 50 frames, 5 s at
 //! 10 Hz): the median is robust to single-frame outliers, which the per-frame argmax of an
 //! untrained or uncertain head has plenty of. For an even count it is the mean of the two
 //! middle values (so it may end in .5).
 
 use super::buffers::Ring;
+use crate::model::CandidateShifts;
 
 /// Median of the last `window` values pushed.
 #[derive(Clone, Debug)]
@@ -57,16 +58,16 @@ impl RunningMedian {
 }
 
 /// The candidate index nearest to shift `target` (samples) among the valid ones
-/// (`valid[i]` for shift `offset_min + i`); ties go to the smaller shift. When no candidate
+/// (`valid[i]` for shift `shifts.shift(i)`); ties go to the smaller shift. When no candidate
 /// is valid all count (as DTA treats such a pair).
-pub fn nearest_candidate(target: f64, offset_min: i64, valid: &[bool]) -> usize {
+pub fn nearest_candidate(target: f64, shifts: CandidateShifts, valid: &[bool]) -> usize {
     let any = valid.iter().any(|&v| v);
     let mut best: Option<(f64, usize)> = None;
     for (i, &ok) in valid.iter().enumerate() {
         if any && !ok {
             continue;
         }
-        let d = ((offset_min + i as i64) as f64 - target).abs();
+        let d = (shifts.shift(i) as f64 - target).abs();
         if best.is_none_or(|(bd, _)| d < bd) {
             best = Some((d, i));
         }
@@ -99,12 +100,13 @@ mod tests {
 
     #[test]
     fn nearest() {
-        let all = [true; 5]; // shifts -2..2
-        assert_eq!(nearest_candidate(0.0, -2, &all), 2);
-        assert_eq!(nearest_candidate(0.5, -2, &all), 2); // tie -> smaller shift
-        assert_eq!(nearest_candidate(0.6, -2, &all), 3);
-        assert_eq!(nearest_candidate(9.0, -2, &all), 4);
-        assert_eq!(nearest_candidate(1.0, -2, &[true, true, true, false, false]), 2);
-        assert_eq!(nearest_candidate(1.0, -2, &[false; 5]), 3);
+        let all = [true; 5];
+        let s = CandidateShifts { min: -2, max: 2 };
+        assert_eq!(nearest_candidate(0.0, s, &all), 2);
+        assert_eq!(nearest_candidate(0.5, s, &all), 2); // tie -> smaller shift
+        assert_eq!(nearest_candidate(0.6, s, &all), 3);
+        assert_eq!(nearest_candidate(9.0, s, &all), 4);
+        assert_eq!(nearest_candidate(1.0, s, &[true, true, true, false, false]), 2);
+        assert_eq!(nearest_candidate(1.0, s, &[false; 5]), 3);
     }
 }

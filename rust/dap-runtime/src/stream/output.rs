@@ -17,7 +17,8 @@ use std::io::{Seek, Write};
 use nalgebra::Isometry3;
 use serde_json::{json, Value};
 
-use super::engine::{FrameOutput, IMU_SAMPLE_S};
+use super::types::FrameOutput;
+use crate::model::ModelConfig;
 use crate::pose;
 
 /// Pose text formats.
@@ -124,8 +125,8 @@ fn opt_f64(v: Option<f64>) -> Value {
 /// ```
 pub fn frame_record(f: &FrameOutput) -> Value {
     let t = f.pose.translation.vector;
-    let secs = |v: Option<i64>| v.map_or(Value::Null, |s| json!(s as f64 * IMU_SAMPLE_S));
-    let secs_f = |v: Option<f64>| opt_f64(v.map(|s| s * IMU_SAMPLE_S));
+    let secs = |v: Option<i64>| v.map_or(Value::Null, |s| json!(ModelConfig::shift_seconds(s as f64)));
+    let secs_f = |v: Option<f64>| opt_f64(v.map(ModelConfig::shift_seconds));
     let tm = &f.times;
     json!({
         "frame": f.frame,
