@@ -25,7 +25,7 @@ from dap import geometry
 from dap.baselines import BASELINE_LABELS, baseline_relative_poses, measure_imu_lag
 from dap.data.kitti import KittiSequence, load_sequence
 from dap.data.windows import WindowDataset
-IMU_RATE_HZ = 100.0  # DESIGN.md section 2: delays are counted in 10 ms IMU samples
+from dap.timing import IMU_RATE_HZ  # delays are counted in 10 ms IMU samples (docs/DESIGN.md section 2)
 
 from dap.metrics import kitti_errors, plot_trajectory, shift_accuracy, write_kitti_poses, write_tum_poses
 
@@ -322,7 +322,7 @@ def format_summary(summary: dict[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from dap.train import load_checkpoint_model
+    from dap.checkpoint import load_checkpoint_model_or_exit as load_checkpoint_model
 
     parser = argparse.ArgumentParser(prog="python -m dap.evaluate", description=__doc__.split("\n")[0])
     source = parser.add_mutually_exclusive_group(required=True)

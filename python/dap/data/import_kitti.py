@@ -72,6 +72,7 @@ from dap import geometry
 from dap.data import kitti
 from dap.data.gnss_sim import format_gnss
 from dap.data.to_mcap import imu_times
+from dap.timing import IMU_SAMPLE_S
 
 
 class KittiImportError(ValueError):
@@ -126,7 +127,7 @@ IMU_FIELDS = ("ax", "ay", "az", "wx", "wy", "wz")
 IMU_COLUMNS = tuple(OXTS_FIELDS.index(f) for f in IMU_FIELDS)
 GNSS_COLUMNS = tuple(OXTS_FIELDS.index(f) for f in ("lat", "lon", "alt"))
 
-OXTS_PERIOD_S = 0.01  # the OXTS RT3003 logs at 100 Hz
+OXTS_PERIOD_S = IMU_SAMPLE_S  # the OXTS RT3003 logs at 100 Hz, the rate the data layout assumes
 GAP_FACTOR = 1.5  # an interval above 1.5 periods has lost at least one packet
 DEFAULT_MAX_INTERP_GAP_S = 0.1  # one camera interval
 DEFAULT_MAX_TIME_MISMATCH_S = 0.01  # odometry times.txt vs raw camera stamps

@@ -1,4 +1,4 @@
-"""KITTI-layout loader (DESIGN.md section 5).
+"""KITTI-layout loader (docs/DESIGN.md section 5).
 
 Layout under a data root::
 
@@ -29,10 +29,10 @@ import cv2
 import numpy as np
 
 from dap import geometry
+from dap.timing import IMU_PER_FRAME  # 100 Hz IMU, 10 Hz camera (docs/DESIGN.md section 2)
 
 IMU_KEY = "imu_data_interp"
 IMU_CHANNELS = ("ax", "ay", "az", "wx", "wy", "wz")
-IMU_PER_FRAME = 10  # 100 Hz IMU, 10 Hz camera (DESIGN.md section 2)
 CAM_IMU_CALIB_FILE = "calib_imu.txt"  # written by dap.data.import_kitti (docs/CONVENTIONS.md)
 ROTATION_TOLERANCE = 1e-3  # max |R R^T - I| of a calibrated rotation
 

@@ -4,7 +4,7 @@ One item is a window of S = seq_len frames starting at frame f: the S images, N 
 frame pairs of ground truth and GNSS, and for every pair the J = offset_max - offset_min + 1
 candidate IMU windows that Deep Temporal Alignment chooses from.
 
-Delay model (DESIGN.md section 2): the IMU really measured samples 0..L-1; under a delay
+Delay model (docs/DESIGN.md section 2): the IMU really measured samples 0..L-1; under a delay
 of d samples they carry stamps d..L-1+d. Candidate j of pair k covers stamps
 10(f+k)+j .. 10(f+k)+10+j, i.e. true samples 10(f+k)+j-d .. 10(f+k)+10+j-d. It is valid when
 all of those lie in 0..L-1; otherwise the sample index is clamped to that range (the nearest
@@ -30,6 +30,7 @@ from torch.utils.data import Dataset
 
 from dap import geometry
 from dap.data.kitti import KittiSequence, gnss_enu, load_image, load_sequence
+from dap.timing import IMU_PER_FRAME, index_of_shift, shift_of_index
 
 FrameRange = tuple[int, int | None]
 EDGE_POLICIES = ("mask",)
@@ -48,7 +49,7 @@ def window_starts(
 
 
 def eval_window_starts(num_frames: int, seq_len: int = 11) -> np.ndarray:
-    """Evaluation protocol (DESIGN.md section 7): stride 1 over the whole sequence.
+    """Evaluation protocol (docs/DESIGN.md section 7): stride 1 over the whole sequence.
 
     The first window contributes its N poses, every later one its last pose, so these
     starts cover every frame pair of the sequence exactly once.
@@ -149,7 +150,7 @@ class WindowDataset(Dataset):
         root: Path | str | None = None,
         names: Sequence[str] | None = None,
         seq_len: int = 11,
-        imu_per_frame: int = 10,
+        imu_per_frame: int = IMU_PER_FRAME,
         offset_min: int = -25,
         offset_max: int = 25,
         height: int = 64,
@@ -226,7 +227,7 @@ class WindowDataset(Dataset):
     @property
     def shifts(self) -> np.ndarray:
         """Candidate shifts j; candidate index i stands for j = offset_min + i."""
-        return np.arange(self.offset_min, self.offset_max + 1, dtype=np.int64)
+        return shift_of_index(np.arange(self.offset_max - self.offset_min + 1, dtype=np.int64), self.offset_min)
 
     def _segment(self, seq: KittiSequence, frame_range: FrameRange | None) -> _Segment:
         if seq.imu is None:
@@ -339,7 +340,8 @@ class WindowDataset(Dataset):
             "pair_dt": torch.from_numpy(seg.pair_dt[pairs].copy()),
             "shift_index": torch.full(
                 (self.seq_len - 1,),
-                int(np.clip(d + self.lag_of(seg.seq.name), self.offset_min, self.offset_max)) - self.offset_min,
+                index_of_shift(int(np.clip(d + self.lag_of(seg.seq.name), self.offset_min, self.offset_max)),
+                               self.offset_min),
                 dtype=torch.int64,
             ),
             "delay": torch.tensor(d, dtype=torch.int64),
@@ -364,7 +366,7 @@ def pair_candidate_imu(
 
 def imu_channel_statistics(
     sequences: Sequence[KittiSequence], frame_range: Mapping[str, FrameRange] | None = None,
-    imu_per_frame: int = 10,
+    imu_per_frame: int = IMU_PER_FRAME,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per-channel mean and std (6,) float32 of the IMU samples of the given frame ranges
     (the training split: validation frames never shape the input normalisation)."""
