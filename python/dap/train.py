@@ -487,6 +487,14 @@ def main(argv: list[str] | None = None) -> int:
               f"{len(data.train_set)} train / {len(data.val_set)} val windows, {ddp.world} process(es), "
               f"run folder {run.dir}")
 
+    if t.model.prior.enabled and t.progress.global_step == 0 and not (run.dir / "best.pt").exists():
+        # With the motion prior the untrained model is the learning-free fusion: it is a
+        # checkpoint candidate too, so training is kept only where validation says it helps.
+        val = validation_loss(t.model, t.val_loader, run.cfg, device)
+        t.progress.best_val = val["loss"]
+        save_training(run, t, ddp, "best.pt")
+        if ddp.main:
+            print(f"epoch 0 (the prior alone): val {val['loss']:.4f}")
     stopped = False
     while not stopped and t.progress.epoch < run.cfg["train"]["epochs"]:
         start = time.time()

@@ -156,8 +156,12 @@ class DAPPose(nn.Module):
         return self.bcf(f_v, align_v, align_g, f_g if self.has_gnss else f_v)
 
     def decode(self, fused: torch.Tensor) -> torch.Tensor:
-        """(B, N, fused_dim) -> (B, N, 6) (the residual when the prior is on)."""
-        return self.decoder(fused)
+        """(B, N, fused_dim) -> (B, N, 6); with the prior on, the residual (scaled per
+        channel by prior.residual_scale)."""
+        out = self.decoder(fused)
+        if self.prior.enabled and self.prior.residual_scale != (1.0,) * 6:
+            out = out * torch.tensor(self.prior.residual_scale, dtype=out.dtype, device=out.device)
+        return out
 
     def default_pair_dt(self, b: int, n: int, device: torch.device | str = "cpu") -> torch.Tensor:
         """Nominal frame intervals (B, N): imu_per_frame samples of 10 ms."""

@@ -15,6 +15,11 @@ scores like the learning-free fusion and training can only start from there):
                 without a fix (gnss rows that are exactly zero) are left out of the mean;
                 s_k = 0 while none is valid.
 
+prior.residual_scale (6 numbers, default all 1) multiplies the decoder's residual per
+channel: [0, 0, 0, 1, 1, 1] keeps the gyro rotation as it is and learns the translation only
+(a free rotation residual learned small per-pair biases that add up over a KITTI segment:
+docs/RESULTS.md).
+
 With DTA the rotation prior follows the DTA's selection: in "hard" mode the argmax
 candidate's prior, in the soft modes the selection-weighted mean of the candidates'
 prior rotation vectors, so the pose loss also tells DTA which candidate explains the
@@ -82,6 +87,11 @@ class MotionPrior(nn.Module):
     def __init__(self, cfg: dict[str, Any]) -> None:
         super().__init__()
         self.rotation, self.translation = prior_options(cfg)
+        scale = (cfg.get("prior") or {}).get("residual_scale", [1.0] * 6)
+        if not (isinstance(scale, list) and len(scale) == 6 and all(isinstance(v, (int, float)) for v in scale)):
+            raise ValueError(f"prior.residual_scale must be 6 numbers (rx ry rz tx ty tz), got {scale!r}")
+        # Per output channel, what the decoder's residual counts: 0 keeps the prior as is.
+        self.residual_scale: tuple[float, ...] = tuple(float(v) for v in scale)
         if self.rotation not in ROTATION_PRIORS:
             raise ValueError(f"prior.rotation must be one of {ROTATION_PRIORS}, got {self.rotation!r}")
         if self.translation not in TRANSLATION_PRIORS:
