@@ -33,6 +33,7 @@ from tqdm import tqdm
 
 from dap.checkpoint import (TRAINING_KEYS, CheckpointError, git_commit, load_checkpoint,
                             load_checkpoint_model, rng_state, save_checkpoint, set_rng_state)
+from dap.baselines import measure_imu_lag
 from dap.config import load_config
 from dap.data.kitti import KittiSequence, load_sequence
 from dap.data.windows import WindowDataset, imu_channel_statistics, split_frame_range
@@ -301,7 +302,13 @@ def load_data(run: Run, quiet: bool) -> Data:
         info["data_generated"] = str(root)
     train_seqs = [load_sequence(root, n) for n in info["train_sequences"]]
     ranges = {s.name: split_frame_range(s.num_frames, info["val_fraction"], cfg["seq_len"]) for s in train_seqs}
-    delays = {"random_delay": True} if cfg["use_dta"] else {"delay": 0}
+    delays: dict[str, Any] = {"random_delay": True} if cfg["use_dta"] else {"delay": 0}
+    if cfg["use_dta"]:
+        # The DTA's target is the IMU's real offset: the injected delay plus the lag the
+        # data set's IMU already has (measured on the training frames' ground truth).
+        if "imu_lag" not in info:
+            info["imu_lag"] = {s.name: measure_imu_lag(s, ranges[s.name][0]) for s in train_seqs}
+        delays["imu_lag"] = info["imu_lag"]
     seed = info["seed"]
     train_ranges = {n: r[0] for n, r in ranges.items()}
     train_set = WindowDataset.from_config(train_seqs, cfg, frame_range=train_ranges,
@@ -480,6 +487,14 @@ def main(argv: list[str] | None = None) -> int:
               f"{len(data.train_set)} train / {len(data.val_set)} val windows, {ddp.world} process(es), "
               f"run folder {run.dir}")
 
+    if t.model.prior.enabled and t.progress.global_step == 0 and not (run.dir / "best.pt").exists():
+        # With the motion prior the untrained model is the learning-free fusion: it is a
+        # checkpoint candidate too, so training is kept only where validation says it helps.
+        val = validation_loss(t.model, t.val_loader, run.cfg, device)
+        t.progress.best_val = val["loss"]
+        save_training(run, t, ddp, "best.pt")
+        if ddp.main:
+            print(f"epoch 0 (the prior alone): val {val['loss']:.4f}")
     stopped = False
     while not stopped and t.progress.epoch < run.cfg["train"]["epochs"]:
         start = time.time()
