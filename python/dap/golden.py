@@ -363,11 +363,15 @@ FIXTURES: dict[str, dict[str, Any]] = {
     "tiny_vig": {**_FIXTURE_COMMON, "name": "tiny-fixture", "image_height": 20, "image_width": 36,
                  "seq_len": 6, "offset_min": -7, "offset_max": 5, "dta.layers": 1},
     # Ours-VI: no GNSS branch, dta_v only with 2 decoder layers; the standard N = 10.
+    # The per-pair DTA context of the paper, and a gyro-only prior (no GNSS for its speed).
     "tiny_vi": {**_FIXTURE_COMMON, "name": "tiny-fixture-vi", "modalities": "VI", "image_height": 16,
-                "image_width": 32, "seq_len": 11, "offset_min": -3, "offset_max": 4, "dta.layers": 2},
-    # VIG without DTA (synchronised data): both branches use the shift-0 window.
+                "image_width": 32, "seq_len": 11, "offset_min": -3, "offset_max": 4, "dta.layers": 2,
+                "dta.context": "pair", "prior.translation": "none"},
+    # VIG without DTA (synchronised data): both branches use the shift-0 window; raw IMU in,
+    # the full residual (every output channel) on the prior.
     "tiny_nodta": {**_FIXTURE_COMMON, "name": "tiny-fixture-nodta", "use_dta": False, "image_height": 16,
-                   "image_width": 24, "seq_len": 5, "offset_min": -4, "offset_max": 2},
+                   "image_width": 24, "seq_len": 5, "offset_min": -4, "offset_max": 2,
+                   "inertial.normalize": False, "prior.residual_scale": [1.0, 1.0, 1.0, 1.0, 1.0, 1.0]},
 }
 FIXTURE_SEEDS = {"tiny_vig": 101, "tiny_vi": 202, "tiny_nodta": 303}  # weights seed; inputs use seed + 1
 FIXTURE_BATCH = {"tiny_vig": 2, "tiny_vi": 1, "tiny_nodta": 1}

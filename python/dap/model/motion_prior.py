@@ -96,6 +96,8 @@ class MotionPrior(nn.Module):
             raise ValueError(f"prior.rotation must be one of {ROTATION_PRIORS}, got {self.rotation!r}")
         if self.translation not in TRANSLATION_PRIORS:
             raise ValueError(f"prior.translation must be one of {TRANSLATION_PRIORS}, got {self.translation!r}")
+        if self.translation == "gnss_speed" and cfg.get("modalities") != "VIG":
+            raise ValueError("prior.translation 'gnss_speed' needs the GNSS branch (modalities 'VIG')")
 
     @property
     def enabled(self) -> bool:

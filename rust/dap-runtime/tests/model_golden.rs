@@ -65,7 +65,10 @@ fn run_fixture(name: &str) -> Vec<(String, f64)> {
     let imu = g.f32("input.imu");
     let gnss = g.has("input.gnss").then(|| g.f32("input.gnss"));
     let (valid, _) = g.weights.get_bool("input.imu_valid").unwrap_or_else(|e| panic!("{e}"));
-    let out = model.forward(&images, &imu, gnss.as_ref(), Some(&valid)).unwrap_or_else(|e| panic!("{name}: forward: {e}"));
+    let pair_dt = g.has("input.pair_dt").then(|| g.f32("input.pair_dt").into_data());
+    let out = model
+        .forward_timed(&images, &imu, gnss.as_ref(), Some(&valid), pair_dt.as_deref())
+        .unwrap_or_else(|e| panic!("{name}: forward: {e}"));
     let named: HashMap<String, NamedTensor> = out.named().into_iter().collect();
 
     let mut diffs = Vec::new();
@@ -131,7 +134,8 @@ fn stages_equal_forward() {
     let g = Golden::open("tiny_vig");
     let (images, imu, gnss) = (g.f32("input.images"), g.f32("input.imu"), g.f32("input.gnss"));
     let (valid, _) = g.weights.get_bool("input.imu_valid").unwrap();
-    let full = model.forward(&images, &imu, Some(&gnss), Some(&valid)).unwrap();
+    let pair_dt = g.f32("input.pair_dt").into_data();
+    let full = model.forward_timed(&images, &imu, Some(&gnss), Some(&valid), Some(&pair_dt)).unwrap();
     let (b, s) = (images.shape()[0], images.shape()[1]);
     let n = s - 1;
     let j = model.num_candidates();
@@ -158,9 +162,30 @@ fn stages_equal_forward() {
     let v1: Vec<bool> = (0..b).flat_map(|bi| valid[(bi * n + 3) * j..(bi * n + 4) * j].to_vec()).collect();
     let al = model.align(&f_v, &f_i, Some(&f_g), Some(&v1)).unwrap();
     let sv = full.shift_v().unwrap();
+    // this fixture scores pairs with the window context: a pair alone is its own context,
+    // so its raw similarity is the one of the full window's first pair only
+    assert!(model.dta_v.as_ref().unwrap().window_context);
+    let raw = full.alignment.dta_v.as_ref().unwrap();
     for bi in 0..b {
-        assert_eq!(al.dta_v.as_ref().unwrap().shift[bi], sv[bi * n + 3]);
+        let one = al.dta_v.as_ref().unwrap().sim.get0(bi).unwrap();
+        let first = model.align(&full.visual.narrow(1, 0, 1).unwrap(), &full.inertial.narrow(1, 0, 1).unwrap(), Some(&f_g),
+            Some(&(0..b).flat_map(|x| valid[(x * n) * j..(x * n + 1) * j].to_vec()).collect::<Vec<_>>())).unwrap();
+        assert_eq!(first.dta_v.as_ref().unwrap().shift[bi], sv[bi * n], "pair 0 of the window is its own context");
+        assert_eq!(one.shape(), &[1, j]);
     }
+    // the window context from the per-pair similarities gives the forward's similarities
+    let mut pair_sims = Vec::new();
+    for bi in 0..b {
+        for k in 0..n {
+            let fv = full.visual.get0(bi).unwrap().get0(k).unwrap();
+            let fik = full.inertial.get0(bi).unwrap().get0(k).unwrap();
+            let flags = &valid[(bi * n + k) * j..(bi * n + k + 1) * j];
+            pair_sims.extend_from_slice(model.align_pair(&fv, &fik, flags).unwrap().unwrap().sim.data());
+        }
+    }
+    let ctx = dap_runtime::model::dta::window_context(&dap_runtime::Tensor::new(pair_sims, &[b, n, j]).unwrap()).unwrap();
+    assert!(ctx.max_abs_diff(&raw.sim).unwrap() <= 1e-6);
+    assert_eq!(model.dta_v.as_ref().unwrap().select(&ctx, Some(&valid)).unwrap(), sv);
     // the stream's steps, one pair / one window at a time, give the forward's numbers
     let l = model.config.imu_window();
     assert_eq!(model.encoded_shifts().len(), j);
@@ -173,7 +198,7 @@ fn stages_equal_forward() {
             let fv = full.visual.get0(bi).unwrap().get0(k).unwrap();
             let fik = full.inertial.get0(bi).unwrap().get0(k).unwrap();
             let a = model.align_pair(&fv, &fik, flags).unwrap().unwrap();
-            assert_eq!(a.shift, vec![sv[bi * n + k]], "align_pair ({bi}, {k})");
+            assert_eq!(a.sim.shape(), &[1, 1, j], "align_pair ({bi}, {k})");
         }
     }
     assert!(model.encode_imu_candidates(&imu.get0(0).unwrap()).is_err(), "(N, J, L, 6) is not one pair's candidates");
@@ -198,6 +223,7 @@ fn stages_equal_forward() {
         align_g: sel.align_g.as_ref().unwrap(),
         imu: &sel.imu,
         gnss: Some(&gnss),
+        pair_dt: Some(&pair_dt),
     };
     let bcf = model.fuse(&window).unwrap();
     assert_eq!(bcf.fused.max_abs_diff(&full.bcf.fused).unwrap(), 0.0);

@@ -16,6 +16,7 @@
 use serde_json::{Map, Value};
 
 use crate::error::{Error, Result};
+use crate::model::motion_prior::{MotionPrior, RotationPrior, TranslationPrior};
 
 /// The IMU rate the model is trained at (DESIGN.md section 2): one shift step is one sample.
 pub const IMU_RATE_HZ: f64 = 100.0;
@@ -83,6 +84,9 @@ pub struct VisualConfig {
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct InertialConfig {
+    /// Per-channel standardisation with the exported inertial.imu_mean / imu_std
+    /// (optional key, default false).
+    pub normalize: bool,
     pub channels: Vec<usize>,
     pub dropout: f64,
     pub feature_dim: usize,
@@ -105,6 +109,9 @@ pub struct DtaConfig {
     pub ff_dim: usize,
     pub dropout: f64,
     pub tau: f64,
+    /// `dta.context` (optional, default "pair"): "window" scores each pair by the causal
+    /// running mean of the pair similarities over the window (python dta.window_context).
+    pub window_context: bool,
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -140,6 +147,10 @@ pub struct ModelConfig {
     pub dta: DtaConfig,
     pub bcf: BcfConfig,
     pub decoder: DecoderConfig,
+    /// The optional "prior" section (absent: no prior, the decoder gives the pose).
+    pub prior: MotionPrior,
+    /// prior.residual_scale: what the decoder's residual counts per output channel.
+    pub residual_scale: [f32; 6],
     json: String,
 }
 
@@ -194,6 +205,11 @@ impl Section<'_> {
     fn boolean(&self, key: &str) -> Result<bool> {
         let v = self.value(key)?;
         v.as_bool().ok_or_else(|| self.type_err(key, "true or false", v))
+    }
+
+    /// An optional key: None when absent.
+    fn has(&self, key: &str) -> bool {
+        self.map.contains_key(key)
     }
 
     fn string(&self, key: &str) -> Result<&str> {
@@ -258,7 +274,12 @@ impl ModelConfig {
         // the count of visual.channels is the FlowNetS table's: checked by visual::check_config
         let visual = VisualConfig { channels: v.positive_list("channels")?, dropout: v.dropout()?, feature_dim: v.positive("feature_dim")? };
         let i = top.section("inertial", "inertial.")?;
-        let inertial = InertialConfig { channels: i.positive_list("channels")?, dropout: i.dropout()?, feature_dim: i.positive("feature_dim")? };
+        let inertial = InertialConfig {
+            channels: i.positive_list("channels")?,
+            dropout: i.dropout()?,
+            feature_dim: i.positive("feature_dim")?,
+            normalize: if i.has("normalize") { i.boolean("normalize")? } else { false },
+        };
         if inertial.channels.is_empty() {
             return Err(err("inertial.channels must be a non-empty list of positive ints"));
         }
@@ -278,6 +299,11 @@ impl ModelConfig {
             ff_dim: d.positive("ff_dim")?,
             dropout: d.dropout()?,
             tau: d.number("tau")?,
+            window_context: match if d.has("context") { d.string("context")? } else { "pair" } {
+                "pair" => false,
+                "window" => true,
+                other => return Err(err(format!("dta.context must be 'pair' or 'window', got '{other}'"))),
+            },
         };
         let b = top.section("bcf", "bcf.")?;
         let bcf = BcfConfig {
@@ -289,6 +315,23 @@ impl ModelConfig {
         };
         let dc = top.section("decoder", "decoder.")?;
         let decoder = DecoderConfig { channels: dc.positive_list("channels")?, kernel_size: dc.positive("kernel_size")? };
+        let (prior, residual_scale) = if top.has("prior") {
+            let p = top.section("prior", "prior.")?;
+            let rotation = RotationPrior::parse(if p.has("rotation") { p.string("rotation")? } else { "none" })?;
+            let translation = TranslationPrior::parse(if p.has("translation") { p.string("translation")? } else { "none" })?;
+            let mut scale = [1.0f32; 6];
+            if p.has("residual_scale") {
+                let v = p.value("residual_scale")?;
+                let arr = v.as_array().filter(|a| a.len() == 6).ok_or_else(|| p.type_err("residual_scale", "a list of 6 numbers", v))?;
+                for (dst, x) in scale.iter_mut().zip(arr) {
+                    let f = x.as_f64().filter(|f| f.is_finite()).ok_or_else(|| p.type_err("residual_scale", "a list of 6 numbers", v))?;
+                    *dst = f as f32;
+                }
+            }
+            (MotionPrior { rotation, translation }, scale)
+        } else {
+            (MotionPrior::NONE, [1.0; 6])
+        };
 
         let cfg = ModelConfig {
             name: top.string("name")?.to_string(),
@@ -306,6 +349,8 @@ impl ModelConfig {
             dta,
             bcf,
             decoder,
+            prior,
+            residual_scale,
             json,
         };
         cfg.check_values()?;
@@ -333,6 +378,9 @@ impl ModelConfig {
         }
         if self.dta.tau <= 0.0 || self.dta.tau.is_nan() {
             return Err(err("dta.tau must be > 0"));
+        }
+        if self.prior.translation == TranslationPrior::GnssSpeed && self.modalities != Modalities::Vig {
+            return Err(err("prior.translation 'gnss_speed' needs the GNSS branch (modalities 'VIG')"));
         }
         Ok(())
     }

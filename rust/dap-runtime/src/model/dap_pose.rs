@@ -29,6 +29,7 @@ use crate::model::decoder::{PoseDecoder, POSE_DIM};
 use crate::model::dta::{gather_candidates, Alignment, DeepTemporalAlignment};
 use crate::model::gnss::GnssEncoder;
 use crate::model::inertial::InertialEncoder;
+use crate::model::motion_prior::{self, RotationPrior, TranslationPrior};
 use crate::model::visual::VisualEncoder;
 use crate::pose;
 use crate::tensor::Tensor;
@@ -105,6 +106,9 @@ pub struct Window<'a> {
     pub imu: &'a Tensor,
     /// (B, N, 4) the pairs' GNSS input rows (VIG only).
     pub gnss: Option<&'a Tensor>,
+    /// B*N frame intervals (s) of the pairs, for the motion prior (None = the nominal
+    /// imu_per_frame x 10 ms).
+    pub pair_dt: Option<&'a [f32]>,
 }
 
 /// A tensor of the golden naming scheme (docs/EXPORT.md), in its golden dtype.
@@ -137,6 +141,8 @@ pub struct Output {
     pub bcf: BcfOutput,
     /// (B, N, 6) = (rx, ry, rz, tx, ty, tz).
     pub pose: Tensor,
+    /// (B, N, 6) the motion prior inside `pose` (models with a prior; golden `prior`).
+    pub prior: Option<Tensor>,
     /// (B, N+1, 4, 4) absolute poses from identity, row-major homogeneous matrices.
     pub poses: Vec<f64>,
 }
@@ -191,6 +197,9 @@ impl Output {
         f32("step.bcf.self_g", &self.bcf.self_g);
         f32("step.bcf.norm_vi", &self.bcf.norm_vi);
         f32("step.bcf.norm_gi", &self.bcf.norm_gi);
+        if let Some(p) = &self.prior {
+            f32("prior", p);
+        }
         f32("decoder.pose", &self.pose);
         for (branch, idx) in dta {
             // golden key of python's `shift_*` (docs/EXPORT.md)
@@ -442,6 +451,11 @@ impl DapPose {
     /// (B, N, 6). The window is checked here as this step's input: the raw aligned IMU
     /// (B, N, L, 6) and, in VIG, the GNSS rows (B, N, 4).
     pub fn decode(&self, window: &Window, fused: &Tensor) -> Result<Tensor> {
+        self.decode_with_prior(window, fused).map(|(pose, _)| pose)
+    }
+
+    /// [`DapPose::decode`] that also returns the motion prior (B, N, 6) it added.
+    pub fn decode_with_prior(&self, window: &Window, fused: &Tensor) -> Result<(Tensor, Option<Tensor>)> {
         let (b, n) = match *fused.shape() {
             [b, n, _] => (b, n),
             _ => return Err(Error::shape("decode", format!("fused {:?}, expected (B, N, F)", fused.shape()))),
@@ -457,7 +471,60 @@ impl DapPose {
             None if self.has_gnss() => return Err(Error::invalid("decode", "gnss rows are required for modalities 'VIG'")),
             _ => {}
         }
-        self.decoder.forward(fused)
+        let residual = self.decoder.forward(fused)?;
+        if !self.config.prior.enabled() {
+            return Ok((residual, None));
+        }
+        let prior = self.prior_pose(window, b, n)?;
+        let scale = self.config.residual_scale;
+        let mut pose = residual.into_data();
+        for (row, p) in pose.chunks_exact_mut(POSE_DIM).zip(prior.chunks_exact(POSE_DIM)) {
+            for c in 0..POSE_DIM {
+                // python: decoder(fused) * residual_scale, then + prior, both in f32
+                let r = if scale == [1.0; POSE_DIM] { row[c] } else { row[c] * scale[c] };
+                row[c] = r + p[c];
+            }
+        }
+        Ok((Tensor::new(pose, &[b, n, POSE_DIM])?, Some(Tensor::new(prior, &[b, n, POSE_DIM])?)))
+    }
+
+    /// The motion prior (motion_prior.rs) of every pair of a window, B*N*6 values: the
+    /// gyro rotation of each pair's selected raw IMU window and the GNSS-speed chord.
+    pub fn prior_pose(&self, window: &Window, b: usize, n: usize) -> Result<Vec<f32>> {
+        let nominal = self.config.imu_per_frame as f32 * 0.01;
+        if let Some(dt) = window.pair_dt {
+            if dt.len() != b * n {
+                return Err(Error::shape("decode", format!("{} pair intervals for ({b}, {n}) pairs", dt.len())));
+            }
+            if let Some(bad) = dt.iter().find(|v| !(v.is_finite() && **v > 0.0)) {
+                return Err(Error::invalid("decode", format!("pair interval {bad} s: frame intervals must be finite and > 0")));
+            }
+        }
+        let per = self.config.imu_window() * 6;
+        let rot_cam_imu = motion_prior::r_cam_imu();
+        let mut out = Vec::with_capacity(b * n * POSE_DIM);
+        for bi in 0..b {
+            let speeds = match window.gnss {
+                Some(g) if self.config.prior.translation == TranslationPrior::GnssSpeed => {
+                    let rows: Vec<[f32; 4]> =
+                        g.data()[bi * n * 4..(bi + 1) * n * 4].chunks_exact(4).map(|r| [r[0], r[1], r[2], r[3]]).collect();
+                    motion_prior::gnss_speeds(&rows)
+                }
+                _ => vec![0.0; n],
+            };
+            for k in 0..n {
+                let p = bi * n + k;
+                let rotvec = if self.config.prior.rotation == RotationPrior::Gyro {
+                    let w = &window.imu.data()[p * per..(p + 1) * per];
+                    let dt = window.pair_dt.map_or(nominal, |d| d[p]);
+                    motion_prior::so3_log(&motion_prior::integrate_gyro(w, dt, &rot_cam_imu)?)
+                } else {
+                    nalgebra::Vector3::zeros()
+                };
+                out.extend_from_slice(&self.config.prior.pose(rotvec, speeds[k]));
+            }
+        }
+        Ok(out)
     }
 
     /// (B, N, 6) relative poses -> (B, N+1, 4, 4) absolute poses from identity (f64,
@@ -490,6 +557,19 @@ impl DapPose {
     /// images (B, S, 3, H, W) in [0, 1], imu (B, N, J, L, 6), gnss (B, N, 4) (VIG; ignored
     /// in VI), imu_valid B*N*J flags of (B, N, J) (None = all valid; ignored without DTA).
     pub fn forward(&self, images: &Tensor, imu: &Tensor, gnss: Option<&Tensor>, imu_valid: Option<&[bool]>) -> Result<Output> {
+        self.forward_timed(images, imu, gnss, imu_valid, None)
+    }
+
+    /// [`DapPose::forward`] with the pairs' frame intervals (B*N seconds) for the motion
+    /// prior (None = nominal 10 ms per IMU sample).
+    pub fn forward_timed(
+        &self,
+        images: &Tensor,
+        imu: &Tensor,
+        gnss: Option<&Tensor>,
+        imu_valid: Option<&[bool]>,
+        pair_dt: Option<&[f32]>,
+    ) -> Result<Output> {
         let (b, n) = match *images.shape() {
             [b, s, 3, _, _] if s >= 2 => (b, s - 1),
             _ => return Err(Error::shape("forward", format!("images {:?}, expected (B, S >= 2, 3, H, W)", images.shape()))),
@@ -548,10 +628,11 @@ impl DapPose {
             align_g: alignment.align_g_or_v(),
             imu: &imu_sel,
             gnss: if self.has_gnss() { gnss } else { None },
+            pair_dt,
         };
         let bcf = self.fuse(&window)?;
-        let pose = self.decode(&window, &bcf.fused)?;
+        let (pose, prior) = self.decode_with_prior(&window, &bcf.fused)?;
         let poses = Self::compose_poses(&pose)?;
-        Ok(Output { visual: f_v, inertial: f_i, gnss: f_g, alignment, bcf, pose, poses })
+        Ok(Output { visual: f_v, inertial: f_i, gnss: f_g, alignment, bcf, pose, prior, poses })
     }
 }

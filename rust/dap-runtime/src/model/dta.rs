@@ -48,6 +48,31 @@ pub struct DeepTemporalAlignment {
     pub ref_proj: Linear,
     pub decoder: TransformerDecoder,
     tau: f32,
+    /// dta.context "window": pairs are scored by the causal running mean of the pair
+    /// similarities over the window (python `window_context`).
+    pub window_context: bool,
+}
+
+/// Causal running mean over the pair axis of (B, N, J) similarities, as torch computes
+/// `cumsum(sim, 1) / count`: the sum accumulates in f64 (torch's CPU accumulation type for
+/// f32), is rounded to f32, then divided by the f32 count.
+pub fn window_context(sim: &Tensor) -> Result<Tensor> {
+    let (b, n, j) = match *sim.shape() {
+        [b, n, j] => (b, n, j),
+        _ => return Err(Error::shape("dta", format!("similarities {:?}, expected (B, N, J)", sim.shape()))),
+    };
+    let mut out = vec![0.0f32; b * n * j];
+    for bi in 0..b {
+        for c in 0..j {
+            let mut acc = 0.0f64;
+            for k in 0..n {
+                let i = (bi * n + k) * j + c;
+                acc += sim.data()[i] as f64;
+                out[i] = (acc as f32) / ((k + 1) as f32);
+            }
+        }
+    }
+    Tensor::new(out, &[b, n, j])
 }
 
 /// `valid | !valid.any(-1)`: rows of J flags without any true become all true.
@@ -73,6 +98,7 @@ impl DeepTemporalAlignment {
             decoder: TransformerDecoder::load(&scope.pp("decoder"), &dims, d.layers, false)?,
             // torch divides the f32 similarities by the python float tau in f32.
             tau: d.tau as f32,
+            window_context: d.window_context,
         })
     }
 
@@ -111,7 +137,7 @@ impl DeepTemporalAlignment {
         Ok((b, n, j))
     }
 
-    /// Raw similarities (B, N, J) and the decoder output (B, N, D_L).
+    /// Raw per-pair similarities (B, N, J) (no window context) and the decoder output (B, N, D_L).
     pub fn similarity(&self, target: &Tensor, refs: &Tensor, valid: Option<&[bool]>) -> Result<(Tensor, Tensor)> {
         let (b, n, j) = self.check(target, refs, valid)?;
         let dl = self.latent_dim();
@@ -155,6 +181,7 @@ impl DeepTemporalAlignment {
     /// Similarity, selection and the selected features `refs[b, n, argmax]`.
     pub fn forward(&self, target: &Tensor, refs: &Tensor, valid: Option<&[bool]>) -> Result<Alignment> {
         let (sim, decoder) = self.similarity(target, refs, valid)?;
+        let sim = if self.window_context { window_context(&sim)? } else { sim };
         let shift = self.select(&sim, valid)?;
         let aligned = gather_candidates(refs, &shift)?;
         Ok(Alignment { aligned, sim, shift, decoder })

@@ -6,7 +6,12 @@
 //! pair at once: (B, N, J, L, 6) -> (B, N, J, D_I); a stream encodes one pair's J
 //! candidates, (J, L, 6) -> (J, D_I).
 //!
-//! Weight names: inertial.block{i}.conv.{weight,bias}, inertial.block{i}.bn.*, inertial.fc.*.
+//! With `inertial.normalize` the windows are first standardised per channel,
+//! (x - imu_mean) / imu_std in f32 as torch computes it (not folded into conv1: its zero
+//! padding sits in the normalised space).
+//!
+//! Weight names: inertial.block{i}.conv.{weight,bias}, inertial.block{i}.bn.*, inertial.fc.*,
+//! inertial.imu_mean / inertial.imu_std (normalize only).
 
 use crate::error::{Error, Result};
 use crate::model::config::ModelConfig;
@@ -20,6 +25,8 @@ pub struct InertialEncoder {
     pub blocks: Vec<Conv1d>,
     pub fc: Linear,
     window: usize,
+    /// (mean, std) per channel when the config normalises the input.
+    pub normalization: Option<([f32; 6], [f32; 6])>,
 }
 
 impl InertialEncoder {
@@ -37,7 +44,24 @@ impl InertialEncoder {
             cin = cout;
         }
         let fc = Linear::load(&scope.pp("fc"), cin * window, cfg.inertial.feature_dim, true)?;
-        Ok(Self { blocks, fc, window })
+        let normalization = if cfg.inertial.normalize {
+            let (mean, std) = (scope.get("imu_mean", &[6]), scope.get("imu_std", &[6]));
+            let mut m = [0.0f32; 6];
+            let mut sd = [1.0f32; 6];
+            for (dst, v) in m.iter_mut().zip(mean.data()) {
+                *dst = *v;
+            }
+            for (dst, v) in sd.iter_mut().zip(std.data()) {
+                *dst = *v;
+            }
+            if sd.iter().any(|v| !(v.is_finite() && *v > 0.0)) || m.iter().any(|v| !v.is_finite()) {
+                return Err(Error::invalid("inertial", format!("imu_mean {m:?} / imu_std {sd:?}: std must be finite and > 0")));
+            }
+            Some((m, sd))
+        } else {
+            None
+        };
+        Ok(Self { blocks, fc, window, normalization })
     }
 
     pub fn feature_dim(&self) -> usize {
@@ -64,7 +88,18 @@ impl InertialEncoder {
             return Ok(Tensor::zeros(&out_shape));
         }
         // (M, L, 6) -> (M, 6, L): channels first for Conv1d.
-        let mut x = imu.reshaped(&[m, l, 6])?.transpose(1, 2)?;
+        let mut x = match &self.normalization {
+            Some((mean, std)) => {
+                let mut data = imu.data().to_vec();
+                for row in data.chunks_exact_mut(6) {
+                    for c in 0..6 {
+                        row[c] = (row[c] - mean[c]) / std[c];
+                    }
+                }
+                Tensor::new(data, &[m, l, 6])?.transpose(1, 2)?
+            }
+            None => imu.reshaped(&[m, l, 6])?.transpose(1, 2)?,
+        };
         for conv in &self.blocks {
             x = conv.forward(&x)?;
         }

@@ -12,7 +12,6 @@
 
 use nalgebra::{Matrix3, Vector3};
 
-use crate::pose::rotation_to_euler;
 use crate::{Error, Result};
 
 /// Below this |phi| (rad) exp / log use their Taylor series (geometry.SMALL_ANGLE).
@@ -75,14 +74,26 @@ pub fn so3_exp(phi: &Vector3<f64>) -> Matrix3<f64> {
     Matrix3::identity() + k * a + (k * k) * b
 }
 
-/// Rotation vector of a rotation matrix (angles below pi).
+/// Rotation vector of a rotation matrix (angles below pi), python's `rotation_log`:
+/// theta = atan2(|vee| / 2, (trace - 1) / 2) with the atan2 in f32 (ONNX Runtime has no
+/// double Atan, so the exported graph and PyTorch both take this step in f32).
 pub fn so3_log(r: &Matrix3<f64>) -> Vector3<f64> {
-    let trace = r[(0, 0)] + r[(1, 1)] + r[(2, 2)];
-    let cos = (0.5 * (trace - 1.0)).clamp(-1.0, 1.0);
-    let theta = cos.acos();
     let vee = Vector3::new(r[(2, 1)] - r[(1, 2)], r[(0, 2)] - r[(2, 0)], r[(1, 0)] - r[(0, 1)]);
-    let scale = if theta < SMALL_ANGLE { 0.5 + theta * theta / 12.0 } else { theta / (2.0 * theta.sin()) };
+    let sin = 0.5 * vee.norm();
+    let cos = 0.5 * (r[(0, 0)] + r[(1, 1)] + r[(2, 2)] - 1.0);
+    let theta = (sin as f32).atan2(cos as f32) as f64;
+    let scale = if theta < SMALL_ANGLE { 0.5 + theta * theta / 12.0 } else { theta / (2.0 * sin) };
     vee * scale
+}
+
+/// Euler angles (rx, ry, rz) of a rotation, in f32 like python's
+/// `matrix_to_euler(R.to(float32))` (pose::rotation_to_euler's formulas).
+pub fn euler_f32(r: &Matrix3<f64>) -> [f32; 3] {
+    let m = |i: usize, j: usize| r[(i, j)] as f32;
+    let rx = m(2, 1).atan2(m(2, 2));
+    let ry = (-m(2, 0)).atan2((m(0, 0) * m(0, 0) + m(1, 0) * m(1, 0)).sqrt());
+    let rz = m(1, 0).atan2(m(0, 0));
+    [rx, ry, rz]
 }
 
 /// Camera-frame rotation of one IMU window (`window`: L samples x 6 channels, row-major)
@@ -171,13 +182,13 @@ impl MotionPrior {
     /// (ignored unless the rotation prior is on) and its causal GNSS speed.
     pub fn pose(&self, rotvec: Vector3<f64>, speed: f64) -> [f32; 6] {
         let phi = if self.rotation == RotationPrior::Gyro { rotvec } else { Vector3::zeros() };
-        let euler = if self.rotation == RotationPrior::Gyro { rotation_to_euler(&so3_exp(&phi)) } else { [0.0; 3] };
+        let euler = if self.rotation == RotationPrior::Gyro { euler_f32(&so3_exp(&phi)) } else { [0.0; 3] };
         let trans = if self.translation == TranslationPrior::GnssSpeed {
             so3_exp(&(phi * 0.5)) * Vector3::new(0.0, 0.0, 1.0) * speed
         } else {
             Vector3::zeros()
         };
-        [euler[0] as f32, euler[1] as f32, euler[2] as f32, trans.x as f32, trans.y as f32, trans.z as f32]
+        [euler[0], euler[1], euler[2], trans.x as f32, trans.y as f32, trans.z as f32]
     }
 }
 
@@ -190,7 +201,8 @@ mod tests {
         for phi in [Vector3::new(0.3, -0.2, 0.1), Vector3::new(1e-9, 0.0, -2e-9), Vector3::new(0.0, 0.0, 3.0)] {
             let r = so3_exp(&phi);
             assert!((r * r.transpose() - Matrix3::identity()).abs().max() < 1e-14);
-            assert!((so3_log(&r) - phi).abs().max() < 1e-12, "{phi:?}");
+            // the angle goes through an f32 atan2: relative 1e-7
+            assert!((so3_log(&r) - phi).abs().max() < 1e-7 * phi.norm().max(1e-9), "{phi:?}");
         }
     }
 
@@ -200,7 +212,7 @@ mod tests {
         let window: Vec<f32> = (0..11).flat_map(|_| [0.0, 0.0, 9.81, 0.0, 0.0, 0.2]).collect();
         let rot = integrate_gyro(&window, 0.1, &r_cam_imu()).unwrap();
         let phi = so3_log(&rot);
-        assert!((phi.y + 0.02).abs() < 1e-7 && phi.x.abs() < 1e-12 && phi.z.abs() < 1e-12, "{phi:?}");
+        assert!((phi.y + 0.02).abs() < 1e-8 && phi.x.abs() < 1e-12 && phi.z.abs() < 1e-12, "{phi:?}");
     }
 
     #[test]

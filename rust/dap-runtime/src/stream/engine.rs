@@ -63,8 +63,13 @@ struct PairState {
     /// (J', D_I) inertial features of the encoded candidates.
     inertial: Vec<f32>,
     valid: Vec<bool>,
-    /// dta_v's choice (candidate index).
+    /// dta_v's choice (candidate index); with dta.context "window" the choice of the
+    /// latest window that held the pair (set in run_window).
     shift_v: Option<usize>,
+    /// (J') dta_v's raw per-pair similarities (what the window context averages).
+    sim_v: Vec<f32>,
+    /// Frame interval of the pair (s), for the motion prior.
+    pair_dt: f32,
     robust_v: Option<f64>,
     robust_sel_v: Option<usize>,
     robust_g: Option<f64>,
@@ -474,7 +479,11 @@ impl<'m> Engine<'m> {
 
         // dta_v: its target is the pair's own visual feature, so it runs once per pair
         let start = Instant::now();
-        let shift_v = self.model.align_pair(&frame.visual, &inertial, &valid)?.and_then(|a| a.shift.first().copied());
+        let pair_alignment = self.model.align_pair(&frame.visual, &inertial, &valid)?;
+        let window_context = self.model.dta_v.as_ref().is_some_and(|d| d.window_context);
+        let sim_v = pair_alignment.as_ref().map(|a| a.sim.data().to_vec()).unwrap_or_default();
+        // With the window context the choice needs the window: run_window makes it.
+        let shift_v = if window_context { None } else { pair_alignment.and_then(|a| a.shift.first().copied()) };
         times.dta_v_ms = ms(start);
 
         // candidates the IMU could not supply
@@ -518,6 +527,11 @@ impl<'m> Engine<'m> {
             }
         };
         let cur = self.position(frame.stamp);
+        let t_prev_frame = self.grid.stamp(k).or(if k == 0 { self.frame0_stamp } else { None });
+        let pair_dt = match t_prev_frame {
+            Some(t0) if frame.stamp > t0 => ((frame.stamp - t0) as f64 * 1e-9) as f32,
+            _ => self.model.config.imu_per_frame as f32 * 0.01,
+        };
         self.last_position = Some((frame.index, cur));
         let (gnss, gnss_valid) = pair_feature(prev, cur);
         if !gnss_valid {
@@ -532,6 +546,8 @@ impl<'m> Engine<'m> {
             inertial: inertial.into_data(),
             valid,
             shift_v,
+            sim_v,
+            pair_dt,
             robust_v,
             robust_sel_v,
             robust_g: None,
@@ -578,6 +594,7 @@ impl<'m> Engine<'m> {
         let f_i = Tensor::new(f_i, &[1, n, jn, di])?;
         let imu = Tensor::new(imu, &[1, n, jn, l, 6])?;
         let gnss = Tensor::new(gnss, &[1, n, 4])?;
+        let pair_dt: Vec<f32> = self.pairs.iter().map(|p| p.pair_dt).collect();
 
         // GNSS features and dta_g: per window
         let start = Instant::now();
@@ -592,6 +609,25 @@ impl<'m> Engine<'m> {
                 if let Some(p) = self.pairs.get_mut(i) {
                     p.robust_g = Some(med);
                     p.robust_sel_g = Some(nearest_candidate(med, self.shifts, &p.valid));
+                }
+            }
+        }
+
+        // dta.context "window": pair i's choice is the argmax of the running mean of the
+        // cached pair similarities 0..=i of this window (python dta.window_context)
+        if let Some(dta_v) = model.dta_v.as_ref().filter(|d| d.window_context) {
+            let sims: Vec<f32> = self.pairs.iter().flat_map(|p| p.sim_v.iter().copied()).collect();
+            let ctx = crate::model::dta::window_context(&Tensor::new(sims, &[1, n, jn])?)?;
+            let chosen = dta_v.select(&ctx, Some(&valid))?;
+            let from = if first_window { 0 } else { n - 1 };
+            for (i, &c) in chosen.iter().enumerate() {
+                let Some(p) = self.pairs.get_mut(i) else { continue };
+                p.shift_v = Some(c);
+                if i >= from {
+                    let med = self.history_v.push(self.shifts.shift(c));
+                    self.robust_now.0 = Some(med);
+                    p.robust_v = Some(med);
+                    p.robust_sel_v = Some(nearest_candidate(med, self.shifts, &p.valid));
                 }
             }
         }
@@ -614,6 +650,7 @@ impl<'m> Engine<'m> {
             align_g: selection.align_g.as_ref().unwrap_or(&selection.align_v),
             imu: &selection.imu,
             gnss: model.has_gnss().then_some(&gnss),
+            pair_dt: Some(&pair_dt),
         };
         let bcf = model.fuse(&window)?;
         let bcf_ms = ms(start);
