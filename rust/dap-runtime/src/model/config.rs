@@ -1,23 +1,27 @@
 //! The model config (models/*.json; the same JSON sits in a weights file's
 //! `__metadata__["config"]`), parsed with serde_json and validated like
-//! `python/dap/config.py`'s `validate_config`, so a config Python rejects fails here too,
-//! with a message naming the key.
+//! `python/dap/config.py`'s `validate_config`, so a config Python rejects fails here or
+//! (for a module's layer table, below) when `DapPose` is built, with a message naming the key.
 //!
 //! Only what the forward pass needs is read: the top-level sizes and the `visual`,
 //! `inertial`, `gnss`, `dta`, `bcf` and `decoder` sections. The trainer-only `loss` and
 //! `train` sections, comment keys (`_doc*`) and unknown extra keys are ignored. The
 //! original JSON text is kept ([`ModelConfig::json`]) so tools can show it verbatim. A
 //! module's own layer table is checked by that module when the model is built
-//! (`visual::check_config`: the FlowNetS layers), so the table lives in one place.
+//! (`visual::check_config`: the count of `visual.channels` against the FlowNetS table), so
+//! the table lives in visual.rs only and this file depends on no model module.
 //!
-//! The shift vocabulary (one place for every conversion): candidate index `i` <-> shift
-//! `offset_min + i` IMU samples ([`CandidateShifts`]) <-> seconds (samples / [`IMU_RATE_HZ`]).
+//! The shift vocabulary (one place for every conversion, the twin of python's `dap.timing`):
+//! candidate index `i` <-> shift `offset_min + i` IMU samples ([`CandidateShifts`],
+//! [`ModelConfig::shift_of_index`], [`ModelConfig::index_of_shift`]) <-> seconds
+//! ([`ModelConfig::seconds_of_shift`], at [`IMU_RATE_HZ`]).
 
 use serde_json::{Map, Value};
 
 use crate::error::{Error, Result};
 
-/// The IMU rate the model is trained at (DESIGN.md section 2): one shift step is one sample.
+/// The IMU rate the model is trained at (docs/DESIGN.md section 2): one shift step is one
+/// sample.
 pub const IMU_RATE_HZ: f64 = 100.0;
 /// One IMU sample period in ns (the stream engine's nominal rate).
 pub const IMU_PERIOD_NS: i64 = (1e9 / IMU_RATE_HZ) as i64;
@@ -48,12 +52,6 @@ impl CandidateShifts {
     /// The candidate index of `shift`, None outside the range.
     pub fn index(self, shift: i64) -> Option<usize> {
         (self.min..=self.max).contains(&shift).then(|| (shift - self.min) as usize)
-    }
-
-    /// Seconds of a shift in samples (fractional for a running median).
-    pub fn seconds(samples: f64) -> f64 {
-        // one multiplication by the period (0.01 exactly as a literal would give)
-        samples * (1.0 / IMU_RATE_HZ)
     }
 }
 
@@ -378,9 +376,12 @@ impl ModelConfig {
         self.candidates().index(shift)
     }
 
-    /// Seconds of a shift in IMU samples ([`CandidateShifts::seconds`]).
-    pub fn shift_seconds(samples: f64) -> f64 {
-        CandidateShifts::seconds(samples)
+    /// Seconds of a shift in IMU samples (fractional for a running median); python's
+    /// `dap.timing.seconds_of_shift`.
+    pub fn seconds_of_shift(shift: f64) -> f64 {
+        // times the period rather than / IMU_RATE_HZ: the numbers the stream log always had
+        // (1.0 / 100.0 is the double of the literal 0.01); python's division may differ by 1 ulp
+        shift * (1.0 / IMU_RATE_HZ)
     }
 
     pub fn has_gnss(&self) -> bool {
@@ -421,9 +422,9 @@ mod tests {
         // the literal the stream log used before the helper existed, bit for bit
         assert_eq!(IMU_PERIOD_NS, 10_000_000);
         for s in [-25i64, -7, -1, 0, 1, 3, 25] {
-            assert_eq!(ModelConfig::shift_seconds(s as f64).to_bits(), (s as f64 * 0.01).to_bits());
+            assert_eq!(ModelConfig::seconds_of_shift(s as f64).to_bits(), (s as f64 * 0.01).to_bits());
         }
-        assert!((ModelConfig::shift_seconds(2.5) - 0.025).abs() < 1e-15);
+        assert!((ModelConfig::seconds_of_shift(2.5) - 0.025).abs() < 1e-15);
         let empty = CandidateShifts { min: 1, max: 0 };
         assert!(empty.is_empty());
         assert_eq!(empty.index(0), None);

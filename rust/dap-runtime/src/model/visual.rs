@@ -39,7 +39,7 @@ impl Layer {
 }
 
 /// The FlowNetS layers in order (`visual.channels` gives their output widths).
-pub const LAYERS: [Layer; 9] = [
+pub const VISUAL_LAYOUT: [Layer; 9] = [
     Layer::new("conv1", 7, 2),
     Layer::new("conv2", 5, 2),
     Layer::new("conv3", 5, 2),
@@ -53,18 +53,18 @@ pub const LAYERS: [Layer; 9] = [
 
 /// Spatial size of conv6's output for an (H, W) input (paper 256x512 -> 4x8), with the
 /// conv op's own output-size rule.
-pub fn feature_map_size(height: usize, width: usize) -> Result<(usize, usize)> {
-    LAYERS.iter().try_fold((height, width), |(h, w), layer| layer.geom().output_hw(h, w))
+pub fn visual_feature_map_size(height: usize, width: usize) -> Result<(usize, usize)> {
+    VISUAL_LAYOUT.iter().try_fold((height, width), |(h, w), layer| layer.geom().output_hw(h, w))
 }
 
 /// The config's visual section against the layer table: one width per layer.
 pub fn check_config(cfg: &ModelConfig) -> Result<()> {
     let n = cfg.visual.channels.len();
-    if n != LAYERS.len() {
-        let names: Vec<&str> = LAYERS.iter().map(|l| l.name).collect();
+    if n != VISUAL_LAYOUT.len() {
+        let names: Vec<&str> = VISUAL_LAYOUT.iter().map(|l| l.name).collect();
         return Err(Error::Config(format!(
             "visual.channels must be {} positive ints (output widths of {}), got {n}",
-            LAYERS.len(),
+            VISUAL_LAYOUT.len(),
             names.join(", ")
         )));
     }
@@ -122,12 +122,12 @@ impl VisualEncoder {
     pub fn load(scope: &Scope, cfg: &ModelConfig) -> Result<Self> {
         check_config(cfg)?;
         let mut cin = 6;
-        let mut convs = Vec::with_capacity(LAYERS.len());
-        for (layer, &cout) in LAYERS.iter().zip(&cfg.visual.channels) {
+        let mut convs = Vec::with_capacity(VISUAL_LAYOUT.len());
+        for (layer, &cout) in VISUAL_LAYOUT.iter().zip(&cfg.visual.channels) {
             convs.push(conv_block(&scope.pp(layer.name), cin, cout, layer)?);
             cin = cout;
         }
-        let (fh, fw) = feature_map_size(cfg.image_height, cfg.image_width)?;
+        let (fh, fw) = visual_feature_map_size(cfg.image_height, cfg.image_width)?;
         let fc = Linear::load(&scope.pp("fc"), cin * fh * fw, cfg.visual.feature_dim, true)?;
         let mut it = convs.into_iter();
         let mut next = || it.next().ok_or_else(|| Error::invalid("VisualEncoder", "visual.channels needs 9 entries"));
@@ -216,10 +216,10 @@ mod tests {
 
     #[test]
     fn feature_map_sizes() {
-        assert_eq!(feature_map_size(256, 512).unwrap(), (4, 8));
+        assert_eq!(visual_feature_map_size(256, 512).unwrap(), (4, 8));
         // every layer pads (kernel - 1) / 2, so even a 1x1 input gives a 1x1 map
-        assert_eq!(feature_map_size(1, 1).unwrap(), (1, 1));
-        assert_eq!(LAYERS.iter().map(|l| l.padding()).collect::<Vec<_>>(), vec![3, 2, 2, 1, 1, 1, 1, 1, 1]);
+        assert_eq!(visual_feature_map_size(1, 1).unwrap(), (1, 1));
+        assert_eq!(VISUAL_LAYOUT.iter().map(|l| l.padding()).collect::<Vec<_>>(), vec![3, 2, 2, 1, 1, 1, 1, 1, 1]);
     }
 
     #[test]

@@ -559,8 +559,9 @@ impl<'m> Engine<'m> {
     fn run_window(&mut self) -> StreamResult<Vec<FrameOutput>> {
         let model = self.model;
         let n = self.pairs.len();
-        let (dv, di) = (model.visual.feature_dim(), model.inertial.feature_dim());
         let (jn, l) = (self.shifts.len(), model.config.imu_window());
+        // the cached features' widths (the model checks them in its steps)
+        let (dv, di) = self.pairs.front().map_or((0, 0), |p| (p.visual.len(), p.inertial.len() / jn.max(1)));
         let first_window = !self.emitted_window;
         let mut f_v = Vec::with_capacity(n * dv);
         let mut f_i = Vec::with_capacity(n * jn * di);

@@ -125,8 +125,8 @@ fn opt_f64(v: Option<f64>) -> Value {
 /// ```
 pub fn frame_record(f: &FrameOutput) -> Value {
     let t = f.pose.translation.vector;
-    let secs = |v: Option<i64>| v.map_or(Value::Null, |s| json!(ModelConfig::shift_seconds(s as f64)));
-    let secs_f = |v: Option<f64>| opt_f64(v.map(ModelConfig::shift_seconds));
+    let secs = |v: Option<i64>| v.map_or(Value::Null, |s| json!(ModelConfig::seconds_of_shift(s as f64)));
+    let secs_f = |v: Option<f64>| opt_f64(v.map(ModelConfig::seconds_of_shift));
     let tm = &f.times;
     json!({
         "frame": f.frame,
