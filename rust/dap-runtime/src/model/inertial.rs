@@ -36,7 +36,9 @@ impl InertialEncoder {
             blocks.push(conv);
             cin = cout;
         }
-        let fc = Linear::load(&scope.pp("fc"), cin * window, cfg.inertial.feature_dim, true)?;
+        // k3 p1 keeps the length; the conv op's own output-size rule says so
+        let out_len = blocks.iter().try_fold(window, |l, b| b.output_len(l))?;
+        let fc = Linear::load(&scope.pp("fc"), cin * out_len, cfg.inertial.feature_dim, true)?;
         Ok(Self { blocks, fc, window })
     }
 
