@@ -43,7 +43,9 @@ impl InertialEncoder {
             blocks.push(conv);
             cin = cout;
         }
-        let fc = Linear::load(&scope.pp("fc"), cin * window, cfg.inertial.feature_dim, true)?;
+        // k3 p1 keeps the length; the conv op's own output-size rule says so
+        let out_len = blocks.iter().try_fold(window, |l, b| b.output_len(l))?;
+        let fc = Linear::load(&scope.pp("fc"), cin * out_len, cfg.inertial.feature_dim, true)?;
         let normalization = if cfg.inertial.normalize {
             let (mean, std) = (scope.get("imu_mean", &[6]), scope.get("imu_std", &[6]));
             let mut m = [0.0f32; 6];
