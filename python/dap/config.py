@@ -32,7 +32,7 @@ from typing import Any
 
 from .timing import index_of_shift
 
-CONFIG_NAMES = ("paper", "small", "tiny")
+CONFIG_NAMES = ("paper", "small", "tiny", "tiny-nodta")
 
 # (key, type or tuple of types) per section; bool is checked before int because
 # isinstance(True, int) is True in Python.
