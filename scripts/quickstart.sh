@@ -34,8 +34,11 @@ else
     echo "== no KITTI ground truth at $KITTI: procedural demo sequence (synthetic)"
     "$PY" -m dap.data.generate --sequences $SEQ --frames 600 --seed 90 --out "$DEMO" --quiet
 fi
-STREAM="$DEMO/$SEQ-imu-delay-0.1.mcap"
-"$PY" -m dap.data.to_mcap --sequence "$DEMO" $SEQ --imu-delay 0.1 --out "$STREAM"
+# The shipped and the default models have DTA off (synchronised streams; the learned DTA does
+# not find the offset yet, docs/RESULTS.md), so the demo stream keeps the IMU on time.
+DELAY="${DAP_DEMO_IMU_DELAY:-0}"
+STREAM="$DEMO/$SEQ-imu-delay-$DELAY.mcap"
+"$PY" -m dap.data.to_mcap --sequence "$DEMO" $SEQ --imu-delay "$DELAY" --out "$STREAM"
 mkdir -p "$RUN/stream"
 echo "== dap-pose run on $STREAM with $WEIGHTS"
 target/release/dap-pose run --weights "$WEIGHTS" --input "$STREAM" --output "$RUN/stream/$SEQ.txt" \
@@ -43,5 +46,5 @@ target/release/dap-pose run --weights "$WEIGHTS" --input "$STREAM" --output "$RU
     --summary-json "$RUN/stream/summary.json"
 echo "== scores on the same data (rendered images, not a KITTI benchmark result)"
 "$PY" -m dap.metrics --gt "$DEMO/poses/$SEQ.txt" --est "$RUN/stream/$SEQ.txt" --plot "$RUN/stream/$SEQ.png"
-"$PY" -m dap.evaluate --weights "$WEIGHTS" --data "$DEMO" --sequences $SEQ --imu-delay 0.1 \
+"$PY" -m dap.evaluate --weights "$WEIGHTS" --data "$DEMO" --sequences $SEQ --imu-delay "$DELAY" --baselines \
     --out "$RUN/stream/offline" --quiet

@@ -44,6 +44,9 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 
 # The embedded default: procedural sequences, tiny config, a few minutes on 2 CPU cores.
 DEFAULT_DATA_DIR = REPO_ROOT / "data" / "synthetic-default"
+# The embedded default recipe: DTA off (the learned DTA does not find the offset yet,
+# docs/RESULTS.md), motion prior on.
+DEFAULT_CONFIG = "tiny-nodta"
 DEFAULT_TRAIN = ["00", "01", "02", "03"]
 DEFAULT_TEST = ["04", "05"]
 DEFAULT_FRAMES = 400
@@ -175,7 +178,7 @@ def parameter_checksum(model: torch.nn.Module) -> float:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m dap.train", description=__doc__.split("\n")[0])
-    p.add_argument("--config", default=None, help="tiny | small | paper | PATH to a JSON config (default tiny)")
+    p.add_argument("--config", default=None, help="tiny | tiny-nodta | small | paper | PATH to a JSON config (default tiny-nodta)")
     p.add_argument("--data", type=Path, default=None, help="KITTI-layout data root (default: embedded synthetic set)")
     p.add_argument("--train-sequences", nargs="+", default=None)
     p.add_argument("--test-sequences", nargs="+", default=None)
@@ -272,7 +275,7 @@ def prepare_run(args: argparse.Namespace, argv: list[str] | None) -> Run:
         except CheckpointError as exc:
             raise SystemExit(f"error: --resume: {exc}") from None
         return Run(state["config"], state["run"], args.resume, state)
-    cfg = load_config(args.config or "tiny")
+    cfg = load_config(args.config or DEFAULT_CONFIG)
     for key, value in (("epochs", args.epochs), ("batch_size", args.batch_size), ("lr", args.lr)):
         if value is not None:
             cfg["train"][key] = value
