@@ -75,7 +75,8 @@ def torch_reference(model: DAPPose, inputs: dict[str, torch.Tensor]) -> dict[str
 def rust_forward(m: Any, inputs: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
     return m.forward(inputs["images"].numpy(), inputs["imu"].numpy(),
                      inputs["gnss"].numpy() if "gnss" in inputs else None,
-                     inputs["imu_valid"].numpy())
+                     inputs["imu_valid"].numpy(),
+                     inputs["pair_dt"].numpy() if "pair_dt" in inputs else None)
 
 
 def compare(ref: dict[str, np.ndarray], got: dict[str, np.ndarray], label: str) -> dict[str, float]:

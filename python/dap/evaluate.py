@@ -56,8 +56,12 @@ def predict_sequence(
     batch_size: int = 64,
     device: str = "cpu",
     progress: bool = True,
+    visual_cache: dict[str, torch.Tensor] | None = None,
 ) -> dict[str, np.ndarray]:
     """The sliding-window protocol, encoding every frame pair and its IMU candidates once.
+
+    visual_cache: per sequence name, this model's visual features of every pair; they do
+    not depend on the IMU delay, so an evaluation at several delays encodes the images once.
 
     A pair's visual feature and its candidates' inertial features are the same in each of
     the N windows that hold it (as in the Rust stream engine), so they are computed once
@@ -78,15 +82,21 @@ def predict_sequence(
     bar = tqdm(total=pairs + windows, desc=f"eval {seq.name}", disable=not progress, leave=False)
 
     # Visual features of every pair, a chunk of frames at a time (bounded memory).
-    f_v = []
-    cache = dataset._caches[0]
-    for first in range(0, pairs, batch_size):
-        frames = np.arange(first, min(first + batch_size, pairs) + 1)
-        images = torch.from_numpy(cache.get(frames).transpose(0, 3, 1, 2).astype(np.float32) / 255.0)
-        stacked = torch.cat([images[:-1], images[1:]], dim=1)[None].to(device)  # (1, P_chunk, 6, H, W)
-        f_v.append(model.encode_visual_pairs(stacked)[0])
-        bar.update(len(frames) - 1)
-    f_v_all = torch.cat(f_v)  # (P, D_V)
+    if visual_cache is not None and seq.name in visual_cache:
+        f_v_all = visual_cache[seq.name]
+        bar.update(pairs)
+    else:
+        f_v = []
+        cache = dataset._caches[0]
+        for first in range(0, pairs, batch_size):
+            frames = np.arange(first, min(first + batch_size, pairs) + 1)
+            images = torch.from_numpy(cache.get(frames).transpose(0, 3, 1, 2).astype(np.float32) / 255.0)
+            stacked = torch.cat([images[:-1], images[1:]], dim=1)[None].to(device)  # (1, P_chunk, 6, H, W)
+            f_v.append(model.encode_visual_pairs(stacked)[0])
+            bar.update(len(frames) - 1)
+        f_v_all = torch.cat(f_v)  # (P, D_V)
+        if visual_cache is not None:
+            visual_cache[seq.name] = f_v_all
 
     imu_np, valid_np = dataset.pair_candidates(0, delay)
     imu_all = torch.from_numpy(imu_np).to(device)  # (P, J, L, 6)
@@ -197,6 +207,7 @@ def evaluate_sequences(
     progress: bool = True,
     tag: str = "",
     windowed: bool = False,
+    visual_cache: dict[str, torch.Tensor] | None = None,
 ) -> dict[str, Any]:
     """Metrics per sequence and averaged; writes poses and plots under out_dir when given.
 
@@ -207,7 +218,8 @@ def evaluate_sequences(
         if windowed:
             pred = predict_sequence_windowed(model, seq, cfg, delay=delay, device=device)
         else:
-            pred = predict_sequence(model, seq, cfg, delay=delay, device=device, progress=progress)
+            pred = predict_sequence(model, seq, cfg, delay=delay, device=device, progress=progress,
+                                    visual_cache=visual_cache)
         errors = kitti_errors(seq.poses, pred["poses"])
         row = {"t_rel": float(errors["t_rel"]), "r_rel": float(errors["r_rel"]), "frames": len(seq.poses)}
         lag = measure_imu_lag(seq) if model_uses_dta(model) else 0
@@ -266,14 +278,17 @@ def add_baselines(
     train_seqs: list[KittiSequence],
     seed: int,
     device: str = "cpu",
+    visual_cache: dict[str, torch.Tensor] | None = None,
 ) -> None:
-    """Score an untrained model (seeded init) and the constant-velocity baseline alongside."""
+    """Score an untrained model (seeded init), the constant-velocity baseline and the
+    learning-free fusion alongside. visual_cache: the untrained model's visual features
+    (the same seeded init at every delay)."""
     from dap.model import DAPPose
 
     torch.manual_seed(seed)
     untrained = DAPPose(cfg).to(device).eval()
     summary["untrained"] = evaluate_sequences(untrained, test_seqs, cfg, delay=summary["delay_samples"],
-                                              device=device, progress=False)
+                                              device=device, progress=False, visual_cache=visual_cache)
     summary["constant_velocity"] = constant_velocity_errors(test_seqs, mean_motion(train_seqs))
     summary.update(learning_free_errors(test_seqs, cfg, summary["delay_samples"]))
 
@@ -352,6 +367,9 @@ def main(argv: list[str] | None = None) -> int:
     sequences = [load_sequence(args.data, name) for name in names]
     out_dir = args.out or (args.checkpoint or args.weights).parent / "eval"
     results = []
+    # the images do not depend on the delay: each model encodes them once
+    visual_cache: dict[str, torch.Tensor] = {}
+    untrained_cache: dict[str, torch.Tensor] = {}
     for delay_s in args.imu_delay:
         delay = int(round(delay_s * IMU_RATE_HZ))
         if not cfg["offset_min"] <= delay <= cfg["offset_max"]:
@@ -359,15 +377,16 @@ def main(argv: list[str] | None = None) -> int:
         start = time.time()
         summary = evaluate_sequences(
             model, sequences, cfg, delay=delay, out_dir=out_dir, device=args.device,
-            progress=not args.quiet, tag=f"_delay{delay}",
+            progress=not args.quiet, tag=f"_delay{delay}", visual_cache=visual_cache,
         )
         summary["delay_seconds"] = delay_s
         summary["seconds"] = time.time() - start
         if args.baselines:
             train_names = run_info.get("train_sequences") or []
             train_seqs = [load_sequence(args.data, n) for n in train_names] or sequences
-            add_baselines(summary, cfg, sequences, train_seqs, run_info.get("seed", 0), args.device)
-        print(format_summary(summary))
+            add_baselines(summary, cfg, sequences, train_seqs, run_info.get("seed", 0), args.device,
+                          visual_cache=untrained_cache)
+        print(format_summary(summary), flush=True)
         results.append(summary)
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "metrics.json").write_text(json.dumps(results, indent=2))

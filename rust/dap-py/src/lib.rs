@@ -114,8 +114,9 @@ impl Model {
         self.model.config.offset_max
     }
 
-    /// forward(images, imu, gnss=None, imu_valid=None) -> dict[str, numpy.ndarray]
-    #[pyo3(signature = (images, imu, gnss=None, imu_valid=None))]
+    /// forward(images, imu, gnss=None, imu_valid=None, pair_dt=None) -> dict[str, numpy.ndarray]
+    /// (pair_dt: (B, N) frame intervals in seconds for the motion prior; None = nominal)
+    #[pyo3(signature = (images, imu, gnss=None, imu_valid=None, pair_dt=None))]
     fn forward<'py>(
         &self,
         py: Python<'py>,
@@ -123,7 +124,9 @@ impl Model {
         imu: &Bound<'py, PyAny>,
         gnss: Option<&Bound<'py, PyAny>>,
         imu_valid: Option<&Bound<'py, PyAny>>,
+        pair_dt: Option<&Bound<'py, PyAny>>,
     ) -> PyResult<Bound<'py, PyDict>> {
+        let pair_dt = pair_dt.filter(|d| !d.is_none()).map(|d| to_tensor(d, "pair_dt")).transpose()?;
         let images = to_tensor(images, "images")?;
         let imu = to_tensor(imu, "imu")?;
         let gnss = gnss.filter(|g| !g.is_none()).map(|g| to_tensor(g, "gnss")).transpose()?;
@@ -142,7 +145,7 @@ impl Model {
         };
         let model = &self.model;
         let out = py
-            .detach(|| model.forward(&images, &imu, gnss.as_ref(), valid.as_deref()))
+            .detach(|| model.forward_timed(&images, &imu, gnss.as_ref(), valid.as_deref(), pair_dt.as_ref().map(|t| t.data())))
             .map_err(value_error)?;
         let dict = PyDict::new(py);
         for (name, t) in out.named() {
