@@ -19,10 +19,16 @@ use std::path::{Path, PathBuf};
 use mcap::sans_io::indexed_reader::{IndexedReadEvent, IndexedReader, IndexedReaderOptions};
 
 use super::cdr::{self, CdrError};
+use super::mcap_linear::{chunk_records, peak_overlap, record_at, LinearReader, CHUNK_LIMIT};
 use super::{Event, ImageEncoding, InputError, InputResult};
 
 /// The longest record (compressed or decompressed chunk, message) accepted.
-pub const RECORD_LIMIT: usize = 1 << 30;
+pub const RECORD_LIMIT: usize = CHUNK_LIMIT;
+
+/// The most decompressed chunk data the indexed reader may hold at once (chunks whose time
+/// ranges overlap are merged in memory): bounds memory on files whose index claims
+/// many large overlapping chunks.
+pub const OVERLAP_LIMIT: u64 = 3 * CHUNK_LIMIT as u64;
 
 /// User-chosen topics; `None` = auto-detect (GNSS: use it when exactly one exists).
 #[derive(Clone, Debug, Default)]
@@ -85,6 +91,8 @@ pub struct McapSource {
     topics: SelectedTopics,
     /// channel id -> message type, for the selected channels only
     routes: HashMap<u16, (MessageType, String)>,
+    /// chunk data offset (what the indexed reader asks for) -> chunk record offset
+    chunk_starts: HashMap<u64, u64>,
 }
 
 fn mcap_err(path: &Path, detail: impl Into<String>) -> InputError {
@@ -123,27 +131,12 @@ fn map_and_summarize(path: &Path) -> InputResult<(memmap2::Mmap, mcap::Summary)>
     let mut summary = summary.unwrap_or_default();
     if summary.channels.is_empty() {
         // no summary section, or one without channel records: collect the channels with one
-        // linear pass (chunk by chunk; nothing is kept but the channels)
-        let stream = mcap::MessageStream::new(bytes).map_err(|e| mcap_err(path, describe_mcap_error(&e)))?;
-        for m in stream {
-            let m = m.map_err(|e| mcap_err(path, describe_mcap_error(&e)))?;
-            summary.channels.entry(m.channel.id).or_insert_with(|| {
-                std::sync::Arc::new(mcap::Channel {
-                    id: m.channel.id,
-                    topic: m.channel.topic.clone(),
-                    schema: m.channel.schema.as_ref().map(|sc| {
-                        std::sync::Arc::new(mcap::Schema {
-                            id: sc.id,
-                            name: sc.name.clone(),
-                            encoding: sc.encoding.clone(),
-                            data: std::borrow::Cow::Owned(sc.data.to_vec()),
-                        })
-                    }),
-                    message_encoding: m.channel.message_encoding.clone(),
-                    metadata: m.channel.metadata.clone(),
-                })
-            });
+        // bounded linear pass (chunk by chunk; nothing is kept but the channels)
+        let mut reader = LinearReader::new(bytes);
+        while let Some(m) = reader.next_message() {
+            m.map_err(|e| mcap_err(path, e))?;
         }
+        summary.channels.extend(reader.channels().iter().map(|(id, c)| (*id, c.clone())));
     }
     Ok((mmap, summary))
 }
@@ -287,7 +280,12 @@ impl McapSource {
             }
         }
         let topics = SelectedTopics { image, image_type, imu, gnss };
-        Ok(McapSource { path: path.to_path_buf(), mmap, summary, channels, topics, routes })
+        let chunk_starts = summary
+            .chunk_indexes
+            .iter()
+            .filter_map(|c| c.compressed_data_offset().ok().map(|data| (data, c.chunk_start_offset)))
+            .collect();
+        Ok(McapSource { path: path.to_path_buf(), mmap, summary, channels, topics, routes, chunk_starts })
     }
 
     pub fn path(&self) -> &Path {
@@ -325,10 +323,17 @@ impl McapSource {
         let mut topics = vec![self.topics.image.clone(), self.topics.imu.clone()];
         topics.extend(self.topics.gnss.clone());
         let mode = if self.summary.chunk_indexes.is_empty() {
-            match mcap::MessageStream::new(&self.mmap) {
-                Ok(stream) => Mode::Linear { stream: Box::new(stream), last_log_time: 0 },
-                Err(e) => Mode::Failed(Some(mcap_err(&self.path, describe_mcap_error(&e)))),
-            }
+            Mode::Linear { reader: Box::new(LinearReader::new(&self.mmap)), last_log_time: 0 }
+        } else if peak_overlap(&self.summary.chunk_indexes) > OVERLAP_LIMIT {
+            Mode::Failed(Some(mcap_err(
+                &self.path,
+                format!(
+                    "chunk index: chunks overlapping in time hold {} bytes decompressed, over the {} MiB this reader \
+                     holds at once; rewrite the file with `mcap sort` or smaller chunks",
+                    peak_overlap(&self.summary.chunk_indexes),
+                    OVERLAP_LIMIT >> 20
+                ),
+            )))
         } else {
             let options = IndexedReaderOptions::new().include_topics(topics).with_record_length_limit(RECORD_LIMIT);
             match IndexedReader::new_with_options(&self.summary, options) {
@@ -337,6 +342,22 @@ impl McapSource {
             }
         };
         McapEvents { src: self, mode, done: false }
+    }
+
+    /// Checks the chunk whose data the indexed reader asks for (its record length, declared
+    /// and actual decompressed size, CRC) before the crate decodes it; this costs one extra
+    /// decompression per chunk.
+    fn check_chunk(&self, data_offset: u64) -> Result<(), String> {
+        let start = self
+            .chunk_starts
+            .get(&data_offset)
+            .and_then(|&s| usize::try_from(s).ok())
+            .ok_or_else(|| format!("corrupt chunk index: no chunk record for the chunk data at offset {data_offset}"))?;
+        let records = &self.mmap[..self.mmap.len() - mcap::MAGIC.len()];
+        match record_at(records, start, "file")? {
+            Some((rec, _)) if rec.opcode == mcap::records::op::CHUNK => chunk_records(rec.body, rec.offset).map(drop),
+            _ => Err(format!("corrupt chunk index: no chunk record at offset {start}")),
+        }
     }
 
     fn decode(&self, channel_id: u16, log_time: u64, data: &[u8]) -> Option<InputResult<Event>> {
@@ -393,7 +414,7 @@ impl McapSource {
 
 enum Mode<'a> {
     Indexed(Box<IndexedReader>),
-    Linear { stream: Box<mcap::MessageStream<'a>>, last_log_time: u64 },
+    Linear { reader: Box<LinearReader<'a>>, last_log_time: u64 },
     Failed(Option<InputError>),
 }
 
@@ -444,9 +465,13 @@ impl Iterator for McapEvents<'_> {
                                      {}-byte file",
                                     bytes.len()
                                 )),
-                                Some(chunk) => match reader.insert_chunk_record_data(offset, chunk) {
+                                Some(chunk) => match src.check_chunk(offset).and_then(|()| {
+                                    reader
+                                        .insert_chunk_record_data(offset, chunk)
+                                        .map_err(|e| format!("chunk at offset {offset}: {}", describe_mcap_error(&e)))
+                                }) {
                                     Ok(()) => continue,
-                                    Err(e) => Err(format!("chunk at offset {offset}: {}", describe_mcap_error(&e))),
+                                    Err(e) => Err(e),
                                 },
                             }
                         }
@@ -463,17 +488,14 @@ impl Iterator for McapEvents<'_> {
                         Ok(()) => continue,
                     }
                 }
-                Mode::Linear { stream, last_log_time } => match stream.next() {
+                Mode::Linear { reader, last_log_time } => match reader.next_message() {
                     None => {
                         self.done = true;
                         return None;
                     }
-                    Some(Err(e)) => {
-                        let detail = describe_mcap_error(&e);
-                        return self.fail(mcap_err(&src.path, detail));
-                    }
+                    Some(Err(detail)) => return self.fail(mcap_err(&src.path, detail)),
                     Some(Ok(m)) => {
-                        if !src.routes.contains_key(&m.channel.id) {
+                        if !src.routes.contains_key(&m.channel_id) {
                             continue;
                         }
                         if m.log_time < *last_log_time {
@@ -485,7 +507,7 @@ impl Iterator for McapEvents<'_> {
                             return self.fail(mcap_err(&src.path, detail));
                         }
                         *last_log_time = m.log_time;
-                        match src.decode(m.channel.id, m.log_time, &m.data) {
+                        match src.decode(m.channel_id, m.log_time, m.data) {
                             Some(Ok(ev)) => return Some(Ok(ev)),
                             Some(Err(e)) => return self.fail(e),
                             None => continue,

@@ -15,6 +15,7 @@ pub mod cdr;
 pub mod image;
 pub mod kitti_dir;
 pub mod mat;
+mod mcap_linear;
 pub mod mcap_reader;
 
 use std::fmt;
