@@ -32,7 +32,24 @@ pub enum WeightProblem {
     WrongDtype { name: String, expected: String, found: String },
     /// The file has `name` but the model never used it (a config/weights mismatch).
     Unexpected { name: String, shape: Vec<usize> },
+    /// `name` holds NaN, infinite or overflowing (|x| > [`MAX_WEIGHT_MAGNITUDE`]) values:
+    /// `count` of them, the first at flat index `first`.
+    BadValues { name: String, count: usize, first: usize, value: String },
+    /// The config asks for `name` with `expected`, far more than the file holds (see
+    /// [`PLACEHOLDER_BUDGET`]): the config does not fit the weights. Nothing that size is
+    /// allocated, and the model is not built further.
+    Oversized { name: String, expected: Vec<usize>, found: Option<Vec<usize>> },
 }
+
+/// Weights beyond this magnitude overflow f32 in the first products of the forward pass
+/// (trained weights are many orders of magnitude smaller); they are rejected like NaN.
+pub const MAX_WEIGHT_MAGNITUDE: f32 = 1e30;
+
+/// The most values (f32) a [`WeightsReport`] allocates as zero stand-ins for tensors that
+/// are missing or mis-shaped (so construction goes on and finds every problem): a config
+/// that disagrees with the file by more than this stops the build instead of allocating
+/// what it asks for (e.g. channel counts in the millions).
+pub const PLACEHOLDER_BUDGET: usize = 32 << 20;
 
 impl WeightProblem {
     pub fn name(&self) -> &str {
@@ -40,7 +57,9 @@ impl WeightProblem {
             WeightProblem::Missing { name, .. }
             | WeightProblem::WrongShape { name, .. }
             | WeightProblem::WrongDtype { name, .. }
-            | WeightProblem::Unexpected { name, .. } => name,
+            | WeightProblem::Unexpected { name, .. }
+            | WeightProblem::BadValues { name, .. }
+            | WeightProblem::Oversized { name, .. } => name,
         }
     }
 }
@@ -57,6 +76,22 @@ impl fmt::Display for WeightProblem {
             }
             WeightProblem::Unexpected { name, shape } => {
                 write!(f, "unexpected (not used by the model): {name} {shape:?}")
+            }
+            WeightProblem::BadValues { name, count, first, value } => write!(
+                f,
+                "bad values: {name} has {count} NaN, infinite or |x| > {MAX_WEIGHT_MAGNITUDE:e} values (first at index \
+                 {first}: {value})"
+            ),
+            WeightProblem::Oversized { name, expected, found } => {
+                let found = match found {
+                    Some(s) => format!("the file's is {s:?}"),
+                    None => "the file lacks it".to_string(),
+                };
+                write!(
+                    f,
+                    "config does not fit the weights: {name} would be {expected:?} ({found}), more than this runtime \
+                     stands in for; the model was not built further"
+                )
             }
         }
     }
@@ -353,10 +388,14 @@ impl Weights {
         Tensor::new(data, &info.shape).unwrap_or_else(|_| Tensor::zeros(&info.shape))
     }
 
-    /// The F32 tensor `name`, which must have exactly `shape`.
+    /// The F32 tensor `name`, which must have exactly `shape` and finite values.
     pub fn get(&self, name: &str, shape: &[usize]) -> Result<Tensor, WeightError> {
         let info = self.check(name, shape).map_err(|p| self.problem(p))?;
-        Ok(self.decode_f32(info))
+        let t = self.decode_f32(info);
+        match bad_values(name, t.data()) {
+            Some(p) => Err(self.problem(p)),
+            None => Ok(t),
+        }
     }
 
     /// The F32 tensor `name` with whatever shape it has (fixtures, inspection).
@@ -423,10 +462,22 @@ impl Weights {
     }
 }
 
+/// The [`WeightProblem::BadValues`] of `data`, if any value is not finite or too large.
+fn bad_values(name: &str, data: &[f32]) -> Option<WeightProblem> {
+    let bad = |v: &f32| !(v.abs() <= MAX_WEIGHT_MAGNITUDE); // NaN compares false
+    let first = data.iter().position(bad)?;
+    let count = data[first..].iter().filter(|v| bad(v)).count();
+    Some(WeightProblem::BadValues { name: name.to_string(), count, first, value: data[first].to_string() })
+}
+
 #[derive(Default)]
 struct ReportState {
     used: HashSet<String>,
     problems: Vec<WeightProblem>,
+    /// Values allocated so far as zero stand-ins (see [`PLACEHOLDER_BUDGET`]).
+    placeholder_values: usize,
+    /// A stand-in was refused: the build stops, so unused tensors are not listed.
+    over_budget: bool,
 }
 
 /// Accumulates weight problems while a model is built; see the module docs.
@@ -475,12 +526,30 @@ impl<'w> WeightsReport<'w> {
     }
 
     /// The tensor `name` of exactly `shape`, or zeros of `shape` with the problem recorded.
+    /// A stand-in that would take the report past [`PLACEHOLDER_BUDGET`] is not allocated:
+    /// the problem is recorded as [`WeightProblem::Oversized`] and an empty tensor of the same
+    /// rank comes back, on which the module constructors fail (see `DapPose::from_weights`).
     pub fn get(&self, name: &str, shape: &[usize]) -> Tensor {
         self.mark(name);
         match self.weights.check(name, shape) {
-            Ok(info) => self.weights.decode_f32(info),
+            Ok(info) => {
+                let t = self.weights.decode_f32(info);
+                if let Some(p) = bad_values(name, t.data()) {
+                    self.record(p);
+                }
+                t
+            }
             Err(p) => {
-                self.record(p);
+                let numel = shape.iter().try_fold(1usize, |n, &d| n.checked_mul(d)).unwrap_or(usize::MAX);
+                let mut state = self.state.borrow_mut();
+                if state.over_budget || numel > PLACEHOLDER_BUDGET - state.placeholder_values {
+                    state.over_budget = true;
+                    let found = self.weights.shape_of(name).map(<[usize]>::to_vec);
+                    state.problems.push(WeightProblem::Oversized { name: name.into(), expected: shape.to_vec(), found });
+                    return Tensor::zeros(&vec![0; shape.len()]);
+                }
+                state.placeholder_values += numel;
+                state.problems.push(p);
                 Tensor::zeros(shape)
             }
         }
@@ -513,12 +582,16 @@ impl<'w> WeightsReport<'w> {
     pub fn finish(self) -> Result<(), WeightError> {
         let state = self.state.into_inner();
         let mut problems = state.problems;
-        let unused: BTreeSet<String> = self
-            .weights
-            .names()
-            .into_iter()
-            .filter(|n| n.starts_with(&self.unused_prefix) && !state.used.contains(n))
-            .collect();
+        // after an oversized stand-in the build stopped early: "unused" would mean "not reached"
+        let unused: BTreeSet<String> = if state.over_budget {
+            BTreeSet::new()
+        } else {
+            self.weights
+                .names()
+                .into_iter()
+                .filter(|n| n.starts_with(&self.unused_prefix) && !state.used.contains(n))
+                .collect()
+        };
         for name in unused {
             let shape = self.weights.shape_of(&name).map(<[usize]>::to_vec).unwrap_or_default();
             problems.push(WeightProblem::Unexpected { name, shape });

@@ -328,3 +328,85 @@ fn every_problem_at_once() {
     assert_eq!(problems(&e).len(), 4, "{msg}");
     assert_contains(&msg, &["(4 problems)", "gnss.input_proj.bias", "dta_g.ref_proj.weight", "bcf.norm_fuse.weight", "decoder.conv3.weight"]);
 }
+
+// ---------------------------------------------------------------------------------------
+// hostile sizes and values (issue 12): errors before anything large is allocated
+
+/// Peak resident memory of this test process (VmHWM), in bytes.
+fn peak_rss() -> u64 {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmHWM:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<u64>().ok())
+        .map_or(0, |kb| kb * 1024)
+}
+
+#[test]
+fn absurd_config_sizes_are_config_errors() {
+    let cases: [(&str, fn(&mut Value), &str); 5] = [
+        ("channels", |c| c["visual"]["channels"][1] = json!(1_000_000), "visual.channels=1000000 is over this runtime's limit"),
+        ("image", |c| c["image_width"] = json!(2_000_000), "image_width=2000000 is over this runtime's limit"),
+        ("offsets", |c| {
+            c["offset_min"] = json!(-1_000_000_000i64);
+            c["offset_max"] = json!(1_000_000_000i64);
+        }, "offset range -1000000000..1000000000 is outside"),
+        ("ff", |c| c["bcf"]["ff_dim"] = json!(10_000_000), "bcf.ff_dim=10000000"),
+        ("activation", |c| {
+            c["image_height"] = json!(4096);
+            c["image_width"] = json!(4096);
+            c["visual"]["channels"][0] = json!(64);
+        }, "activation per frame pair"),
+    ];
+    for (case, edit, needle) in cases {
+        let mut f = File::fixture();
+        let mut cfg = f.config();
+        edit(&mut cfg);
+        f.set_config(&cfg);
+        let (msg, e) = load_err(&format!("bounds-{case}"), &f.bytes());
+        assert!(matches!(e, Error::Config(_)), "{case}: {msg}");
+        assert_contains(&msg, &[needle]);
+    }
+}
+
+#[test]
+fn config_far_larger_than_the_tensors_stops_before_allocating() {
+    // widths within the bounds but 64-1000x the file's: conv2 alone would be 1.7e9 values
+    let mut f = File::fixture();
+    let mut cfg = f.config();
+    cfg["visual"]["channels"] = json!([8192, 8192, 8192, 8192, 8192, 8192, 8192, 8192, 8192]);
+    f.set_config(&cfg);
+    let (msg, e) = load_err("oversized", &f.bytes());
+    let p = problems(&e);
+    assert!(
+        p.iter().any(|p| matches!(p, WeightProblem::Oversized { name, expected, .. }
+            if name == "visual.conv2.conv.weight" && expected == &vec![8192, 8192, 5, 5])),
+        "{msg}"
+    );
+    assert!(!p.iter().any(|p| matches!(p, WeightProblem::Unexpected { .. })), "no unused-tensor noise after the stop: {msg}");
+    assert_contains(&msg, &["config does not fit the weights", "visual.conv2.conv.weight"]);
+    let rss = peak_rss();
+    assert!(rss < 1 << 30, "peak RSS {rss} bytes");
+}
+
+#[test]
+fn non_finite_and_overflowing_weights_are_load_errors() {
+    for (case, value) in [("nan", f32::NAN), ("inf", f32::INFINITY), ("neg-inf", f32::NEG_INFINITY), ("huge", 3e38)] {
+        let mut f = File::fixture();
+        let t = f.tensor("visual.conv1.conv.weight");
+        t.3[8..12].copy_from_slice(&value.to_le_bytes());
+        t.3[40..44].copy_from_slice(&value.to_le_bytes());
+        let (msg, e) = load_err(&format!("values-{case}"), &f.bytes());
+        let p = problems(&e);
+        assert!(
+            p.iter().any(|p| matches!(p, WeightProblem::BadValues { name, count: 2, first: 2, .. } if name == "visual.conv1.conv.weight")),
+            "{case}: {msg}"
+        );
+        assert_contains(&msg, &["bad values", "visual.conv1.conv.weight", "2 NaN, infinite"]);
+    }
+    // a large but plausible value still loads
+    let mut f = File::fixture();
+    f.tensor("visual.conv1.conv.weight").3[8..12].copy_from_slice(&1e6f32.to_le_bytes());
+    let dir = TempDir::new("values-ok");
+    DapPose::load(dir.write(&f.bytes())).unwrap();
+}

@@ -301,6 +301,69 @@ impl ModelConfig {
         if self.dta.tau <= 0.0 || self.dta.tau.is_nan() {
             return Err(err("dta.tau must be > 0"));
         }
+        self.check_bounds()
+    }
+
+    /// Upper bounds on every size, far above any trained model (paper: 256x512, widths
+    /// <= 1024) but low enough that a hostile config cannot make the runtime allocate
+    /// without bound (the sizes are checked against the weights' tensors afterwards).
+    fn check_bounds(&self) -> Result<()> {
+        const MAX_IMAGE: usize = 4096;
+        const MAX_WIDTH: usize = 8192;
+        const MAX_FF: usize = 32768;
+        const MAX_LAYERS: usize = 64;
+        const MAX_OFFSET: i64 = 10_000;
+        /// values of one visual activation per frame pair (paper conv1: 64 x 128 x 256 = 2.1M)
+        const MAX_ACTIVATION: usize = 1 << 25;
+        let over = |key: &str, v: usize, max: usize| -> Result<()> {
+            if v > max {
+                return Err(err(format!("{key}={v} is over this runtime's limit of {max}")));
+            }
+            Ok(())
+        };
+        over("image_height", self.image_height, MAX_IMAGE)?;
+        over("image_width", self.image_width, MAX_IMAGE)?;
+        over("seq_len", self.seq_len, 1024)?;
+        over("imu_per_frame", self.imu_per_frame, 1000)?;
+        if self.offset_min < -MAX_OFFSET || self.offset_max > MAX_OFFSET {
+            return Err(err(format!(
+                "offset range {}..{} is outside this runtime's limit of -{MAX_OFFSET}..{MAX_OFFSET}",
+                self.offset_min, self.offset_max
+            )));
+        }
+        for (key, list) in [("visual.channels", &self.visual.channels), ("inertial.channels", &self.inertial.channels), ("decoder.channels", &self.decoder.channels)] {
+            over(&format!("{key} length"), list.len(), MAX_LAYERS)?;
+            for &c in list {
+                over(key, c, MAX_WIDTH)?;
+            }
+        }
+        for (key, v) in [
+            ("visual.feature_dim", self.visual.feature_dim),
+            ("inertial.feature_dim", self.inertial.feature_dim),
+            ("gnss.feature_dim", self.gnss.feature_dim),
+            ("dta.latent_dim", self.dta.latent_dim),
+            ("bcf.d_model", self.bcf.d_model),
+            ("bcf.fused_dim", self.bcf.fused_dim),
+        ] {
+            over(key, v, MAX_WIDTH)?;
+        }
+        for (key, v) in [("gnss.ff_dim", self.gnss.ff_dim), ("dta.ff_dim", self.dta.ff_dim), ("bcf.ff_dim", self.bcf.ff_dim)] {
+            over(key, v, MAX_FF)?;
+        }
+        over("gnss.layers", self.gnss.layers, MAX_LAYERS)?;
+        over("dta.layers", self.dta.layers, MAX_LAYERS)?;
+        over("decoder.kernel_size", self.decoder.kernel_size, 31)?;
+        let (mut h, mut w) = (self.image_height, self.image_width);
+        for (i, (&(k, st), &c)) in VISUAL_KERNELS.iter().zip(&self.visual.channels).enumerate() {
+            (h, w) = (conv_out_size(h, k, st), conv_out_size(w, k, st));
+            if c * h * w > MAX_ACTIVATION {
+                return Err(err(format!(
+                    "visual.channels[{i}]={c} at {h}x{w} makes a {}-value activation per frame pair, over this \
+                     runtime's limit of {MAX_ACTIVATION}",
+                    c * h * w
+                )));
+            }
+        }
         Ok(())
     }
 

@@ -181,8 +181,17 @@ impl DapPose {
     /// Builds the model of `config` from `weights` (which must hold exactly its tensors).
     pub fn from_weights_with_config(weights: &Weights, config: ModelConfig) -> Result<Self> {
         let report = WeightsReport::new(weights);
-        let model = Self::build(&report, config)?;
-        report.finish()?;
+        let built = Self::build(&report, config);
+        // A file far off the config stops the build on an empty stand-in (weights.rs,
+        // PLACEHOLDER_BUDGET): the report's problems then say why, not the constructor's.
+        let had_problems = !report.problems().is_empty();
+        let finished = report.finish();
+        let model = match built {
+            Ok(m) => m,
+            Err(e) if had_problems => return Err(finished.err().map(Error::from).unwrap_or(e)),
+            Err(e) => return Err(e),
+        };
+        finished?;
         Ok(model)
     }
 
