@@ -293,8 +293,25 @@ fn run_inner(args: &RunArgs) -> Result<ExitCode, String> {
     let wall = Instant::now();
     let skip_gnss = !model.has_gnss();
 
+    // NaN / Inf poses (e.g. from overflowing weights) are written as they are, warned about
+    // per frame and make the run exit non-zero
+    let mut non_finite_poses = 0u64;
     let mut handle = |outs: Vec<FrameOutput>, outputs: &mut Outputs| -> Result<(), String> {
         for f in outs {
+            if !pose_is_finite(&f) {
+                non_finite_poses += 1;
+                if non_finite_poses <= 5 {
+                    pb.suspend(|| {
+                        eprintln!(
+                            "warning: [non_finite_pose] frame {} has a NaN or infinite pose (stamp {} s)",
+                            f.frame,
+                            stamp_seconds(f.stamp_ns)
+                        )
+                    });
+                } else if non_finite_poses == 6 {
+                    pb.suspend(|| eprintln!("warning: [non_finite_pose] further warnings of this kind are not shown"));
+                }
+            }
             outputs.write(&f, args)?;
             if f.ran_window {
                 latency.push(f.times.total_ms());
@@ -360,7 +377,8 @@ fn run_inner(args: &RunArgs) -> Result<ExitCode, String> {
     closed?;
 
     let wall_s = wall.elapsed().as_secs_f64();
-    let summary = summary_json(&engine, &latency, &latency_all, wall_s, source.describe(), args);
+    let mut summary = summary_json(&engine, &latency, &latency_all, wall_s, source.describe(), args);
+    summary["non_finite_poses"] = json!(non_finite_poses);
     if let Some(p) = &args.summary_json {
         let mut f = create(p, "summary")?;
         writeln!(f, "{}", serde_json::to_string_pretty(&summary).unwrap_or_default())
@@ -370,7 +388,28 @@ fn run_inner(args: &RunArgs) -> Result<ExitCode, String> {
     if !args.quiet {
         eprint!("{}", summary_text(&summary));
     }
+    let stats = engine.stats();
+    if stats.poses_out == 0 {
+        let why = if stats.frames_in == 0 {
+            format!("the input has no camera frames ({})", source.describe())
+        } else {
+            format!("all {} camera frames were dropped (see the warnings above)", stats.frames_in)
+        };
+        return Err(format!("{}: no poses: {why}; {} is empty", args.input.display(), args.output.display()));
+    }
+    if non_finite_poses > 0 {
+        return Err(format!(
+            "{non_finite_poses} of {} poses are NaN or infinite (written as such to {}): the model's output is not \
+             usable; check the weights (`dap-pose inspect`) and the input",
+            stats.poses_out,
+            args.output.display()
+        ));
+    }
     Ok(ExitCode::SUCCESS)
+}
+
+fn pose_is_finite(f: &FrameOutput) -> bool {
+    f.pose.translation.vector.iter().chain(f.pose.rotation.coords.iter()).all(|v| v.is_finite())
 }
 
 fn round3(v: Option<f64>) -> serde_json::Value {
@@ -481,10 +520,13 @@ fn summary_text(s: &serde_json::Value) -> String {
         "  IMU {} samples ({} dropped, {} pairs with a large gap); GNSS {} fixes ({} dropped), {} pairs without GNSS\n",
         s["imu_samples"], s["imu_dropped"], s["pairs_with_imu_gap"], s["gnss_fixes"], s["gnss_dropped"], s["gnss_outage_pairs"]
     ));
-    let warns: Vec<String> = s["warnings"]
+    let mut warns: Vec<String> = s["warnings"]
         .as_object()
         .map(|m| m.iter().filter(|(_, v)| v.as_u64().unwrap_or(0) > 0).map(|(k, v)| format!("{k} {v}")).collect())
         .unwrap_or_default();
+    if let Some(n) = s["non_finite_poses"].as_u64().filter(|&n| n > 0) {
+        warns.push(format!("non_finite_pose {n}"));
+    }
     out.push_str(&format!("  warnings: {}\n", if warns.is_empty() { "none".to_string() } else { warns.join(", ") }));
     out
 }

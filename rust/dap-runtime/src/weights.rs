@@ -202,6 +202,7 @@ impl Weights {
     /// Opens any safetensors file without metadata checks (golden fixtures, tools).
     pub fn open_any(path: impl AsRef<Path>) -> Result<Self, WeightError> {
         let path = path.as_ref().to_path_buf();
+        crate::input::require_regular_file(&path).map_err(|source| WeightError::Io { path: path.clone(), source })?;
         let file = File::open(&path).map_err(|source| WeightError::Io { path: path.clone(), source })?;
         // SAFETY: the map is read-only; as with every mmap-based loader, a file truncated
         // or rewritten by another process while mapped is outside what we can guard against.

@@ -65,9 +65,10 @@ pub fn imu_time(times: &[f64], n: usize) -> f64 {
 }
 
 fn read_text(path: &Path, what: &str) -> InputResult<String> {
-    if !path.is_file() {
+    if !path.exists() {
         return Err(InputError::kitti(path, None, format!("missing {what} file")));
     }
+    super::require_regular_file(path).map_err(|e| InputError::io(path, e))?;
     std::fs::read_to_string(path).map_err(|e| InputError::io(path, e))
 }
 
@@ -120,9 +121,10 @@ fn read_times(path: &Path) -> InputResult<Vec<f64>> {
 }
 
 fn read_imu(path: &Path) -> InputResult<Vec<[f64; 6]>> {
-    if !path.is_file() {
+    if !path.exists() {
         return Err(InputError::kitti(path, None, "missing IMU file"));
     }
+    super::require_regular_file(path).map_err(|e| InputError::io(path, e))?;
     let bytes = std::fs::read(path).map_err(|e| InputError::io(path, e))?;
     let m = mat::read_matrix(&bytes, IMU_KEY)
         .map_err(|e| InputError::kitti(path, None, format!("not a readable MATLAB file ({e})")))?;
@@ -323,7 +325,7 @@ impl Iterator for KittiEvents<'_> {
         self.next_frame += 1;
         self.gnss_done = false;
         let path = &s.image_paths[k];
-        match std::fs::read(path) {
+        match super::require_regular_file(path).and_then(|()| std::fs::read(path)) {
             Ok(data) => Some(Ok(Event::Image { stamp_ns, width: 0, height: 0, encoding: ImageEncoding::Png, step: 0, data })),
             Err(e) => {
                 self.failed = true;

@@ -306,3 +306,45 @@ pub(crate) fn peak_overlap(chunks: &[mcap::records::ChunkIndex]) -> u64 {
     }
     peak
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn index(start: u64, end: u64, size: u64) -> mcap::records::ChunkIndex {
+        mcap::records::ChunkIndex {
+            message_start_time: start,
+            message_end_time: end,
+            chunk_start_offset: 0,
+            chunk_length: 0,
+            message_index_offsets: Default::default(),
+            message_index_length: 0,
+            compression: String::new(),
+            compressed_size: 0,
+            uncompressed_size: size,
+        }
+    }
+
+    #[test]
+    fn peak_overlap_sums_chunks_open_at_once() {
+        // disjoint in time: one at a time
+        assert_eq!(peak_overlap(&[index(0, 9, 5), index(10, 19, 7), index(20, 29, 3)]), 7);
+        // nested and touching ranges count together (a chunk ending at t overlaps one starting at t)
+        assert_eq!(peak_overlap(&[index(0, 100, 5), index(10, 20, 7), index(20, 30, 3)]), 15);
+        // sizes near u64::MAX saturate instead of wrapping
+        assert_eq!(peak_overlap(&[index(0, 1, u64::MAX), index(0, 1, 9)]), u64::MAX);
+        assert_eq!(peak_overlap(&[]), 0);
+    }
+
+    #[test]
+    fn record_at_checks_lengths() {
+        let mut buf = vec![0x05];
+        buf.extend_from_slice(&3u64.to_le_bytes());
+        buf.extend_from_slice(&[1, 2, 3]);
+        let (r, next) = record_at(&buf, 0, "t").unwrap().unwrap();
+        assert_eq!((r.opcode, r.body, next), (0x05, &[1u8, 2, 3][..], 12));
+        assert!(record_at(&buf, 12, "t").unwrap().is_none());
+        assert!(record_at(&buf[..11], 0, "t").unwrap_err().contains("claims 3 bytes but only 2 follow"));
+        assert!(record_at(&buf[..4], 0, "t").unwrap_err().contains("4 bytes left"));
+    }
+}

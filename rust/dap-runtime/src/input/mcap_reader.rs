@@ -109,6 +109,7 @@ fn describe_mcap_error(e: &mcap::McapError) -> String {
 
 /// Map `path` and read its summary, with clear errors for non-MCAP and truncated files.
 fn map_and_summarize(path: &Path) -> InputResult<(memmap2::Mmap, mcap::Summary)> {
+    super::require_regular_file(path).map_err(|e| InputError::io(path, e))?;
     let file = File::open(path).map_err(|e| InputError::io(path, e))?;
     // SAFETY: the map is read-only; a file truncated by another process while mapped would
     // fault, as any mmap reader would (recordings are not written while being read).

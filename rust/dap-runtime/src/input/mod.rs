@@ -224,6 +224,21 @@ impl std::error::Error for InputError {
 
 pub type InputResult<T> = std::result::Result<T, InputError>;
 
+/// Refuses a path that is not a regular file (a FIFO, socket or device) before it is
+/// opened: opening a FIFO blocks until a writer appears, and a stream has no length to map.
+/// Pipe a recording into a file first.
+pub fn require_regular_file(path: &Path) -> std::io::Result<()> {
+    let meta = std::fs::metadata(path)?;
+    if meta.is_file() {
+        return Ok(());
+    }
+    let kind = if meta.is_dir() { "a directory" } else { "not a regular file (a FIFO, socket or device)" };
+    Err(std::io::Error::new(
+        std::io::ErrorKind::InvalidInput,
+        format!("{kind}; the runtime reads (memory-maps) regular files only: write the stream to a file first"),
+    ))
+}
+
 /// Either input kind behind one type: `open` picks MCAP for a file, a KITTI sequence for a
 /// directory (`ROOT/sequences/XX`).
 #[allow(clippy::large_enum_variant)] // one value per run
