@@ -114,6 +114,23 @@ fn map_and_summarize(path: &Path) -> InputResult<(memmap2::Mmap, mcap::Summary)>
     // SAFETY: the map is read-only; a file truncated by another process while mapped would
     // fault, as any mmap reader would (recordings are not written while being read).
     let mmap = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| InputError::io(path, e))?;
+    summarize(path, mmap)
+}
+
+/// Anonymous read-only memory holding `bytes` (a recording received or built in memory).
+fn map_bytes(path: &Path, bytes: &[u8]) -> InputResult<memmap2::Mmap> {
+    let mut m = memmap2::MmapMut::map_anon(bytes.len().max(1)).map_err(|e| InputError::io(path, e))?;
+    m[..bytes.len()].copy_from_slice(bytes);
+    let m = m.make_read_only().map_err(|e| InputError::io(path, e))?;
+    // an empty recording must stay empty (the map itself cannot be)
+    if bytes.is_empty() {
+        return Err(mcap_err(path, "not an MCAP file (no MCAP magic at the start; 0 bytes)"));
+    }
+    Ok(m)
+}
+
+/// Check the framing of a mapped file and read its summary (or collect its channels).
+fn summarize(path: &Path, mmap: memmap2::Mmap) -> InputResult<(memmap2::Mmap, mcap::Summary)> {
     let bytes: &[u8] = &mmap;
     if !bytes.starts_with(mcap::MAGIC) {
         return Err(mcap_err(path, format!("not an MCAP file (no MCAP magic at the start; {} bytes)", bytes.len())));
@@ -257,6 +274,16 @@ impl McapSource {
     /// and list its channels.
     pub fn open(path: &Path, topics: &TopicOptions) -> InputResult<Self> {
         let (mmap, summary) = map_and_summarize(path)?;
+        Self::from_summary(path, mmap, summary, topics)
+    }
+
+    /// A recording held in memory (copied); `name` stands for the file in messages.
+    pub fn from_bytes(name: &Path, bytes: &[u8], topics: &TopicOptions) -> InputResult<Self> {
+        let (mmap, summary) = summarize(name, map_bytes(name, bytes)?)?;
+        Self::from_summary(name, mmap, summary, topics)
+    }
+
+    fn from_summary(path: &Path, mmap: memmap2::Mmap, summary: mcap::Summary, topics: &TopicOptions) -> InputResult<Self> {
         let channels = channel_infos(&summary);
         let image_kinds = [MessageType::Image, MessageType::CompressedImage];
         let (image, image_type) = select(path, &channels, topics.image.as_deref(), &image_kinds, "camera", "--image-topic", true)?

@@ -12,6 +12,8 @@
 //! every problem is an [`InputError`] naming the file (and topic, line or field).
 
 pub mod cdr;
+#[doc(hidden)]
+pub mod fuzz_entry;
 pub mod image;
 pub mod kitti_dir;
 pub mod mat;

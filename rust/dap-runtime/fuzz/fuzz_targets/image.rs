@@ -1,0 +1,4 @@
+//! Fuzz target `image`: see dap_runtime::input::fuzz_entry::image.
+#![no_main]
+
+libfuzzer_sys::fuzz_target!(|data: &[u8]| dap_runtime::input::fuzz_entry::image(data));
