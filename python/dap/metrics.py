@@ -37,6 +37,7 @@ Sim(3) alignment, RPE over a fixed frame gap, DTA shift accuracy.
 from __future__ import annotations
 
 import math
+import sys
 import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -72,6 +73,13 @@ def _check_pair(gt: Any, est: Any) -> tuple[np.ndarray, np.ndarray]:
     if gt.shape != est.shape:
         # The devkit refuses mismatched files too ("ERROR: Couldn't read (all) poses").
         raise ValueError(f"ground truth has {gt.shape[0]} poses, estimate {est.shape[0]}")
+    if gt.shape[0] == 0:
+        raise ValueError("no poses")
+    for what, arr in (("ground truth", gt), ("estimate", est)):
+        bad = np.flatnonzero(~np.isfinite(arr).all(axis=(1, 2)))
+        if bad.size:
+            # NaN would otherwise surface as a nan t_rel or an SVD LinAlgError in the ATE
+            raise ValueError(f"{what} pose {int(bad[0])} is not finite ({bad.size} non-finite poses)")
     return gt, est
 
 
@@ -304,12 +312,44 @@ def write_kitti_poses(path: str | Path, poses: Any) -> Path:
     return path
 
 
+def _read_numbers(path: str | Path, columns: int) -> np.ndarray:
+    """`columns` whitespace-separated finite numbers a line -> (lines, columns) float64.
+
+    Lines starting with '#' and trailing blank lines are skipped; anything else that is not
+    exactly `columns` finite numbers raises ValueError naming the file and 1-based line (a
+    ragged or blank line inside would silently shift every later pose)."""
+    path = Path(path)
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: not a text file (byte {exc.start} is not UTF-8)") from None
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    lines = text.splitlines()
+    while lines and not lines[-1].strip():
+        lines.pop()
+    rows: list[list[float]] = []
+    for i, line in enumerate(lines):
+        if line.lstrip().startswith("#"):
+            continue
+        fields = line.split()
+        if len(fields) != columns:
+            raise ValueError(f"{path}:{i + 1}: expected {columns} numbers, found {len(fields)}")
+        try:
+            row = [float(x) for x in fields]
+        except ValueError:
+            raise ValueError(f"{path}:{i + 1}: not a number in {line.strip()[:80]!r}") from None
+        if not all(math.isfinite(v) for v in row):
+            raise ValueError(f"{path}:{i + 1}: non-finite value in {line.strip()[:80]!r}")
+        rows.append(row)
+    if not rows:
+        raise ValueError(f"{path}: no poses (empty file)")
+    return np.asarray(rows, dtype=np.float64)
+
+
 def read_kitti_poses(path: str | Path) -> np.ndarray:
-    """KITTI poses file -> (F, 4, 4)."""
-    rows = np.loadtxt(path, dtype=np.float64, ndmin=2)
-    if rows.shape[1] != 12:
-        raise ValueError(f"{path}: expected 12 numbers a line, got {rows.shape[1]}")
-    return geometry.poses_from_kitti_rows(rows)
+    """KITTI poses file -> (F, 4, 4); ValueError naming the file and line when malformed."""
+    return geometry.poses_from_kitti_rows(_read_numbers(path, 12))
 
 
 def write_tum_poses(path: str | Path, times: Any, poses: Any) -> Path:
@@ -330,9 +370,11 @@ def write_tum_poses(path: str | Path, times: Any, poses: Any) -> Path:
 
 def read_tum_poses(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """TUM trajectory file -> (times (F,), poses (F, 4, 4))."""
-    data = np.loadtxt(path, dtype=np.float64, comments="#", ndmin=2)
-    if data.shape[1] != 8:
-        raise ValueError(f"{path}: expected 8 numbers a line, got {data.shape[1]}")
+    data = _read_numbers(path, 8)
+    norms = np.linalg.norm(data[:, 4:8], axis=1)
+    if (norms < 1e-6).any():
+        i = int(np.flatnonzero(norms < 1e-6)[0])
+        raise ValueError(f"{path}: pose {i} has a zero quaternion")
     rot = Rotation.from_quat(data[:, 4:8]).as_matrix()  # scipy order is (x, y, z, w), as TUM
     return data[:, 0], geometry.make_pose(rot, data[:, 1:4])
 
@@ -381,10 +423,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--est", required=True, type=Path, help="estimated poses, KITTI format (e.g. dap-pose run --output)")
     parser.add_argument("--plot", type=Path, default=None, help="also write a top-view trajectory PNG")
     args = parser.parse_args(argv)
-    gt, est = read_kitti_poses(args.gt), read_kitti_poses(args.est)
-    if len(gt) != len(est):
-        parser.error(f"{args.gt} has {len(gt)} poses, {args.est} has {len(est)}")
-    errors = kitti_errors(gt, est)
+    try:
+        gt, est = read_kitti_poses(args.gt), read_kitti_poses(args.est)
+        if len(gt) != len(est):
+            raise ValueError(f"{args.gt} has {len(gt)} poses, {args.est} has {len(est)}")
+        if len(gt) < 2:
+            raise ValueError(f"{args.gt}: {len(gt)} pose; the KITTI errors need a trajectory of several frames")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # said below, in one line
+            errors = kitti_errors(gt, est)
+        if errors["segments"] == 0:
+            raise ValueError(
+                f"{args.gt}: the ground-truth path ({errors['path_length']:.1f} m, {len(gt)} frames) has no "
+                f"{SEGMENT_LENGTHS[0]:g} m segment, so t_rel and r_rel are undefined")
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
     print(f"{args.est}: t_rel {errors['t_rel']:.3f} %  r_rel {errors['r_rel']:.3f} deg/100m  "
           f"({errors['segments']} segments, {len(gt)} frames)")
     if args.plot is not None:

@@ -111,7 +111,12 @@ def _read_table(path: Path, columns: int, what: str, allow_nan_rows: bool = Fals
     error naming the 1-based line.
     """
     _require_file(path, what)
-    lines = path.read_text().splitlines()
+    try:
+        lines = path.read_bytes().decode("utf-8").splitlines()
+    except UnicodeDecodeError as exc:
+        raise KittiFormatError(f"{path}: {what} file is not text (byte {exc.start} is not UTF-8)") from None
+    except OSError as exc:
+        raise KittiFormatError(f"{path}: cannot read {what} file ({exc.strerror or exc})") from None
     while lines and not lines[-1].strip():
         lines.pop()
     if not lines:
@@ -126,10 +131,10 @@ def _read_table(path: Path, columns: int, what: str, allow_nan_rows: bool = Fals
         try:
             out[i] = [float(x) for x in fields]
         except ValueError:
-            raise KittiFormatError(f"{path}:{i + 1}: not a number in {line.strip()!r}") from None
+            raise KittiFormatError(f"{path}:{i + 1}: not a number in {line.strip()[:80]!r}") from None
         finite = np.isfinite(out[i])
         if not finite.all() and not (allow_nan_rows and np.isnan(out[i]).all()):
-            raise KittiFormatError(f"{path}:{i + 1}: non-finite value in {line.strip()!r}")
+            raise KittiFormatError(f"{path}:{i + 1}: non-finite value in {line.strip()[:80]!r}")
     return out
 
 
