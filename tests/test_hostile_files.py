@@ -154,8 +154,8 @@ def test_metrics_cli_one_line_errors(tmp_path: Path) -> None:
     # the good pair still scores
     code, err = _metrics_main("--gt", str(gt), "--est", str(gt))
     assert code == 0, err
-    # library: NaN poses are refused with a clear ValueError, not an SVD LinAlgError
+    # library (evaluation of a diverged model): NaN poses score nan, no SVD LinAlgError
     bad = metrics.as_poses(straight).copy()
     bad[7, 0, 3] = math.nan
-    with pytest.raises(ValueError, match="estimate pose 7 is not finite"):
-        metrics.kitti_errors(metrics.as_poses(straight), bad)
+    res = metrics.kitti_errors(metrics.as_poses(straight), bad)
+    assert math.isnan(res["ate_rmse_se3"]) and math.isnan(res["ate_rmse_sim3"])

@@ -75,11 +75,6 @@ def _check_pair(gt: Any, est: Any) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError(f"ground truth has {gt.shape[0]} poses, estimate {est.shape[0]}")
     if gt.shape[0] == 0:
         raise ValueError("no poses")
-    for what, arr in (("ground truth", gt), ("estimate", est)):
-        bad = np.flatnonzero(~np.isfinite(arr).all(axis=(1, 2)))
-        if bad.size:
-            # NaN would otherwise surface as a nan t_rel or an SVD LinAlgError in the ATE
-            raise ValueError(f"{what} pose {int(bad[0])} is not finite ({bad.size} non-finite poses)")
     return gt, est
 
 
@@ -247,11 +242,14 @@ def ate_rmse(gt: Any, est: Any, align: str = "none") -> float:
     (with scale)."""
     gt, est = _check_pair(gt, est)
     p_gt, p_est = gt[:, :3, 3], est[:, :3, 3]
+    if align not in ("none", "se3", "sim3"):
+        raise ValueError(f"align must be 'none', 'se3' or 'sim3', got {align!r}")
+    if not (np.isfinite(gt).all() and np.isfinite(est).all()):
+        # a diverged estimate scores nan (as every other metric), not an SVD LinAlgError
+        return math.nan
     if align in ("se3", "sim3"):
         rot, trans, scale = umeyama_alignment(p_est, p_gt, with_scale=align == "sim3")
         p_est = scale * p_est @ rot.T + trans
-    elif align != "none":
-        raise ValueError(f"align must be 'none', 'se3' or 'sim3', got {align!r}")
     return float(np.sqrt(((p_gt - p_est) ** 2).sum(1).mean()))
 
 
