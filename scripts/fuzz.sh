@@ -6,8 +6,7 @@
 # TARGET: weights config mcap cdr mat image (rust/dap-runtime/fuzz/fuzz_targets; the same
 # entry points as dap_runtime::input::fuzz_entry, which CI replays over the saved corpus).
 # Installs cargo-fuzz from crates.io if it is missing. Runs on the stable toolchain with
-# `-s none` (no sanitizer: libFuzzer's coverage and limits only; RUSTC_BOOTSTRAP=1 lets the
-# stable compiler accept cargo-fuzz's flags). Limits per input: -rss_limit_mb=1024 (also the
+# `-s none` (no sanitizer, so no nightly: libFuzzer's coverage and limits only). Limits per input: -rss_limit_mb=1024 (also the
 # largest single allocation), -timeout=10 s. Seeds come from tests/fixtures and the saved
 # corpus rust/dap-runtime/fuzz/corpus/TARGET; the run works in fuzz/corpus-work/TARGET (not
 # committed) and at the end merges what adds coverage back into fuzz/corpus/TARGET. Crashes
@@ -34,7 +33,6 @@ if ! cargo fuzz --version >/dev/null 2>&1; then
     echo "== installing cargo-fuzz (cargo install cargo-fuzz --locked)"
     cargo install cargo-fuzz --locked
 fi
-export RUSTC_BOOTSTRAP=1
 
 # seeds from the fixtures (copied into the work corpus; the saved corpus is read in place)
 seed() {
@@ -66,6 +64,15 @@ max_len() {
     esac
 }
 
+# largest input kept in the committed corpus (the work corpus keeps everything)
+save_max() {
+    case "$1" in
+        weights) echo 16385 ;;
+        mcap) echo 12289 ;;
+        *) echo 8193 ;;
+    esac
+}
+
 cd "$FUZZ"
 run_one() {
     local t="$1"
@@ -75,15 +82,24 @@ run_one() {
     echo "== fuzzing $t for $seconds s"
     nice -n 15 cargo fuzz run -s none --release "$t" "$work" "$saved" -- \
         -max_total_time="$seconds" -rss_limit_mb=1024 -malloc_limit_mb=1024 -timeout=10 \
-        -max_len="$(max_len "$t")" -print_final_stats=1 -jobs="$jobs" -workers="$jobs" \
+        -max_len="$(max_len "$t")" -print_final_stats=1 $( ((jobs > 1)) && echo "-jobs=$jobs -workers=$jobs" ) \
         -artifact_prefix="$FUZZ/artifacts/$t/" 2>&1 | tee "$FUZZ/artifacts/$t/last-run.log" | grep -E '^(#[0-9]+.*(INITED|DONE|pulse)|stat::|==|SUMMARY|Done)' || true
     if compgen -G "$FUZZ/artifacts/$t/crash-*" >/dev/null || compgen -G "$FUZZ/artifacts/$t/oom-*" >/dev/null \
         || compgen -G "$FUZZ/artifacts/$t/timeout-*" >/dev/null; then
         echo "!! $t: crash/oom/timeout inputs in fuzz/artifacts/$t" >&2
         return 1
     fi
-    # keep what adds coverage (libFuzzer merge) in the saved corpus
-    nice -n 15 cargo fuzz run -s none --release "$t" -- -merge=1 -max_len="$(max_len "$t")" "$saved" "$work" >/dev/null 2>&1 || true
+    # the saved (committed) corpus: a libFuzzer merge of the saved and the work corpus,
+    # restricted to inputs under save_max bytes (and the hand-made seed-* files) so that the
+    # repository stays small
+    local pool="$FUZZ/corpus-work/.pool-$t" fresh="$FUZZ/corpus-work/.fresh-$t"
+    rm -rf "$pool" "$fresh"
+    mkdir -p "$pool" "$fresh"
+    find "$saved" "$work" -maxdepth 1 -type f \( -size -"$(save_max "$t")"c -o -name 'seed-*' \) \
+        -exec cp -n -t "$pool" {} + 2>/dev/null || true
+    nice -n 15 "$FUZZ/target/x86_64-unknown-linux-gnu/release/$t" -merge=1 -max_len="$(max_len "$t")" \
+        "$fresh" "$pool" >/dev/null 2>&1 && { rm -rf "$saved"; mv "$fresh" "$saved"; }
+    rm -rf "$pool" "$fresh"
     echo "== $t: saved corpus $(find "$saved" -type f | wc -l) files, $(du -sh "$saved" | cut -f1)"
 }
 

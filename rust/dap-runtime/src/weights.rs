@@ -389,14 +389,11 @@ impl Weights {
         Tensor::new(data, &info.shape).unwrap_or_else(|_| Tensor::zeros(&info.shape))
     }
 
-    /// The F32 tensor `name`, which must have exactly `shape` and finite values.
+    /// The F32 tensor `name`, which must have exactly `shape`. Values are not checked here
+    /// (golden fixtures hold -inf masks); a model's weights are, by [`WeightsReport::get`].
     pub fn get(&self, name: &str, shape: &[usize]) -> Result<Tensor, WeightError> {
         let info = self.check(name, shape).map_err(|p| self.problem(p))?;
-        let t = self.decode_f32(info);
-        match bad_values(name, t.data()) {
-            Some(p) => Err(self.problem(p)),
-            None => Ok(t),
-        }
+        Ok(self.decode_f32(info))
     }
 
     /// The F32 tensor `name` with whatever shape it has (fixtures, inspection).

@@ -25,6 +25,7 @@ pub const CHUNK_LIMIT: usize = 128 << 20;
 const RECORD_PREFIX: usize = 9;
 
 /// One record: opcode, body, and the body's offset (in the file or in the chunk).
+#[derive(Debug)]
 pub(crate) struct RawRecord<'b> {
     pub opcode: u8,
     pub body: &'b [u8],
