@@ -4,7 +4,7 @@ One item is a window of S = seq_len frames starting at frame f: the S images, N 
 frame pairs of ground truth and GNSS, and for every pair the J = offset_max - offset_min + 1
 candidate IMU windows that Deep Temporal Alignment chooses from.
 
-Delay model (DESIGN.md section 2): the IMU really measured samples 0..L-1; under a delay
+Delay model (docs/DESIGN.md section 2): the IMU really measured samples 0..L-1; under a delay
 of d samples they carry stamps d..L-1+d. Candidate j of pair k covers stamps
 10(f+k)+j .. 10(f+k)+10+j, i.e. true samples 10(f+k)+j-d .. 10(f+k)+10+j-d. It is valid when
 all of those lie in 0..L-1; otherwise the sample index is clamped to that range (the nearest
@@ -30,6 +30,7 @@ from torch.utils.data import Dataset
 
 from dap import geometry
 from dap.data.kitti import KittiSequence, gnss_enu, load_image, load_sequence
+from dap.timing import IMU_PER_FRAME, index_of_shift, shift_of_index
 
 FrameRange = tuple[int, int | None]
 EDGE_POLICIES = ("mask",)
@@ -48,7 +49,7 @@ def window_starts(
 
 
 def eval_window_starts(num_frames: int, seq_len: int = 11) -> np.ndarray:
-    """Evaluation protocol (DESIGN.md section 7): stride 1 over the whole sequence.
+    """Evaluation protocol (docs/DESIGN.md section 7): stride 1 over the whole sequence.
 
     The first window contributes its N poses, every later one its last pose, so these
     starts cover every frame pair of the sequence exactly once.
@@ -82,6 +83,7 @@ class _Segment:
     rel_euler: np.ndarray  # (F-1, 3) float32
     rel_trans: np.ndarray  # (F-1, 3) float32
     rel_rot: np.ndarray  # (F-1, 3, 3) float32
+    pair_dt: np.ndarray  # (F-1,) float32 frame intervals (s) from times.txt
 
 
 def _gnss_pairs(seq: KittiSequence) -> tuple[np.ndarray, np.ndarray]:
@@ -126,6 +128,11 @@ class WindowDataset(Dataset):
     """Windows of `seq_len` frames with candidate IMU windows, per docs/CONVENTIONS.md.
 
     sequences: loaded KittiSequence objects, or pass root + names to load them here.
+    imu_lag: the IMU's own lag behind the images in samples (per sequence name, or one
+        value), e.g. ~6 for the deep-VIO KITTI IMU files (measured against the ground truth
+        with dap.data.import_kitti.gyro_pose_lag). The true shift of an item is then
+        d + imu_lag: `shift_index` points there (clamped to the candidates), and random
+        delays are drawn so that d + imu_lag covers the candidate range uniformly.
     delay: fixed injected IMU delay d (samples; default 0). random_delay: draw d uniformly
         from [offset_min, offset_max] per item, deterministically from (seed, epoch, index);
         call set_epoch() each epoch for fresh draws.
@@ -143,7 +150,7 @@ class WindowDataset(Dataset):
         root: Path | str | None = None,
         names: Sequence[str] | None = None,
         seq_len: int = 11,
-        imu_per_frame: int = 10,
+        imu_per_frame: int = IMU_PER_FRAME,
         offset_min: int = -25,
         offset_max: int = 25,
         height: int = 64,
@@ -151,6 +158,7 @@ class WindowDataset(Dataset):
         stride: int = 1,
         delay: int | None = None,
         random_delay: bool = False,
+        imu_lag: int | Mapping[str, int] = 0,
         seed: int = 0,
         edge: str = "mask",
         cache_images: bool = True,
@@ -176,6 +184,7 @@ class WindowDataset(Dataset):
         self.width = width
         self.stride = stride
         self.random_delay = random_delay
+        self.imu_lag = imu_lag
         self.seed = seed
         self.epoch = 0
         self.edge = edge
@@ -218,7 +227,7 @@ class WindowDataset(Dataset):
     @property
     def shifts(self) -> np.ndarray:
         """Candidate shifts j; candidate index i stands for j = offset_min + i."""
-        return np.arange(self.offset_min, self.offset_max + 1, dtype=np.int64)
+        return shift_of_index(np.arange(self.offset_max - self.offset_min + 1, dtype=np.int64), self.offset_min)
 
     def _segment(self, seq: KittiSequence, frame_range: FrameRange | None) -> _Segment:
         if seq.imu is None:
@@ -250,6 +259,7 @@ class WindowDataset(Dataset):
             rel_euler=geometry.matrix_to_euler(rel[:, :3, :3]).astype(np.float32),
             rel_trans=rel[:, :3, 3].astype(np.float32),
             rel_rot=rel[:, :3, :3].astype(np.float32),
+            pair_dt=np.diff(seq.times).astype(np.float32),
         )
 
     def set_epoch(self, epoch: int) -> None:
@@ -280,7 +290,15 @@ class WindowDataset(Dataset):
         if not self.random_delay:
             return self.fixed_delay
         rng = np.random.default_rng([self.seed, self.epoch, index])
-        return int(rng.integers(self.offset_min, self.offset_max + 1))
+        lag = self.lag_of(self.segments[self.locate(index)[0]].seq.name) if isinstance(self.imu_lag, Mapping) \
+            else int(self.imu_lag)
+        return int(rng.integers(self.offset_min, self.offset_max + 1)) - lag
+
+    def lag_of(self, name: str) -> int:
+        """The IMU's own lag (samples) of sequence `name` (0 unless given)."""
+        if isinstance(self.imu_lag, Mapping):
+            return int(self.imu_lag.get(name, 0))
+        return int(self.imu_lag)
 
     def candidate_imu(self, segment: int, frame: int, delay: int) -> tuple[np.ndarray, np.ndarray]:
         """(N, J, R+1, 6) float32 candidate windows and (N, J) validity under `delay`."""
@@ -291,6 +309,13 @@ class WindowDataset(Dataset):
         valid = (true[..., 0] >= 0) & (true[..., -1] <= last)
         imu = seg.imu[np.clip(true, 0, last)]
         return imu.astype(np.float32), valid
+
+    def pair_candidates(self, segment: int, delay: int) -> tuple[np.ndarray, np.ndarray]:
+        """(P, J, R+1, 6) float32 candidate windows and (P, J) validity of every pair of a
+        segment (frames start..stop-1) under `delay`: pair p's candidates are the same in
+        every window that holds it, so a sequence needs them once (fast evaluation)."""
+        seg = self.segments[segment]
+        return pair_candidate_imu(seg.imu, seg.stop - 1 - seg.start, self.shifts, self.imu_per_frame, delay)
 
     def __getitem__(self, index: int) -> dict:
         s, f = self.locate(index)
@@ -312,11 +337,50 @@ class WindowDataset(Dataset):
             "rel_euler": torch.from_numpy(seg.rel_euler[pairs].copy()),
             "rel_trans": torch.from_numpy(seg.rel_trans[pairs].copy()),
             "rel_rot": torch.from_numpy(seg.rel_rot[pairs].copy()),
-            "shift_index": torch.full((self.seq_len - 1,), d - self.offset_min, dtype=torch.int64),
+            "pair_dt": torch.from_numpy(seg.pair_dt[pairs].copy()),
+            "shift_index": torch.full(
+                (self.seq_len - 1,),
+                index_of_shift(int(np.clip(d + self.lag_of(seg.seq.name), self.offset_min, self.offset_max)),
+                               self.offset_min),
+                dtype=torch.int64,
+            ),
             "delay": torch.tensor(d, dtype=torch.int64),
             "frame_index": torch.tensor(f, dtype=torch.int64),
             "sequence": seg.seq.name,
         }
+
+
+def pair_candidate_imu(
+    imu: np.ndarray, pairs: int, shifts: np.ndarray, imu_per_frame: int, delay: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """(P, J, R+1, 6) float32 candidate windows of P consecutive pairs and (P, J) validity.
+
+    imu: the true samples (pairs * R + 1, 6) of the frames; candidate j of pair p covers
+    the stamps R p + j .. R p + R + j, i.e. true samples R p + j - d .. (module doc)."""
+    stamps = np.arange(pairs)[:, None, None] * imu_per_frame + shifts[None, :, None]
+    true = stamps + np.arange(imu_per_frame + 1)[None, None, :] - delay
+    last = imu.shape[0] - 1
+    valid = (true[..., 0] >= 0) & (true[..., -1] <= last)
+    return imu[np.clip(true, 0, last)].astype(np.float32), valid
+
+
+def imu_channel_statistics(
+    sequences: Sequence[KittiSequence], frame_range: Mapping[str, FrameRange] | None = None,
+    imu_per_frame: int = IMU_PER_FRAME,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-channel mean and std (6,) float32 of the IMU samples of the given frame ranges
+    (the training split: validation frames never shape the input normalisation)."""
+    parts = []
+    for seq in sequences:
+        if seq.imu is None:
+            continue
+        start, stop = (0, None) if frame_range is None else frame_range[seq.name]
+        stop = seq.num_frames if stop is None else stop
+        parts.append(seq.imu[start * imu_per_frame:(stop - 1) * imu_per_frame + 1])
+    if not parts:
+        raise ValueError("no IMU samples to compute the normalisation statistics from")
+    samples = np.concatenate(parts).astype(np.float64)
+    return samples.mean(0).astype(np.float32), samples.std(0).astype(np.float32)
 
 
 def _resolve_sequences(

@@ -1,4 +1,4 @@
-"""Inertial encoder: 1-D CNN over one IMU window of R + 1 = 11 samples (DESIGN.md 3).
+"""Inertial encoder: 1-D CNN over one IMU window of R + 1 = 11 samples (docs/DESIGN.md section 3).
 
 Input (..., L, 6) with L = imu_per_frame + 1 samples of (ax ay az wx wy wz), any number
 of leading dims: DAP-Pose encodes all candidate windows of all pairs at once,
@@ -17,21 +17,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from .visual import BN_EPS, LEAKY_SLOPE
-
-
-class Conv1dBlock(nn.Module):
-    """Conv1d(k3, p1, with bias, as in VIFT/Visual-Selective-VIO) -> BN1d -> LeakyReLU -> Dropout."""
-
-    def __init__(self, c_in: int, c_out: int, dropout: float) -> None:
-        super().__init__()
-        self.conv = nn.Conv1d(c_in, c_out, kernel_size=3, padding=1)
-        self.bn = nn.BatchNorm1d(c_out, eps=BN_EPS)
-        self.act = nn.LeakyReLU(LEAKY_SLOPE)
-        self.drop = nn.Dropout(dropout)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.drop(self.act(self.bn(self.conv(x))))
+from .layers import ConvNormAct
 
 
 class InertialEncoder(nn.Module):
@@ -45,15 +31,32 @@ class InertialEncoder(nn.Module):
         c_in = 6
         self.num_blocks = len(icfg["channels"])
         for i, c_out in enumerate(icfg["channels"], start=1):
-            self.add_module(f"block{i}", Conv1dBlock(c_in, int(c_out), float(icfg["dropout"])))
+            # Conv1d(k3, p1) keeps its bias, as in VIFT / Visual-Selective-VIO.
+            self.add_module(f"block{i}", ConvNormAct(c_in, int(c_out), 3, 1, float(icfg["dropout"]), dims=1, bias=True))
             c_in = int(c_out)
         self.flat_dim = c_in * self.window
         self.fc = nn.Linear(self.flat_dim, self.feature_dim)
+        # Per-channel standardisation with training-set statistics (set by dap.train,
+        # exported as inertial.imu_mean / inertial.imu_std): the gyro is ~100x smaller than
+        # gravity, and without it the first conv hardly sees the rotation.
+        self.normalize = bool(icfg.get("normalize", False))
+        if self.normalize:
+            self.register_buffer("imu_mean", torch.zeros(6))
+            self.register_buffer("imu_std", torch.ones(6))
+
+    def set_statistics(self, mean: torch.Tensor, std: torch.Tensor) -> None:
+        """Store the training set's per-channel mean / std (std floored at 1e-6)."""
+        if not self.normalize:
+            raise RuntimeError("this inertial encoder was built without inertial.normalize")
+        self.imu_mean.copy_(torch.as_tensor(mean, dtype=torch.float32))
+        self.imu_std.copy_(torch.as_tensor(std, dtype=torch.float32).clamp(min=1e-6))
 
     def forward(self, imu: torch.Tensor) -> torch.Tensor:
         if imu.shape[-2:] != (self.window, 6):
             raise ValueError(f"inertial encoder expects (..., {self.window}, 6), got {tuple(imu.shape)}")
         lead = imu.shape[:-2]
+        if self.normalize:
+            imu = (imu - self.imu_mean) / self.imu_std
         x = imu.reshape(-1, self.window, 6).transpose(1, 2)  # (B*, 6, L): channels first for Conv1d
         for i in range(1, self.num_blocks + 1):
             x = getattr(self, f"block{i}")(x)
