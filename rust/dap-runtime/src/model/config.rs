@@ -387,8 +387,10 @@ impl ModelConfig {
         over("dta.layers", self.dta.layers, MAX_LAYERS)?;
         over("decoder.kernel_size", self.decoder.kernel_size, 31)?;
         let (mut h, mut w) = (self.image_height, self.image_width);
-        for (i, (&(k, st), &c)) in VISUAL_KERNELS.iter().zip(&self.visual.channels).enumerate() {
-            (h, w) = (conv_out_size(h, k, st), conv_out_size(w, k, st));
+        for (i, (layer, &c)) in crate::model::visual::LAYERS.iter().zip(&self.visual.channels).enumerate() {
+            // a size the convs cannot take is the visual module's error (check_config)
+            let Ok(hw) = layer.geom().output_hw(h, w) else { break };
+            (h, w) = hw;
             if c * h * w > MAX_ACTIVATION {
                 return Err(err(format!(
                     "visual.channels[{i}]={c} at {h}x{w} makes a {}-value activation per frame pair, over this \
