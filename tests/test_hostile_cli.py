@@ -55,7 +55,10 @@ def binary() -> Path:
 def setup(tmp_path_factory) -> dict[str, Path]:
     tmp = tmp_path_factory.mktemp("hostile")
     weights = tmp / "model.safetensors"
-    save_weights(random_model(load_config("tiny"), 2), weights, "random-seed-2")
+    cfg = load_config("tiny")
+    # the runtime does not read the exported IMU statistics yet (inertial.normalize)
+    cfg["inertial"]["normalize"] = False
+    save_weights(random_model(cfg, 2), weights, "random-seed-2")
     root = make_kitti_sequence(tmp, "00", frames=FRAMES, seed=3, height=64, width=128)
     mcap_path = tmp / "seq.mcap"
     convert_sequence(root, "00", mcap_path)
