@@ -98,6 +98,11 @@ pub struct RunArgs {
     /// Worker threads (rayon pool; default: all cores).
     #[arg(long, value_name = "N")]
     pub threads: Option<usize>,
+    /// Precision of the convolutions and the large Linear layers: fp32 (default) or bf16
+    /// (bf16 weights and activations, fp32 accumulation; needs a CPU with AVX512-BF16,
+    /// uses AMX where present; refused with an error elsewhere). docs/RUNTIME.md, "bf16".
+    #[arg(long, default_value = "fp32", value_name = "fp32|bf16")]
+    pub precision: String,
     #[arg(long, value_enum, default_value_t = OffsetModeArg::Argmax)]
     pub offset_mode: OffsetModeArg,
     /// Frames in the running offset median.
@@ -245,7 +250,8 @@ fn run_inner(args: &RunArgs) -> Result<ExitCode, String> {
     if args.offset_window == 0 {
         return Err("--offset-window must be at least 1".into());
     }
-    let model = DapPose::load(&args.weights).map_err(|e| format!("{}: {e}", args.weights.display()))?;
+    let precision = dap_runtime::ops::gemm::Precision::parse(&args.precision).map_err(|e| format!("--precision: {e}"))?;
+    let model = dap_runtime::ops::gemm::with_precision(precision, || DapPose::load(&args.weights)).map_err(|e| format!("{}: {e}", args.weights.display()))?;
     let (source, total_frames, has_gnss_input) = open_source(args)?;
     let cfg = &model.config;
     if model.has_gnss() && !has_gnss_input && !args.allow_no_gnss {

@@ -2,7 +2,7 @@
 //!
 //! ```python
 //! import dap_runtime
-//! model = dap_runtime.Model("exported/model.safetensors")
+//! model = dap_runtime.Model("exported/model.safetensors")   # precision="bf16": bf16 kernels
 //! model.config                      # the config JSON from the weights' metadata
 //! out = model.forward(images, imu, gnss, imu_valid)
 //! out["decoder.pose"]               # (B, N, 6); every golden name of docs/EXPORT.md
@@ -68,11 +68,15 @@ struct Model {
 
 #[pymethods]
 impl Model {
-    /// Model(path): load and check a DAP-Pose weights file.
+    /// Model(path, precision="fp32"): load and check a DAP-Pose weights file. precision
+    /// "bf16" packs the convolutions and large Linear layers for the bf16 kernels (needs
+    /// AVX512-BF16; ValueError on other CPUs).
     #[new]
-    fn new(py: Python<'_>, path: PathBuf) -> PyResult<Self> {
+    #[pyo3(signature = (path, precision = "fp32"))]
+    fn new(py: Python<'_>, path: PathBuf, precision: &str) -> PyResult<Self> {
+        let prec = dap_runtime::ops::gemm::Precision::parse(precision).map_err(value_error)?;
         let p = path.clone();
-        let model = py.detach(move || DapPose::load(&p)).map_err(value_error)?;
+        let model = py.detach(move || dap_runtime::ops::gemm::with_precision(prec, || DapPose::load(&p))).map_err(value_error)?;
         Ok(Self { model, path })
     }
 

@@ -8,12 +8,15 @@
 //!
 //! INPUTS holds `images` (1, S, 3, H, W), `imu` (1, N, J, L, 6), `gnss` (1, N, 4) (VIG) and
 //! `imu_valid` (1, N, J) U8/BOOL. The rayon pool has RAYON_NUM_THREADS threads (or
-//! `--threads T`). Protocol: one command per stdin line, one JSON object per stdout line:
+//! `--threads T`); `--precision bf16` loads the model for the bf16 kernels (refused with
+//! an error on a CPU without AVX512-BF16). Protocol: one command per stdin line, one JSON object per stdout line:
 //!
-//! - `info`: load time, config name, thread count, tasks, RSS, whether the AVX-512 kernel runs
+//! - `info`: load time, config name, thread count, tasks, RSS, whether the AVX-512 kernel
+//!   runs, the precision and bf16 kernel, the CPU model and flags
 //! - `run TASK REPS`: wall seconds of each of REPS runs of TASK (see `TASKS`), and the CPU
 //!   seconds all threads of the process used during each
-//! - `sgemm N REPS`: best GFLOP/s of an N x N x N product, own kernel and the gemm crate
+//! - `sgemm N REPS`: best GFLOP/s of an N x N x N product: own fp32 kernel, own bf16 kernel
+//!   (bf16 operands, fp32 accumulation; when the CPU has one) and the gemm crate
 //! - `pose`: the window forward's pose (parity check against the other runtimes)
 //! - `rss`: VmHWM / VmRSS in KiB
 //! - `quit`
@@ -26,7 +29,7 @@ use std::io::{BufRead, Write};
 use std::time::Instant;
 
 use dap_runtime::model::DapPose;
-use dap_runtime::ops::sgemm;
+use dap_runtime::ops::gemm::{self as sgemm, bf16, Precision};
 use dap_runtime::{Tensor, Weights};
 use serde_json::json;
 
@@ -246,10 +249,27 @@ fn sgemm_peak(n: usize, reps: usize) -> serde_json::Value {
             )
         })
     });
+    let own_bf16 = (sgemm::enabled() && bf16::kernel().is_some()).then(|| {
+        let pa = bf16::PackedLhsBf16::new(&a, n, n);
+        time(&mut || unsafe {
+            sgemm::gemm(
+                n,
+                n,
+                n,
+                sgemm::Lhs::PackedBf16(&pa),
+                sgemm::Rhs::RowMajor { data: &b, ldb: n },
+                sgemm::Out::matrix(c.as_mut_ptr(), n),
+                &sgemm::Epilogue::default(),
+                true,
+            )
+        })
+    });
     json!({
         "n": n,
         "gemm_crate_gflops": flops / crate_s / 1e9,
         "own_avx512_gflops": own.map(|s| flops / s / 1e9),
+        "own_bf16_gflops": own_bf16.map(|s| flops / s / 1e9),
+        "bf16_kernel": bf16::kernel().map(|k| k.name()),
     })
 }
 
@@ -260,11 +280,16 @@ fn main() {
         rayon::ThreadPoolBuilder::new().num_threads(t).build_global().unwrap_or_else(|e| die(e));
         args.drain(i..i + 2);
     }
+    let mut precision = Precision::Fp32;
+    if let Some(i) = args.iter().position(|a| a == "--precision") {
+        precision = Precision::parse(args.get(i + 1).map_or("", |s| s.as_str())).unwrap_or_else(|e| die(e));
+        args.drain(i..i + 2);
+    }
     let [model_path, inputs_path] = args.as_slice() else {
-        die("usage: bench MODEL.safetensors INPUTS.safetensors [--threads T]");
+        die("usage: bench MODEL.safetensors INPUTS.safetensors [--threads T] [--precision fp32|bf16]");
     };
     let t0 = Instant::now();
-    let model = DapPose::load(model_path).unwrap_or_else(|e| die(e));
+    let model = sgemm::with_precision(precision, || DapPose::load(model_path)).unwrap_or_else(|e| die(e));
     let load_s = t0.elapsed().as_secs_f64();
     let rss_after_load = rss();
     let w = Weights::open_any(inputs_path).unwrap_or_else(|e| die(e));
@@ -297,6 +322,9 @@ fn main() {
                 "load_s": load_s,
                 "threads": rayon::current_num_threads(),
                 "avx512_kernel": sgemm::enabled(),
+                "precision": precision.name(),
+                "bf16_kernel": bf16::kernel().map(|k| k.name()),
+                "cpu": bf16::cpu_summary(),
                 "tasks": TASKS,
                 "rss_after_load": rss_after_load,
             }),

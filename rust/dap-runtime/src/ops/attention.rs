@@ -11,9 +11,9 @@ use rayon::prelude::*;
 
 use crate::error::{Error, Result};
 use crate::ops::activation::softmax_in_place;
-use crate::ops::linear::{linear_fast, linear_rows, Linear};
+use crate::ops::gemm::{self, LazyPacked};
+use crate::ops::linear::Linear;
 use crate::ops::matmul::{matmul_into, RhsLayout};
-use crate::ops::sgemm::{self, LazyPacked};
 use crate::tensor::Tensor;
 use crate::weights::Scope;
 
@@ -46,7 +46,7 @@ impl AttnMask<'_> {
 }
 
 /// From this many score entries per head (and at least [`GEMM_MIN_QUERIES`] queries) scores
-/// and the weighted sum use gemm. Measured (`attention_path_timing`, E 128-512): the loop
+/// and the weighted sum use gemm. Measured (an A/B of both paths, E 128-512, in the former `attention_path_timing` test; `benches/ops.rs` times the layer at these shapes): the loop
 /// wins at 10x10 and for single queries (DTA's 1 x 51), gemm from 16x16 on (2x at 51x51).
 const GEMM_MIN_SCORES: usize = 16 * 16;
 const GEMM_MIN_QUERIES: usize = 8;
@@ -97,7 +97,7 @@ impl MultiheadAttention {
             }
         }
         if out_proj.in_features() != embed || out_proj.out_features() != embed {
-            return Err(Error::shape("MultiheadAttention::new", format!("out_proj {:?}, expected [{embed}, {embed}]", out_proj.weight().shape())));
+            return Err(Error::shape("MultiheadAttention::new", format!("out_proj {}x{}, expected [{embed}, {embed}]", out_proj.out_features(), out_proj.in_features())));
         }
         Ok(Self { embed, heads, in_proj_weight, in_proj_bias, out_proj, packed: Default::default() })
     }
@@ -124,19 +124,15 @@ impl MultiheadAttention {
         let w = &self.in_proj_weight.data()[r0 * e..r1 * e];
         let b = self.in_proj_bias.as_ref().map(|b| &b[r0..r1]);
         let mut y = vec![0.0f32; rows * (r1 - r0)];
-        if sgemm::enabled() && x.numel() == rows * e {
-            let slot = match (r0 / e.max(1), r1 / e.max(1)) {
-                (0, 3) => Some(0),
-                (0, 1) => Some(1),
-                (1, 3) => Some(2),
-                (1, 2) => Some(3),
-                (2, 3) => Some(4),
-                _ => None,
-            };
-            linear_fast(x.data(), w, b, crate::ops::Activation::Identity, rows, e, r1 - r0, &mut y, slot.map(|i| &self.packed[i]));
-        } else {
-            linear_rows(x.data(), w, b, rows, e, r1 - r0, &mut y)?;
-        }
+        let slot = match (r0 / e.max(1), r1 / e.max(1)) {
+            (0, 3) => Some(0),
+            (0, 1) => Some(1),
+            (1, 3) => Some(2),
+            (1, 2) => Some(3),
+            (2, 3) => Some(4),
+            _ => None,
+        };
+        gemm::linear_into(x.data(), w, b, crate::ops::Activation::Identity, rows, e, r1 - r0, &mut y, slot.map(|i| &self.packed[i]))?;
         Ok(y)
     }
 
@@ -211,12 +207,7 @@ impl MultiheadAttention {
             self.attend_loop(lq, lk, q, k, v, mask, key_padding, scale, &mut ctx);
         }
         let mut y = vec![0.0f32; b * lq * e];
-        if sgemm::enabled() {
-            let op = &self.out_proj;
-            linear_fast(&ctx, op.weight().data(), op.bias(), crate::ops::Activation::Identity, b * lq, e, e, &mut y, Some(&op.packed));
-        } else {
-            linear_rows(&ctx, self.out_proj.weight().data(), self.out_proj.bias(), b * lq, e, e, &mut y)?;
-        }
+        self.out_proj.forward_rows(&ctx, b * lq, crate::ops::Activation::Identity, &mut y)?;
         Tensor::new(y, &[b, lq, e])
     }
 
@@ -394,45 +385,5 @@ mod tests {
         let bad = Tensor::zeros(&[2, 2]);
         assert!(m.self_attention(&Tensor::zeros(&[1, 3, 8]), AttnMask::Additive(&bad), None).is_err());
         assert!(MultiheadAttention::new(pseudo(&[24, 8], 1), None, Linear::new(pseudo(&[8, 8], 1), None).unwrap(), 3).is_err());
-    }
-
-    /// Timing of both paths, used to pick GEMM_MIN_SCORES:
-    /// `cargo test -p dap-runtime --release attention_path_timing -- --ignored --nocapture`.
-    #[test]
-    #[ignore]
-    fn attention_path_timing() {
-        for &(e, h, lq, lk) in &[
-            (128usize, 4usize, 10usize, 10usize),
-            (512, 8, 10, 10),
-            (128, 4, 1, 51),
-            (512, 8, 1, 51),
-            (128, 4, 16, 16),
-            (128, 4, 32, 32),
-            (128, 4, 51, 51),
-            (256, 8, 64, 64),
-            (512, 8, 256, 256),
-        ] {
-            let m = mha(e, h);
-            let xq = pseudo(&[1, lq, e], 7);
-            let xk = pseudo(&[1, lk, e], 8);
-            let qp = m.project(&xq, 0, e).unwrap();
-            let kv = m.project(&xk, e, 3 * e).unwrap();
-            let (q, k, v) = ((&qp[..], e, 0), (&kv[..], 2 * e, 0), (&kv[..], 2 * e, e));
-            let scale = 1.0 / ((e / h) as f32).sqrt();
-            let mut ctx = vec![0.0f32; lq * e];
-            let reps = 200;
-            let t = std::time::Instant::now();
-            for _ in 0..reps {
-                ctx.fill(0.0);
-                m.attend_loop(lq, lk, q, k, v, AttnMask::None, None, scale, &mut ctx);
-            }
-            let t_loop = t.elapsed().as_secs_f64() / reps as f64;
-            let t = std::time::Instant::now();
-            for _ in 0..reps {
-                m.attend_gemm(1, lq, lk, q, k, v, AttnMask::None, None, scale, &mut ctx).unwrap();
-            }
-            let t_gemm = t.elapsed().as_secs_f64() / reps as f64;
-            println!("E={e} H={h} Lq={lq} Lk={lk}: loop {:.1} us, gemm {:.1} us", t_loop * 1e6, t_gemm * 1e6);
-        }
     }
 }

@@ -14,7 +14,7 @@ use crate::error::{Error, Result};
 use crate::ops::activation::Activation;
 use crate::ops::matmul::matmul_strided;
 use crate::ops::norm::BatchNorm;
-use crate::ops::sgemm::{self, Epilogue, Lhs, Out, PackedLhs, Rhs, NR};
+use crate::ops::gemm::{self, bf16::PackedLhsBf16, Epilogue, Lhs, Out, PackedLhs, Precision, Rhs, NR};
 use crate::tensor::Tensor;
 use crate::weights::Scope;
 
@@ -159,19 +159,12 @@ const COL_BLOCK_FLOATS: usize = 1 << 20;
 const MIN_BLOCK_COLS: usize = 2048;
 /// Row blocking (and image-parallel tasks) only pays off for a short reduction: with
 /// `k = cin*kh*kw` above this, one rayon-parallel gemm per image is faster. Measured with
-/// `conv_timing` (paper sizes, 2 cores): k = 294 (conv1) 26 ms blocked vs 44 ms whole;
+/// the former `conv_timing` test (paper sizes, 2 cores; `benches/ops.rs` times these layers now): k = 294 (conv1) 26 ms blocked vs 44 ms whole;
 /// k = 1600 (conv2) 79 ms blocked vs 59 ms whole; k >= 2304 equal.
 const BLOCK_MAX_K: usize = 1024;
 
-#[cfg(test)]
-static SINGLE_BLOCK: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
-
 /// Output rows per block for a (k, ho*wo) column matrix and a batch of `b` images.
 fn rows_per_block(k: usize, ho: usize, wo: usize, b: usize) -> usize {
-    #[cfg(test)]
-    if SINGLE_BLOCK.load(std::sync::atomic::Ordering::Relaxed) {
-        return ho.max(1);
-    }
     let threads = rayon::current_num_threads().max(1);
     let plane = ho * wo;
     let max_cols = (COL_BLOCK_FLOATS / k.max(1)).max(MIN_BLOCK_COLS);
@@ -180,25 +173,44 @@ fn rows_per_block(k: usize, ho: usize, wo: usize, b: usize) -> usize {
     (target / wo.max(1)).clamp(1, ho.max(1))
 }
 
+/// How a conv holds its weight: as loaded (portable backend), or only packed for the
+/// AVX-512 kernels (the unpacked copy is dropped at load: the packed one is all a forward
+/// reads).
+#[derive(Clone, Debug)]
+enum ConvWeight {
+    /// (cout, cin, kh, kw), torch layout; read by gemm as a (cout, cin*kh*kw) matrix.
+    Dense(Tensor),
+    /// fp32, packed at construction (a BatchNorm folded in place).
+    Packed(PackedLhs),
+    /// bf16, rounded once at construction; a folded BatchNorm's per-channel scale stays
+    /// fp32 and is applied in the epilogue (`row_scale`).
+    Bf16 { packed: PackedLhsBf16, row_scale: Option<Vec<f32>> },
+}
+
 /// `nn.Conv2d` (groups 1, dilation 1, zero padding), optionally with a folded BatchNorm
 /// and a fused activation.
 #[derive(Clone, Debug)]
 pub struct Conv2d {
-    /// (cout, cin, kh, kw), torch layout; read by gemm as a (cout, cin*kh*kw) matrix.
-    weight: Tensor,
+    weight: ConvWeight,
+    /// (cout, cin, kh, kw)
+    shape: [usize; 4],
     bias: Option<Vec<f32>>,
     geom: ConvGeom,
     activation: Activation,
-    /// The weight packed for the AVX-512 kernel (`sgemm::enabled()`), at construction.
-    packed: Option<PackedLhs>,
 }
 
-fn pack_weight(weight: &Tensor) -> Option<PackedLhs> {
-    if !sgemm::enabled() {
-        return None;
+/// The weight as the backend and the load's precision want it.
+fn store_weight(weight: Tensor) -> ConvWeight {
+    if !gemm::enabled() {
+        return ConvWeight::Dense(weight);
     }
     let s = weight.shape();
-    Some(PackedLhs::new(weight.data(), s[0], s[1] * s[2] * s[3]))
+    let (m, k) = (s[0], s[1] * s[2] * s[3]);
+    match gemm::load_precision() {
+        // load_precision is Bf16 only inside with_precision, which checked the CPU.
+        Precision::Bf16 => ConvWeight::Bf16 { packed: PackedLhsBf16::new(weight.data(), m, k), row_scale: None },
+        Precision::Fp32 => ConvWeight::Packed(PackedLhs::new(weight.data(), m, k)),
+    }
 }
 
 /// A batch of `b` images (c, h, w) inside `data` for [`Conv2d::forward_into`]: image i
@@ -251,7 +263,7 @@ impl<'a> ConvInput<'a> {
     }
 }
 
-/// Fills packed B strips (`sgemm::RhsPacker` layout) with the im2col columns of a batch:
+/// Fills packed B strips (`gemm::RhsPacker` layout) with the im2col columns of a batch:
 /// column n = (image n / plane, output pixel n % plane), row r = (ci, ky, kx) of the kernel.
 #[allow(clippy::too_many_arguments)]
 fn im2col_pack(inp: &ConvInput, g: &ConvGeom, wo: usize, plane: usize, k0: usize, kc: usize, n0: usize, nc: usize, dst: &mut [f32]) {
@@ -275,9 +287,9 @@ fn im2col_pack(inp: &ConvInput, g: &ConvGeom, wo: usize, plane: usize, k0: usize
             let img = inp.image(bi);
             let ix_base = (ox0 * sw) as isize - pw as isize;
             let shift = inp.shift;
-            let seg = sgemm::Im2colSegment { img: img.as_ptr(), h, w, kh, kw, sh, sw, ph, oy, ix_base, shift, k0, kc, len };
+            let seg = gemm::Im2colSegment { img: img.as_ptr(), h, w, kh, kw, sh, sw, ph, oy, ix_base, shift, k0, kc, len };
             // SAFETY: img is the whole image, d holds kc rows of NR.
-            if unsafe { sgemm::im2col_segment(&seg, d[j..].as_mut_ptr()) } {
+            if unsafe { gemm::im2col_segment(&seg, d[j..].as_mut_ptr()) } {
                 j += len;
                 continue;
             }
@@ -290,7 +302,7 @@ fn im2col_pack(inp: &ConvInput, g: &ConvGeom, wo: usize, plane: usize, k0: usize
                 } else {
                     // Output column ox0 + t reads ix = (ox0 + t) * sw + kx - pw (zero outside [0, w)).
                     let row = &img[(ci * h + iy as usize) * w..][..w];
-                    sgemm::pack_run(seg, row, ix_base + kx as isize, sw, shift);
+                    gemm::pack_run(seg, row, ix_base + kx as isize, sw, shift);
                 }
                 kx += 1;
                 if kx == kw {
@@ -322,8 +334,8 @@ impl Conv2d {
         if kh == 0 || kw == 0 {
             return Err(Error::invalid("Conv2d::new", "empty kernel"));
         }
-        let packed = pack_weight(&weight);
-        Ok(Self { weight, bias, geom: ConvGeom { kernel: [kh, kw], stride, padding }, activation: Activation::Identity, packed })
+        let shape = [s[0], s[1], kh, kw];
+        Ok(Self { weight: store_weight(weight), shape, bias, geom: ConvGeom { kernel: [kh, kw], stride, padding }, activation: Activation::Identity })
     }
 
     /// Reads `weight` (cout, cin, k, k) and, when `bias`, `bias` (cout,) from `scope`.
@@ -335,10 +347,28 @@ impl Conv2d {
     }
 
     /// The conv followed by `bn` as one conv (eval mode): what the runtime does at load.
+    /// fp32: the same floats as folding the unpacked weight (`w * scale`, then packing).
     pub fn fold_batch_norm(self, bn: &BatchNorm) -> Result<Self> {
-        let (weight, bias) = bn.fold(&self.weight, self.bias.as_deref())?;
-        let packed = pack_weight(&weight);
-        Ok(Self { weight, bias: Some(bias), packed, ..self })
+        let cout = self.out_channels();
+        if bn.channels() != cout {
+            return Err(Error::shape("BatchNorm::fold", format!("{} channels for a conv of {cout} outputs", bn.channels())));
+        }
+        let bias: Vec<f32> = (0..cout).map(|i| self.bias.as_ref().map_or(0.0, |b| b[i]) * bn.scale()[i] + bn.shift()[i]).collect();
+        let weight = match self.weight {
+            ConvWeight::Dense(w) => ConvWeight::Dense(bn.fold(&w, None)?.0),
+            ConvWeight::Packed(mut p) => {
+                p.scale_rows(bn.scale());
+                ConvWeight::Packed(p)
+            }
+            ConvWeight::Bf16 { packed, row_scale } => {
+                let s = match row_scale {
+                    Some(s) => s.iter().zip(bn.scale()).map(|(a, b)| a * b).collect(),
+                    None => bn.scale().to_vec(),
+                };
+                ConvWeight::Bf16 { packed, row_scale: Some(s) }
+            }
+        };
+        Ok(Self { weight, bias: Some(bias), ..self })
     }
 
     /// Fuses `act` into the output pass.
@@ -347,16 +377,36 @@ impl Conv2d {
     }
 
     pub fn in_channels(&self) -> usize {
-        self.weight.shape()[1]
+        self.shape[1]
     }
     pub fn out_channels(&self) -> usize {
-        self.weight.shape()[0]
+        self.shape[0]
     }
     pub fn geom(&self) -> ConvGeom {
         self.geom
     }
-    pub fn weight(&self) -> &Tensor {
-        &self.weight
+    /// The unpacked weight (cout, cin, kh, kw): only on the portable backend (the AVX-512
+    /// backends keep the packed copy alone).
+    pub fn weight(&self) -> Option<&Tensor> {
+        match &self.weight {
+            ConvWeight::Dense(w) => Some(w),
+            _ => None,
+        }
+    }
+    /// The precision the weight was packed for.
+    pub fn precision(&self) -> Precision {
+        match self.weight {
+            ConvWeight::Bf16 { .. } => Precision::Bf16,
+            _ => Precision::Fp32,
+        }
+    }
+    /// Bytes of weight held (memory accounting).
+    pub fn weight_bytes(&self) -> usize {
+        match &self.weight {
+            ConvWeight::Dense(w) => w.numel() * 4,
+            ConvWeight::Packed(p) => p.bytes(),
+            ConvWeight::Bf16 { packed, .. } => packed.bytes(),
+        }
     }
     pub fn bias(&self) -> Option<&[f32]> {
         self.bias.as_deref()
@@ -378,11 +428,14 @@ impl Conv2d {
         let k = c * self.geom.kernel[0] * self.geom.kernel[1];
         let plane = ho * wo;
         let shape: Vec<usize> = if unbatched { vec![cout, ho, wo] } else { vec![b, cout, ho, wo] };
-        if let Some(packed) = &self.packed {
-            let mut out = Vec::new();
-            self.forward_packed(packed, &ConvInput::dense(x.data(), b, c, h, w), wo, plane, &mut out);
-            return Tensor::new(out, &shape);
-        }
+        let weight = match &self.weight {
+            ConvWeight::Dense(w) => w.data(),
+            _ => {
+                let mut out = Vec::new();
+                self.forward_packed(&ConvInput::dense(x.data(), b, c, h, w), wo, plane, &mut out);
+                return Tensor::new(out, &shape);
+            }
+        };
         let mut out = vec![0.0f32; b * cout * plane];
         let direct = self.geom.kernel == [1, 1] && self.geom.stride == [1, 1] && self.geom.padding == [0, 0];
         // Work is split into tasks = (image, block of output rows); each task im2cols its
@@ -395,7 +448,7 @@ impl Conv2d {
         let nblocks = ho.div_ceil(rb).max(1);
         let tasks = b * nblocks;
         let out_ptr = OutPtr(out.as_mut_ptr());
-        let (weight, geom, bias, act) = (self.weight.data(), &self.geom, self.bias.as_deref(), self.activation);
+        let (geom, bias, act) = (&self.geom, self.bias.as_deref(), self.activation);
         let run_task = |t: usize, parallel: bool| -> Result<()> {
             let (bi, blk) = (t / nblocks, t % nblocks);
             let (oy0, oy1) = (blk * rb, ((blk + 1) * rb).min(ho));
@@ -434,27 +487,32 @@ impl Conv2d {
             return Err(Error::shape("Conv2d", format!("input has {} channels, weight wants {}", inp.c, self.in_channels())));
         }
         let (ho, wo) = self.geom.output_hw(inp.h, inp.w)?;
-        match &self.packed {
-            Some(packed) => self.forward_packed(packed, inp, wo, ho * wo, out),
-            None => {
+        match &self.weight {
+            ConvWeight::Dense(_) => {
                 let y = self.forward(&inp.to_tensor()?)?;
                 out.clear();
                 out.extend_from_slice(y.data());
             }
+            _ => self.forward_packed(inp, wo, ho * wo, out),
         }
         Ok((ho, wo))
     }
 
     /// The AVX-512 path: one product over the columns of every image, im2col packed
     /// straight into the kernel's B layout, bias + activation in the kernel's epilogue.
-    fn forward_packed(&self, packed: &PackedLhs, inp: &ConvInput, wo: usize, plane: usize, out: &mut Vec<f32>) {
+    fn forward_packed(&self, inp: &ConvInput, wo: usize, plane: usize, out: &mut Vec<f32>) {
         let cout = self.out_channels();
-        let k = packed.depth();
+        let k = self.shape[1] * self.shape[2] * self.shape[3];
+        let (lhs, row_scale) = match &self.weight {
+            ConvWeight::Packed(p) => (Lhs::Packed(p), None),
+            ConvWeight::Bf16 { packed, row_scale } => (Lhs::PackedBf16(packed), row_scale.as_deref()),
+            ConvWeight::Dense(_) => unreachable!("forward_packed runs on packed weights"),
+        };
         let b = inp.b;
         let n = b * plane;
         let geom = self.geom;
         let packer = |k0: usize, kc: usize, n0: usize, nc: usize, dst: &mut [f32]| im2col_pack(inp, &geom, wo, plane, k0, kc, n0, nc, dst);
-        let epi = Epilogue { bias_rows: self.bias.as_deref(), activation: self.activation, ..Default::default() };
+        let epi = Epilogue { bias_rows: self.bias.as_deref(), scale_rows: row_scale, activation: self.activation, ..Default::default() };
         // Columns of all images go into one product when no NR strip crosses an image
         // (plane a multiple of NR, or one image); otherwise through a (cout, B*plane) buffer.
         let merged = b == 1 || plane.is_multiple_of(NR);
@@ -462,17 +520,17 @@ impl Conv2d {
         out.reserve(b * cout * plane);
         if merged {
             let dst = Out { ptr: out.as_mut_ptr(), ldc: plane, plane, batch_stride: cout * plane };
-            // SAFETY: enabled() (packed exists only then); the gemm writes every element of
+            // SAFETY: enabled() (packed weights exist only then; bf16 ones only with a bf16 kernel); the gemm writes every element of
             // the (b, cout, plane) output exactly once (no accumulate), so set_len follows.
             unsafe {
-                sgemm::gemm(cout, n, k, Lhs::Packed(packed), Rhs::Packer(&packer), dst, &epi, true);
+                gemm::gemm(cout, n, k, lhs, Rhs::Packer(&packer), dst, &epi, true);
                 out.set_len(b * cout * plane);
             }
         } else {
             let mut tmp: Vec<f32> = Vec::with_capacity(cout * n);
             // SAFETY: as above, for the (cout, n) matrix.
             unsafe {
-                sgemm::gemm(cout, n, k, Lhs::Packed(packed), Rhs::Packer(&packer), Out::matrix(tmp.as_mut_ptr(), n), &epi, true);
+                gemm::gemm(cout, n, k, lhs, Rhs::Packer(&packer), Out::matrix(tmp.as_mut_ptr(), n), &epi, true);
                 tmp.set_len(cout * n);
             }
             for bi in 0..b {
@@ -630,147 +688,5 @@ mod tests {
         let want = naive(&x.reshaped(&[2, 3, 1, 11]).unwrap(), &w.reshaped(&[5, 3, 1, 3]).unwrap(), None, [1, 1], [0, 1]);
         assert_eq!(got.shape(), &[2, 5, 11]);
         assert!(got.max_abs_diff(&want.reshape(&[2, 5, 11]).unwrap()).unwrap() < 1e-5);
-    }
-
-    /// `cargo test -p dap-runtime --release conv_timing -- --ignored --nocapture`: paper-size
-    /// FlowNetS layers, GFLOP/s of the whole forward (im2col + gemm + bias/activation).
-    #[test]
-    #[ignore]
-    fn conv_timing() {
-        // The inertial encoder's batch: N*J = 10*51 windows of 11 samples.
-        for &(cin, cout) in &[(6, 64), (64, 128), (128, 256)] {
-            let x = pseudo(&[510, cin, 11], 1);
-            let conv = Conv1d::new(pseudo(&[cout, cin, 3], 2), Some(vec![0.1; cout]), 1, 1).unwrap();
-            conv.forward(&x).unwrap();
-            let t = std::time::Instant::now();
-            conv.forward(&x).unwrap();
-            let dt = t.elapsed().as_secs_f64();
-            let flops = 2.0 * (510 * cout * cin * 3 * 11) as f64;
-            println!("conv1d 510x{cin}x11 -> {cout}: {:.2} ms ({:.1} GFLOP/s)", dt * 1e3, flops / dt / 1e9);
-        }
-        for &(cin, cout, k, s, h, w) in &[(6, 64, 7, 2, 256, 512), (64, 128, 5, 2, 128, 256), (128, 256, 5, 2, 64, 128), (256, 512, 3, 2, 32, 64), (512, 512, 3, 1, 16, 32)] {
-            let x = pseudo(&[1, cin, h, w], 1);
-            let conv = Conv2d::new(pseudo(&[cout, cin, k, k], 2), Some(vec![0.1; cout]), [s, s], [k / 2, k / 2])
-                .unwrap()
-                .with_activation(Activation::LeakyRelu(0.1));
-            conv.forward(&x).unwrap();
-            // Best of 5 for blocked and single-block (A/B in one process: the machine is shared).
-            let mut best = [f64::MAX; 2];
-            for rep in 0..10 {
-                SINGLE_BLOCK.store(rep % 2 == 1, std::sync::atomic::Ordering::Relaxed);
-                let t = std::time::Instant::now();
-                conv.forward(&x).unwrap();
-                best[rep % 2] = best[rep % 2].min(t.elapsed().as_secs_f64());
-            }
-            SINGLE_BLOCK.store(false, std::sync::atomic::Ordering::Relaxed);
-            let dt = best[0];
-            let (ho, wo) = conv.geom().output_hw(h, w).unwrap();
-            let flops = 2.0 * (cout * cin * k * k * ho * wo) as f64;
-            println!(
-                "{cin}->{cout} k{k} s{s} {h}x{w}: blocked {:.2} ms ({:.1} GFLOP/s), single block {:.2} ms",
-                dt * 1e3,
-                flops / dt / 1e9,
-                best[1] * 1e3
-            );
-        }
-    }
-}
-
-#[cfg(test)]
-mod pack_timing {
-    use super::*;
-
-    /// Time of im2col packing alone vs the whole packed forward, paper layers, 1 image.
-    #[test]
-    #[ignore]
-    fn im2col_pack_timing() {
-        for &(cin, cout, k, s, h, w) in &[(6, 64, 7, 2, 256, 512), (64, 128, 5, 2, 128, 256), (128, 256, 5, 2, 64, 128), (256, 256, 3, 1, 32, 64), (256, 512, 3, 2, 32, 64), (512, 512, 3, 1, 16, 32), (512, 512, 3, 2, 16, 32), (512, 512, 3, 1, 8, 16), (512, 1024, 3, 2, 8, 16)] {
-            let x = Tensor::from_fn(&[1, cin, h, w], |i| (i % 17) as f32 * 0.1);
-            let conv = Conv2d::new(Tensor::from_fn(&[cout, cin, k, k], |i| (i % 13) as f32 * 0.01), Some(vec![0.1; cout]), [s, s], [k / 2, k / 2]).unwrap().with_activation(Activation::LeakyRelu(0.1));
-            let (ho, wo) = conv.geom().output_hw(h, w).unwrap();
-            let kk = cin * k * k;
-            let n = ho * wo;
-            let nb = 512.min(n);
-            let mut raw = vec![0.0f32; nb.div_ceil(NR) * NR * KC_T + 16];
-            let off = (64 - (raw.as_ptr() as usize % 64)) % 64 / 4;
-            let buf = &mut raw[off..];
-            let mut best_p = f64::MAX;
-            let mut best_f = f64::MAX;
-            conv.forward(&x).unwrap();
-            for _ in 0..5 {
-                let t = std::time::Instant::now();
-                for n0 in (0..n).step_by(nb) {
-                    let nc = nb.min(n - n0);
-                    let mut k0 = 0;
-                    while k0 < kk {
-                        let kc = KC_T.min(kk - k0);
-                        im2col_pack(&ConvInput::dense(x.data(), 1, cin, h, w), &conv.geom(), wo, n, k0, kc, n0, nc, &mut buf[..nc.div_ceil(NR) * NR * kc]);
-                        k0 += kc;
-                    }
-                }
-                best_p = best_p.min(t.elapsed().as_secs_f64());
-                let t = std::time::Instant::now();
-                conv.forward(&x).unwrap();
-                best_f = best_f.min(t.elapsed().as_secs_f64());
-            }
-            let flops = 2.0 * (cout * kk * n) as f64;
-            println!("{cin}->{cout} k{k} s{s} {h}x{w}: forward {:.2} ms ({:.0} GFLOP/s), packing alone {:.2} ms ({:.0}%)", best_f * 1e3, flops / best_f / 1e9, best_p * 1e3, 100.0 * best_p / best_f);
-        }
-    }
-    const KC_T: usize = crate::ops::sgemm::KC;
-
-    /// Interleaved A/B of gemm blocking settings on the paper layers (one pair), best of 6:
-    /// `cargo test -p dap-runtime --release --lib blocking_ab -- --ignored --nocapture`.
-    #[test]
-    #[ignore]
-    fn blocking_ab() {
-        let settings = [(256usize, 16usize), (512, 8), (384, 8), (192, 16)];
-        let mut tot = vec![0.0f64; settings.len()];
-        for &(cin, cout, k, s, h, w) in &[(6, 64, 7, 2, 256, 512), (64, 128, 5, 2, 128, 256), (128, 256, 5, 2, 64, 128), (256, 256, 3, 1, 32, 64), (256, 512, 3, 2, 32, 64), (512, 512, 3, 1, 16, 32), (512, 512, 3, 2, 16, 32), (512, 512, 3, 1, 8, 16), (512, 1024, 3, 2, 8, 16)] {
-            let x = Tensor::from_fn(&[1, cin, h, w], |i| (i % 17) as f32 * 0.1 - 0.5);
-            let conv = Conv2d::new(Tensor::from_fn(&[cout, cin, k, k], |i| (i % 13) as f32 * 0.01 - 0.06), Some(vec![0.1; cout]), [s, s], [k / 2, k / 2]).unwrap().with_activation(Activation::LeakyRelu(0.1));
-            let inp = ConvInput::dense(x.data(), 1, cin, h, w);
-            let mut out = Vec::new();
-            conv.forward_into(&inp, &mut out).unwrap();
-            let mut best = vec![f64::MAX; settings.len()];
-            for _ in 0..6 {
-                for (i, &(kc, nc)) in settings.iter().enumerate() {
-                    crate::ops::sgemm::set_blocking(kc, nc);
-                    let t = std::time::Instant::now();
-                    conv.forward_into(&inp, &mut out).unwrap();
-                    best[i] = best[i].min(t.elapsed().as_secs_f64());
-                }
-            }
-            let line: Vec<String> = best.iter().map(|b| format!("{:.2}", b * 1e3)).collect();
-            println!("{cin}->{cout} k{k} s{s}: {}", line.join("  "));
-            best.iter().enumerate().for_each(|(i, b)| tot[i] += b);
-        }
-        crate::ops::sgemm::set_blocking(0, 0);
-        println!("settings {settings:?}: totals {:?} ms", tot.iter().map(|t| (t * 1e4).round() / 10.0).collect::<Vec<_>>());
-    }
-
-    /// Paper layers at batch DAP_B (default 10), best of 5, printed on one line.
-    #[test]
-    #[ignore]
-    fn paper_layers_batch() {
-        let b: usize = std::env::var("DAP_B").ok().and_then(|v| v.parse().ok()).unwrap_or(10);
-        let mut line = String::new();
-        let mut tot = 0.0;
-        for &(cin, cout, k, s, h, w) in &[(6, 64, 7, 2, 256, 512), (64, 128, 5, 2, 128, 256), (128, 256, 5, 2, 64, 128), (256, 256, 3, 1, 32, 64), (256, 512, 3, 2, 32, 64), (512, 512, 3, 1, 16, 32), (512, 512, 3, 2, 16, 32), (512, 512, 3, 1, 8, 16), (512, 1024, 3, 2, 8, 16)] {
-            let x = Tensor::from_fn(&[b, cin, h, w], |i| (i % 17) as f32 * 0.1);
-            let conv = Conv2d::new(Tensor::from_fn(&[cout, cin, k, k], |i| (i % 13) as f32 * 0.01), Some(vec![0.1; cout]), [s, s], [k / 2, k / 2]).unwrap().with_activation(Activation::LeakyRelu(0.1));
-            let mut out = Vec::new();
-            let inp = ConvInput::dense(x.data(), b, cin, h, w);
-            conv.forward_into(&inp, &mut out).unwrap();
-            let mut best = f64::MAX;
-            for _ in 0..5 {
-                let t = std::time::Instant::now();
-                conv.forward_into(&inp, &mut out).unwrap();
-                best = best.min(t.elapsed().as_secs_f64());
-            }
-            tot += best;
-            line += &format!(" {:7.1}", best * 1e3);
-        }
-        println!("rust   {line} total {:.0} ms", tot * 1e3);
     }
 }

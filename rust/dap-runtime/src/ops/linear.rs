@@ -1,32 +1,48 @@
-//! `nn.Linear`: `y = x @ W^T + b` with torch's (out, in) weight used in place (gemm reads
-//! it transposed through strides, so loading never copies or transposes weights).
+//! `nn.Linear`: `y = x @ W^T + b` with torch's (out, in) weight. fp32: the weight is kept
+//! as loaded and read in place for few rows; the AVX-512 path packs a copy on the first
+//! product with more than `gemm::SMALL_M` rows. bf16 ([`gemm::Precision::Bf16`] at load,
+//! layers from `gemm::BF16_LINEAR_MIN_WEIGHTS` weights): only the rounded bf16 copy is
+//! kept. Every product goes through one dispatch, [`Linear::forward_rows`].
 
 use crate::error::{Error, Result};
 use crate::ops::activation::Activation;
-use crate::ops::matmul::{matmul_into, RhsLayout};
-use crate::ops::sgemm::{self, Epilogue, LazyPacked, Lhs, Out, Rhs};
+use crate::ops::gemm::{self, bf16::Bf16Rows, LazyPacked, Precision};
 use crate::tensor::Tensor;
 use crate::weights::Scope;
 
 #[derive(Clone, Debug)]
+enum Weight {
+    /// (out, in) fp32, and its packed copy (built on first large-M use).
+    Fp32 { weight: Tensor, packed: LazyPacked },
+    /// (out, in) rounded to bf16.
+    Bf16(Bf16Rows),
+}
+
+#[derive(Clone, Debug)]
 pub struct Linear {
-    /// (out, in)
-    weight: Tensor,
+    weight: Weight,
     bias: Option<Vec<f32>>,
-    /// The weight packed for the AVX-512 kernel, built on the first product with more
-    /// than `sgemm::SMALL_M` rows.
-    pub(crate) packed: LazyPacked,
+    inp: usize,
+    out: usize,
 }
 
 impl Linear {
+    /// A layer of `weight` (out, in); the precision is the one of the load in progress
+    /// ([`gemm::with_precision`]).
     pub fn new(weight: Tensor, bias: Option<Vec<f32>>) -> Result<Self> {
         let s = weight.expect_rank("Linear::new", 2)?;
+        let (out, inp) = (s[0], s[1]);
         if let Some(b) = &bias {
-            if b.len() != s[0] {
-                return Err(Error::shape("Linear::new", format!("bias {} for {} outputs", b.len(), s[0])));
+            if b.len() != out {
+                return Err(Error::shape("Linear::new", format!("bias {} for {out} outputs", b.len())));
             }
         }
-        Ok(Self { weight, bias, packed: LazyPacked::default() })
+        let weight = if gemm::load_precision() == Precision::Bf16 && out * inp >= gemm::BF16_LINEAR_MIN_WEIGHTS {
+            Weight::Bf16(Bf16Rows::new(weight.data(), out, inp))
+        } else {
+            Weight::Fp32 { weight, packed: LazyPacked::default() }
+        };
+        Ok(Self { weight, bias, inp, out })
     }
 
     /// Reads `weight` (out, in) and, when `bias`, `bias` (out,) from `scope`.
@@ -37,16 +53,26 @@ impl Linear {
     }
 
     pub fn in_features(&self) -> usize {
-        self.weight.shape()[1]
+        self.inp
     }
     pub fn out_features(&self) -> usize {
-        self.weight.shape()[0]
+        self.out
     }
-    pub fn weight(&self) -> &Tensor {
-        &self.weight
+    /// The fp32 weight (out, in); None when the layer holds only its bf16 copy.
+    pub fn weight(&self) -> Option<&Tensor> {
+        match &self.weight {
+            Weight::Fp32 { weight, .. } => Some(weight),
+            Weight::Bf16(_) => None,
+        }
     }
     pub fn bias(&self) -> Option<&[f32]> {
         self.bias.as_deref()
+    }
+    pub fn precision(&self) -> Precision {
+        match self.weight {
+            Weight::Fp32 { .. } => Precision::Fp32,
+            Weight::Bf16(_) => Precision::Bf16,
+        }
     }
 
     /// (..., in) -> (..., out).
@@ -56,70 +82,34 @@ impl Linear {
 
     /// (..., in) -> act((..., out)), the activation fused into the bias pass.
     pub fn forward_act(&self, x: &Tensor, act: Activation) -> Result<Tensor> {
-        let (inp, out) = (self.in_features(), self.out_features());
+        let (inp, out) = (self.inp, self.out);
         if x.rank() == 0 || x.last_dim() != inp {
             return Err(Error::shape("Linear", format!("input {:?}, in_features {inp}", x.shape())));
         }
         let rows = x.num_rows();
         let mut y = vec![0.0f32; rows * out];
-        if sgemm::enabled() {
-            linear_fast(x.data(), self.weight.data(), self.bias.as_deref(), act, rows, inp, out, &mut y, Some(&self.packed));
-        } else {
-            linear_rows(x.data(), self.weight.data(), self.bias.as_deref(), rows, inp, out, &mut y)?;
-            if act != Activation::Identity {
-                act.apply_slice(&mut y);
-            }
-        }
+        self.forward_rows(x.data(), rows, act, &mut y)?;
         let mut shape = x.shape().to_vec();
         if let Some(last) = shape.last_mut() {
             *last = out;
         }
         Tensor::new(y, &shape)
     }
-}
 
-/// The AVX-512 form of [`linear_rows`] (requires `sgemm::enabled()`, lengths checked by
-/// the caller): few rows read `w` in place, more rows use `w` packed (once, in `packed`,
-/// or per call without it) with bias and activation in the kernel's epilogue.
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn linear_fast(x: &[f32], w: &[f32], bias: Option<&[f32]>, act: Activation, rows: usize, inp: usize, out: usize, y: &mut [f32], packed: Option<&LazyPacked>) {
-    debug_assert!(sgemm::enabled() && x.len() == rows * inp && w.len() == out * inp && y.len() == rows * out);
-    let epi = Epilogue { bias_cols: bias, activation: act, ..Default::default() };
-    // SAFETY: enabled() holds; the slices have the extents stated above.
-    unsafe {
-        if rows <= sgemm::SMALL_M {
-            sgemm::gemm_nt_small(rows, out, inp, x, w, bias, act, y, out);
-        } else {
-            let rhs = match packed {
-                Some(p) => Rhs::Packed(p.get(w, out, inp)),
-                None => Rhs::Transposed { data: w, ldb: inp },
-            };
-            sgemm::gemm(rows, out, inp, Lhs::RowMajor { data: x, lda: inp }, rhs, Out::matrix(y.as_mut_ptr(), out), &epi, true);
+    /// `y (rows, out) = act(x (rows, in) @ W^T + b)` on slices.
+    pub(crate) fn forward_rows(&self, x: &[f32], rows: usize, act: Activation, y: &mut [f32]) -> Result<()> {
+        let (inp, out) = (self.inp, self.out);
+        if x.len() != rows * inp || y.len() != rows * out {
+            return Err(Error::shape("Linear", format!("{} inputs / {} outputs for {rows} rows of {inp} -> {out}", x.len(), y.len())));
+        }
+        match &self.weight {
+            Weight::Fp32 { weight, packed } => gemm::linear_into(x, weight.data(), self.bias.as_deref(), act, rows, inp, out, y, Some(packed)),
+            Weight::Bf16(w) => {
+                gemm::bf16::gemm_nt_bf16(x, rows, w, self.bias.as_deref(), act, y);
+                Ok(())
+            }
         }
     }
-}
-
-/// `y (rows, out) = x (rows, inp) @ w^T + b` for a (out, inp) weight slice. Shared by
-/// [`Linear`] and attention's packed projections, which use row ranges of one weight.
-pub(crate) fn linear_rows(
-    x: &[f32],
-    w: &[f32],
-    bias: Option<&[f32]>,
-    rows: usize,
-    inp: usize,
-    out: usize,
-    y: &mut [f32],
-) -> Result<()> {
-    // Seeding the output with the bias and accumulating saves a separate pass.
-    let accumulate = match bias {
-        Some(b) if b.len() == out => {
-            y.chunks_exact_mut(out.max(1)).for_each(|r| r.copy_from_slice(b));
-            true
-        }
-        Some(b) => return Err(Error::shape("linear", format!("bias {} for {out} outputs", b.len()))),
-        None => false,
-    };
-    matmul_into(x, w, y, rows, inp, out, RhsLayout::Transposed, accumulate)
 }
 
 #[cfg(test)]
@@ -134,6 +124,7 @@ mod tests {
         assert_eq!(y.shape(), &[2, 2]);
         assert_eq!(y.data(), &[-1.5, -3.0, 4.5, 12.0]);
         assert!(l.forward(&Tensor::zeros(&[2, 4])).is_err());
+        assert_eq!(l.precision(), Precision::Fp32);
         let r = l.forward_act(&Tensor::new(vec![1., 0., -1.], &[3]).unwrap(), Activation::Relu).unwrap();
         assert_eq!(r.data(), &[0.0, 0.0]);
     }

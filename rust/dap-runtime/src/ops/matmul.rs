@@ -1,6 +1,8 @@
-//! The one place that calls the `gemm` crate. Every matrix product of the runtime (conv via
-//! im2col, linear, attention projections) goes through [`matmul_into`], which checks slice
-//! lengths so that the unsafe call below is always in bounds.
+//! The one place that calls the `gemm` crate: the portable backend (`ops::gemm::Backend::
+//! Portable`: conv via im2col, `x @ W^T` through `gemm::linear_into`) and attention's
+//! per-head products on every backend. The AVX-512 products do not come here (see
+//! `ops::gemm`). [`matmul_into`] checks slice lengths so that the unsafe call below is
+//! always in bounds.
 
 use gemm::Parallelism;
 

@@ -9,7 +9,7 @@ pub mod matmul;
 pub mod norm;
 pub mod position;
 pub mod reduce;
-pub mod sgemm;
+pub mod gemm;
 pub mod transformer;
 
 pub use activation::{leaky_relu, relu, softmax_in_place, softmax_last, Activation, LEAKY_SLOPE};
