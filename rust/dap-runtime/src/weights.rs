@@ -349,8 +349,30 @@ impl Weights {
             .chunks_exact(4)
             .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
             .collect();
+        self.release_pages(info);
         // The header validation guarantees bytes == 4 * prod(shape) for F32.
         Tensor::new(data, &info.shape).unwrap_or_else(|_| Tensor::zeros(&info.shape))
+    }
+
+    /// Drops the mapped pages of a tensor once it is decoded: the model keeps the decoded
+    /// (and packed) copy, so the file's pages would otherwise stay resident next to it and
+    /// double the load's peak RSS. Only pages inside the tensor's bytes (a neighbour's
+    /// partial page stays mapped); a later read of the range faults the pages in again
+    /// from the file, so this changes memory use only, never the bytes read.
+    fn release_pages(&self, info: &TensorInfo) {
+        #[cfg(unix)]
+        if let Storage::Mapped(m) = &self.storage {
+            const PAGE: usize = 4096;
+            let (s, e) = info.data_offsets;
+            let (s, e) = ((self.data_start + s).next_multiple_of(PAGE), (self.data_start + e) / PAGE * PAGE);
+            if e > s {
+                // SAFETY: the map is shared, read-only and file-backed (`Mmap::map`):
+                // MADV_DONTNEED drops the resident pages and the next access re-reads the
+                // same bytes from the file; no borrow of the range is live here. An error
+                // (unsupported advice) only means the pages stay resident.
+                let _ = unsafe { m.unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, s, e - s) };
+            }
+        }
     }
 
     /// The F32 tensor `name`, which must have exactly `shape`.

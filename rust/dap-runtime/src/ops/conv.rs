@@ -542,7 +542,8 @@ impl Conv2d {
     }
 }
 
-/// `nn.Conv1d` (groups 1, dilation 1, zero padding): a Conv2d over a height-1 image.
+/// `nn.Conv1d` (groups 1, dilation 1, zero padding): a Conv2d over a height-1 image, fp32
+/// under every load precision.
 #[derive(Clone, Debug)]
 pub struct Conv1d {
     inner: Conv2d,
@@ -554,7 +555,9 @@ impl Conv1d {
         let s = weight.expect_rank("Conv1d::new", 3)?;
         let shape = [s[0], s[1], 1, s[2]];
         let w = weight.reshape(&shape)?;
-        Ok(Self { inner: Conv2d::new(w, bias, [1, stride], [0, padding])? })
+        // Always fp32: the inertial encoder's convs are ~1 % of the FLOPs but feed the DTA
+        // argmax directly; bf16 there doubles the argmax flips for a millisecond.
+        Ok(Self { inner: gemm::with_precision(Precision::Fp32, || Conv2d::new(w, bias, [1, stride], [0, padding]))? })
     }
 
     pub fn load(scope: &Scope, cin: usize, cout: usize, k: usize, stride: usize, padding: usize, bias: bool) -> Result<Self> {
