@@ -15,9 +15,13 @@ of --gap-ms after each run lets spinning worker threads go to sleep):
     rust_gemm the same with DAP_SGEMM=gemm: the runtime's fallback path without its
               AVX-512 kernels (im2col + the gemm crate, AVX2/FMA), i.e. the runtime as it
               was before them
+    rust_bf16 the same with --precision bf16: bf16 visual convs and visual.fc, fp32
+              accumulation (AMX or AVX512-BF16); left out, with a note, on a CPU without
+              AVX512-BF16
     bindings  the dap_runtime Python module (Model.forward on numpy arrays): the same Rust
               code plus the numpy copies in and the dict of numpy arrays out
     torch     PyTorch eager: eval(), torch.inference_mode(), hard DTA argmax
+    torch_bf16 the same under torch.autocast("cpu", dtype=torch.bfloat16)
     ort       onnxruntime (CPU EP) on the exported model.onnx
 
 Threads: RAYON_NUM_THREADS=T for the Rust processes; torch.set_num_threads(T),
@@ -54,7 +58,9 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 BENCH_EXAMPLE = ROOT / "target" / "release" / "examples" / "bench"
-RUNTIMES = ("rust", "rust_gemm", "bindings", "torch", "ort")
+RUNTIMES = ("rust", "rust_gemm", "rust_bf16", "bindings", "torch", "torch_bf16", "ort")
+# Extra ratio columns besides rust/<peer>: (numerator, denominator).
+EXTRA_RATIOS = (("rust_bf16", "torch_bf16"), ("rust_bf16", "torch"), ("rust_bf16", "rust"))
 TASKS = ("window", "step", "visual_pair", "visual_window", "inertial_pair", "inertial_window",
          "gnss", "dta_pair", "dta_window", "bcf", "decoder")
 
@@ -130,7 +136,9 @@ def serve(handlers: dict[str, Any], info: dict[str, Any]) -> None:
 # ----------------------------------------------------------------------------- workers
 
 
-def worker_torch(model_path: Path, inputs_path: Path, threads: int) -> None:
+def worker_torch(model_path: Path, inputs_path: Path, threads: int, bf16: bool = False) -> None:
+    import contextlib
+
     import torch
 
     torch.set_num_threads(threads)
@@ -150,7 +158,11 @@ def worker_torch(model_path: Path, inputs_path: Path, threads: int) -> None:
     n = imu.shape[1]
     k = n - 1
     torch.set_grad_enabled(False)
-    with torch.inference_mode():
+
+    def precision() -> Any:
+        return torch.autocast("cpu", dtype=torch.bfloat16) if bf16 else contextlib.nullcontext()
+
+    with torch.inference_mode(), precision():
         full = model(images, imu, gnss, valid, align_mode="hard", return_intermediates=True)
     f_v, f_i, f_g = full["visual"], full["inertial"], full.get("gnss")
     align_v = full["align_v"]
@@ -173,7 +185,7 @@ def worker_torch(model_path: Path, inputs_path: Path, threads: int) -> None:
 
     def inference(fn):
         def run():
-            with torch.inference_mode():
+            with torch.inference_mode(), precision():
                 return fn()
         return run
 
@@ -194,7 +206,7 @@ def worker_torch(model_path: Path, inputs_path: Path, threads: int) -> None:
     handlers = {name: inference(fn) for name, fn in handlers.items()}
 
     def pose() -> dict[str, Any]:
-        return {"window": handlers["window"]().flatten().tolist(), "step": handlers["step"]().flatten().tolist()}
+        return {"window": handlers["window"]().float().flatten().tolist(), "step": handlers["step"]().float().flatten().tolist()}
 
     def sgemm(size: str = "2048", reps: str = "5") -> dict[str, Any]:
         nn_ = int(size)
@@ -204,7 +216,7 @@ def worker_torch(model_path: Path, inputs_path: Path, threads: int) -> None:
         return {"n": nn_, "torch_matmul_gflops": 2 * nn_ ** 3 / best / 1e9}
 
     handlers.update(pose=pose, sgemm=sgemm)
-    info = {"runtime": "torch", "torch": torch.__version__, "load_s": load_s, "threads": torch.get_num_threads(),
+    info = {"runtime": "torch_bf16" if bf16 else "torch", "torch": torch.__version__, "load_s": load_s, "threads": torch.get_num_threads(),
             "interop_threads": torch.get_num_interop_threads(), "tasks": list(TASKS), "rss_after_load": rss_after_load,
             "cpu_capability": torch.backends.cpu.get_cpu_capability()}
     serve(handlers, info)
@@ -417,11 +429,16 @@ def bench_config(config: str, args: argparse.Namespace) -> dict[str, Any]:
     specs = {
         "rust": ([str(BENCH_EXAMPLE), str(model), str(inputs)], rust_env),
         "rust_gemm": ([str(BENCH_EXAMPLE), str(model), str(inputs)], dict(rust_env, DAP_SGEMM="gemm")),
+        "rust_bf16": ([str(BENCH_EXAMPLE), str(model), str(inputs), "--precision", "bf16"], rust_env),
         "bindings": (me + ["--worker", "bindings", str(model), str(inputs)] + common, rust_env),
         "torch": (me + ["--worker", "torch", str(model), str(inputs)] + common, torch_env),
+        "torch_bf16": (me + ["--worker", "torch_bf16", str(model), str(inputs)] + common, torch_env),
         "ort": (me + ["--worker", "ort", str(onnx), str(inputs)] + common, base_env),
     }
     runtimes = [r for r in RUNTIMES if r in args.runtimes]
+    if "rust_bf16" in runtimes and not machine_info()["avx512_bf16"]:
+        print("== rust_bf16 left out: this CPU has no AVX512-BF16 (the runtime refuses --precision bf16)", file=sys.stderr)
+        runtimes.remove("rust_bf16")
     runs = args.runs if config != "paper" or args.paper_runs is None else args.paper_runs
     workers: dict[str, Worker] = {}
     try:
@@ -482,12 +499,15 @@ def bench_config(config: str, args: argparse.Namespace) -> dict[str, Any]:
             if cs:
                 result["tasks"][task][name]["cpu_median_ms"] = statistics.median(cs) * 1e3
         med = {name: s["median_ms"] for name, s in result["tasks"][task].items()}
-        if "rust" in med:
-            result["tasks"][task]["ratios"] = {f"rust/{p}": med["rust"] / med[p] for p in med if p != "rust"}
+        ratios = {f"rust/{p}": med["rust"] / med[p] for p in med if p != "rust"} if "rust" in med else {}
+        ratios.update({f"{a}/{b}": med[a] / med[b] for a, b in EXTRA_RATIOS if a in med and b in med})
+        if ratios:
+            result["tasks"][task]["ratios"] = ratios
     result["runtimes"] = {n: {**w.info, "rss_end": rss_end[n]} for n, w in workers.items()}
     result["load_s"] = {n: w.info["load_s"] for n, w in workers.items()}
     result["peak_rss_mib"] = {n: (rss_end[n]["vm_hwm_kib"] or 0) / 1024 for n in workers}
-    peak_vals = [v for k, v in peak.items() if k.endswith("gflops") and v]
+    # fp32 peak (the visual GFLOP/s below are fp32 work); the bf16 kernel's rate is reported apart
+    peak_vals = [v for k, v in peak.items() if k.endswith("gflops") and v and "bf16" not in k]
     peak["measured_peak_gflops"] = max(peak_vals) if peak_vals else None
     result["sgemm_peak"] = peak
     vf = visual_flops(cfg)
@@ -516,20 +536,28 @@ def bench_config(config: str, args: argparse.Namespace) -> dict[str, Any]:
     return result
 
 
+def cpu_line(m: dict[str, Any]) -> str:
+    """The machine in one line: CPU model, cores, the SIMD / AMX flags that pick kernels."""
+    return (f"CPU: {m.get('model_name')}, {m.get('cpus')} CPUs ({m.get('threads_per_core')} thread(s) per core), "
+            f"hypervisor {m.get('hypervisor') or 'none'}, Linux {m.get('kernel')}; flags: {' '.join(m.get('flags_of_note', []))}; "
+            f"AVX512-BF16 {'yes' if m.get('avx512_bf16') else 'no'}, AMX {'yes' if m.get('amx') else 'no'}")
+
+
 def markdown(results: dict[str, Any]) -> str:
-    lines = []
+    lines = [cpu_line(results["machine"]), ""]
     for config, res in results["configs"].items():
         rts = [r for r in RUNTIMES if r in res["runtimes"]]
+        ratio_names = [f"rust/{r}" for r in rts if r != "rust"] + [f"{a}/{b}" for a, b in EXTRA_RATIOS if a in rts and b in rts]
         lines.append(f"### {config} ({res['runs']} timed runs per cell, median / p90 ms)\n")
-        lines.append("| task | " + " | ".join(rts) + " | " + " | ".join(f"rust/{r}" for r in rts if r != "rust") + " |")
-        lines.append("|---" * (len(rts) + len(rts) - 1 + 1) + "|")
+        lines.append("| task | " + " | ".join(rts) + " | " + " | ".join(ratio_names) + " |")
+        lines.append("|---" * (len(rts) + len(ratio_names) + 1) + "|")
         for task, per in res["tasks"].items():
             cells = []
             for r in rts:
                 s = per.get(r)
                 cells.append(f"{s['median_ms']:.2f} / {s['p90_ms']:.2f}" if s else "")
             ratios = per.get("ratios", {})
-            rcells = [f"{ratios[f'rust/{r}']:.2f}" if f"rust/{r}" in ratios else "" for r in rts if r != "rust"]
+            rcells = [f"{ratios[n]:.2f}" if n in ratios else "" for n in ratio_names]
             lines.append(f"| {task} | " + " | ".join(cells) + " | " + " | ".join(rcells) + " |")
         lines.append("")
         lines.append("| runtime | load s | peak RSS MiB |")
@@ -567,7 +595,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--reexport", action="store_true", help="export the models again")
     p.add_argument("--no-build", action="store_true", help="do not run cargo build for the Rust worker")
     p.add_argument("--out", type=Path, default=None, help="results JSON (a .md with the tables is written next to it)")
-    p.add_argument("--worker", choices=("torch", "ort", "bindings"), help=argparse.SUPPRESS)
+    p.add_argument("--worker", choices=("torch", "torch_bf16", "ort", "bindings"), help=argparse.SUPPRESS)
     p.add_argument("worker_args", nargs="*", help=argparse.SUPPRESS)
     return p
 
@@ -576,7 +604,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.worker:
         model, inputs = (Path(a) for a in args.worker_args)
-        {"torch": worker_torch, "ort": worker_ort, "bindings": worker_bindings}[args.worker](model, inputs, args.threads)
+        workers = {"torch": worker_torch, "torch_bf16": lambda m, i, t: worker_torch(m, i, t, bf16=True), "ort": worker_ort,
+                   "bindings": worker_bindings}
+        workers[args.worker](model, inputs, args.threads)
         return 0
     sys.path.insert(0, str(ROOT / "python"))
     if not args.no_build:
@@ -592,6 +622,7 @@ def main(argv: list[str] | None = None) -> int:
         "top_processes_start": top_processes(),
         "configs": {},
     }
+    print("== " + cpu_line(results["machine"]), file=sys.stderr)
     for config in args.configs:
         results["configs"][config] = bench_config(config, args)
     results["loadavg_end"] = os.getloadavg()

@@ -250,7 +250,7 @@ fn run_inner(args: &RunArgs) -> Result<ExitCode, String> {
     if args.offset_window == 0 {
         return Err("--offset-window must be at least 1".into());
     }
-    let precision = dap_runtime::ops::gemm::Precision::parse(&args.precision).map_err(|e| format!("--precision: {e}"))?;
+    let precision = dap_runtime::ops::gemm::Precision::parse(&args.precision).map_err(|e| format!("--precision {}: {e}", args.precision))?;
     let model = dap_runtime::ops::gemm::with_precision(precision, || DapPose::load(&args.weights)).map_err(|e| format!("{}: {e}", args.weights.display()))?;
     let (source, total_frames, has_gnss_input) = open_source(args)?;
     let cfg = &model.config;
