@@ -1,6 +1,6 @@
 """Synthetic and semi-real sensor data sets in the KITTI layout: `python -m dap.data.generate`.
 
-Writes, per sequence XX (DESIGN.md section 5):
+Writes, per sequence XX (docs/DESIGN.md section 5):
 
     sequences/XX/image_2/%06d.png   RGB 8-bit PNG, one per frame
     sequences/XX/times.txt          seconds, one per image (~10 Hz)
@@ -46,9 +46,9 @@ from dap.data.imu_sim import ImuNoiseConfig, add_imu_noise, ideal_imu
 from dap.data.render import CameraIntrinsics, Renderer, WorldConfig, build_world
 from dap.data.trajectory import TrajectoryConfig, camera_poses_world, vehicle_trajectory
 from dap.geometry import poses_from_kitti_rows, poses_to_kitti_rows
+from dap.timing import IMU_PER_FRAME
 
 GENERATOR_VERSION = 1
-IMU_PER_FRAME = 10
 IMU_KEY = "imu_data_interp"
 DEFAULT_PROCEDURAL_SEQUENCES = ("00", "01", "02")
 

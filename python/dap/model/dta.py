@@ -41,6 +41,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .layers import transformer_decoder_layer
+
 MASK_VALUE = -1e9  # logit of an invalid candidate: exp() underflows to exactly 0
 COS_EPS = 1e-8
 ALIGN_MODES = ("gumbel", "softmax", "hard")
@@ -50,6 +52,10 @@ class Alignment(NamedTuple):
     aligned: torch.Tensor  # (B, N, D_I) selected / mixed inertial feature
     sim: torch.Tensor      # (B, N, J) raw cosine similarity (unmasked; mask in the loss)
     shift: torch.Tensor    # (B, N) int64 argmax of the masked logits (candidate index)
+    weights: torch.Tensor  # (B, N, J) selection weights: one-hot (hard) or the soft P
+
+
+CONTEXTS = ("pair", "window")
 
 
 def cosine_similarity(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -65,16 +71,23 @@ class DeepTemporalAlignment(nn.Module):
         dcfg = cfg["dta"]
         latent = int(dcfg["latent_dim"])
         self.tau = float(dcfg["tau"])
+        self.context = str(dcfg.get("context", "pair"))
+        if self.context not in CONTEXTS:
+            raise ValueError(f"dta.context must be one of {CONTEXTS}, got {self.context!r}")
         self.target_proj = nn.Linear(target_dim, latent)
         self.ref_proj = nn.Linear(ref_dim, latent)
-        layer = nn.TransformerDecoderLayer(
-            latent, int(dcfg["heads"]), dim_feedforward=int(dcfg["ff_dim"]), dropout=float(dcfg["dropout"]),
-            activation="relu", layer_norm_eps=1e-5, batch_first=True, norm_first=False,
-        )
+        layer = transformer_decoder_layer(latent, int(dcfg["heads"]), int(dcfg["ff_dim"]), float(dcfg["dropout"]))
         self.decoder = nn.TransformerDecoder(layer, num_layers=int(dcfg["layers"]))
 
     def similarity(self, target: torch.Tensor, refs: torch.Tensor, valid: torch.Tensor | None) -> torch.Tensor:
-        """(B, N, D_t), (B, N, J, D_I), (B, N, J) bool -> raw similarity (B, N, J)."""
+        """(B, N, D_t), (B, N, J, D_I), (B, N, J) bool -> similarity (B, N, J), with the
+        window context applied when dta.context is "window"."""
+        sim = self.pair_similarity(target, refs, valid)
+        return window_context(sim) if self.context == "window" else sim
+
+    def pair_similarity(self, target: torch.Tensor, refs: torch.Tensor, valid: torch.Tensor | None) -> torch.Tensor:
+        """Each pair scored alone: (B, N, D_t), (B, N, J, D_I), (B, N, J) -> (B, N, J) cosines
+        (a pair's value is the same in every window that holds it)."""
         b, n, j, _ = refs.shape
         q = self.target_proj(target).reshape(b * n, 1, -1)
         mem = self.ref_proj(refs).reshape(b * n, j, -1)
@@ -93,6 +106,7 @@ class DeepTemporalAlignment(nn.Module):
         if mode == "hard":
             idx = shift[..., None, None].expand(-1, -1, 1, refs.shape[-1])
             aligned = torch.gather(refs, 2, idx).squeeze(2)
+            p = torch.nn.functional.one_hot(shift, refs.shape[2]).to(refs.dtype)
         elif mode in ("gumbel", "softmax"):
             if mode == "gumbel":
                 p = F.gumbel_softmax(logits, tau=1.0, hard=False, dim=-1)
@@ -101,18 +115,33 @@ class DeepTemporalAlignment(nn.Module):
             aligned = torch.einsum("bnj,bnjd->bnd", p, refs)
         else:
             raise ValueError(f"unknown alignment mode {mode!r}; expected one of {ALIGN_MODES}")
-        return Alignment(aligned, sim, shift)
+        return Alignment(aligned, sim, shift, p)
 
     def forward(self, target: torch.Tensor, refs: torch.Tensor, valid: torch.Tensor | None = None,
-                mode: str | None = None) -> Alignment:
+                mode: str | None = None, pair_sim: torch.Tensor | None = None) -> Alignment:
         """target (B, N, D_t), refs (B, N, J, D_I), valid (B, N, J) bool or None.
 
-        mode None = "gumbel" in training, "hard" in eval.
+        mode None = "gumbel" in training, "hard" in eval. pair_sim: precomputed
+        pair_similarity (B, N, J) (then target is not used).
         """
         if mode is None:
             mode = "gumbel" if self.training else "hard"
-        sim = self.similarity(target, refs, valid)
+        if pair_sim is None:
+            sim = self.similarity(target, refs, valid)
+        else:
+            sim = window_context(pair_sim) if self.context == "window" else pair_sim
         return self.select(sim, refs, valid, mode)
+
+
+def window_context(sim: torch.Tensor) -> torch.Tensor:
+    """(B, N, J) per-pair similarities -> their causal running mean over the pairs.
+
+    The IMU delay is one constant for a whole window, while one 0.1 s pair under smooth
+    motion hardly tells nearby shifts apart; averaging pairs 0..k gives pair k the
+    evidence of the window so far (still causal: pair k sees pairs <= k only).
+    """
+    count = torch.arange(1, sim.shape[1] + 1, dtype=sim.dtype, device=sim.device)
+    return torch.cumsum(sim, dim=1) / count[None, :, None]
 
 
 def _guard_valid(valid: torch.Tensor) -> torch.Tensor:
