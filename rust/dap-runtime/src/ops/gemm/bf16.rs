@@ -290,8 +290,8 @@ pub(super) unsafe fn run_block(m: usize, n: usize, k: usize, a: &PackedLhsBf16, 
     let Some(kern) = kernel() else {
         unreachable!("bf16 weights are packed only when a bf16 kernel exists");
     };
-    // k-blocks in whole tile rows (32), balanced; twice the fp32 depth (same bytes of B).
-    let target = 2 * kc_target();
+    // k-blocks in whole tile rows (32), balanced; `DAP_BF16_KC` overrides the depth.
+    let target = bf16_kc_target();
     let kc_max = k.div_ceil(k.div_ceil(target)).next_multiple_of(TILE_K);
     let b_len = if matches!(rhs, Rhs::Packed(_)) { 0 } else { (q1 - q0) * NR * kc_max };
     let strips = q1 - q0;
@@ -355,6 +355,13 @@ pub(super) unsafe fn run_block(m: usize, n: usize, k: usize, a: &PackedLhsBf16, 
             }
         })
     });
+}
+
+/// Depth of a bf16 k-block: twice the fp32 one (the same bytes of B) unless `DAP_BF16_KC`
+/// says otherwise (read once).
+fn bf16_kc_target() -> usize {
+    static KC16: OnceLock<usize> = OnceLock::new();
+    *KC16.get_or_init(|| std::env::var("DAP_BF16_KC").ok().and_then(|v| v.parse().ok()).filter(|&v: &usize| v > 0).unwrap_or_else(|| 2 * kc_target()))
 }
 
 /// The 32 x 32 fp32 result of one kernel call, rows NR floats apart.
