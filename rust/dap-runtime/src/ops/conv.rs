@@ -692,4 +692,34 @@ mod tests {
         assert_eq!(got.shape(), &[2, 5, 11]);
         assert!(got.max_abs_diff(&want.reshape(&[2, 5, 11]).unwrap()).unwrap() < 1e-5);
     }
+
+    #[test]
+    fn bf16_conv_with_folded_batch_norm_matches_rounded_reference() {
+        if gemm::Precision::Bf16.check().is_err() {
+            eprintln!("SKIP bf16_conv_with_folded_batch_norm_matches_rounded_reference: no AVX512-BF16 on this CPU");
+            return;
+        }
+        let r = |v: f32| gemm::bf16::from_bf16(gemm::bf16::to_bf16(v)) as f64;
+        let (b, cin, cout, h, w, k, s, p) = (2, 5, 37, 11, 40, 3, 2, 1);
+        let x = pseudo(&[b, cin, h, w], 3);
+        let wt = pseudo(&[cout, cin, k, k], 4);
+        let col = |f: &dyn Fn(f32) -> f32| -> Vec<f32> { (0..cout).map(|i| f(i as f32)).collect() };
+        let bn = BatchNorm::new(&col(&|i| 0.5 + i * 0.03), &col(&|i| i * 0.01 - 0.2), &col(&|i| (i * 0.07).sin()), &col(&|i| 0.3 + i * 0.05), 1e-5).unwrap();
+        let conv = gemm::with_precision(Precision::Bf16, || Conv2d::new(wt.clone(), None, [s, s], [p, p])).unwrap().fold_batch_norm(&bn).unwrap().with_activation(Activation::LeakyRelu(0.1));
+        assert_eq!(conv.precision(), Precision::Bf16);
+        assert!(conv.weight().is_none(), "the unpacked weight is dropped");
+        let got = conv.forward(&x).unwrap();
+        // Reference: bf16-rounded operands, exact sums, then the fp32 BN scale and shift.
+        let xr = x.map(|v| r(v) as f32);
+        let wr = wt.map(|v| r(v) as f32);
+        let raw = naive(&xr, &wr, None, [s, s], [p, p]);
+        let plane = raw.numel() / (b * cout);
+        for (idx, (&g, &v)) in got.data().iter().zip(raw.data()).enumerate() {
+            let o = (idx / plane) % cout;
+            let want = v * bn.scale()[o] + bn.shift()[o];
+            let want = if want < 0.0 { 0.1 * want } else { want };
+            assert!((g - want).abs() <= 1e-4 * (1.0 + want.abs()), "[{idx}] {g} vs {want}");
+        }
+    }
+
 }
