@@ -433,7 +433,7 @@ impl ModelConfig {
         over("dta.layers", self.dta.layers, MAX_LAYERS)?;
         over("decoder.kernel_size", self.decoder.kernel_size, 31)?;
         let (mut h, mut w) = (self.image_height, self.image_width);
-        for (i, (layer, &c)) in crate::model::visual::LAYERS.iter().zip(&self.visual.channels).enumerate() {
+        for (i, (layer, &c)) in crate::model::visual::VISUAL_LAYOUT.iter().zip(&self.visual.channels).enumerate() {
             // a size the convs cannot take is the visual module's error (check_config)
             let Ok(hw) = layer.geom().output_hw(h, w) else { break };
             (h, w) = hw;
