@@ -263,6 +263,8 @@ fn config_of_another_variant() {
     let mut f = File::fixture();
     let mut cfg = f.config();
     cfg["modalities"] = json!("VI");
+    // (a VI config has no GNSS speed for the translation prior)
+    cfg["prior"]["translation"] = json!("none");
     f.set_config(&cfg);
     let (msg, e) = load_err("cfg-vi", &f.bytes());
     let p = problems(&e);

@@ -55,8 +55,13 @@ fn bf16_matches_fp32_and_pytorch_within_bounds() {
         let get = |n: &str| g.get_any(n).unwrap_or_else(|e| panic!("{e}"));
         let gnss = g.contains("input.gnss").then(|| get("input.gnss"));
         let (valid, _) = g.get_bool("input.imu_valid").unwrap_or_else(|e| panic!("{e}"));
+        let pair_dt = g.contains("input.pair_dt").then(|| get("input.pair_dt").into_data());
         let run = |m: &DapPose| -> HashMap<String, NamedTensor> {
-            m.forward(&get("input.images"), &get("input.imu"), gnss.as_ref(), Some(&valid)).unwrap_or_else(|e| panic!("{name}: {e}")).named().into_iter().collect()
+            m.forward_timed(&get("input.images"), &get("input.imu"), gnss.as_ref(), Some(&valid), pair_dt.as_deref())
+                .unwrap_or_else(|e| panic!("{name}: {e}"))
+                .named()
+                .into_iter()
+                .collect()
         };
         let (a, b) = (run(&fp32), run(&low));
         let mut compared = 0;

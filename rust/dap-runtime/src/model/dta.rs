@@ -138,7 +138,31 @@ impl DeepTemporalAlignment {
     }
 
     /// Raw per-pair similarities (B, N, J) (no window context) and the decoder output (B, N, D_L).
+    ///
+    /// Pair by pair: the projections' GEMM picks its kernel by row count, so scoring all
+    /// pairs in one batch would round differently from a stream, which scores each pair
+    /// once on arrival; one pair at a time makes the two bit-identical (with the window
+    /// context, a last-bit difference could otherwise flip a near-tied argmax).
     pub fn similarity(&self, target: &Tensor, refs: &Tensor, valid: Option<&[bool]>) -> Result<(Tensor, Tensor)> {
+        let (b, n, j) = self.check(target, refs, valid)?;
+        if b * n == 1 {
+            return self.similarity_batched(target, refs, valid);
+        }
+        let (dt, di) = (self.target_proj.in_features(), self.ref_proj.in_features());
+        let dl = self.latent_dim();
+        let (mut sim, mut dec) = (Vec::with_capacity(b * n * j), Vec::with_capacity(b * n * dl));
+        for p in 0..b * n {
+            let t = Tensor::new(target.data()[p * dt..(p + 1) * dt].to_vec(), &[1, 1, dt])?;
+            let r = Tensor::new(refs.data()[p * j * di..(p + 1) * j * di].to_vec(), &[1, 1, j, di])?;
+            let v = valid.map(|v| &v[p * j..(p + 1) * j]);
+            let (s1, d1) = self.similarity_batched(&t, &r, v)?;
+            sim.extend_from_slice(s1.data());
+            dec.extend_from_slice(d1.data());
+        }
+        Ok((Tensor::new(sim, &[b, n, j])?, Tensor::new(dec, &[b, n, dl])?))
+    }
+
+    fn similarity_batched(&self, target: &Tensor, refs: &Tensor, valid: Option<&[bool]>) -> Result<(Tensor, Tensor)> {
         let (b, n, j) = self.check(target, refs, valid)?;
         let dl = self.latent_dim();
         let q = self.target_proj.forward(target)?.reshape(&[b * n, 1, dl])?;

@@ -171,7 +171,14 @@ pub struct Reference {
     pub relative: Vec<[f32; 6]>,
     pub shift_v: Vec<Option<i64>>,
     pub shift_g: Vec<Option<i64>>,
+    /// gap between the best and second-best valid dta_v similarity of each emitted pair
+    pub margin_v: Vec<f32>,
 }
+
+/// Similarities closer than this are float-noise ties: the stream encodes each pair alone
+/// and the window forward in one batch, so the features differ in the last bits (1e-7),
+/// and a random-weight model's window-averaged similarities can tie that closely.
+pub const TIE_MARGIN: f32 = 1e-5;
 
 pub fn reference(model: &DapPose, s: &Synth, opts: &RefOptions) -> Reference {
     let c = &model.config;
@@ -223,13 +230,26 @@ pub fn reference(model: &DapPose, s: &Synth, opts: &RefOptions) -> Reference {
             g.extend_from_slice(&f);
         }
         let gnss = Tensor::new(g, &[1, n, 4]).expect("gnss");
-        let o = model.forward(&images, &imu, model.has_gnss().then_some(&gnss), Some(&valid)).expect("forward");
+        // the pairs' frame intervals, as the engine takes them from the frame stamps
+        let pair_dt: Vec<f32> =
+            (0..n).map(|k| ((s.times_ns[start + k + 1] - s.times_ns[start + k]) as f64 * 1e-9) as f32).collect();
+        let o = model
+            .forward_timed(&images, &imu, model.has_gnss().then_some(&gnss), Some(&valid), Some(&pair_dt))
+            .expect("forward");
         let from = if start == 0 { 0 } else { n - 1 };
         for k in from..n {
             let p = &o.pose.data()[k * 6..k * 6 + 6];
             out.relative.push([p[0], p[1], p[2], p[3], p[4], p[5]]);
             out.shift_v.push(o.shift_v().map(|a| jmin + a[k] as i64));
             out.shift_g.push(o.shift_g().map(|a| jmin + a[k] as i64));
+            let margin = o.alignment.dta_v.as_ref().map_or(f32::INFINITY, |d| {
+                let row = &d.sim.data()[k * jn..(k + 1) * jn];
+                let mut best: Vec<f32> =
+                    row.iter().zip(&valid[k * jn..(k + 1) * jn]).filter(|(_, &ok)| ok).map(|(&v, _)| v).collect();
+                best.sort_by(|a, b| b.total_cmp(a));
+                if best.len() > 1 { best[0] - best[1] } else { f32::INFINITY }
+            });
+            out.margin_v.push(margin);
         }
     }
     out
@@ -252,15 +272,22 @@ pub fn assert_matches(out: &[FrameOutput], r: &Reference, tol: f32, what: &str) 
     assert_eq!(out[0].frame, 0);
     assert!(out[0].relative.is_none());
     let mut worst = 0f32;
+    let mut ties = 0;
     for (i, f) in out[1..].iter().enumerate() {
         assert_eq!(f.frame, i + 1, "{what}: frame order");
+        assert_eq!(f.shift_g, r.shift_g[i], "{what}: shift_g of pair {i}");
+        if f.shift_v != r.shift_v[i] {
+            // only a float-noise tie may flip, and then the pose follows the other candidate
+            assert!(r.margin_v[i] < TIE_MARGIN, "{what}: shift_v of pair {i}: {:?} vs {:?} (margin {})", f.shift_v, r.shift_v[i], r.margin_v[i]);
+            ties += 1;
+            continue;
+        }
         let rel = f.relative.expect("relative");
         for (a, b) in rel.iter().zip(&r.relative[i]) {
             worst = worst.max((a - b).abs());
         }
-        assert_eq!(f.shift_v, r.shift_v[i], "{what}: shift_v of pair {i}");
-        assert_eq!(f.shift_g, r.shift_g[i], "{what}: shift_g of pair {i}");
     }
+    assert!(ties <= 2, "{what}: {ties} near-tied shift flips");
     assert!(worst <= tol, "{what}: relative poses differ by {worst}");
 }
 
