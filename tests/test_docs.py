@@ -7,9 +7,8 @@ import re
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-# rust/ is checked once its files have moved over too (they still cite ../shared).
 SCANNED = [*REPO.glob("python/**/*.py"), *REPO.glob("tests/*.py"), *REPO.glob("scripts/*"), *REPO.glob("docs/*.md"),
-           REPO / "README.md"]
+           *REPO.glob("rust/*/src/**/*.rs"), REPO / "README.md"]
 
 
 def design_sections() -> set[int]:

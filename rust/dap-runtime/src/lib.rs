@@ -1,4 +1,4 @@
-//! DAP-Pose inference runtime (see ../shared/DESIGN.md, kept in sync with `python/dap`).
+//! DAP-Pose inference runtime (see docs/DESIGN.md, kept in sync with `python/dap`).
 //!
 //! Numeric core: [`tensor::Tensor`], the ops in [`ops`], weight loading in [`weights`];
 //! docs/RUNTIME.md describes them. The model ([`model::DapPose`], one module per

@@ -9,7 +9,7 @@ pub fn euler_to_rotation(rx: f64, ry: f64, rz: f64) -> Rotation3<f64> {
     Rotation3::from_euler_angles(rx, ry, rz)
 }
 
-/// Inverse of [`euler_to_rotation`], with the formulas of DESIGN.md section 3.
+/// Inverse of [`euler_to_rotation`], with the formulas of docs/DESIGN.md section 3.
 pub fn rotation_to_euler(r: &Matrix3<f64>) -> [f64; 3] {
     let rx = r[(2, 1)].atan2(r[(2, 2)]);
     let ry = (-r[(2, 0)]).atan2((r[(0, 0)].powi(2) + r[(1, 0)].powi(2)).sqrt());

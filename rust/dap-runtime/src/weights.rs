@@ -1,4 +1,4 @@
-//! Loading safetensors weights (DESIGN.md section 6) with precise, collected errors.
+//! Loading safetensors weights (docs/DESIGN.md section 6) with precise, collected errors.
 //!
 //! A model is built from many hundred named tensors. Failing at the first bad name would
 //! make a user fix them one rebuild at a time, so module constructors draw tensors from a

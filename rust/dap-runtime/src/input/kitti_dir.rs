@@ -1,4 +1,4 @@
-//! A KITTI-layout sequence folder as an event source (DESIGN.md section 5):
+//! A KITTI-layout sequence folder as an event source (docs/DESIGN.md section 5):
 //!
 //! ```text
 //! ROOT/sequences/XX/times.txt         one time (s) per frame, strictly increasing

@@ -129,7 +129,7 @@ pub enum Event {
     /// `data`; for PNG / JPEG they are 0 (known once decoded, see [`image::decode_event`]).
     Image { stamp_ns: StampNs, width: u32, height: u32, encoding: ImageEncoding, step: u32, data: Vec<u8> },
     /// One IMU sample: specific force (m/s^2, gravity included) and body rates (rad/s), body
-    /// frame x forward, y left, z up (DESIGN.md section 2).
+    /// frame x forward, y left, z up (docs/DESIGN.md section 2).
     Imu { stamp_ns: StampNs, accel: [f64; 3], gyro: [f64; 3] },
     /// One GNSS fix (degrees, degrees, metres). `status` < 0 (NO_FIX) or non-finite values
     /// mark an outage; see [`Event::is_gnss_outage`].
