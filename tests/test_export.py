@@ -126,7 +126,7 @@ def test_onnx_graph_and_parity_at_other_batches(tiny_export: Path) -> None:
     proto = onnx.load(str(path))
     onnx.checker.check_model(proto)
     assert proto.opset_import[0].version >= 17
-    assert [i.name for i in proto.graph.input] == ["images", "imu", "gnss", "imu_valid"]
+    assert [i.name for i in proto.graph.input] == ["images", "imu", "gnss", "imu_valid", "pair_dt"]
     assert [o.name for o in proto.graph.output] == ["pose", "shift_v", "shift_g"]
     pose_dims = [d.dim_param or d.dim_value for d in proto.graph.output[0].type.tensor_type.shape.dim]
     assert pose_dims == ["batch", 10, 6]
@@ -149,9 +149,9 @@ def test_onnx_variants(name: str, tmp_path: Path) -> None:
     assert [i.name for i in proto.graph.input] == inputs
     assert [o.name for o in proto.graph.output] == outputs
     if name == "tiny_vi":
-        assert inputs == ["images", "imu", "imu_valid"] and outputs == ["pose", "shift_v"]
+        assert inputs == ["images", "imu", "imu_valid", "pair_dt"] and outputs == ["pose", "shift_v"]
     else:
-        assert inputs == ["images", "imu", "gnss"] and outputs == ["pose"]
+        assert inputs == ["images", "imu", "gnss", "pair_dt"] and outputs == ["pose"]
     assert E.check_onnx(model, path, batch=3).pose_max_abs_diff <= 1e-4
 
 

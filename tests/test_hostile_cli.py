@@ -16,10 +16,10 @@ from __future__ import annotations
 
 import json
 import os
-import resource
 import shutil
 import struct
 import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -56,7 +56,7 @@ def setup(tmp_path_factory) -> dict[str, Path]:
     tmp = tmp_path_factory.mktemp("hostile")
     weights = tmp / "model.safetensors"
     cfg = load_config("tiny")
-    # the runtime does not read the exported IMU statistics yet (inertial.normalize)
+    # raw IMU in (inertial.normalize off): one variant of the runtime
     cfg["inertial"]["normalize"] = False
     save_weights(random_model(cfg, 2), weights, "random-seed-2")
     root = make_kitti_sequence(tmp, "00", frames=FRAMES, seed=3, height=64, width=128)
@@ -65,15 +65,29 @@ def setup(tmp_path_factory) -> dict[str, Path]:
     return {"tmp": tmp, "weights": weights, "root": root, "mcap": mcap_path}
 
 
+_LAST_RSS = [0]
+# Runs the command as its only child and prints that child's peak RSS (KiB) to stderr's
+# last line: RUSAGE_CHILDREN in this process would also count other tests' children.
+_RSS_WRAPPER = ("import resource, subprocess, sys; r = subprocess.run(sys.argv[1:]); "
+                "print('peak-rss-kib', resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, file=sys.stderr); "
+                "sys.exit(r.returncode if r.returncode >= 0 else 128 - r.returncode)")
+
+
 def dap(binary: Path, *args: object, timeout: float = 120) -> subprocess.CompletedProcess:
-    proc = subprocess.run([str(binary), *map(str, args)], capture_output=True, text=True, timeout=timeout)
-    assert proc.returncode not in (101, 134, -6, -9), f"panic/abort ({proc.returncode}):\n{proc.stderr}"
+    proc = subprocess.run([sys.executable, "-c", _RSS_WRAPPER, str(binary), *map(str, args)],
+                          capture_output=True, text=True, timeout=timeout)
+    err_lines = proc.stderr.rstrip("\n").split("\n")
+    if err_lines and err_lines[-1].startswith("peak-rss-kib "):
+        _LAST_RSS[0] = int(err_lines[-1].split()[1]) * 1024
+        proc = subprocess.CompletedProcess(proc.args, proc.returncode, proc.stdout, "\n".join(err_lines[:-1]) + "\n")
+    # the wrapper maps death by signal N to exit 128 + N (134 = abort, 137 = kill)
+    assert proc.returncode not in (101, 134, 137, -6, -9), f"panic/abort ({proc.returncode}):\n{proc.stderr}"
     return proc
 
 
 def peak_child_rss() -> int:
-    """Largest peak RSS (bytes) of any child process so far (Linux reports KiB)."""
-    return resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * 1024
+    """Peak RSS (bytes) of the last dap-pose run (Linux reports KiB)."""
+    return _LAST_RSS[0]
 
 
 def expect_failure(proc: subprocess.CompletedProcess, *needles: str) -> None:

@@ -134,7 +134,7 @@ def test_vi_variant(tiny: dict) -> None:
     assert model.bcf.proj_g.in_features == cfg["visual"]["feature_dim"]
     x = make_inputs(cfg)
     out = model(x["images"], x["imu"], None, x["imu_valid"], return_intermediates=True)
-    assert set(out) == {"pose", "sim_v", "shift_v", "visual", "inertial", "align_v", "fused"}
+    assert set(out) == {"pose", "sim_v", "shift_v", "visual", "inertial", "align_v", "fused", "prior"}
     assert out["pose"].shape == (2, 10, 6)
     # the gnss argument is ignored
     out2 = model(x["images"], x["imu"], x["gnss"], x["imu_valid"])
@@ -149,10 +149,10 @@ def test_use_dta_off(tiny: dict, modalities: str) -> None:
     x = make_inputs(cfg)
     out = model(**x, return_intermediates=True)
     if modalities == "VIG":
-        assert set(out) == {"pose", "visual", "inertial", "gnss", "align_v", "align_g", "fused"}
+        assert set(out) == {"pose", "visual", "inertial", "gnss", "align_v", "align_g", "fused", "prior"}
         torch.testing.assert_close(out["align_g"], out["align_v"], rtol=0, atol=0)
     else:
-        assert set(out) == {"pose", "visual", "inertial", "align_v", "fused"}
+        assert set(out) == {"pose", "visual", "inertial", "align_v", "fused", "prior"}
     assert out["pose"].shape == (2, 10, 6)
     assert out["inertial"].shape[2] == 1
     # Both branches use the shift-0 candidate, and J = 1 input (just that window) is the same.
@@ -299,7 +299,10 @@ def test_causality(tiny: dict, modalities: str) -> None:
 # --- gradients ---------------------------------------------------------------------------
 
 def test_training_gradients_reach_every_module(tiny: dict) -> None:
-    model = DAPPose(tiny).train()
+    # every output channel counts, and a live head (the trainer starts it at zero, which
+    # would stop every gradient upstream of it at the first step)
+    model = DAPPose(copy_config(tiny, **{"prior.residual_scale": [1.0] * 6})).train()
+    model.decoder.head.reset_parameters()
     x = make_inputs(tiny, valid_frac=0.8)
     out = model(**x)
     loss = out["pose"].square().mean() + out["sim_v"].mean() + out["sim_g"].mean()
@@ -319,6 +322,7 @@ def test_training_gradients_reach_every_module(tiny: dict) -> None:
 def test_gumbel_gradient_reaches_dta_through_pose(tiny: dict) -> None:
     """The soft selection makes the pose loss alone train the DTA scoring."""
     model = DAPPose(tiny).train()
+    model.decoder.head.reset_parameters()  # live residual (the trainer starts it at zero)
     out = model(**make_inputs(tiny))
     out["pose"].square().mean().backward()
     for branch in ("dta_v", "dta_g"):
@@ -339,7 +343,7 @@ def test_state_dict_names(tiny: dict) -> None:
         "visual.conv1.bn.running_mean", "visual.conv1.bn.running_var", "visual.conv1.bn.num_batches_tracked",
         "visual.conv3_1.conv.weight", "visual.conv6.bn.running_var", "visual.fc.weight", "visual.fc.bias",
         "inertial.block1.conv.weight", "inertial.block1.conv.bias", "inertial.block3.bn.running_mean",
-        "inertial.fc.weight",
+        "inertial.fc.weight", "inertial.imu_mean", "inertial.imu_std",
         "gnss.input_proj.weight", "gnss.encoder.layers.0.self_attn.in_proj_weight",
         "gnss.encoder.layers.0.self_attn.out_proj.weight", "gnss.encoder.layers.0.linear1.weight",
         "gnss.encoder.layers.0.norm2.bias",
@@ -361,7 +365,9 @@ def test_state_dict_names(tiny: dict) -> None:
     import re
     def structure(ns: list[str]) -> set[str]:
         return {re.sub(r"\.layers\.\d+\.", ".layers.*.", n) for n in ns}
-    assert structure(list(DAPPose(load_config("paper")).state_dict().keys())) == structure(names)
+    # (tiny also normalises the IMU: paper.json is the paper's network as published)
+    assert structure(list(DAPPose(load_config("paper")).state_dict().keys())) == \
+        structure(names) - {"inertial.imu_mean", "inertial.imu_std"}
     assert list(DAPPose(load_config("small")).state_dict().keys()) == list(DAPPose(load_config("paper")).state_dict().keys())
     # load back strictly
     DAPPose(tiny).load_state_dict(model.state_dict(), strict=True)
@@ -391,6 +397,7 @@ def test_stages_compose_to_forward(tiny: dict) -> None:
         al = model.align(f_v, f_i, f_g, x["imu_valid"])
         fused = model.fuse(f_v, al["align_v"], al["align_g"], f_g)
         pose = model.decode(fused)
+        pose = pose + model.prior_pose(x["imu"], model.default_pair_dt(*pose.shape[:2]), al["weights_v"], x["gnss"])
     for key, val in (("visual", f_v), ("inertial", f_i), ("gnss", f_g), ("fused", fused), ("pose", pose),
                      ("sim_v", al["sim_v"]), ("shift_g", al["shift_g"])):
         torch.testing.assert_close(out[key], val, rtol=0, atol=0, msg=key)

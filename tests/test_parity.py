@@ -189,8 +189,9 @@ def _imu_window(gen: torch.Generator, length: int) -> torch.Tensor:
 
 def test_edge_shifts_masks_and_ties(rt: Any, tmp_path: Path) -> None:
     """Selections at both ends of the shift range, the masked best at either end, an
-    all-invalid row, and exact ties (identical candidate windows), in both DTAs."""
-    cfg = tiny()
+    all-invalid row, and exact ties (identical candidate windows), in both DTAs. Per-pair
+    DTA context: the crafted window must win its own pair."""
+    cfg = copy_config(tiny(), **{"dta.context": "pair"})
     model = random_model(cfg, 21)
     n, j, length = n_pairs(cfg), n_candidates(cfg), cfg["imu_per_frame"] + 1
     layout = _edge_layout(j)
@@ -348,7 +349,8 @@ def test_shipped_trained_model(rt: Any) -> None:
 
     path = Path(__file__).resolve().parents[1] / "models" / "tiny-semireal.safetensors"
     model, cfg = load_exported(path)
-    assert cfg["name"] == "tiny" and cfg["modalities"] == "VIG" and cfg["use_dta"]
+    assert cfg["name"] == "tiny-nodta" and cfg["modalities"] == "VIG" and not cfg["use_dta"]
+    assert cfg["prior"]["rotation"] == "gyro" and cfg["inertial"]["normalize"]
     inputs = draw_inputs(model, 2, 0, MARGIN, require_mask_effect=False).inputs
     m = rt.Model(str(path))
     assert json.loads(m.config) == cfg

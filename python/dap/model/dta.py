@@ -83,7 +83,7 @@ class DeepTemporalAlignment(nn.Module):
         """(B, N, D_t), (B, N, J, D_I), (B, N, J) bool -> similarity (B, N, J), with the
         window context applied when dta.context is "window"."""
         sim = self.pair_similarity(target, refs, valid)
-        return window_context(sim) if self.context == "window" else sim
+        return window_context(sim, valid) if self.context == "window" else sim
 
     def pair_similarity(self, target: torch.Tensor, refs: torch.Tensor, valid: torch.Tensor | None) -> torch.Tensor:
         """Each pair scored alone: (B, N, D_t), (B, N, J, D_I), (B, N, J) -> (B, N, J) cosines
@@ -129,19 +129,27 @@ class DeepTemporalAlignment(nn.Module):
         if pair_sim is None:
             sim = self.similarity(target, refs, valid)
         else:
-            sim = window_context(pair_sim) if self.context == "window" else pair_sim
+            sim = window_context(pair_sim, valid) if self.context == "window" else pair_sim
         return self.select(sim, refs, valid, mode)
 
 
-def window_context(sim: torch.Tensor) -> torch.Tensor:
+def window_context(sim: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
     """(B, N, J) per-pair similarities -> their causal running mean over the pairs.
 
     The IMU delay is one constant for a whole window, while one 0.1 s pair under smooth
     motion hardly tells nearby shifts apart; averaging pairs 0..k gives pair k the
-    evidence of the window so far (still causal: pair k sees pairs <= k only).
+    evidence of the window so far (still causal: pair k sees pairs <= k only). With
+    `valid` (B, N, J) a candidate's mean runs over the pairs where it is valid only (an
+    invalid window's contents are edge-clamped filler and must not count); 0 where it
+    has not been valid yet.
     """
-    count = torch.arange(1, sim.shape[1] + 1, dtype=sim.dtype, device=sim.device)
-    return torch.cumsum(sim, dim=1) / count[None, :, None]
+    if valid is None:
+        count = torch.arange(1, sim.shape[1] + 1, dtype=sim.dtype, device=sim.device)
+        return torch.cumsum(sim, dim=1) / count[None, :, None]
+    ok = _guard_valid(valid).to(sim.dtype)
+    total = torch.cumsum(sim * ok, dim=1)
+    count = torch.cumsum(ok, dim=1)
+    return total / count.clamp(min=1.0)
 
 
 def _guard_valid(valid: torch.Tensor) -> torch.Tensor:

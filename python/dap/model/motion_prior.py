@@ -96,8 +96,10 @@ class MotionPrior(nn.Module):
             raise ValueError(f"prior.rotation must be one of {ROTATION_PRIORS}, got {self.rotation!r}")
         if self.translation not in TRANSLATION_PRIORS:
             raise ValueError(f"prior.translation must be one of {TRANSLATION_PRIORS}, got {self.translation!r}")
-        if self.translation == "gnss_speed" and cfg.get("modalities") != "VIG":
-            raise ValueError("prior.translation 'gnss_speed' needs the GNSS branch (modalities 'VIG')")
+        if cfg.get("modalities") != "VIG":
+            # The VI variant of a config has no GNSS: its translation prior is off (the
+            # decoder gives the translation), so one config serves both variants.
+            self.translation = "none"
 
     @property
     def enabled(self) -> bool:
@@ -121,7 +123,9 @@ class MotionPrior(nn.Module):
             if weights is None:
                 phi = rotvecs[:, :, 0]
             else:
-                phi = torch.einsum("bnj,bnjc->bnc", weights.to(torch.float64), rotvecs)
+                # candidates the selection leaves out add exactly 0, whatever their contents
+                w = weights.to(torch.float64)[..., None]
+                phi = torch.where(w > 0, w * rotvecs, torch.zeros_like(rotvecs)).sum(dim=2)
         euler = geometry.matrix_to_euler(geometry.so3_exp(phi).to(torch.float32))
         trans = torch.zeros_like(phi)
         if self.translation == "gnss_speed":

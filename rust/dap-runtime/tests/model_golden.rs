@@ -183,7 +183,7 @@ fn stages_equal_forward() {
             pair_sims.extend_from_slice(model.align_pair(&fv, &fik, flags).unwrap().unwrap().sim.data());
         }
     }
-    let ctx = dap_runtime::model::dta::window_context(&dap_runtime::Tensor::new(pair_sims, &[b, n, j]).unwrap()).unwrap();
+    let ctx = dap_runtime::model::dta::window_context(&dap_runtime::Tensor::new(pair_sims, &[b, n, j]).unwrap(), Some(&valid)).unwrap();
     assert!(ctx.max_abs_diff(&raw.sim).unwrap() <= 1e-6);
     assert_eq!(model.dta_v.as_ref().unwrap().select(&ctx, Some(&valid)).unwrap(), sv);
     // the stream's steps, one pair / one window at a time, give the forward's numbers

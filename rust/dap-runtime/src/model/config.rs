@@ -326,6 +326,8 @@ impl ModelConfig {
                     *dst = f as f32;
                 }
             }
+            // the VI variant has no GNSS: its translation prior is off (python MotionPrior)
+            let translation = if modalities == Modalities::Vig { translation } else { TranslationPrior::None };
             (MotionPrior { rotation, translation }, scale)
         } else {
             (MotionPrior::NONE, [1.0; 6])
@@ -376,9 +378,6 @@ impl ModelConfig {
         }
         if self.dta.tau <= 0.0 || self.dta.tau.is_nan() {
             return Err(err("dta.tau must be > 0"));
-        }
-        if self.prior.translation == TranslationPrior::GnssSpeed && self.modalities != Modalities::Vig {
-            return Err(err("prior.translation 'gnss_speed' needs the GNSS branch (modalities 'VIG')"));
         }
         self.check_bounds()
     }

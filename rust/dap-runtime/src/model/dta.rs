@@ -53,22 +53,32 @@ pub struct DeepTemporalAlignment {
     pub window_context: bool,
 }
 
-/// Causal running mean over the pair axis of (B, N, J) similarities, as torch computes
-/// `cumsum(sim, 1) / count`: the sum accumulates in f64 (torch's CPU accumulation type for
-/// f32), is rounded to f32, then divided by the f32 count.
-pub fn window_context(sim: &Tensor) -> Result<Tensor> {
+/// Causal running mean over the pair axis of (B, N, J) similarities, python's
+/// `window_context`: with `valid` (B*N*J flags, guarded like the logits) a candidate's mean
+/// runs over the pairs where it is valid only (0 before its first valid pair). As torch
+/// computes `cumsum(sim * ok, 1) / cumsum(ok, 1).clamp(min=1)`: the sums accumulate in f64
+/// (torch's CPU accumulation type for f32) and are rounded to f32 before the division.
+pub fn window_context(sim: &Tensor, valid: Option<&[bool]>) -> Result<Tensor> {
     let (b, n, j) = match *sim.shape() {
         [b, n, j] => (b, n, j),
         _ => return Err(Error::shape("dta", format!("similarities {:?}, expected (B, N, J)", sim.shape()))),
     };
+    let guarded = match valid {
+        Some(v) if v.len() == b * n * j => Some(guard_valid(v, j)),
+        Some(v) => return Err(Error::shape("dta", format!("{} validity flags for similarities {:?}", v.len(), sim.shape()))),
+        None => None,
+    };
     let mut out = vec![0.0f32; b * n * j];
     for bi in 0..b {
         for c in 0..j {
-            let mut acc = 0.0f64;
+            let (mut acc, mut count) = (0.0f64, 0.0f64);
             for k in 0..n {
                 let i = (bi * n + k) * j + c;
-                acc += sim.data()[i] as f64;
-                out[i] = (acc as f32) / ((k + 1) as f32);
+                let ok = guarded.as_ref().is_none_or(|g| g[i]);
+                // torch: sim * ok (f32) then the f64 cumsum; ok = 0 adds exactly 0
+                acc += if ok { sim.data()[i] as f64 } else { 0.0 };
+                count += if ok { 1.0 } else { 0.0 };
+                out[i] = (acc as f32) / ((count as f32).max(1.0));
             }
         }
     }
@@ -205,7 +215,7 @@ impl DeepTemporalAlignment {
     /// Similarity, selection and the selected features `refs[b, n, argmax]`.
     pub fn forward(&self, target: &Tensor, refs: &Tensor, valid: Option<&[bool]>) -> Result<Alignment> {
         let (sim, decoder) = self.similarity(target, refs, valid)?;
-        let sim = if self.window_context { window_context(&sim)? } else { sim };
+        let sim = if self.window_context { window_context(&sim, valid)? } else { sim };
         let shift = self.select(&sim, valid)?;
         let aligned = gather_candidates(refs, &shift)?;
         Ok(Alignment { aligned, sim, shift, decoder })

@@ -173,7 +173,7 @@ impl MotionPrior {
                 if w.len() != rotvecs.len() {
                     return Err(Error::shape("motion_prior", format!("{} weights for {} candidates", w.len(), rotvecs.len())));
                 }
-                Ok(rotvecs.iter().zip(w).fold(Vector3::zeros(), |acc, (r, &p)| acc + r * p))
+                Ok(rotvecs.iter().zip(w).filter(|(_, &p)| p > 0.0).fold(Vector3::zeros(), |acc, (r, &p)| acc + r * p))
             }
         }
     }

@@ -618,7 +618,7 @@ impl<'m> Engine<'m> {
         // cached pair similarities 0..=i of this window (python dta.window_context)
         if let Some(dta_v) = model.dta_v.as_ref().filter(|d| d.window_context) {
             let sims: Vec<f32> = self.pairs.iter().flat_map(|p| p.sim_v.iter().copied()).collect();
-            let ctx = crate::model::dta::window_context(&Tensor::new(sims, &[1, n, jn])?)?;
+            let ctx = crate::model::dta::window_context(&Tensor::new(sims, &[1, n, jn])?, Some(&valid))?;
             let chosen = dta_v.select(&ctx, Some(&valid))?;
             let from = if first_window { 0 } else { n - 1 };
             for (i, &c) in chosen.iter().enumerate() {
