@@ -1,23 +1,28 @@
 //! The model config (models/*.json; the same JSON sits in a weights file's
 //! `__metadata__["config"]`), parsed with serde_json and validated like
-//! `python/dap/config.py`'s `validate_config`, so a config Python rejects fails here too,
-//! with a message naming the key.
+//! `python/dap/config.py`'s `validate_config`, so a config Python rejects fails here or
+//! (for a module's layer table, below) when `DapPose` is built, with a message naming the key.
 //!
 //! Only what the forward pass needs is read: the top-level sizes and the `visual`,
 //! `inertial`, `gnss`, `dta`, `bcf` and `decoder` sections. The trainer-only `loss` and
 //! `train` sections, comment keys (`_doc*`) and unknown extra keys are ignored. The
 //! original JSON text is kept ([`ModelConfig::json`]) so tools can show it verbatim. A
 //! module's own layer table is checked by that module when the model is built
-//! (`visual::check_config`: the FlowNetS layers), so the table lives in one place.
+//! (`visual::check_config`: the count of `visual.channels` against the FlowNetS table), so
+//! the table lives in visual.rs only and this file depends on no model module.
 //!
-//! The shift vocabulary (one place for every conversion): candidate index `i` <-> shift
-//! `offset_min + i` IMU samples ([`CandidateShifts`]) <-> seconds (samples / [`IMU_RATE_HZ`]).
+//! The shift vocabulary (one place for every conversion, the twin of python's `dap.timing`):
+//! candidate index `i` <-> shift `offset_min + i` IMU samples ([`CandidateShifts`],
+//! [`ModelConfig::shift_of_index`], [`ModelConfig::index_of_shift`]) <-> seconds
+//! ([`ModelConfig::seconds_of_shift`], at [`IMU_RATE_HZ`]).
 
 use serde_json::{Map, Value};
 
 use crate::error::{Error, Result};
+use crate::model::motion_prior::{MotionPrior, RotationPrior, TranslationPrior};
 
-/// The IMU rate the model is trained at (DESIGN.md section 2): one shift step is one sample.
+/// The IMU rate the model is trained at (docs/DESIGN.md section 2): one shift step is one
+/// sample.
 pub const IMU_RATE_HZ: f64 = 100.0;
 /// One IMU sample period in ns (the stream engine's nominal rate).
 pub const IMU_PERIOD_NS: i64 = (1e9 / IMU_RATE_HZ) as i64;
@@ -49,12 +54,6 @@ impl CandidateShifts {
     pub fn index(self, shift: i64) -> Option<usize> {
         (self.min..=self.max).contains(&shift).then(|| (shift - self.min) as usize)
     }
-
-    /// Seconds of a shift in samples (fractional for a running median).
-    pub fn seconds(samples: f64) -> f64 {
-        // one multiplication by the period (0.01 exactly as a literal would give)
-        samples * (1.0 / IMU_RATE_HZ)
-    }
 }
 
 /// `modalities`: "VIG" (visual + inertial + GNSS) or "VI" (Ours-VI, no GNSS branch).
@@ -83,6 +82,9 @@ pub struct VisualConfig {
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct InertialConfig {
+    /// Per-channel standardisation with the exported inertial.imu_mean / imu_std
+    /// (optional key, default false).
+    pub normalize: bool,
     pub channels: Vec<usize>,
     pub dropout: f64,
     pub feature_dim: usize,
@@ -105,6 +107,9 @@ pub struct DtaConfig {
     pub ff_dim: usize,
     pub dropout: f64,
     pub tau: f64,
+    /// `dta.context` (optional, default "pair"): "window" scores each pair by the causal
+    /// running mean of the pair similarities over the window (python dta.window_context).
+    pub window_context: bool,
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -140,6 +145,10 @@ pub struct ModelConfig {
     pub dta: DtaConfig,
     pub bcf: BcfConfig,
     pub decoder: DecoderConfig,
+    /// The optional "prior" section (absent: no prior, the decoder gives the pose).
+    pub prior: MotionPrior,
+    /// prior.residual_scale: what the decoder's residual counts per output channel.
+    pub residual_scale: [f32; 6],
     json: String,
 }
 
@@ -194,6 +203,11 @@ impl Section<'_> {
     fn boolean(&self, key: &str) -> Result<bool> {
         let v = self.value(key)?;
         v.as_bool().ok_or_else(|| self.type_err(key, "true or false", v))
+    }
+
+    /// An optional key: None when absent.
+    fn has(&self, key: &str) -> bool {
+        self.map.contains_key(key)
     }
 
     fn string(&self, key: &str) -> Result<&str> {
@@ -258,7 +272,12 @@ impl ModelConfig {
         // the count of visual.channels is the FlowNetS table's: checked by visual::check_config
         let visual = VisualConfig { channels: v.positive_list("channels")?, dropout: v.dropout()?, feature_dim: v.positive("feature_dim")? };
         let i = top.section("inertial", "inertial.")?;
-        let inertial = InertialConfig { channels: i.positive_list("channels")?, dropout: i.dropout()?, feature_dim: i.positive("feature_dim")? };
+        let inertial = InertialConfig {
+            channels: i.positive_list("channels")?,
+            dropout: i.dropout()?,
+            feature_dim: i.positive("feature_dim")?,
+            normalize: if i.has("normalize") { i.boolean("normalize")? } else { false },
+        };
         if inertial.channels.is_empty() {
             return Err(err("inertial.channels must be a non-empty list of positive ints"));
         }
@@ -278,6 +297,11 @@ impl ModelConfig {
             ff_dim: d.positive("ff_dim")?,
             dropout: d.dropout()?,
             tau: d.number("tau")?,
+            window_context: match if d.has("context") { d.string("context")? } else { "pair" } {
+                "pair" => false,
+                "window" => true,
+                other => return Err(err(format!("dta.context must be 'pair' or 'window', got '{other}'"))),
+            },
         };
         let b = top.section("bcf", "bcf.")?;
         let bcf = BcfConfig {
@@ -289,6 +313,23 @@ impl ModelConfig {
         };
         let dc = top.section("decoder", "decoder.")?;
         let decoder = DecoderConfig { channels: dc.positive_list("channels")?, kernel_size: dc.positive("kernel_size")? };
+        let (prior, residual_scale) = if top.has("prior") {
+            let p = top.section("prior", "prior.")?;
+            let rotation = RotationPrior::parse(if p.has("rotation") { p.string("rotation")? } else { "none" })?;
+            let translation = TranslationPrior::parse(if p.has("translation") { p.string("translation")? } else { "none" })?;
+            let mut scale = [1.0f32; 6];
+            if p.has("residual_scale") {
+                let v = p.value("residual_scale")?;
+                let arr = v.as_array().filter(|a| a.len() == 6).ok_or_else(|| p.type_err("residual_scale", "a list of 6 numbers", v))?;
+                for (dst, x) in scale.iter_mut().zip(arr) {
+                    let f = x.as_f64().filter(|f| f.is_finite()).ok_or_else(|| p.type_err("residual_scale", "a list of 6 numbers", v))?;
+                    *dst = f as f32;
+                }
+            }
+            (MotionPrior { rotation, translation }, scale)
+        } else {
+            (MotionPrior::NONE, [1.0; 6])
+        };
 
         let cfg = ModelConfig {
             name: top.string("name")?.to_string(),
@@ -306,6 +347,8 @@ impl ModelConfig {
             dta,
             bcf,
             decoder,
+            prior,
+            residual_scale,
             json,
         };
         cfg.check_values()?;
@@ -333,6 +376,74 @@ impl ModelConfig {
         }
         if self.dta.tau <= 0.0 || self.dta.tau.is_nan() {
             return Err(err("dta.tau must be > 0"));
+        }
+        if self.prior.translation == TranslationPrior::GnssSpeed && self.modalities != Modalities::Vig {
+            return Err(err("prior.translation 'gnss_speed' needs the GNSS branch (modalities 'VIG')"));
+        }
+        self.check_bounds()
+    }
+
+    /// Upper bounds on every size, far above any trained model (paper: 256x512, widths
+    /// <= 1024) but low enough that a hostile config cannot make the runtime allocate
+    /// without bound (the sizes are checked against the weights' tensors afterwards).
+    fn check_bounds(&self) -> Result<()> {
+        const MAX_IMAGE: usize = 4096;
+        const MAX_WIDTH: usize = 8192;
+        const MAX_FF: usize = 32768;
+        const MAX_LAYERS: usize = 64;
+        const MAX_OFFSET: i64 = 10_000;
+        /// values of one visual activation per frame pair (paper conv1: 64 x 128 x 256 = 2.1M)
+        const MAX_ACTIVATION: usize = 1 << 25;
+        let over = |key: &str, v: usize, max: usize| -> Result<()> {
+            if v > max {
+                return Err(err(format!("{key}={v} is over this runtime's limit of {max}")));
+            }
+            Ok(())
+        };
+        over("image_height", self.image_height, MAX_IMAGE)?;
+        over("image_width", self.image_width, MAX_IMAGE)?;
+        over("seq_len", self.seq_len, 1024)?;
+        over("imu_per_frame", self.imu_per_frame, 1000)?;
+        if self.offset_min < -MAX_OFFSET || self.offset_max > MAX_OFFSET {
+            return Err(err(format!(
+                "offset range {}..{} is outside this runtime's limit of -{MAX_OFFSET}..{MAX_OFFSET}",
+                self.offset_min, self.offset_max
+            )));
+        }
+        for (key, list) in [("visual.channels", &self.visual.channels), ("inertial.channels", &self.inertial.channels), ("decoder.channels", &self.decoder.channels)] {
+            over(&format!("{key} length"), list.len(), MAX_LAYERS)?;
+            for &c in list {
+                over(key, c, MAX_WIDTH)?;
+            }
+        }
+        for (key, v) in [
+            ("visual.feature_dim", self.visual.feature_dim),
+            ("inertial.feature_dim", self.inertial.feature_dim),
+            ("gnss.feature_dim", self.gnss.feature_dim),
+            ("dta.latent_dim", self.dta.latent_dim),
+            ("bcf.d_model", self.bcf.d_model),
+            ("bcf.fused_dim", self.bcf.fused_dim),
+        ] {
+            over(key, v, MAX_WIDTH)?;
+        }
+        for (key, v) in [("gnss.ff_dim", self.gnss.ff_dim), ("dta.ff_dim", self.dta.ff_dim), ("bcf.ff_dim", self.bcf.ff_dim)] {
+            over(key, v, MAX_FF)?;
+        }
+        over("gnss.layers", self.gnss.layers, MAX_LAYERS)?;
+        over("dta.layers", self.dta.layers, MAX_LAYERS)?;
+        over("decoder.kernel_size", self.decoder.kernel_size, 31)?;
+        let (mut h, mut w) = (self.image_height, self.image_width);
+        for (i, (layer, &c)) in crate::model::visual::VISUAL_LAYOUT.iter().zip(&self.visual.channels).enumerate() {
+            // a size the convs cannot take is the visual module's error (check_config)
+            let Ok(hw) = layer.geom().output_hw(h, w) else { break };
+            (h, w) = hw;
+            if c * h * w > MAX_ACTIVATION {
+                return Err(err(format!(
+                    "visual.channels[{i}]={c} at {h}x{w} makes a {}-value activation per frame pair, over this \
+                     runtime's limit of {MAX_ACTIVATION}",
+                    c * h * w
+                )));
+            }
         }
         Ok(())
     }
@@ -378,9 +489,12 @@ impl ModelConfig {
         self.candidates().index(shift)
     }
 
-    /// Seconds of a shift in IMU samples ([`CandidateShifts::seconds`]).
-    pub fn shift_seconds(samples: f64) -> f64 {
-        CandidateShifts::seconds(samples)
+    /// Seconds of a shift in IMU samples (fractional for a running median); python's
+    /// `dap.timing.seconds_of_shift`.
+    pub fn seconds_of_shift(shift: f64) -> f64 {
+        // times the period rather than / IMU_RATE_HZ: the numbers the stream log always had
+        // (1.0 / 100.0 is the double of the literal 0.01); python's division may differ by 1 ulp
+        shift * (1.0 / IMU_RATE_HZ)
     }
 
     pub fn has_gnss(&self) -> bool {
@@ -421,9 +535,9 @@ mod tests {
         // the literal the stream log used before the helper existed, bit for bit
         assert_eq!(IMU_PERIOD_NS, 10_000_000);
         for s in [-25i64, -7, -1, 0, 1, 3, 25] {
-            assert_eq!(ModelConfig::shift_seconds(s as f64).to_bits(), (s as f64 * 0.01).to_bits());
+            assert_eq!(ModelConfig::seconds_of_shift(s as f64).to_bits(), (s as f64 * 0.01).to_bits());
         }
-        assert!((ModelConfig::shift_seconds(2.5) - 0.025).abs() < 1e-15);
+        assert!((ModelConfig::seconds_of_shift(2.5) - 0.025).abs() < 1e-15);
         let empty = CandidateShifts { min: 1, max: 0 };
         assert!(empty.is_empty());
         assert_eq!(empty.index(0), None);
