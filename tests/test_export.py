@@ -238,7 +238,11 @@ def test_golden_semantics(tiny_export: Path) -> None:
         assert torch.equal(sim.argmax(-1), idx)
         aligned = golden["inertial"].gather(2, idx[..., None, None].expand(-1, -1, 1, 64)).squeeze(2)
         assert torch.equal(aligned, golden[f"align_{branch}"])
-    assert int(meta["mask_changed_argmax"]) >= 1          # masking changed at least one choice
+    if json.loads(meta["config"])["dta"].get("context", "pair") == "pair":
+        # masking changed at least one choice (with the window context an invalid
+        # candidate's mean only covers the pairs where it is valid, so it rarely tops the
+        # raw ranking: the per-pair fixture tiny_vi keeps that case)
+        assert int(meta["mask_changed_argmax"]) >= 1
     assert float(meta["argmax_margin"]) >= G.DEFAULT_ARGMAX_MARGIN
 
     poses, rel = golden["poses"].numpy(), golden["decoder.pose"].numpy().astype(np.float64)
