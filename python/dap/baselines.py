@@ -112,6 +112,16 @@ def measure_imu_lag(seq: KittiSequence, frame_range: tuple[int, int | None] | No
     the DTA's target on its own sequences, evaluation only to report the true offset."""
     if seq.imu is None:
         return 0
+    # A property of the sequence's data: measured once per frame range (an evaluation at
+    # several delays asks for it again and again).
+    memo: dict = seq.__dict__.setdefault("_imu_lag", {})
+    if frame_range in memo:
+        return memo[frame_range]
+    memo[frame_range] = lag = _measure_imu_lag(seq, frame_range)
+    return lag
+
+
+def _measure_imu_lag(seq: KittiSequence, frame_range: tuple[int, int | None] | None) -> int:
     start, stop = (0, None) if frame_range is None else frame_range
     stop = seq.num_frames if stop is None else stop
     imu = seq.imu[start * 10:(stop - 1) * 10 + 1]

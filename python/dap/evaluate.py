@@ -38,7 +38,12 @@ def _shifts_in_samples(parts: list[np.ndarray], cfg: dict[str, Any], pairs: int)
     return np.concatenate([windows[0], windows[1:, -1]]).astype(np.float64) + cfg["offset_min"]
 
 
-def _finish(seq: KittiSequence, relative: np.ndarray, shifts: dict[str, np.ndarray], delay: int) -> dict[str, np.ndarray]:
+def _finish(seq: KittiSequence, pose_windows: np.ndarray, shift_parts: dict[str, list[np.ndarray]],
+            cfg: dict[str, Any], delay: int) -> dict[str, np.ndarray]:
+    """Per-window (W, N, 6) poses and (W, N) shifts -> the protocol's per-pair outputs."""
+    # First window: all N pairs; every later window: only its newest pair.
+    relative = np.concatenate([pose_windows[0], pose_windows[1:, -1]])
+    shifts = {key: _shifts_in_samples(parts, cfg, len(relative)) for key, parts in shift_parts.items()}
     result: dict[str, np.ndarray] = {"relative": relative, **shifts}
     result["true_shift"] = np.full(len(relative), float(delay))
     rel_poses = geometry.euler_trans_to_pose(relative[:, :3], relative[:, 3:])
@@ -134,11 +139,7 @@ def predict_sequence(
                 shift_parts[key].append(al[key].cpu().numpy())
         bar.update(len(starts))
     bar.close()
-    pose_windows = np.concatenate(outputs)  # (W, N, 6)
-    # First window: all N pairs; every later window: only its newest pair.
-    relative = np.concatenate([pose_windows[0], pose_windows[1:, -1]])
-    shifts = {key: _shifts_in_samples(parts, cfg, pairs) for key, parts in shift_parts.items()}
-    return _finish(seq, relative, shifts, delay)
+    return _finish(seq, np.concatenate(outputs), shift_parts, cfg, delay)
 
 
 @torch.inference_mode()
@@ -164,10 +165,7 @@ def predict_sequence_windowed(
         for key in shift_parts:
             if key in out:
                 shift_parts[key].append(out[key].cpu().numpy())
-    pose_windows = np.concatenate(outputs)
-    relative = np.concatenate([pose_windows[0], pose_windows[1:, -1]])
-    shifts = {key: _shifts_in_samples(parts, cfg, len(relative)) for key, parts in shift_parts.items()}
-    return _finish(seq, relative, shifts, delay)
+    return _finish(seq, np.concatenate(outputs), shift_parts, cfg, delay)
 
 
 def model_uses_dta(model: torch.nn.Module) -> bool:
