@@ -13,6 +13,7 @@ from conftest import make_kitti_sequence
 from dap import geometry
 from dap.config import load_config
 from dap.data.kitti import load_sequence
+from dap.data.windows import WindowDataset
 from dap.evaluate import (
     constant_velocity_errors,
     evaluate_sequences,
@@ -114,31 +115,61 @@ def _small(cfg: dict, **changes) -> dict:
     return cfg
 
 
-@pytest.mark.parametrize("variant", ["tiny", "pair_dta", "no_dta", "no_prior", "vi"])
+def _short(sequence, frames: int = 40):
+    return type(sequence)(**{**sequence.__dict__, "times": sequence.times[:frames], "poses": sequence.poses[:frames],
+                             "imu": sequence.imu[:(frames - 1) * 10 + 1], "gnss_lla": sequence.gnss_lla[:frames],
+                             "image_paths": sequence.image_paths[:frames]})
+
+
+@pytest.mark.parametrize("variant", ["rotation_window", "cosine_window", "pair_dta", "no_dta", "no_prior", "vi"])
 def test_cached_evaluation_equals_the_windowed_protocol(sequence, variant: str) -> None:
     """Encoding each pair once per sequence gives the poses and shifts of running every
-    window through the whole model."""
+    window through the whole model (for the contexts a window holds: not "stream")."""
     cfg = load_config("tiny")
+    window_dta = {**cfg["dta"], "context": "window"}
     changes = {
-        "tiny": {},
-        "pair_dta": {"dta": {**cfg["dta"], "context": "pair"}},
+        "rotation_window": {"dta": window_dta},
+        "cosine_window": {"dta": {**window_dta, "score": "cosine"}},
+        "pair_dta": {"dta": {**cfg["dta"], "context": "pair", "score": "cosine"}},
         "no_dta": {"use_dta": False},
-        "no_prior": {"prior": {"rotation": "none", "translation": "none"}},
-        "vi": {"modalities": "VI", "prior": {"rotation": "gyro", "translation": "none"}},
+        "no_prior": {"dta": window_dta, "prior": {"rotation": "none", "translation": "none"}},
+        "vi": {"dta": window_dta, "modalities": "VI", "prior": {"rotation": "gyro", "translation": "none"}},
     }[variant]
     cfg = _small(cfg, **changes)
     torch.manual_seed(3)
     model = DAPPose(cfg).eval()
     # A non-zero residual head, so the decoder's part is compared too.
     torch.nn.init.normal_(model.decoder.head.weight, std=0.05)
-    short = type(sequence)(**{**sequence.__dict__, "times": sequence.times[:40], "poses": sequence.poses[:40],
-                              "imu": sequence.imu[:391], "gnss_lla": sequence.gnss_lla[:40],
-                              "image_paths": sequence.image_paths[:40]})
+    short = _short(sequence)
     fast = predict_sequence(model, short, cfg, delay=3, batch_size=5, progress=False)
     ref = predict_sequence_windowed(model, short, cfg, delay=3, batch_size=4)
     np.testing.assert_allclose(fast["relative"], ref["relative"], atol=2e-6)
     for key in ("shift_v", "shift_g"):
         np.testing.assert_array_equal(np.nan_to_num(fast[key], nan=-99), np.nan_to_num(ref[key], nan=-99))
+
+
+def test_stream_context_runs_over_the_whole_sequence(sequence) -> None:
+    """dta.context "stream": every pair's choice sees the scores of all pairs before it, not
+    just its window's: the 11-frame evaluation chooses what one window over the whole
+    sequence chooses."""
+    cfg = _small(load_config("tiny"))
+    cfg["dta"]["memory_pairs"] = 15
+    torch.manual_seed(4)
+    model = DAPPose(cfg).eval()
+    short = _short(sequence)
+    fast = predict_sequence(model, short, cfg, delay=-2, batch_size=5, progress=False)
+    whole = _small(load_config("tiny"), seq_len=short.num_frames)
+    whole["dta"]["memory_pairs"] = 15
+    one = WindowDataset.from_config([short], whole, stride=1, delay=-2)[0]
+    long_model = DAPPose(whole).eval()
+    long_model.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        out = long_model(one["images"][None], one["imu"][None], one["gnss"][None], imu_valid=one["imu_valid"][None],
+                    pair_dt=one["pair_dt"][None])
+    np.testing.assert_array_equal(fast["shift_v"], out["shift_v"][0].numpy() + cfg["offset_min"])
+    # and a window alone would have chosen differently somewhere (the test has teeth)
+    ref = predict_sequence_windowed(model, short, cfg, delay=-2, batch_size=4)
+    assert (ref["shift_v"] != fast["shift_v"]).any()
 
 
 def test_untrained_model_with_the_prior_scores_like_the_learning_free_fusion(sequence) -> None:

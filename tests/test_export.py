@@ -127,7 +127,8 @@ def test_onnx_graph_and_parity_at_other_batches(tiny_export: Path) -> None:
     onnx.checker.check_model(proto)
     assert proto.opset_import[0].version >= 17
     assert [i.name for i in proto.graph.input] == ["images", "imu", "gnss", "imu_valid", "pair_dt"]
-    assert [o.name for o in proto.graph.output] == ["pose", "shift_v", "shift_g"]
+    # tiny's one rotation-scored DTA: no dta_g, so no shift_g (the paper's DTA: tiny_vig)
+    assert [o.name for o in proto.graph.output] == ["pose", "shift_v"]
     pose_dims = [d.dim_param or d.dim_value for d in proto.graph.output[0].type.tensor_type.shape.dim]
     assert pose_dims == ["batch", 10, 6]
     props = {p.key: p.value for p in proto.metadata_props}
@@ -212,24 +213,25 @@ def test_golden_matches_a_fresh_forward(tiny_export: Path) -> None:
         assert again[name].dtype == value.dtype and torch.equal(again[name], value), name
 
     # names, shapes and dtypes of docs/EXPORT.md
-    b, n, j = 1, 10, 51
+    b, n, j = 1, 10, 61
     shapes = {"input.images": (b, 11, 3, 64, 128), "input.imu": (b, n, j, 11, 6), "input.gnss": (b, n, 4),
-              "input.imu_valid": (b, n, j), "visual": (b, n, 128), "inertial": (b, n, j, 64), "gnss": (b, n, 32),
-              "dta_v.sim": (b, n, j), "dta_v.argmax": (b, n), "dta_g.sim": (b, n, j), "dta_g.argmax": (b, n),
+              "input.imu_valid": (b, n, j), "input.pair_dt": (b, n), "visual": (b, n, 128), "inertial": (b, n, j, 64),
+              "gnss": (b, n, 32), "dta_v.sim": (b, n, j), "dta_v.argmax": (b, n), "dta_v.visual_rotation": (b, n, 3),
               "align_v": (b, n, 64), "align_g": (b, n, 64), "bcf.fused": (b, n, 128), "decoder.pose": (b, n, 6),
               "poses": (b, n + 1, 4, 4)}
     for name, shape in shapes.items():
         assert tuple(golden[name].shape) == shape, name
     assert golden["input.imu_valid"].dtype == torch.uint8
     assert golden["dta_v.argmax"].dtype == torch.int64 and golden["poses"].dtype == torch.float64
+    assert not any(k.startswith("dta_g.") for k in golden)
 
 
 def test_golden_semantics(tiny_export: Path) -> None:
     golden, meta = G.load_golden(tiny_export / "golden.safetensors")
     valid = golden["input.imu_valid"].bool()
     assert not valid.all() and not valid[0, 0, 0]        # a sequence start: most negative shift invalid
-    assert valid[..., 25].all()                          # shift 0 (index -offset_min) always valid
-    for branch in ("v", "g"):
+    assert valid[..., 30].all()                          # shift 0 (index -offset_min) always valid
+    for branch in ("v",):
         idx = golden[f"dta_{branch}.argmax"]
         assert valid.gather(-1, idx[..., None]).all()    # never selects an invalid candidate
         sim = golden[f"dta_{branch}.sim"].masked_fill(~valid, -np.inf)
@@ -271,7 +273,7 @@ def test_committed_fixtures_exist_and_are_small() -> None:
     files = [p for name in FIXTURE_NAMES for p in G.fixture_paths(name)]
     for path in files:
         assert path.is_file(), f"{path} missing: run python -m dap.export --write-test-fixtures"
-    assert sum(p.stat().st_size for p in files) < 600 * 1024
+    assert sum(p.stat().st_size for p in files) < 800 * 1024
 
 
 def test_fixtures_regenerate_to_the_committed_content(tmp_path: Path) -> None:

@@ -10,14 +10,24 @@ import json
 import pytest
 import torch
 
-from dap.config import (CONFIG_NAMES, ConfigError, config_from_json, config_to_json, copy_config,
+from dap.config import (CONFIG_NAMES, models_dir, ConfigError, config_from_json, config_to_json, copy_config,
                         load_config, n_candidates, validate_config, zero_shift_index)
 from dap.model import (DAPPose, DeepTemporalAlignment, count_parameters, sinusoidal_position_encoding,
                        visual_feature_map_size)
 
 
+# The paper's DTA (learned target, cosine similarity, dta_v + dta_g) at tiny size: what most
+# tests of the DTA mechanics use. models/tiny.json itself scores by the visual rotation.
+COSINE_TINY = models_dir() / "ablations" / "tiny-cosine.json"
+
+
 @pytest.fixture(scope="module")
 def tiny() -> dict:
+    return load_config(COSINE_TINY)
+
+
+@pytest.fixture(scope="module")
+def rot_tiny() -> dict:
     return load_config("tiny")
 
 
@@ -58,8 +68,10 @@ def test_load_named_configs(name: str) -> None:
     cfg = load_config(name)
     assert cfg["name"] == name
     assert cfg["seq_len"] == 11 and cfg["imu_per_frame"] == 10
-    assert (cfg["offset_min"], cfg["offset_max"]) == (-25, 25)
-    assert n_candidates(cfg) == 51 and zero_shift_index(cfg) == 25
+    # tiny's rotation DTA covers +-0.2 s on top of the KITTI IMU's own ~6-sample lag
+    half = 30 if name == "tiny" else 25
+    assert (cfg["offset_min"], cfg["offset_max"]) == (-half, half)
+    assert n_candidates(cfg) == 2 * half + 1 and zero_shift_index(cfg) == half
     assert cfg["loss"]["rpmg_tau"] == 0.25 and cfg["loss"]["rpmg_lambda"] == 0.01
     assert config_from_json(config_to_json(cfg)) == cfg
 
@@ -401,6 +413,67 @@ def test_stages_compose_to_forward(tiny: dict) -> None:
     for key, val in (("visual", f_v), ("inertial", f_i), ("gnss", f_g), ("fused", fused), ("pose", pose),
                      ("sim_v", al["sim_v"]), ("shift_g", al["shift_g"])):
         torch.testing.assert_close(out[key], val, rtol=0, atol=0, msg=key)
+
+
+# --- the rotation-scored DTA (models/tiny.json) ------------------------------------------
+
+def test_rotation_dta_scores_and_stream_context(rot_tiny: dict) -> None:
+    from dap.model.dta import ROTATION_HEAD_SCALE, stream_context
+    from dap.model.motion_prior import candidate_rotvecs
+
+    model = eval_model(rot_tiny)
+    assert model.dta_score == "rotation" and not hasattr(model, "dta_g") and not model.has_dta_g
+    assert not any(k.startswith("dta_g.") or "target_proj" in k for k in model.state_dict())
+    x = make_inputs(rot_tiny, batch=2, valid_frac=0.6)
+    x["imu"][..., 3:] *= 0.3  # gyro rates of a vehicle
+    pair_dt = torch.full((2, 10), 0.0965)
+    with torch.no_grad():
+        out = model(**x, pair_dt=pair_dt, return_intermediates=True)
+    assert set(out) >= {"visual_rotation", "sim_v", "shift_v", "align_g"} and "sim_g" not in out
+    # each candidate scores -|100 (its integrated gyro - the visual rotation)|^2 ...
+    g = candidate_rotvecs(x["imu"], pair_dt)
+    v = out["visual_rotation"].double()
+    raw = -(ROTATION_HEAD_SCALE * (g - v[:, :, None])).square().sum(-1)
+    # ... and the selection sees their decayed running mean over the stream (the window)
+    valid = x["imu_valid"]
+    gamma = 1 - 1 / rot_tiny["dta"]["memory_pairs"]
+    ok = valid.double()
+    for k in range(10):
+        w = gamma ** torch.arange(k, -1, -1, dtype=torch.float64)  # weight of pairs 0..k
+        count = (w[None, :, None] * ok[:, :k + 1]).sum(1)
+        want = (w[None, :, None] * raw[:, :k + 1] * ok[:, :k + 1]).sum(1) / count.clamp(min=1e-300)
+        want = torch.where(count > 0, want, torch.zeros_like(want))  # never valid yet: 0
+        torch.testing.assert_close(out["sim_v"][:, k].double(), want, rtol=1e-6, atol=1e-4)
+    assert torch.equal(out["shift_v"], out["sim_v"].masked_fill(~valid, float("-inf")).argmax(-1))
+    torch.testing.assert_close(out["align_g"], out["align_v"], rtol=0, atol=0)
+    # the prior's rotation is the selected candidate's gyro
+    sel = g.gather(2, out["shift_v"][..., None, None].expand(-1, -1, 1, 3))[:, :, 0]
+    from dap import geometry
+    euler = geometry.matrix_to_euler(geometry.so3_exp(sel).to(torch.float32))
+    torch.testing.assert_close(out["prior"][..., :3], euler, rtol=0, atol=1e-6)
+    # a stream continued from a state equals the stream over the whole sequence
+    sim = torch.randn(1, 25, 5, dtype=torch.float32)
+    mask = torch.rand(1, 25, 5) < 0.8
+    whole, _ = stream_context(sim, mask, 7)
+    first, state = stream_context(sim[:, :12], mask[:, :12], 7)
+    rest, _ = stream_context(sim[:, 12:], mask[:, 12:], 7, state)
+    torch.testing.assert_close(torch.cat([first, rest], 1), whole, rtol=0, atol=0)
+
+
+def test_rotation_dta_learns_from_its_target(rot_tiny: dict) -> None:
+    """The head's own loss (and, through the soft selection, the pose loss) trains it."""
+    from dap.losses import total_loss
+
+    model = DAPPose(rot_tiny).train()
+    x = make_inputs(rot_tiny)
+    out = model(**x)
+    batch = {"rel_trans": torch.zeros(2, 10, 3), "rel_rot": torch.eye(3).expand(2, 10, 3, 3),
+             "shift_index": torch.zeros(2, 10, dtype=torch.int64), "imu_valid": x["imu_valid"]}
+    loss, parts = total_loss(out, batch, rot_tiny["loss"])
+    assert parts["visual_rotation"] > 0 and parts["align"] == 0  # no triplet on squared errors
+    loss.backward()
+    assert model.dta_v.rotation_head[0].weight.grad.abs().max() > 0
+    assert model.visual.conv1.conv.weight.grad.abs().max() > 0
 
 
 def test_parameter_counts() -> None:

@@ -29,7 +29,7 @@ import numpy as np
 import pytest
 import torch
 
-from dap.config import copy_config, load_config, n_candidates, n_pairs
+from dap.config import copy_config, load_config, models_dir, n_candidates, n_pairs
 from dap.golden import draw_inputs, golden_tensors, random_model, reference_mode
 from dap.model import DAPPose
 from dap.weights import save_weights
@@ -117,7 +117,13 @@ def check_model(rt: Any, model: DAPPose, tmp_path: Path, batch: int, seed: int, 
 
 
 def tiny(**overrides: Any) -> dict[str, Any]:
+    """models/tiny.json: the rotation-scored DTA with the stream context."""
     return copy_config(load_config("tiny"), **overrides)
+
+
+def cosine_tiny(**overrides: Any) -> dict[str, Any]:
+    """The paper's DTA (learned target, cosine similarity, dta_v and dta_g) at tiny size."""
+    return copy_config(load_config(models_dir() / "ablations" / "tiny-cosine.json"), **overrides)
 
 
 # ----------------------------------------------------------------------------- random models
@@ -127,6 +133,11 @@ def tiny(**overrides: Any) -> dict[str, Any]:
 def test_tiny_random_weights(rt: Any, tmp_path: Path, seed: int) -> None:
     # batch 2: element 0 has the sequence-start mask, element 1 the stream-end mask
     check_model(rt, random_model(tiny(), seed), tmp_path, batch=2, seed=100 + seed, label=f"tiny-seed{seed}")
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_cosine_tiny_random_weights(rt: Any, tmp_path: Path, seed: int) -> None:
+    check_model(rt, random_model(cosine_tiny(), seed), tmp_path, batch=2, seed=150 + seed, label=f"cosine-seed{seed}")
 
 
 @pytest.mark.parametrize("seed", [0, 1])
@@ -191,7 +202,7 @@ def test_edge_shifts_masks_and_ties(rt: Any, tmp_path: Path) -> None:
     """Selections at both ends of the shift range, the masked best at either end, an
     all-invalid row, and exact ties (identical candidate windows), in both DTAs. Per-pair
     DTA context: the crafted window must win its own pair."""
-    cfg = copy_config(tiny(), **{"dta.context": "pair"})
+    cfg = cosine_tiny(**{"dta.context": "pair"})
     model = random_model(cfg, 21)
     n, j, length = n_pairs(cfg), n_candidates(cfg), cfg["imu_per_frame"] + 1
     layout = _edge_layout(j)
@@ -258,11 +269,11 @@ def test_edge_shifts_masks_and_ties(rt: Any, tmp_path: Path) -> None:
 
 
 def test_binding_errors_are_value_errors(rt: Any, tmp_path: Path) -> None:
-    cfg = tiny()
+    cfg = cosine_tiny()
     model = random_model(cfg, 31)
     path = export(model, tmp_path)
     m = rt.Model(str(path))
-    assert m.name == "tiny" and m.modalities == "VIG" and m.use_dta and m.num_candidates == n_candidates(cfg)
+    assert m.name == "tiny-cosine" and m.modalities == "VIG" and m.use_dta and m.num_candidates == n_candidates(cfg)
     assert (m.offset_min, m.offset_max) == (cfg["offset_min"], cfg["offset_max"])
     inputs = draw_inputs(model, 1, 700).inputs
     images, imu, gnss, valid = (inputs[k].numpy() for k in ("images", "imu", "gnss", "imu_valid"))
@@ -295,7 +306,7 @@ def test_binding_errors_are_value_errors(rt: Any, tmp_path: Path) -> None:
 
 def test_config_mismatch_names_tensors(rt: Any, tmp_path: Path) -> None:
     # Weights of one width, the metadata config of another: the error lists the tensors.
-    model = random_model(tiny(), 41)
+    model = random_model(cosine_tiny(), 41)
     wrong = copy_config(model.config, **{"inertial.feature_dim": 32})
     model.config = wrong
     path = export(model, tmp_path)

@@ -25,6 +25,7 @@ from dap import geometry
 from dap.baselines import BASELINE_LABELS, baseline_relative_poses, measure_imu_lag
 from dap.data.kitti import KittiSequence, load_sequence
 from dap.data.windows import WindowDataset
+from dap.model.dta import stream_context
 from dap.timing import IMU_RATE_HZ  # delays are counted in 10 ms IMU samples (docs/DESIGN.md section 2)
 
 from dap.metrics import kitti_errors, plot_trajectory, shift_accuracy, write_kitti_poses, write_tum_poses
@@ -111,13 +112,17 @@ def predict_sequence(
     f_i_all = torch.cat([model.encode_inertial(imu_all[i:i + 256][None])[0] for i in range(0, pairs, 256)])
     gnss_all = torch.from_numpy(segment.gnss).to(device)
     dt_all = torch.from_numpy(segment.pair_dt).to(device)
-    rotvecs_all = model.prior_rotvecs(imu_all[None], dt_all[None]) if model.prior.enabled else None
-    sim_v_all = None
+    rotvecs_all = model.prior_rotvecs(imu_all[None], dt_all[None])
+    sim_v_all = context_v_all = None
     if model.use_dta:
         sim_v_all = torch.cat([
-            model.dta_v.pair_similarity(f_v_all[None, i:i + 256], f_i_all[None, i:i + 256], valid_all[None, i:i + 256])[0]
+            model.dta_v.pair_similarity(f_v_all[None, i:i + 256], f_i_all[None, i:i + 256], valid_all[None, i:i + 256],
+                                        None if rotvecs_all is None else rotvecs_all[:, i:i + 256])[0]
             for i in range(0, pairs, 256)
         ])
+        if model.dta_v.context == "stream":
+            # the stream's scores run over the whole sequence, not restarted per window
+            context_v_all = stream_context(sim_v_all[None], valid_all[None], model.dta_v.memory_pairs)[0][0]
 
     outputs: list[np.ndarray] = []
     shift_parts: dict[str, list[np.ndarray]] = {"shift_v": [], "shift_g": []}
@@ -128,7 +133,8 @@ def predict_sequence(
         gnss_w = gnss_all[idx]
         f_g = model.encode_gnss(gnss_w) if model.has_gnss else None
         al = model.align(f_v_w, f_i_w, f_g, valid_all[idx] if model.use_dta else None,
-                         pair_sim_v=None if sim_v_all is None else sim_v_all[idx])
+                         pair_sim_v=None if sim_v_all is None else sim_v_all[idx],
+                         context_sim_v=None if context_v_all is None else context_v_all[idx])
         pose = model.decode(model.fuse(f_v_w, al["align_v"], al["align_g"], f_g))
         if model.prior.enabled:
             rotvecs = None if rotvecs_all is None else rotvecs_all[0][idx]
@@ -152,7 +158,9 @@ def predict_sequence_windowed(
     device: str = "cpu",
 ) -> dict[str, np.ndarray]:
     """Reference for `predict_sequence`: the same protocol, every window run from its raw
-    inputs through the whole model (slow: each pair is encoded N times)."""
+    inputs through the whole model (slow: each pair is encoded N times). With
+    dta.context "stream" each window is its own stream here (forward sees one window),
+    so only the other contexts give `predict_sequence`'s outputs."""
     model.eval()
     dataset = WindowDataset.from_config([seq], cfg, stride=1, delay=delay)
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=0)

@@ -34,8 +34,7 @@ from .checkpoint import CheckpointError, git_commit, load_checkpoint_model
 from .config import ConfigError, load_config, n_pairs
 from .golden import (FIXTURES_DIR, GoldenError, draw_inputs, forward_reference, random_inputs, random_model,
                      reference_mode, write_fixtures, write_golden)
-from .model import DAPPose
-from .model.motion_prior import MotionPrior
+from .model import DAPPose, needs_pair_dt
 from .weights import WeightsError, is_dropped_key, read_weights, save_weights, weights_metadata
 
 ONNX_OPSET = 17
@@ -87,9 +86,10 @@ def load_exported(path: str | Path) -> tuple[DAPPose, dict[str, Any]]:
 def onnx_io_names(cfg: dict[str, Any]) -> tuple[list[str], list[str]]:
     """Graph input and output names for a config, in order (docs/EXPORT.md)."""
     use_dta, vig = bool(cfg["use_dta"]), cfg["modalities"] == "VIG"
+    rotation_dta = use_dta and cfg["dta"].get("score", "cosine") == "rotation"
     inputs = ["images", "imu"] + (["gnss"] if vig else []) + (["imu_valid"] if use_dta else [])
-    inputs += ["pair_dt"] if MotionPrior(cfg).enabled else []
-    outputs = ["pose"] + (["shift_v"] if use_dta else []) + (["shift_g"] if use_dta and vig else [])
+    inputs += ["pair_dt"] if needs_pair_dt(cfg) else []
+    outputs = ["pose"] + (["shift_v"] if use_dta else []) + (["shift_g"] if use_dta and vig and not rotation_dta else [])
     return inputs, outputs
 
 

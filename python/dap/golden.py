@@ -23,8 +23,7 @@ from torch import nn
 
 from . import geometry
 from .config import config_to_json, copy_config, load_config, n_candidates, n_pairs
-from .model import DAPPose
-from .model.motion_prior import MotionPrior
+from .model import DAPPose, needs_pair_dt
 from .weights import FORMAT_VERSION, check_format, read_safetensors, save_weights, write_safetensors
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -134,7 +133,7 @@ def random_inputs(cfg: dict[str, Any], batch: int, generator: torch.Generator) -
             gnss[0, 2] = 0.0
         out["gnss"] = gnss
     out["imu_valid"] = edge_validity(cfg, batch)
-    if MotionPrior(cfg).enabled:
+    if needs_pair_dt(cfg):
         # KITTI's frame clock: ~0.0965 s intervals with jitter
         out["pair_dt"] = 0.09 + 0.02 * torch.rand(batch, n, generator=generator)
     return out
@@ -144,7 +143,7 @@ def _dta_keys(model: DAPPose) -> list[tuple[str, str]]:
     """(similarity, shift) output keys of the DTAs the model has."""
     if not model.use_dta:
         return []
-    return [("sim_v", "shift_v")] + ([("sim_g", "shift_g")] if model.has_gnss else [])
+    return [("sim_v", "shift_v")] + ([("sim_g", "shift_g")] if model.has_dta_g else [])
 
 
 def argmax_margin(sim: torch.Tensor, valid: torch.Tensor) -> float:
@@ -274,6 +273,8 @@ def golden_tensors(model: DAPPose, inputs: dict[str, torch.Tensor]) -> dict[str,
         if f"sim_{branch}" in out:
             g[f"dta_{branch}.sim"] = out[f"sim_{branch}"]
             g[f"dta_{branch}.argmax"] = out[f"shift_{branch}"].to(torch.int64)
+    if "visual_rotation" in out:
+        g["dta_v.visual_rotation"] = out["visual_rotation"]
     g["align_v"] = out["align_v"]
     if "align_g" in out:
         g["align_g"] = out["align_g"]
@@ -356,6 +357,9 @@ _FIXTURE_COMMON: dict[str, Any] = {
     "bcf.fused_dim": 16,
     "decoder.channels": [8, 8],
     "decoder.kernel_size": 3,
+    # the paper's DTA unless a fixture says otherwise (tiny.json's default may differ)
+    "dta.score": "cosine",
+    "dta.context": "window",
 }
 FIXTURES: dict[str, dict[str, Any]] = {
     # VIG with both DTAs: 20x36 images (odd intermediate sizes: 20 -> 10 -> 5 -> 3 -> 2 -> 1,
@@ -372,9 +376,14 @@ FIXTURES: dict[str, dict[str, Any]] = {
     "tiny_nodta": {**_FIXTURE_COMMON, "name": "tiny-fixture-nodta", "use_dta": False, "image_height": 16,
                    "image_width": 24, "seq_len": 5, "offset_min": -4, "offset_max": 2,
                    "inertial.normalize": False, "prior.residual_scale": [1.0, 1.0, 1.0, 1.0, 1.0, 1.0]},
+    # The rotation-scored DTA (one DTA, no dta_g) with the stream context; a short memory
+    # so the decay shows within N = 7 pairs; shifts -6..9 (J = 16).
+    "tiny_rot": {**_FIXTURE_COMMON, "name": "tiny-fixture-rot", "image_height": 16, "image_width": 28,
+                 "seq_len": 8, "offset_min": -6, "offset_max": 9, "dta.layers": 1, "dta.score": "rotation",
+                 "dta.context": "stream", "dta.memory_pairs": 3},
 }
-FIXTURE_SEEDS = {"tiny_vig": 101, "tiny_vi": 202, "tiny_nodta": 303}  # weights seed; inputs use seed + 1
-FIXTURE_BATCH = {"tiny_vig": 2, "tiny_vi": 1, "tiny_nodta": 1}
+FIXTURE_SEEDS = {"tiny_vig": 101, "tiny_vi": 202, "tiny_nodta": 303, "tiny_rot": 404}  # weights seed; inputs use seed + 1
+FIXTURE_BATCH = {"tiny_vig": 2, "tiny_vi": 1, "tiny_nodta": 1, "tiny_rot": 1}
 
 
 def fixture_config(name: str) -> dict[str, Any]:

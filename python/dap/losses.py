@@ -38,6 +38,7 @@ import torch
 import torch.nn.functional as F
 
 from dap import geometry
+from dap.model.dta import ROTATION_HEAD_SCALE
 
 # Defaults for the `loss` section of a config. docs/DESIGN.md fixes tau = 1/4 and
 # lambda = 0.01 (the RPMG paper / VIFT values). The DAP-Pose paper's lambda1, lambda2,
@@ -51,6 +52,8 @@ DEFAULT_LOSS_CFG: dict[str, float] = {
     "rpmg_tau": 0.25,
     "rpmg_lambda": 0.01,
     "rpmg_weight": 1.0,
+    # weight of the rotation-scored DTA's head (visual_rotation_loss, centiradians)
+    "lambda_visual_rotation": 1.0,
 }
 
 
@@ -317,6 +320,14 @@ def triplet_alignment_loss(sim: torch.Tensor, shift_index: torch.Tensor, valid: 
     return hinge.sum(-1).mean()
 
 
+def visual_rotation_loss(visual_rotation: torch.Tensor, gt_rot: torch.Tensor) -> torch.Tensor:
+    """The rotation-scored DTA's target head (dta.py): mean L1, in centiradians
+    (ROTATION_HEAD_SCALE), between its (B, N, 3) rotation vectors and the ground-truth
+    relative rotations (B, N, 3, 3) (their so3_log)."""
+    target = so3_log(gt_rot.to(torch.float64)).to(visual_rotation.dtype)
+    return (ROTATION_HEAD_SCALE * (visual_rotation - target)).abs().mean()
+
+
 def _cfg(cfg_loss: dict[str, Any] | None) -> dict[str, float]:
     merged = dict(DEFAULT_LOSS_CFG)
     if cfg_loss:
@@ -351,9 +362,12 @@ def total_loss(outputs: dict[str, torch.Tensor], batch: dict[str, torch.Tensor],
 
     parts: dict[str, torch.Tensor] = {}
     l_align = pose.new_zeros(())
+    vrot = outputs.get("visual_rotation")
     for head in ("sim_v", "sim_g"):
         sim = outputs.get(head)
-        if sim is None:
+        if sim is None or (head == "sim_v" and vrot is not None):
+            # a rotation-scored DTA learns its target directly (visual_rotation_loss): its
+            # scores are squared errors, not similarities a margin applies to
             continue
         valid = batch.get("imu_valid")
         term = triplet_alignment_loss(sim, batch["shift_index"].to(sim.device),
@@ -362,6 +376,14 @@ def total_loss(outputs: dict[str, torch.Tensor], batch: dict[str, torch.Tensor],
         l_align = l_align + term
 
     loss = l_trans + cfg["lambda1"] * l_rot + cfg["lambda2"] * l_align
+    if vrot is not None:
+        l_vrot = visual_rotation_loss(vrot, gt_rot)
+        reversed_rot = outputs.get("visual_rotation_reversed")
+        if reversed_rot is not None:
+            # a pair played backwards turns by the inverse rotation: -log(R)
+            l_vrot = 0.5 * (l_vrot + visual_rotation_loss(-reversed_rot, gt_rot))
+        parts["visual_rotation"] = l_vrot.detach()
+        loss = loss + cfg["lambda_visual_rotation"] * l_vrot
     with torch.no_grad():
         err = rotation_angle(pred_rot @ gt_rot.to(pred_rot.dtype).transpose(-1, -2)).mean() * (180.0 / math.pi)
     parts.update(total=loss.detach(), trans=l_trans.detach(), rot=l_rot.detach(), rpmg=l_rpmg.detach(),

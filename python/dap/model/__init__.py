@@ -3,7 +3,7 @@
     visual.VisualEncoder            FlowNetS convs over stacked frame pairs
     inertial.InertialEncoder        1-D CNN over IMU windows
     gnss.GnssEncoder                Linear + sin/cos PE + causal TransformerEncoder
-    dta.DeepTemporalAlignment       candidate-shift scoring and selection (dta_v, dta_g)
+    dta.DeepTemporalAlignment       candidate-shift scoring (cosine or visual rotation) and selection
     bcf.BiLevelCrossModalFusion     bi-level causal cross-modal attention
     decoder.PoseDecoder             causal 1-D CNN -> (rx, ry, rz, tx, ty, tz)
     dap_pose.DAPPose                the assembled model; count_parameters
@@ -11,7 +11,7 @@
 """
 
 from .bcf import BiLevelCrossModalFusion
-from .dap_pose import DAPPose, count_parameters
+from .dap_pose import DAPPose, count_parameters, needs_pair_dt
 from .decoder import PoseDecoder
 from .dta import Alignment, DeepTemporalAlignment, cosine_similarity
 from .gnss import GnssEncoder
@@ -32,6 +32,7 @@ __all__ = [
     "causal_mask",
     "cosine_similarity",
     "count_parameters",
+    "needs_pair_dt",
     "sinusoidal_position_encoding",
     "visual_feature_map_size",
 ]

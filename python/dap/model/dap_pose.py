@@ -69,9 +69,12 @@ class DAPPose(nn.Module):
         d_g = int(cfg["gnss"]["feature_dim"])
         if self.has_gnss:
             self.gnss = GnssEncoder(cfg)
+        # dta.score "rotation": one DTA, scored by the visual rotation against the gyro
+        self.dta_score = str(cfg["dta"].get("score", "cosine"))
+        self.has_dta_g = self.use_dta and self.has_gnss and self.dta_score == "cosine"
         if self.use_dta:
             self.dta_v = DeepTemporalAlignment(d_v, d_i, cfg)
-            if self.has_gnss:
+            if self.has_dta_g:
                 self.dta_g = DeepTemporalAlignment(d_g, d_i, cfg)
         self.bcf = BiLevelCrossModalFusion(d_v, d_i, d_g, cfg)
         self.decoder = PoseDecoder(self.bcf.fused_dim, cfg)
@@ -125,13 +128,16 @@ class DAPPose(nn.Module):
 
     def align(self, f_v: torch.Tensor, f_i: torch.Tensor, f_g: torch.Tensor | None,
               imu_valid: torch.Tensor | None = None, mode: str | None = None,
-              pair_sim_v: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+              pair_sim_v: torch.Tensor | None = None, rotvecs: torch.Tensor | None = None,
+              context_sim_v: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """DTA on both branches: -> align_v, align_g, and (use_dta) sim_*, shift_*.
 
         f_i is (B, N, J, D_I) with use_dta, else (B, N, 1, D_I). mode: see dta.py.
         pair_sim_v: dta_v's per-pair similarities when already computed (a stream / the
-        cached evaluator scores each pair once).
-        In the VI variant align_g is align_v (the second visual branch uses it).
+        cached evaluator scores each pair once); context_sim_v: with the context applied
+        (a stream's scores carried across windows). rotvecs: the candidates' gyro
+        rotation vectors (B, N, J, 3) (dta.score "rotation").
+        In the VI variant, and with one rotation-scored DTA, align_g is align_v.
         """
         out: dict[str, torch.Tensor] = {}
         if not self.use_dta:
@@ -140,9 +146,10 @@ class DAPPose(nn.Module):
             return out
         if f_i.shape[2] != self.num_candidates:
             raise ValueError(f"inertial features have {f_i.shape[2]} candidates, expected {self.num_candidates}")
-        av: Alignment = self.dta_v(f_v, f_i, imu_valid, mode, pair_sim=pair_sim_v)
+        av: Alignment = self.dta_v(f_v, f_i, imu_valid, mode, pair_sim=pair_sim_v, rotvecs=rotvecs,
+                                   context_sim=context_sim_v)
         out.update(align_v=av.aligned, sim_v=av.sim, shift_v=av.shift, weights_v=av.weights)
-        if self.has_gnss:
+        if self.has_dta_g:
             assert f_g is not None
             ag: Alignment = self.dta_g(f_g, f_i, imu_valid, mode)
             out.update(align_g=ag.aligned, sim_g=ag.sim, shift_g=ag.shift)
@@ -167,10 +174,16 @@ class DAPPose(nn.Module):
         """Nominal frame intervals (B, N): imu_per_frame samples of 10 ms."""
         return torch.full((b, n), self.config["imu_per_frame"] * 0.01, dtype=torch.float32, device=device)
 
+    @property
+    def needs_rotvecs(self) -> bool:
+        """The candidates' gyro rotation vectors are used (rotation prior or rotation DTA)."""
+        return self.prior.rotation != "none" or (self.use_dta and self.dta_score == "rotation")
+
     def prior_rotvecs(self, imu: torch.Tensor, pair_dt: torch.Tensor) -> torch.Tensor | None:
-        """Per-candidate gyro rotation vectors (B, N, J or 1, 3) float64, or None when the
-        rotation prior is off (a stream computes them once per pair)."""
-        if self.prior.rotation == "none":
+        """Per-candidate gyro rotation vectors (B, N, J or 1, 3) float64, or None when
+        neither the rotation prior nor a rotation DTA uses them (a stream computes them
+        once per pair)."""
+        if not self.needs_rotvecs:
             return None
         return candidate_rotvecs(imu if self.use_dta else self.shift0_imu(imu), pair_dt)
 
@@ -178,6 +191,8 @@ class DAPPose(nn.Module):
                            gnss: torch.Tensor | None) -> torch.Tensor:
         """Motion prior (B, N, 6) from prior_rotvecs, the dta_v selection weights (B, N, J)
         (None without DTA: the shift-0 candidate) and the GNSS input."""
+        if self.prior.rotation == "none":
+            rotvecs = None
         return self.prior(rotvecs, weights if self.use_dta else None, gnss if self.has_gnss else None)
 
     def prior_pose(self, imu: torch.Tensor, pair_dt: torch.Tensor, weights: torch.Tensor | None,
@@ -215,16 +230,26 @@ class DAPPose(nn.Module):
             imu_valid = imu_valid.to(torch.bool)
             if imu_valid.shape != f_i.shape[:3]:
                 raise ValueError(f"imu_valid must be {tuple(f_i.shape[:3])}, got {tuple(imu_valid.shape)}")
-        al = self.align(f_v, f_i, f_g, imu_valid if self.use_dta else None, align_mode)
+        if pair_dt is None:
+            pair_dt = self.default_pair_dt(b, n, imu.device)
+        rotvecs = self.prior_rotvecs(imu, pair_dt)
+        al = self.align(f_v, f_i, f_g, imu_valid if self.use_dta else None, align_mode, rotvecs=rotvecs)
         fused = self.fuse(f_v, al["align_v"], al["align_g"], f_g)
         pose = self.decode(fused)
         prior = None
         if self.prior.enabled:
-            if pair_dt is None:
-                pair_dt = self.default_pair_dt(b, n, imu.device)
-            prior = self.prior_pose(imu, pair_dt, al.get("weights_v"), gnss)
+            prior = self.prior_from_rotvecs(rotvecs, al.get("weights_v"), gnss)
             pose = pose + prior
         out: dict[str, torch.Tensor] = {"pose": pose}
+        if self.use_dta and self.dta_score == "rotation":
+            out["visual_rotation"] = self.dta_v.visual_rotation(f_v)
+            if self.training and self.dta_v.reversed_pairs:
+                # Each pair played backwards too (target: the inverse rotation), so the head
+                # learns the motion between the frames, not what the scene ahead foretells
+                # (a head that anticipates a turn from the road ahead leads the gyro in
+                # time, and the DTA would read that lead as an IMU offset).
+                reversed_pairs = torch.cat([images[:, 1:], images[:, :-1]], dim=2)
+                out["visual_rotation_reversed"] = self.dta_v.visual_rotation(self.encode_visual_pairs(reversed_pairs))
         for key in ("sim_v", "sim_g", "shift_v", "shift_g"):
             if key in al:
                 out[key] = al[key]
@@ -240,6 +265,13 @@ class DAPPose(nn.Module):
             if prior is not None:
                 out["prior"] = prior
         return out
+
+
+def needs_pair_dt(cfg: dict[str, Any]) -> bool:
+    """The model reads the frame intervals (input `pair_dt`): its motion prior or a
+    rotation-scored DTA integrates the gyro over them."""
+    rotation_dta = bool(cfg["use_dta"]) and cfg["dta"].get("score", "cosine") == "rotation"
+    return MotionPrior(cfg).enabled or rotation_dta
 
 
 def count_parameters(model: nn.Module, trainable_only: bool = False) -> int:

@@ -31,6 +31,26 @@ where the true shift is always valid) it is treated as all True, so nothing beco
 
 Weight names: dta_v.target_proj.*, dta_v.ref_proj.*, dta_v.decoder.layers.{l}.{self_attn,
 multihead_attn, linear1, linear2, norm1, norm2, norm3}.* (standard names), no final norm.
+
+dta.score "rotation" (this project's DTA; "cosine" above is the paper's): the target is a
+physical quantity instead of a learned embedding. A small head regresses the pair's
+camera-frame rotation vector from its visual feature,
+
+    v_k   = rotation_head(F_V(k)) / ROTATION_HEAD_SCALE            (3,) radians
+    sim_j = -|ROTATION_HEAD_SCALE (g_kj - v_k)|^2                  g_kj: candidate j's
+                                                                   integrated gyro (motion_prior)
+
+(a log-likelihood up to scale: the squared error in centiradians), supervised by the
+ground-truth relative rotation (losses.visual_rotation_loss). One pair barely separates
+nearby shifts under smooth motion, but a constant offset is visible in every turn, so
+the scores are accumulated over time (dta.context). No dta_g with this score: the GNSS
+carries no rotation at the scale of a pair, and one selection serves both branches.
+Weight names: dta_v.rotation_head.{0,2}.{weight,bias} (Linear, ReLU, Linear).
+
+dta.context "stream": the score of a candidate at pair k is the decayed running mean of
+its pair scores over every pair of the stream so far (weight (1 - 1/memory_pairs)^age;
+stream_context). One forward call over a window treats the window as the whole stream;
+the evaluator and the Rust stream engine carry the sums from one window to the next.
 """
 
 from __future__ import annotations
@@ -44,6 +64,9 @@ from torch import nn
 from .layers import transformer_decoder_layer
 
 MASK_VALUE = -1e9  # logit of an invalid candidate: exp() underflows to exactly 0
+# The rotation head predicts centiradians: per-pair rotations are O(0.01) rad, so its
+# outputs and the squared-error scores are O(1).
+ROTATION_HEAD_SCALE = 100.0
 COS_EPS = 1e-8
 ALIGN_MODES = ("gumbel", "softmax", "hard")
 
@@ -55,7 +78,8 @@ class Alignment(NamedTuple):
     weights: torch.Tensor  # (B, N, J) selection weights: one-hot (hard) or the soft P
 
 
-CONTEXTS = ("pair", "window")
+CONTEXTS = ("pair", "window", "stream")
+SCORES = ("cosine", "rotation")
 
 
 def cosine_similarity(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -72,22 +96,52 @@ class DeepTemporalAlignment(nn.Module):
         latent = int(dcfg["latent_dim"])
         self.tau = float(dcfg["tau"])
         self.context = str(dcfg.get("context", "pair"))
+        self.score = str(dcfg.get("score", "cosine"))
+        self.memory_pairs = int(dcfg.get("memory_pairs", 0))
+        # training only: the rotation head also learns every pair played backwards
+        self.reversed_pairs = bool(dcfg.get("reversed_pairs", False))
         if self.context not in CONTEXTS:
             raise ValueError(f"dta.context must be one of {CONTEXTS}, got {self.context!r}")
+        if self.score not in SCORES:
+            raise ValueError(f"dta.score must be one of {SCORES}, got {self.score!r}")
+        if self.context == "stream" and self.memory_pairs < 1:
+            raise ValueError("dta.context 'stream' needs dta.memory_pairs >= 1")
+        if self.score == "rotation":
+            self.rotation_head = nn.Sequential(nn.Linear(target_dim, latent), nn.ReLU(), nn.Linear(latent, 3))
+            return
         self.target_proj = nn.Linear(target_dim, latent)
         self.ref_proj = nn.Linear(ref_dim, latent)
         layer = transformer_decoder_layer(latent, int(dcfg["heads"]), int(dcfg["ff_dim"]), float(dcfg["dropout"]))
         self.decoder = nn.TransformerDecoder(layer, num_layers=int(dcfg["layers"]))
 
-    def similarity(self, target: torch.Tensor, refs: torch.Tensor, valid: torch.Tensor | None) -> torch.Tensor:
+    def similarity(self, target: torch.Tensor, refs: torch.Tensor, valid: torch.Tensor | None,
+                   rotvecs: torch.Tensor | None = None) -> torch.Tensor:
         """(B, N, D_t), (B, N, J, D_I), (B, N, J) bool -> similarity (B, N, J), with the
-        window context applied when dta.context is "window"."""
-        sim = self.pair_similarity(target, refs, valid)
-        return window_context(sim, valid) if self.context == "window" else sim
+        context applied (the window is the whole stream here)."""
+        return self.apply_context(self.pair_similarity(target, refs, valid, rotvecs), valid)
 
-    def pair_similarity(self, target: torch.Tensor, refs: torch.Tensor, valid: torch.Tensor | None) -> torch.Tensor:
-        """Each pair scored alone: (B, N, D_t), (B, N, J, D_I), (B, N, J) -> (B, N, J) cosines
-        (a pair's value is the same in every window that holds it)."""
+    def apply_context(self, sim: torch.Tensor, valid: torch.Tensor | None) -> torch.Tensor:
+        """Per-pair scores -> the scores the selection uses (dta.context)."""
+        if self.context == "window":
+            return window_context(sim, valid)
+        if self.context == "stream":
+            return stream_context(sim, valid, self.memory_pairs)[0]
+        return sim
+
+    def visual_rotation(self, target: torch.Tensor) -> torch.Tensor:
+        """(B, N, D_V) visual features -> (B, N, 3) the rotation head's camera-frame rotation
+        vectors in radians (dta.score "rotation")."""
+        return self.rotation_head(target) / ROTATION_HEAD_SCALE
+
+    def pair_similarity(self, target: torch.Tensor, refs: torch.Tensor, valid: torch.Tensor | None,
+                        rotvecs: torch.Tensor | None = None) -> torch.Tensor:
+        """Each pair scored alone: (B, N, D_t), (B, N, J, D_I), (B, N, J) -> (B, N, J) scores
+        (a pair's value is the same in every window that holds it). rotvecs (B, N, J, 3)
+        float64: the candidates' integrated gyro, needed by dta.score "rotation"."""
+        if self.score == "rotation":
+            if rotvecs is None:
+                raise ValueError("dta.score 'rotation' needs the candidates' gyro rotation vectors")
+            return rotation_scores(self.visual_rotation(target), rotvecs)
         b, n, j, _ = refs.shape
         q = self.target_proj(target).reshape(b * n, 1, -1)
         mem = self.ref_proj(refs).reshape(b * n, j, -1)
@@ -118,18 +172,23 @@ class DeepTemporalAlignment(nn.Module):
         return Alignment(aligned, sim, shift, p)
 
     def forward(self, target: torch.Tensor, refs: torch.Tensor, valid: torch.Tensor | None = None,
-                mode: str | None = None, pair_sim: torch.Tensor | None = None) -> Alignment:
+                mode: str | None = None, pair_sim: torch.Tensor | None = None,
+                rotvecs: torch.Tensor | None = None, context_sim: torch.Tensor | None = None) -> Alignment:
         """target (B, N, D_t), refs (B, N, J, D_I), valid (B, N, J) bool or None.
 
         mode None = "gumbel" in training, "hard" in eval. pair_sim: precomputed
-        pair_similarity (B, N, J) (then target is not used).
+        pair_similarity (B, N, J) (then target is not used); context_sim: precomputed
+        scores with the context already applied (a stream's, carried across windows).
+        rotvecs: candidate gyro rotation vectors (dta.score "rotation").
         """
         if mode is None:
             mode = "gumbel" if self.training else "hard"
-        if pair_sim is None:
-            sim = self.similarity(target, refs, valid)
+        if context_sim is not None:
+            sim = context_sim
+        elif pair_sim is None:
+            sim = self.similarity(target, refs, valid, rotvecs)
         else:
-            sim = window_context(pair_sim, valid) if self.context == "window" else pair_sim
+            sim = self.apply_context(pair_sim, valid)
         return self.select(sim, refs, valid, mode)
 
 
@@ -150,6 +209,43 @@ def window_context(sim: torch.Tensor, valid: torch.Tensor | None = None) -> torc
     total = torch.cumsum(sim * ok, dim=1)
     count = torch.cumsum(ok, dim=1)
     return total / count.clamp(min=1.0)
+
+
+def rotation_scores(visual_rotation: torch.Tensor, rotvecs: torch.Tensor) -> torch.Tensor:
+    """(B, N, 3) visual rotation vectors, (B, N, J, 3) float64 candidate gyro rotation
+    vectors -> (B, N, J) float32 scores -|ROTATION_HEAD_SCALE (g - v)|^2 (float64 inside)."""
+    diff = ROTATION_HEAD_SCALE * (rotvecs - visual_rotation.to(torch.float64)[:, :, None])
+    return -(diff * diff).sum(-1).to(torch.float32)
+
+
+def stream_context(sim: torch.Tensor, valid: torch.Tensor | None, memory_pairs: int,
+                   state: tuple[torch.Tensor, torch.Tensor] | None = None
+                   ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+    """(B, N, J) per-pair scores -> their decayed causal running mean over the stream.
+
+    With g = 1 - 1/memory_pairs, per candidate: S_k = g S_(k-1) + ok_k s_k,
+    C_k = g C_(k-1) + ok_k, score_k = S_k / C_k (0 while C_k = 0), in float64, rounded to
+    float32. ok_k: the candidate is valid at pair k (guarded like the logits). A constant
+    IMU offset is then judged on the last ~memory_pairs pairs of the whole drive, and an
+    offset that drifts is followed. `state` (S, C), each (B, J) float64, continues a
+    stream; the returned state continues after pair N-1.
+    """
+    b, n, j = sim.shape
+    gamma = 1.0 - 1.0 / float(memory_pairs)
+    ok = torch.ones_like(sim, dtype=torch.float64) if valid is None else _guard_valid(valid).to(torch.float64)
+    s64 = sim.to(torch.float64) * ok
+    if state is None:
+        total = torch.zeros(b, j, dtype=torch.float64, device=sim.device)
+        count = torch.zeros(b, j, dtype=torch.float64, device=sim.device)
+    else:
+        total, count = state
+    out = []
+    for k in range(n):
+        total = gamma * total + s64[:, k]
+        count = gamma * count + ok[:, k]
+        out.append(torch.where(count > 0, total / torch.where(count > 0, count, torch.ones_like(count)),
+                               torch.zeros_like(total)))
+    return torch.stack(out, 1).to(torch.float32), (total, count)
 
 
 def _guard_valid(valid: torch.Tensor) -> torch.Tensor:

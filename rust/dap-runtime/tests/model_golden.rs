@@ -12,7 +12,7 @@ use dap_runtime::model::{DapPose, NamedTensor, Window};
 use dap_runtime::{Tensor, Weights};
 
 const TOL: f64 = 1e-4;
-const FIXTURES: [&str; 3] = ["tiny_vig", "tiny_vi", "tiny_nodta"];
+const FIXTURES: [&str; 4] = ["tiny_vig", "tiny_vi", "tiny_nodta", "tiny_rot"];
 
 fn fixture_path(file: &str) -> PathBuf {
     let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures").join(file);
@@ -160,16 +160,16 @@ fn stages_equal_forward() {
     let f_i = full.inertial.narrow(1, 3, 1).unwrap();
     let f_g = full.gnss.as_ref().unwrap().narrow(1, 3, 1).unwrap();
     let v1: Vec<bool> = (0..b).flat_map(|bi| valid[(bi * n + 3) * j..(bi * n + 4) * j].to_vec()).collect();
-    let al = model.align(&f_v, &f_i, Some(&f_g), Some(&v1)).unwrap();
+    let al = model.align(&f_v, &f_i, Some(&f_g), Some(&v1), None).unwrap();
     let sv = full.shift_v().unwrap();
     // this fixture scores pairs with the window context: a pair alone is its own context,
     // so its raw similarity is the one of the full window's first pair only
-    assert!(model.dta_v.as_ref().unwrap().window_context);
+    assert_eq!(model.dta_v.as_ref().unwrap().context, dap_runtime::model::config::DtaContext::Window);
     let raw = full.alignment.dta_v.as_ref().unwrap();
     for bi in 0..b {
         let one = al.dta_v.as_ref().unwrap().sim.get0(bi).unwrap();
         let first = model.align(&full.visual.narrow(1, 0, 1).unwrap(), &full.inertial.narrow(1, 0, 1).unwrap(), Some(&f_g),
-            Some(&(0..b).flat_map(|x| valid[(x * n) * j..(x * n + 1) * j].to_vec()).collect::<Vec<_>>())).unwrap();
+            Some(&(0..b).flat_map(|x| valid[(x * n) * j..(x * n + 1) * j].to_vec()).collect::<Vec<_>>()), None).unwrap();
         assert_eq!(first.dta_v.as_ref().unwrap().shift[bi], sv[bi * n], "pair 0 of the window is its own context");
         assert_eq!(one.shape(), &[1, j]);
     }
@@ -180,7 +180,7 @@ fn stages_equal_forward() {
             let fv = full.visual.get0(bi).unwrap().get0(k).unwrap();
             let fik = full.inertial.get0(bi).unwrap().get0(k).unwrap();
             let flags = &valid[(bi * n + k) * j..(bi * n + k + 1) * j];
-            pair_sims.extend_from_slice(model.align_pair(&fv, &fik, flags).unwrap().unwrap().sim.data());
+            pair_sims.extend_from_slice(model.align_pair(&fv, &fik, flags, None).unwrap().unwrap().sim.data());
         }
     }
     let ctx = dap_runtime::model::dta::window_context(&dap_runtime::Tensor::new(pair_sims, &[b, n, j]).unwrap(), Some(&valid)).unwrap();
@@ -197,12 +197,12 @@ fn stages_equal_forward() {
             let flags = &valid[(bi * n + k) * j..(bi * n + k + 1) * j];
             let fv = full.visual.get0(bi).unwrap().get0(k).unwrap();
             let fik = full.inertial.get0(bi).unwrap().get0(k).unwrap();
-            let a = model.align_pair(&fv, &fik, flags).unwrap().unwrap();
+            let a = model.align_pair(&fv, &fik, flags, None).unwrap().unwrap();
             assert_eq!(a.sim.shape(), &[1, 1, j], "align_pair ({bi}, {k})");
         }
     }
     assert!(model.encode_imu_candidates(&imu.get0(0).unwrap()).is_err(), "(N, J, L, 6) is not one pair's candidates");
-    assert!(model.align_pair(&full.visual.get0(0).unwrap().get0(0).unwrap(), &full.inertial.get0(0).unwrap().get0(0).unwrap(), &[true]).is_err());
+    assert!(model.align_pair(&full.visual.get0(0).unwrap().get0(0).unwrap(), &full.inertial.get0(0).unwrap().get0(0).unwrap(), &[true], None).is_err());
     let branch = model.align_gnss(&full.inertial, &gnss, Some(&valid)).unwrap();
     let sg = full.shift_g().unwrap();
     assert_eq!(branch.alignment.as_ref().unwrap().shift, sg);

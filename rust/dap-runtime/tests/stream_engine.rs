@@ -35,6 +35,22 @@ fn parity_with_offline_windows_and_delays() {
 }
 
 #[test]
+fn rotation_dta_with_the_stream_context() {
+    // tiny_rot: one rotation-scored DTA (no dta_g), scores carried over the whole stream
+    // with a 3-pair memory: the engine's choices and poses equal the evaluator's protocol.
+    let model = fixture_model("tiny_rot"); // 16x28, S = 8, shifts -6..9
+    assert!(model.rotation_dta() && model.dta_g.is_none());
+    let s = Synth::new(26, 16, 28, 4, true, Signal::Smooth);
+    for delay in [0, 4, -5] {
+        let (out, warns) = run_engine(&model, &s.events(delay, true), EngineOptions::default());
+        let r = reference(&model, &s, &RefOptions { delay, ..Default::default() });
+        assert_matches(&out, &r, TOL, &format!("tiny_rot delay {delay}"));
+        assert!(warns.values().all(|&n| n == 0), "delay {delay}: {warns:?}");
+        assert!(out[1..].iter().all(|f| f.shift_v.is_some() && f.shift_g.is_none()));
+    }
+}
+
+#[test]
 fn jittered_frames_exact_lookahead() {
     // KITTI's camera is not exactly 10 Hz: the grid follows the frame stamps, and the exact
     // look-ahead waits for the frames that fix it, so the stream equals the windows.

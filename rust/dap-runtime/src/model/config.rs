@@ -107,9 +107,32 @@ pub struct DtaConfig {
     pub ff_dim: usize,
     pub dropout: f64,
     pub tau: f64,
-    /// `dta.context` (optional, default "pair"): "window" scores each pair by the causal
-    /// running mean of the pair similarities over the window (python dta.window_context).
-    pub window_context: bool,
+    /// `dta.context` (optional, default "pair").
+    pub context: DtaContext,
+    /// `dta.score` (optional, default "cosine").
+    pub score: DtaScore,
+}
+
+/// How a DTA scores a pair's candidates (python dta.SCORES).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DtaScore {
+    /// The paper: cosine of the decoded target against the projected candidates.
+    Cosine,
+    /// A head regresses the pair's rotation from its visual feature; each candidate scores
+    /// minus the squared error of its integrated gyro (one DTA, no dta_g).
+    Rotation,
+}
+
+/// Which pairs' scores a selection sees (python dta.CONTEXTS).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DtaContext {
+    /// Each pair alone.
+    Pair,
+    /// The causal running mean over the window (python `window_context`).
+    Window,
+    /// The decayed causal running mean over the whole stream (python `stream_context`),
+    /// weight (1 - 1/memory_pairs)^age; a window forward is a stream of its own.
+    Stream { memory_pairs: usize },
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -297,10 +320,22 @@ impl ModelConfig {
             ff_dim: d.positive("ff_dim")?,
             dropout: d.dropout()?,
             tau: d.number("tau")?,
-            window_context: match if d.has("context") { d.string("context")? } else { "pair" } {
-                "pair" => false,
-                "window" => true,
-                other => return Err(err(format!("dta.context must be 'pair' or 'window', got '{other}'"))),
+            context: match if d.has("context") { d.string("context")? } else { "pair" } {
+                "pair" => DtaContext::Pair,
+                "window" => DtaContext::Window,
+                "stream" => {
+                    let memory_pairs = if d.has("memory_pairs") { d.size("memory_pairs")? } else { 0 };
+                    if memory_pairs < 1 {
+                        return Err(err("dta.context 'stream' needs dta.memory_pairs >= 1"));
+                    }
+                    DtaContext::Stream { memory_pairs }
+                }
+                other => return Err(err(format!("dta.context must be 'pair', 'window' or 'stream', got '{other}'"))),
+            },
+            score: match if d.has("score") { d.string("score")? } else { "cosine" } {
+                "cosine" => DtaScore::Cosine,
+                "rotation" => DtaScore::Rotation,
+                other => return Err(err(format!("dta.score must be 'cosine' or 'rotation', got '{other}'"))),
             },
         };
         let b = top.section("bcf", "bcf.")?;
@@ -499,6 +534,18 @@ impl ModelConfig {
     pub fn has_gnss(&self) -> bool {
         self.modalities == Modalities::Vig
     }
+
+    /// The model has a GNSS-targeted DTA (python `has_dta_g`): DTA on, VIG, cosine score
+    /// (a rotation-scored DTA serves both branches with one selection).
+    pub fn has_dta_g(&self) -> bool {
+        self.use_dta && self.has_gnss() && self.dta.score == DtaScore::Cosine
+    }
+
+    /// The model reads the pairs' frame intervals (python `needs_pair_dt`): its prior or a
+    /// rotation-scored DTA integrates the gyro over them.
+    pub fn needs_pair_dt(&self) -> bool {
+        self.prior.enabled() || (self.use_dta && self.dta.score == DtaScore::Rotation)
+    }
 }
 
 #[cfg(test)]
@@ -511,12 +558,20 @@ mod tests {
 
     #[test]
     fn shipped_configs_parse() {
-        for name in ["paper", "small", "tiny"] {
+        for name in ["paper", "small", "tiny", "tiny-nodta"] {
             let cfg = ModelConfig::from_file(models_dir().join(format!("{name}.json"))).unwrap();
             assert_eq!(cfg.name, name);
-            assert_eq!(cfg.n_candidates(), 51);
-            assert_eq!(cfg.zero_shift_index(), 25);
+            // shift 0 sits in the middle of the candidate range
+            assert_eq!(cfg.zero_shift_index() * 2 + 1, cfg.n_candidates());
         }
+        // tiny: the rotation-scored DTA with the stream context over -30..30 samples
+        let tiny = ModelConfig::from_file(models_dir().join("tiny.json")).unwrap();
+        assert_eq!((tiny.n_candidates(), tiny.dta.score), (61, DtaScore::Rotation));
+        assert_eq!(tiny.dta.context, DtaContext::Stream { memory_pairs: 600 });
+        assert!(!tiny.has_dta_g() && tiny.needs_pair_dt());
+        let paper = ModelConfig::from_file(models_dir().join("paper.json")).unwrap();
+        assert_eq!((paper.n_candidates(), paper.dta.score, paper.dta.context), (51, DtaScore::Cosine, DtaContext::Pair));
+        assert!(paper.has_dta_g());
     }
 
     #[test]

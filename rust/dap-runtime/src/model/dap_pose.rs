@@ -145,6 +145,8 @@ pub struct Output {
     pub prior: Option<Tensor>,
     /// (B, N+1, 4, 4) absolute poses from identity, row-major homogeneous matrices.
     pub poses: Vec<f64>,
+    /// The DTA is scored by the visual rotation (its golden names differ).
+    pub rotation_dta: bool,
 }
 
 impl Output {
@@ -182,7 +184,9 @@ impl Output {
         for (branch, d) in [("v", &self.alignment.dta_v), ("g", &self.alignment.dta_g)] {
             if let Some(d) = d {
                 f32(&format!("dta_{branch}.sim"), &d.sim);
-                f32(&format!("step.dta_{branch}.decoder"), &d.decoder);
+                // a rotation-scored DTA's "decoder" output is its visual rotation (B, N, 3)
+                let step = if self.rotation_dta { format!("dta_{branch}.visual_rotation") } else { format!("step.dta_{branch}.decoder") };
+                f32(&step, &d.decoder);
                 dta.push((branch, d.shift.iter().map(|&i| i as i64).collect::<Vec<i64>>()));
             }
         }
@@ -257,7 +261,7 @@ impl DapPose {
         let gnss = if cfg.has_gnss() { Some(GnssEncoder::load(&report.pp("gnss"), cfg)?) } else { None };
         let (dta_v, dta_g) = if cfg.use_dta {
             let v = DeepTemporalAlignment::load(&report.pp("dta_v"), d_v, d_i, cfg)?;
-            let g = if cfg.has_gnss() { Some(DeepTemporalAlignment::load(&report.pp("dta_g"), d_g, d_i, cfg)?) } else { None };
+            let g = if cfg.has_dta_g() { Some(DeepTemporalAlignment::load(&report.pp("dta_g"), d_g, d_i, cfg)?) } else { None };
             (Some(v), g)
         } else {
             (None, None)
@@ -273,6 +277,44 @@ impl DapPose {
 
     pub fn use_dta(&self) -> bool {
         self.dta_v.is_some()
+    }
+
+    /// dta_v is scored by the visual rotation against the candidates' gyro.
+    pub fn rotation_dta(&self) -> bool {
+        self.dta_v.as_ref().is_some_and(|d| d.scores_rotation())
+    }
+
+    /// The integrated gyro of every candidate of every pair, B*N*J rotation vectors, for a
+    /// rotation-scored DTA (None otherwise); imu (B, N, J, L, 6), `pair_dt` B*N seconds
+    /// (None = nominal), checked as the prior checks them.
+    pub fn dta_rotvecs(&self, imu: &Tensor, pair_dt: Option<&[f32]>) -> Result<Option<Vec<nalgebra::Vector3<f64>>>> {
+        if !self.rotation_dta() {
+            return Ok(None);
+        }
+        let (b, n, j) = match *imu.shape() {
+            [b, n, j, _, 6] => (b, n, j),
+            _ => return Err(Error::shape("dta", format!("imu {:?}, expected (B, N, J, L, 6)", imu.shape()))),
+        };
+        let dts = self.checked_pair_dt(pair_dt, b, n, "dta")?;
+        let per = imu.numel() / (b * n).max(1);
+        let mut out = Vec::with_capacity(b * n * j);
+        for (p, dt) in dts.iter().enumerate() {
+            out.extend(motion_prior::candidate_rotvecs(&imu.data()[p * per..(p + 1) * per], j, *dt)?);
+        }
+        Ok(Some(out))
+    }
+
+    /// B*N frame intervals: the given ones (finite, > 0) or the nominal imu_per_frame x 10 ms.
+    fn checked_pair_dt(&self, pair_dt: Option<&[f32]>, b: usize, n: usize, stage: &'static str) -> Result<Vec<f32>> {
+        let nominal = self.config.imu_per_frame as f32 * 0.01;
+        match pair_dt {
+            None => Ok(vec![nominal; b * n]),
+            Some(dt) if dt.len() != b * n => Err(Error::shape(stage, format!("{} pair intervals for ({b}, {n}) pairs", dt.len()))),
+            Some(dt) => match dt.iter().find(|v| !(v.is_finite() && **v > 0.0)) {
+                Some(bad) => Err(Error::invalid(stage, format!("pair interval {bad} s: frame intervals must be finite and > 0"))),
+                None => Ok(dt.to_vec()),
+            },
+        }
     }
 
     /// J, the candidate shifts a window's `imu` carries (with DTA).
@@ -369,9 +411,17 @@ impl DapPose {
     }
 
     /// A stream's alignment step for one pair: dta_v of visual (D_V,) against the pair's
-    /// candidate features (J', D_I) with J' validity flags; its target is the pair's own
-    /// visual feature, so each pair is aligned once. None without DTA.
-    pub fn align_pair(&self, visual: &Tensor, inertial: &Tensor, valid: &[bool]) -> Result<Option<Alignment>> {
+    /// candidate features (J', D_I) with J' validity flags (and, scored by rotation, the
+    /// candidates' gyro rotation vectors); its target is the pair's own visual feature, so
+    /// each pair is aligned once. None without DTA. The returned scores are the pair's own
+    /// (a one-pair window); a stream applies its context to them.
+    pub fn align_pair(
+        &self,
+        visual: &Tensor,
+        inertial: &Tensor,
+        valid: &[bool],
+        rotvecs: Option<&[nalgebra::Vector3<f64>]>,
+    ) -> Result<Option<Alignment>> {
         let Some(dta_v) = &self.dta_v else { return Ok(None) };
         let (dv, di) = (self.visual.feature_dim(), self.inertial.feature_dim());
         let jn = self.encoded_shifts().len();
@@ -388,7 +438,7 @@ impl DapPose {
         }
         let target = visual.reshaped(&[1, 1, dv])?;
         let refs = inertial.reshaped(&[1, 1, jn, di])?;
-        dta_v.forward(&target, &refs, Some(valid)).map(Some)
+        dta_v.forward(&target, &refs, Some(valid), rotvecs).map(Some)
     }
 
     /// A stream's GNSS step over a window: the GNSS encoder on gnss (B, N, 4) and dta_g of
@@ -400,7 +450,7 @@ impl DapPose {
         }
         let features = self.encode_gnss(gnss)?;
         let alignment = match &self.dta_g {
-            Some(dta_g) => Some(dta_g.forward(&features, inertial, valid)?),
+            Some(dta_g) => Some(dta_g.forward(&features, inertial, valid, None)?),
             None => None,
         };
         Ok(GnssBranch { features: Some(features), alignment })
@@ -417,8 +467,16 @@ impl DapPose {
     }
 
     /// DTA on both branches (hard argmax). `f_i` is (B, N, J, D_I) with DTA, else
-    /// (B, N, 1, D_I); `valid` holds B*N*J flags (None = all valid; ignored without DTA).
-    pub fn align(&self, f_v: &Tensor, f_i: &Tensor, f_g: Option<&Tensor>, valid: Option<&[bool]>) -> Result<WindowAlignment> {
+    /// (B, N, 1, D_I); `valid` holds B*N*J flags (None = all valid; ignored without DTA);
+    /// `rotvecs` the candidates' gyro ([`DapPose::dta_rotvecs`]) for a rotation-scored DTA.
+    pub fn align(
+        &self,
+        f_v: &Tensor,
+        f_i: &Tensor,
+        f_g: Option<&Tensor>,
+        valid: Option<&[bool]>,
+        rotvecs: Option<&[nalgebra::Vector3<f64>]>,
+    ) -> Result<WindowAlignment> {
         let Some(dta_v) = &self.dta_v else {
             if f_i.rank() != 4 || f_i.shape()[2] != 1 {
                 return Err(Error::shape("align", format!("inertial features {:?}, expected (B, N, 1, D_I) without DTA", f_i.shape())));
@@ -434,14 +492,18 @@ impl DapPose {
                 format!("inertial features {:?}, expected (B, N, {}, D_I)", f_i.shape(), self.num_candidates()),
             ));
         }
-        let v = dta_v.forward(f_v, f_i, valid)?;
+        let v = dta_v.forward(f_v, f_i, valid, rotvecs)?;
         let g = match (&self.dta_g, f_g) {
-            (Some(dta_g), Some(f_g)) => Some(dta_g.forward(f_g, f_i, valid)?),
+            (Some(dta_g), Some(f_g)) => Some(dta_g.forward(f_g, f_i, valid, None)?),
             (Some(_), None) => return Err(Error::invalid("align", "gnss features are required for modalities 'VIG'")),
             (None, _) => None,
         };
         let align_v = v.aligned.clone();
-        let align_g = g.as_ref().map(|g| g.aligned.clone());
+        // one rotation-scored DTA serves both branches (python: align_g = align_v)
+        let align_g = match &g {
+            Some(g) => Some(g.aligned.clone()),
+            None => self.has_gnss().then(|| align_v.clone()),
+        };
         Ok(WindowAlignment { align_v, align_g, dta_v: Some(v), dta_g: g })
     }
 
@@ -500,15 +562,7 @@ impl DapPose {
     /// The motion prior (motion_prior.rs) of every pair of a window, B*N*6 values: the
     /// gyro rotation of each pair's selected raw IMU window and the GNSS-speed chord.
     pub fn prior_pose(&self, window: &Window, b: usize, n: usize) -> Result<Vec<f32>> {
-        let nominal = self.config.imu_per_frame as f32 * 0.01;
-        if let Some(dt) = window.pair_dt {
-            if dt.len() != b * n {
-                return Err(Error::shape("decode", format!("{} pair intervals for ({b}, {n}) pairs", dt.len())));
-            }
-            if let Some(bad) = dt.iter().find(|v| !(v.is_finite() && **v > 0.0)) {
-                return Err(Error::invalid("decode", format!("pair interval {bad} s: frame intervals must be finite and > 0")));
-            }
-        }
+        let dts = self.checked_pair_dt(window.pair_dt, b, n, "decode")?;
         let per = self.config.imu_window() * 6;
         let rot_cam_imu = motion_prior::r_cam_imu();
         let mut out = Vec::with_capacity(b * n * POSE_DIM);
@@ -525,8 +579,7 @@ impl DapPose {
                 let p = bi * n + k;
                 let rotvec = if self.config.prior.rotation == RotationPrior::Gyro {
                     let w = &window.imu.data()[p * per..(p + 1) * per];
-                    let dt = window.pair_dt.map_or(nominal, |d| d[p]);
-                    motion_prior::so3_log(&motion_prior::integrate_gyro(w, dt, &rot_cam_imu)?)
+                    motion_prior::so3_log(&motion_prior::integrate_gyro(w, dts[p], &rot_cam_imu)?)
                 } else {
                     nalgebra::Vector3::zeros()
                 };
@@ -619,7 +672,8 @@ impl DapPose {
                 return Err(Error::shape("forward", format!("imu_valid has {} flags, expected (B, N, J) = ({b}, {n}, {j})", v.len())));
             }
         }
-        let alignment = self.align(&f_v, &f_i, f_g.as_ref(), valid)?;
+        let rotvecs = self.dta_rotvecs(imu, pair_dt)?;
+        let alignment = self.align(&f_v, &f_i, f_g.as_ref(), valid, rotvecs.as_deref())?;
         // the raw window of each pair's V-I candidate (the one shift-0 candidate without DTA)
         let shift0_index;
         let index_v: &[usize] = match &alignment.dta_v {
@@ -642,6 +696,7 @@ impl DapPose {
         let bcf = self.fuse(&window)?;
         let (pose, prior) = self.decode_with_prior(&window, &bcf.fused)?;
         let poses = Self::compose_poses(&pose)?;
-        Ok(Output { visual: f_v, inertial: f_i, gnss: f_g, alignment, bcf, pose, prior, poses })
+        let rotation_dta = self.rotation_dta();
+        Ok(Output { visual: f_v, inertial: f_i, gnss: f_g, alignment, bcf, pose, prior, poses, rotation_dta })
     }
 }

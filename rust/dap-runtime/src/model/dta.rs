@@ -16,15 +16,23 @@
 //! `_guard_valid`). Pairs are independent, so a stream can align one pair at a time
 //! (N = 1). Weight names: dta_X.target_proj.*, dta_X.ref_proj.*,
 //! dta_X.decoder.layers.{l}.{self_attn,multihead_attn,linear1,linear2,norm1,norm2,norm3}.*.
+//!
+//! `dta.score = "rotation"` (python `rotation_scores`): `v = rotation_head(F_V(k)) / 100`
+//! (Linear, ReLU, Linear; weights dta_v.rotation_head.{0,2}.*), and candidate j scores
+//! `-|100 (g_kj - v)|^2` (f64 inside), g_kj its integrated gyro (motion_prior.rs).
+//! `dta.context`: "window" = causal running mean over the window, "stream" = decayed
+//! running mean over the stream ([`StreamContext`]; a window forward starts a fresh one).
 
 use crate::error::{Error, Result};
-use crate::model::config::ModelConfig;
+use crate::model::config::{DtaContext, DtaScore, ModelConfig};
 use crate::ops::{argmax, cosine_similarity, DecoderMasks, Linear, TransformerDecoder, TransformerDims, COSINE_EPS};
 use crate::tensor::Tensor;
 use crate::weights::Scope;
 
 /// Logit of an invalid candidate (python's `MASK_VALUE`).
 pub const MASK_VALUE: f32 = -1e9;
+/// The rotation head predicts centiradians (python `ROTATION_HEAD_SCALE`).
+pub const ROTATION_HEAD_SCALE: f32 = 100.0;
 
 /// What one DTA produced for a (B, N) batch of pairs: python's `Alignment` (dta.py), the
 /// same fields, plus the decoder output the goldens check step by step.
@@ -37,20 +45,96 @@ pub struct Alignment {
     /// (B * N) selected candidate indices (argmax of the masked logits), golden
     /// `dta_X.argmax` (python's forward: `shift_v` / `shift_g`).
     pub shift: Vec<usize>,
-    /// (B, N, D_L) decoder output F_out, golden `step.dta_X.decoder`.
+    /// (B, N, D_L) decoder output F_out, golden `step.dta_X.decoder` (cosine score), or
+    /// (B, N, 3) the rotation head's rotation vectors, golden `dta_v.visual_rotation`.
     pub decoder: Tensor,
+}
+
+/// How the candidates are scored (`dta.score`).
+#[derive(Clone, Debug)]
+pub enum Scorer {
+    /// The paper's learned target and cosine similarity.
+    Cosine { target_proj: Linear, ref_proj: Linear, decoder: TransformerDecoder },
+    /// The visual rotation head (Linear, ReLU, Linear) against the candidates' gyro.
+    Rotation { hidden: Linear, out: Linear },
 }
 
 /// `DeepTemporalAlignment`.
 #[derive(Clone, Debug)]
 pub struct DeepTemporalAlignment {
-    pub target_proj: Linear,
-    pub ref_proj: Linear,
-    pub decoder: TransformerDecoder,
+    pub scorer: Scorer,
     tau: f32,
-    /// dta.context "window": pairs are scored by the causal running mean of the pair
-    /// similarities over the window (python `window_context`).
-    pub window_context: bool,
+    /// `dta.context`: which pairs' scores a selection sees.
+    pub context: DtaContext,
+}
+
+/// The decayed running sums of a stream's candidate scores (python `stream_context`, one
+/// batch row): S = g S + ok s, C = g C + ok, score = S / C (0 while C = 0), in f64 and
+/// rounded to f32, g = 1 - 1/memory_pairs.
+#[derive(Clone, Debug)]
+pub struct StreamContext {
+    gamma: f64,
+    total: Vec<f64>,
+    count: Vec<f64>,
+}
+
+impl StreamContext {
+    pub fn new(memory_pairs: usize, num_candidates: usize) -> Self {
+        Self { gamma: 1.0 - 1.0 / memory_pairs.max(1) as f64, total: vec![0.0; num_candidates], count: vec![0.0; num_candidates] }
+    }
+
+    /// One pair's J raw scores and (guarded) validity flags -> its J context scores.
+    pub fn push(&mut self, sim: &[f32], valid: &[bool]) -> Result<Vec<f32>> {
+        let j = self.total.len();
+        if sim.len() != j || valid.len() != j {
+            return Err(Error::shape("dta", format!("{} scores and {} flags for {j} candidates", sim.len(), valid.len())));
+        }
+        let mut out = Vec::with_capacity(j);
+        for c in 0..j {
+            let ok = if valid[c] { 1.0 } else { 0.0 };
+            // python: sim.to(float64) * ok, then total = gamma * total + that
+            self.total[c] = self.gamma * self.total[c] + sim[c] as f64 * ok;
+            self.count[c] = self.gamma * self.count[c] + ok;
+            out.push(if self.count[c] > 0.0 { (self.total[c] / self.count[c]) as f32 } else { 0.0 });
+        }
+        Ok(out)
+    }
+}
+
+/// (B, N, J) per-pair scores -> the stream context of each batch row, each row a fresh
+/// stream (python `stream_context` without a state).
+pub fn stream_context(sim: &Tensor, valid: Option<&[bool]>, memory_pairs: usize) -> Result<Tensor> {
+    let (b, n, j) = match *sim.shape() {
+        [b, n, j] => (b, n, j),
+        _ => return Err(Error::shape("dta", format!("similarities {:?}, expected (B, N, J)", sim.shape()))),
+    };
+    let guarded = match valid {
+        Some(v) if v.len() == b * n * j => guard_valid(v, j),
+        Some(v) => return Err(Error::shape("dta", format!("{} validity flags for similarities {:?}", v.len(), sim.shape()))),
+        None => vec![true; b * n * j],
+    };
+    let mut out = Vec::with_capacity(b * n * j);
+    for bi in 0..b {
+        let mut ctx = StreamContext::new(memory_pairs, j);
+        for k in 0..n {
+            let p = (bi * n + k) * j;
+            out.extend(ctx.push(&sim.data()[p..p + j], &guarded[p..p + j])?);
+        }
+    }
+    Tensor::new(out, &[b, n, j])
+}
+
+/// python `rotation_scores` for one pair: the visual rotation vector (3,) and the J
+/// candidates' gyro rotation vectors -> J scores -|100 (g - v)|^2.
+pub fn rotation_scores(visual_rotation: &[f32], rotvecs: &[nalgebra::Vector3<f64>]) -> Vec<f32> {
+    let scale = ROTATION_HEAD_SCALE as f64;
+    rotvecs
+        .iter()
+        .map(|g| {
+            let d: Vec<f64> = (0..3).map(|i| scale * (g[i] - visual_rotation[i] as f64)).collect();
+            -(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]) as f32
+        })
+        .collect()
 }
 
 /// Causal running mean over the pair axis of (B, N, J) similarities, python's
@@ -101,41 +185,60 @@ pub fn guard_valid(valid: &[bool], j: usize) -> Vec<bool> {
 impl DeepTemporalAlignment {
     pub fn load(scope: &Scope, target_dim: usize, ref_dim: usize, cfg: &ModelConfig) -> Result<Self> {
         let d = &cfg.dta;
-        let dims = TransformerDims::new(d.latent_dim, d.heads, d.ff_dim);
-        Ok(Self {
-            target_proj: Linear::load(&scope.pp("target_proj"), target_dim, d.latent_dim, true)?,
-            ref_proj: Linear::load(&scope.pp("ref_proj"), ref_dim, d.latent_dim, true)?,
-            decoder: TransformerDecoder::load(&scope.pp("decoder"), &dims, d.layers, false)?,
-            // torch divides the f32 similarities by the python float tau in f32.
-            tau: d.tau as f32,
-            window_context: d.window_context,
-        })
+        let scorer = match d.score {
+            DtaScore::Cosine => {
+                let dims = TransformerDims::new(d.latent_dim, d.heads, d.ff_dim);
+                Scorer::Cosine {
+                    target_proj: Linear::load(&scope.pp("target_proj"), target_dim, d.latent_dim, true)?,
+                    ref_proj: Linear::load(&scope.pp("ref_proj"), ref_dim, d.latent_dim, true)?,
+                    decoder: TransformerDecoder::load(&scope.pp("decoder"), &dims, d.layers, false)?,
+                }
+            }
+            DtaScore::Rotation => {
+                let head = scope.pp("rotation_head");
+                Scorer::Rotation {
+                    hidden: Linear::load(&head.pp("0"), target_dim, d.latent_dim, true)?,
+                    out: Linear::load(&head.pp("2"), d.latent_dim, 3, true)?,
+                }
+            }
+        };
+        // torch divides the f32 similarities by the python float tau in f32.
+        Ok(Self { scorer, tau: d.tau as f32, context: d.context })
     }
 
-    pub fn latent_dim(&self) -> usize {
-        self.ref_proj.out_features()
+    /// The target feature width (D_V or D_G).
+    pub fn target_dim(&self) -> usize {
+        match &self.scorer {
+            Scorer::Cosine { target_proj, .. } => target_proj.in_features(),
+            Scorer::Rotation { hidden, .. } => hidden.in_features(),
+        }
+    }
+
+    /// Scored by the visual rotation against the candidates' gyro (`dta.score` "rotation").
+    pub fn scores_rotation(&self) -> bool {
+        matches!(self.scorer, Scorer::Rotation { .. })
     }
 
     fn check(&self, target: &Tensor, refs: &Tensor, valid: Option<&[bool]>) -> Result<(usize, usize, usize)> {
         let (b, n, j) = match (target.shape(), refs.shape()) {
-            ([b, n, dt], [rb, rn, j, di])
-                if b == rb && n == rn && *dt == self.target_proj.in_features() && *di == self.ref_proj.in_features() =>
-            {
-                (*b, *n, *j)
-            }
+            ([b, n, dt], [rb, rn, j, _]) if b == rb && n == rn && *dt == self.target_dim() => (*b, *n, *j),
             _ => {
                 return Err(Error::shape(
                     "dta",
                     format!(
-                        "target {:?} and refs {:?}, expected (B, N, {}) and (B, N, J, {})",
+                        "target {:?} and refs {:?}, expected (B, N, {}) and (B, N, J, D_I)",
                         target.shape(),
                         refs.shape(),
-                        self.target_proj.in_features(),
-                        self.ref_proj.in_features()
+                        self.target_dim()
                     ),
                 ))
             }
         };
+        if let Scorer::Cosine { ref_proj, .. } = &self.scorer {
+            if refs.shape()[3] != ref_proj.in_features() {
+                return Err(Error::shape("dta", format!("refs {:?}, expected (B, N, J, {})", refs.shape(), ref_proj.in_features())));
+            }
+        }
         if j == 0 {
             return Err(Error::shape("dta", "no candidate windows (J = 0)"));
         }
@@ -147,25 +250,66 @@ impl DeepTemporalAlignment {
         Ok((b, n, j))
     }
 
-    /// Raw per-pair similarities (B, N, J) (no window context) and the decoder output (B, N, D_L).
+    /// The rotation head: (B, N, D_V) -> (B, N, 3) rotation vectors (rad), pair by pair
+    /// (as a stream computes them).
+    pub fn visual_rotation(&self, target: &Tensor) -> Result<Tensor> {
+        let Scorer::Rotation { hidden, out } = &self.scorer else {
+            return Err(Error::invalid("dta", "the visual rotation needs dta.score 'rotation'"));
+        };
+        let (b, n, dt) = match *target.shape() {
+            [b, n, dt] if dt == hidden.in_features() => (b, n, dt),
+            _ => return Err(Error::shape("dta", format!("target {:?}, expected (B, N, {})", target.shape(), hidden.in_features()))),
+        };
+        let mut rot = Vec::with_capacity(b * n * 3);
+        for p in 0..b * n {
+            let t = Tensor::new(target.data()[p * dt..(p + 1) * dt].to_vec(), &[1, dt])?;
+            let h = crate::ops::relu(&hidden.forward(&t)?);
+            // python: rotation_head(target) / ROTATION_HEAD_SCALE, in f32
+            rot.extend(out.forward(&h)?.data().iter().map(|v| v / ROTATION_HEAD_SCALE));
+        }
+        Tensor::new(rot, &[b, n, 3])
+    }
+
+    /// Raw per-pair scores (B, N, J) (no context) and the decoder output (B, N, D_L) or,
+    /// scored by rotation, the visual rotation (B, N, 3); `rotvecs` (B*N*J, rotation score
+    /// only) are the candidates' integrated gyro.
     ///
     /// Pair by pair: the projections' GEMM picks its kernel by row count, so scoring all
     /// pairs in one batch would round differently from a stream, which scores each pair
-    /// once on arrival; one pair at a time makes the two bit-identical (with the window
-    /// context, a last-bit difference could otherwise flip a near-tied argmax).
-    pub fn similarity(&self, target: &Tensor, refs: &Tensor, valid: Option<&[bool]>) -> Result<(Tensor, Tensor)> {
+    /// once on arrival; one pair at a time makes the two bit-identical (with a context, a
+    /// last-bit difference could otherwise flip a near-tied argmax).
+    pub fn similarity(
+        &self,
+        target: &Tensor,
+        refs: &Tensor,
+        valid: Option<&[bool]>,
+        rotvecs: Option<&[nalgebra::Vector3<f64>]>,
+    ) -> Result<(Tensor, Tensor)> {
         let (b, n, j) = self.check(target, refs, valid)?;
+        if self.scores_rotation() {
+            let rotvecs = rotvecs
+                .filter(|r| r.len() == b * n * j)
+                .ok_or_else(|| Error::invalid("dta", format!("dta.score 'rotation' needs the B*N*J = {} candidates' gyro rotation vectors", b * n * j)))?;
+            let rot = self.visual_rotation(target)?;
+            let mut sim = Vec::with_capacity(b * n * j);
+            for p in 0..b * n {
+                sim.extend(rotation_scores(&rot.data()[p * 3..p * 3 + 3], &rotvecs[p * j..(p + 1) * j]));
+            }
+            return Ok((Tensor::new(sim, &[b, n, j])?, rot));
+        }
         if b * n == 1 {
             return self.similarity_batched(target, refs, valid);
         }
-        let (dt, di) = (self.target_proj.in_features(), self.ref_proj.in_features());
-        let dl = self.latent_dim();
-        let (mut sim, mut dec) = (Vec::with_capacity(b * n * j), Vec::with_capacity(b * n * dl));
+        let di = refs.shape()[3];
+        let dt = self.target_dim();
+        let mut dl = 0;
+        let (mut sim, mut dec) = (Vec::with_capacity(b * n * j), Vec::new());
         for p in 0..b * n {
             let t = Tensor::new(target.data()[p * dt..(p + 1) * dt].to_vec(), &[1, 1, dt])?;
             let r = Tensor::new(refs.data()[p * j * di..(p + 1) * j * di].to_vec(), &[1, 1, j, di])?;
             let v = valid.map(|v| &v[p * j..(p + 1) * j]);
             let (s1, d1) = self.similarity_batched(&t, &r, v)?;
+            dl = d1.last_dim();
             sim.extend_from_slice(s1.data());
             dec.extend_from_slice(d1.data());
         }
@@ -174,12 +318,15 @@ impl DeepTemporalAlignment {
 
     fn similarity_batched(&self, target: &Tensor, refs: &Tensor, valid: Option<&[bool]>) -> Result<(Tensor, Tensor)> {
         let (b, n, j) = self.check(target, refs, valid)?;
-        let dl = self.latent_dim();
-        let q = self.target_proj.forward(target)?.reshape(&[b * n, 1, dl])?;
-        let mem = self.ref_proj.forward(refs)?.reshape(&[b * n, j, dl])?;
+        let Scorer::Cosine { target_proj, ref_proj, decoder } = &self.scorer else {
+            return Err(Error::invalid("dta", "cosine scoring on a rotation-scored DTA"));
+        };
+        let dl = ref_proj.out_features();
+        let q = target_proj.forward(target)?.reshape(&[b * n, 1, dl])?;
+        let mem = ref_proj.forward(refs)?.reshape(&[b * n, j, dl])?;
         let pad: Option<Vec<bool>> = valid.map(|v| guard_valid(v, j).into_iter().map(|ok| !ok).collect());
         let masks = DecoderMasks { memory_key_padding: pad.as_deref(), ..Default::default() };
-        let out = self.decoder.forward(&q, &mem, masks)?;
+        let out = decoder.forward(&q, &mem, masks)?;
         let mut sim = Vec::with_capacity(b * n * j);
         for (o, m) in out.data().chunks_exact(dl).zip(mem.data().chunks_exact(j * dl)) {
             for r in m.chunks_exact(dl) {
@@ -187,6 +334,16 @@ impl DeepTemporalAlignment {
             }
         }
         Ok((Tensor::new(sim, &[b, n, j])?, out.reshape(&[b, n, dl])?))
+    }
+
+    /// The scores a selection sees: `sim` (B, N, J) with `dta.context` applied (a window is
+    /// a stream of its own).
+    pub fn apply_context(&self, sim: Tensor, valid: Option<&[bool]>) -> Result<Tensor> {
+        match self.context {
+            DtaContext::Pair => Ok(sim),
+            DtaContext::Window => window_context(&sim, valid),
+            DtaContext::Stream { memory_pairs } => stream_context(&sim, valid, memory_pairs),
+        }
     }
 
     /// Masked-logit argmax per pair: (B * N) candidate indices.
@@ -212,10 +369,16 @@ impl DeepTemporalAlignment {
         Ok(out)
     }
 
-    /// Similarity, selection and the selected features `refs[b, n, argmax]`.
-    pub fn forward(&self, target: &Tensor, refs: &Tensor, valid: Option<&[bool]>) -> Result<Alignment> {
-        let (sim, decoder) = self.similarity(target, refs, valid)?;
-        let sim = if self.window_context { window_context(&sim, valid)? } else { sim };
+    /// Similarity, context, selection and the selected features `refs[b, n, argmax]`.
+    pub fn forward(
+        &self,
+        target: &Tensor,
+        refs: &Tensor,
+        valid: Option<&[bool]>,
+        rotvecs: Option<&[nalgebra::Vector3<f64>]>,
+    ) -> Result<Alignment> {
+        let (sim, decoder) = self.similarity(target, refs, valid, rotvecs)?;
+        let sim = self.apply_context(sim, valid)?;
         let shift = self.select(&sim, valid)?;
         let aligned = gather_candidates(refs, &shift)?;
         Ok(Alignment { aligned, sim, shift, decoder })

@@ -38,6 +38,8 @@ use crate::error::Error;
 use crate::input::image::{self, ImageError};
 use crate::input::Event;
 use crate::model::{CandidateShifts, DapPose, Window};
+use crate::model::config::DtaContext;
+use crate::model::dta::{guard_valid, StreamContext};
 use crate::pose;
 use crate::tensor::Tensor;
 
@@ -108,6 +110,8 @@ pub struct Engine<'m> {
     last_position: Option<(usize, Option<[f64; 3]>)>,
     history_v: RunningMedian,
     history_g: RunningMedian,
+    /// dta.context "stream": dta_v's decayed score sums over every pair so far.
+    stream_v: Option<StreamContext>,
     /// The latest medians of history_v / history_g.
     robust_now: (Option<f64>, Option<f64>),
     pose: Isometry3<f64>,
@@ -142,6 +146,10 @@ impl<'m> Engine<'m> {
             last_position: None,
             history_v: RunningMedian::new(opts.offset_window),
             history_g: RunningMedian::new(opts.offset_window),
+            stream_v: match model.dta_v.as_ref().map(|d| d.context) {
+                Some(DtaContext::Stream { memory_pairs }) => Some(StreamContext::new(memory_pairs, model.encoded_shifts().len())),
+                _ => None,
+            },
             robust_now: (None, None),
             pose: Isometry3::identity(),
             emitted_window: false,
@@ -477,13 +485,34 @@ impl<'m> Engine<'m> {
             self.warn(WarningKind::ImuLate, frame.stamp, msg);
         }
 
+        // the pair's frame interval (the prior and a rotation-scored DTA integrate over it)
+        let t_prev_frame = self.grid.stamp(k).or(if k == 0 { self.frame0_stamp } else { None });
+        let pair_dt = match t_prev_frame {
+            Some(t0) if frame.stamp > t0 => ((frame.stamp - t0) as f64 * 1e-9) as f32,
+            _ => self.model.config.imu_per_frame as f32 * 0.01,
+        };
+
         // dta_v: its target is the pair's own visual feature, so it runs once per pair
         let start = Instant::now();
-        let pair_alignment = self.model.align_pair(&frame.visual, &inertial, &valid)?;
-        let window_context = self.model.dta_v.as_ref().is_some_and(|d| d.window_context);
+        let rotvecs = if self.model.rotation_dta() {
+            Some(crate::model::motion_prior::candidate_rotvecs(imu.data(), jn, pair_dt)?)
+        } else {
+            None
+        };
+        let pair_alignment = self.model.align_pair(&frame.visual, &inertial, &valid, rotvecs.as_deref())?;
+        let context = self.model.dta_v.as_ref().map(|d| d.context);
         let sim_v = pair_alignment.as_ref().map(|a| a.sim.data().to_vec()).unwrap_or_default();
-        // With the window context the choice needs the window: run_window makes it.
-        let shift_v = if window_context { None } else { pair_alignment.and_then(|a| a.shift.first().copied()) };
+        let shift_v = match (context, self.stream_v.as_mut(), self.model.dta_v.as_ref()) {
+            // the window context's choice needs the window: run_window makes it
+            (Some(DtaContext::Window), _, _) => None,
+            // the stream context's is known now: the pair's scores join the stream's sums
+            (Some(DtaContext::Stream { .. }), Some(ctx), Some(dta_v)) => {
+                let guarded = guard_valid(&valid, jn);
+                let scores = ctx.push(&sim_v, &guarded)?;
+                dta_v.select(&Tensor::new(scores, &[1, 1, jn])?, Some(&valid))?.first().copied()
+            }
+            _ => pair_alignment.and_then(|a| a.shift.first().copied()),
+        };
         times.dta_v_ms = ms(start);
 
         // candidates the IMU could not supply
@@ -527,11 +556,6 @@ impl<'m> Engine<'m> {
             }
         };
         let cur = self.position(frame.stamp);
-        let t_prev_frame = self.grid.stamp(k).or(if k == 0 { self.frame0_stamp } else { None });
-        let pair_dt = match t_prev_frame {
-            Some(t0) if frame.stamp > t0 => ((frame.stamp - t0) as f64 * 1e-9) as f32,
-            _ => self.model.config.imu_per_frame as f32 * 0.01,
-        };
         self.last_position = Some((frame.index, cur));
         let (gnss, gnss_valid) = pair_feature(prev, cur);
         if !gnss_valid {
@@ -616,7 +640,7 @@ impl<'m> Engine<'m> {
 
         // dta.context "window": pair i's choice is the argmax of the running mean of the
         // cached pair similarities 0..=i of this window (python dta.window_context)
-        if let Some(dta_v) = model.dta_v.as_ref().filter(|d| d.window_context) {
+        if let Some(dta_v) = model.dta_v.as_ref().filter(|d| d.context == DtaContext::Window) {
             let sims: Vec<f32> = self.pairs.iter().flat_map(|p| p.sim_v.iter().copied()).collect();
             let ctx = crate::model::dta::window_context(&Tensor::new(sims, &[1, n, jn])?, Some(&valid))?;
             let chosen = dta_v.select(&ctx, Some(&valid))?;

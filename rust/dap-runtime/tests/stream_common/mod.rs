@@ -2,6 +2,9 @@
 //! GNSS, in the converter's stamp convention) and an offline reference that builds every
 //! window the way `dap.data.windows.WindowDataset` does and runs `DapPose::forward` on it,
 //! taking the first window's N poses and every later window's newest (python/dap/evaluate.py).
+//! With `dta.context = "stream"` the DTA's scores run over the whole stream, as the
+//! evaluator computes them: every pair's raw scores once, one stream context over all
+//! pairs, and each window fused and decoded with those choices.
 #![allow(dead_code)]
 
 use std::path::{Path, PathBuf};
@@ -10,6 +13,9 @@ use dap_runtime::input::image::{self, RgbImage};
 use dap_runtime::input::{Event, ImageEncoding, GNSS_STATUS_FIX, GNSS_STATUS_NO_FIX};
 use dap_runtime::stream::gnss::{pair_feature, Mercator};
 use dap_runtime::stream::{Engine, EngineOptions, FrameOutput, WarningKind};
+use dap_runtime::model::config::DtaContext;
+use dap_runtime::model::dta::{guard_valid, StreamContext};
+use dap_runtime::model::Window;
 use dap_runtime::{DapPose, Tensor};
 
 pub const BASE: i64 = 1_600_000_000_000_000_000;
@@ -198,6 +204,12 @@ pub fn reference(model: &DapPose, s: &Synth, opts: &RefOptions) -> Reference {
         })
         .collect();
     let mut out = Reference::default();
+    let mut stream = match model.dta_v.as_ref().map(|d| d.context) {
+        Some(DtaContext::Stream { memory_pairs }) => Some(StreamContext::new(memory_pairs, jn)),
+        _ => None,
+    };
+    // per pair of the sequence: (chosen candidate, margin of its stream scores)
+    let mut chosen: Vec<(usize, f32)> = Vec::new();
     for start in 0..=(s.frames() - sl) {
         let mut img = Vec::new();
         for f in &frames[start..start + sl] {
@@ -233,9 +245,38 @@ pub fn reference(model: &DapPose, s: &Synth, opts: &RefOptions) -> Reference {
         // the pairs' frame intervals, as the engine takes them from the frame stamps
         let pair_dt: Vec<f32> =
             (0..n).map(|k| ((s.times_ns[start + k + 1] - s.times_ns[start + k]) as f64 * 1e-9) as f32).collect();
-        let o = model
+        let mut o = model
             .forward_timed(&images, &imu, model.has_gnss().then_some(&gnss), Some(&valid), Some(&pair_dt))
             .expect("forward");
+        if let (Some(ctx), Some(dta_v)) = (stream.as_mut(), model.dta_v.as_ref()) {
+            // the stream's choices: each new pair's raw scores join the stream's sums
+            let rotvecs = model.dta_rotvecs(&imu, Some(&pair_dt)).expect("rotvecs");
+            let (raw, _) = dta_v.similarity(&o.visual, &o.inertial, Some(&valid), rotvecs.as_deref()).expect("scores");
+            for k in chosen.len().saturating_sub(start)..n {
+                let flags = guard_valid(&valid[k * jn..(k + 1) * jn], jn);
+                let scores = ctx.push(&raw.data()[k * jn..(k + 1) * jn], &flags).expect("context");
+                let pick = dta_v.select(&Tensor::new(scores.clone(), &[1, 1, jn]).expect("t"), Some(&valid[k * jn..(k + 1) * jn])).expect("select")[0];
+                let mut best: Vec<f32> = scores.iter().zip(&flags).filter(|(_, &ok)| ok).map(|(&v, _)| v).collect();
+                best.sort_by(|a, b| b.total_cmp(a));
+                chosen.push((pick, if best.len() > 1 { best[0] - best[1] } else { f32::INFINITY }));
+            }
+            let index: Vec<usize> = (0..n).map(|k| chosen[start + k].0).collect();
+            let sel = model.select(&o.inertial, &imu, &index, None).expect("select");
+            let window = Window {
+                visual: &o.visual,
+                gnss_features: o.gnss.as_ref(),
+                align_v: &sel.align_v,
+                align_g: &sel.align_v,
+                imu: &sel.imu,
+                gnss: model.has_gnss().then_some(&gnss),
+                pair_dt: Some(&pair_dt),
+            };
+            let bcf = model.fuse(&window).expect("fuse");
+            o.pose = model.decode(&window, &bcf.fused).expect("decode");
+            if let Some(d) = o.alignment.dta_v.as_mut() {
+                d.shift = index;
+            }
+        }
         let from = if start == 0 { 0 } else { n - 1 };
         for k in from..n {
             let p = &o.pose.data()[k * 6..k * 6 + 6];
@@ -249,7 +290,7 @@ pub fn reference(model: &DapPose, s: &Synth, opts: &RefOptions) -> Reference {
                 best.sort_by(|a, b| b.total_cmp(a));
                 if best.len() > 1 { best[0] - best[1] } else { f32::INFINITY }
             });
-            out.margin_v.push(margin);
+            out.margin_v.push(if stream.is_some() { chosen[start + k].1 } else { margin });
         }
     }
     out
