@@ -100,3 +100,33 @@ def test_no_gnss_file_gives_only_the_gyro_row() -> None:
     seq = _sequence(frames=30, frame_dt=0.1, speed=5.0, yaw_rate=0.1)
     seq.gnss_lla = None
     assert set(baselines.baseline_relative_poses(seq, CFG, delay=0)) == {"gyro"}
+
+
+# --- the camera-frame GNSS steps of the "gnss_step" prior (dap.geometry.GnssFrame) ----------
+
+def test_gnss_frame_straight_drive_at_a_heading_and_outage_hold() -> None:
+    """A level drive along camera z at compass heading 40 deg: every camera-frame step is
+    (0, 0, |d|) once the heading is fitted, and an outage holds the last step."""
+    psi = np.radians(40.0)
+    steps = np.tile([np.sin(psi) * 1.5, np.cos(psi) * 1.5, 0.0], (6, 1))
+    valid = np.array([False, True, True, False, True, True])
+    cam = geometry.gnss_camera_steps(np.tile(np.eye(3), (6, 1, 1)), steps, valid)
+    np.testing.assert_allclose(cam[0], 0.0)                      # no fix yet
+    np.testing.assert_allclose(cam[1:], np.tile([0.0, 0.0, 1.5], (5, 1)), atol=1e-12)
+
+
+def test_gnss_frame_follows_the_orientation_through_a_turn() -> None:
+    """A constant-rate left turn: the vehicle always moves along its own forward axis, so
+    whatever the heading, the camera-frame steps stay (0, 0, step) as the orientation turns."""
+    yaw = np.radians(3.0)  # per pair, camera y is down: a left turn is a negative y rotation
+    rel = geometry.so3_exp(np.tile([0.0, -yaw, 0.0], (30, 1)))
+    # world positions of the camera along the turn, rotated into a north-east-up frame at 70 deg
+    orient, pos = np.eye(3), [np.zeros(3)]
+    for r in rel:
+        pos.append(pos[-1] + orient @ np.array([0.0, 0.0, 1.0]))
+        orient = orient @ r
+    pos = np.array(pos)
+    c, s = np.cos(np.radians(70.0)), np.sin(np.radians(70.0))
+    enu = pos @ geometry.WORLD_TO_ENU_LEVEL.T @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]).T
+    cam = geometry.gnss_camera_steps(rel, enu[1:] - enu[:-1], np.ones(30, bool))
+    np.testing.assert_allclose(cam, np.tile([0.0, 0.0, 1.0], (30, 1)), atol=1e-9)

@@ -39,7 +39,7 @@ class ReplayModel(torch.nn.Module):
         self.shift_index = shift_index
         self.window = 0
 
-    def forward(self, images, imu, gnss, imu_valid=None, pair_dt=None):  # noqa: ANN001 - mimics DAPPose
+    def forward(self, images, imu, gnss, imu_valid=None, pair_dt=None, gnss_cam=None):  # noqa: ANN001 - mimics DAPPose
         batch = images.shape[0]
         poses = torch.stack([self.relative[w : w + self.n_pairs] for w in range(self.window, self.window + batch)])
         poses[1 if self.window == 0 else 0 :, :-1] += 1.0
@@ -121,7 +121,8 @@ def _short(sequence, frames: int = 40):
                              "image_paths": sequence.image_paths[:frames]})
 
 
-@pytest.mark.parametrize("variant", ["rotation_window", "cosine_window", "pair_dta", "no_dta", "no_prior", "vi"])
+@pytest.mark.parametrize("variant", ["rotation_window", "cosine_window", "pair_dta", "no_dta", "no_prior", "vi",
+                                     "gnss_step"])
 def test_cached_evaluation_equals_the_windowed_protocol(sequence, variant: str) -> None:
     """Encoding each pair once per sequence gives the poses and shifts of running every
     window through the whole model (for the contexts a window holds: not "stream")."""
@@ -134,6 +135,9 @@ def test_cached_evaluation_equals_the_windowed_protocol(sequence, variant: str) 
         "no_dta": {"use_dta": False},
         "no_prior": {"dta": window_dta, "prior": {"rotation": "none", "translation": "none"}},
         "vi": {"dta": window_dta, "modalities": "VI", "prior": {"rotation": "gyro", "translation": "none"}},
+        # the camera-frame GNSS steps come from the per-pair choices: the windowed reference
+        # is fed the cached path's steps
+        "gnss_step": {"dta": {**cfg["dta"], "context": "pair"}, "prior": {**cfg["prior"], "translation": "gnss_step"}},
     }[variant]
     cfg = _small(cfg, **changes)
     torch.manual_seed(3)
@@ -142,7 +146,8 @@ def test_cached_evaluation_equals_the_windowed_protocol(sequence, variant: str) 
     torch.nn.init.normal_(model.decoder.head.weight, std=0.05)
     short = _short(sequence)
     fast = predict_sequence(model, short, cfg, delay=3, batch_size=5, progress=False)
-    ref = predict_sequence_windowed(model, short, cfg, delay=3, batch_size=4)
+    assert ("gnss_cam" in fast) == (variant == "gnss_step")
+    ref = predict_sequence_windowed(model, short, cfg, delay=3, batch_size=4, gnss_cam=fast.get("gnss_cam"))
     np.testing.assert_allclose(fast["relative"], ref["relative"], atol=2e-6)
     for key in ("shift_v", "shift_g"):
         np.testing.assert_array_equal(np.nan_to_num(fast[key], nan=-99), np.nan_to_num(ref[key], nan=-99))

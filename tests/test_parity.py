@@ -76,7 +76,8 @@ def rust_forward(m: Any, inputs: dict[str, torch.Tensor]) -> dict[str, np.ndarra
     return m.forward(inputs["images"].numpy(), inputs["imu"].numpy(),
                      inputs["gnss"].numpy() if "gnss" in inputs else None,
                      inputs["imu_valid"].numpy(),
-                     inputs["pair_dt"].numpy() if "pair_dt" in inputs else None)
+                     inputs["pair_dt"].numpy() if "pair_dt" in inputs else None,
+                     inputs["gnss_cam"].numpy() if "gnss_cam" in inputs else None)
 
 
 def compare(ref: dict[str, np.ndarray], got: dict[str, np.ndarray], label: str) -> dict[str, float]:
@@ -133,6 +134,13 @@ def cosine_tiny(**overrides: Any) -> dict[str, Any]:
 def test_tiny_random_weights(rt: Any, tmp_path: Path, seed: int) -> None:
     # batch 2: element 0 has the sequence-start mask, element 1 the stream-end mask
     check_model(rt, random_model(tiny(), seed), tmp_path, batch=2, seed=100 + seed, label=f"tiny-seed{seed}")
+
+
+def test_gnss_step_prior(rt: Any, tmp_path: Path) -> None:
+    """The translation prior from the camera-frame GNSS steps (input gnss_cam)."""
+    model = random_model(tiny(**{"prior.translation": "gnss_step"}), 5)
+    worst = check_model(rt, model, tmp_path, batch=2, seed=170, label="tiny-gnss_step")
+    assert "prior" in worst
 
 
 @pytest.mark.parametrize("seed", [0, 1])

@@ -71,6 +71,7 @@ def test_item_keys_shapes_dtypes(seq):
         "rel_trans": (torch.float32, (N, 3)),
         "rel_rot": (torch.float32, (N, 3, 3)),
         "pair_dt": (torch.float32, (N,)),
+        "gnss_cam": (torch.float32, (N, 3)),
         "shift_index": (torch.int64, (N,)),
         "delay": (torch.int64, ()),
         "frame_index": (torch.int64, ()),

@@ -29,9 +29,7 @@ from dap.data.import_kitti import gyro_pose_lag
 from dap.data.kitti import KittiSequence, gnss_enu
 from dap.data.windows import pair_candidate_imu
 
-# World (camera 0: x right, y down, z forward) -> ENU before the fitted heading: east = x,
-# north = z, up = -y (camera 0 level and looking north).
-WORLD_TO_ENU_LEVEL = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+WORLD_TO_ENU_LEVEL = geometry.WORLD_TO_ENU_LEVEL
 
 
 def stamped_imu_windows(seq: KittiSequence, cfg: dict[str, Any], delay: int) -> np.ndarray:

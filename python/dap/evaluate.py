@@ -25,7 +25,7 @@ from dap import geometry
 from dap.baselines import BASELINE_LABELS, baseline_relative_poses, measure_imu_lag
 from dap.data.kitti import KittiSequence, load_sequence
 from dap.data.windows import WindowDataset
-from dap.model.dta import stream_context
+from dap.model.dta import MASK_VALUE, _guard_valid, stream_context
 from dap.timing import IMU_RATE_HZ  # delays are counted in 10 ms IMU samples (docs/DESIGN.md section 2)
 
 from dap.metrics import kitti_errors, plot_trajectory, shift_accuracy, write_kitti_poses, write_tum_poses
@@ -124,6 +124,11 @@ def predict_sequence(
             # the stream's scores run over the whole sequence, not restarted per window
             context_v_all = stream_context(sim_v_all[None], valid_all[None], model.dta_v.memory_pairs)[0][0]
 
+    gnss_cam_all = None
+    if model.prior.translation == "gnss_step":
+        choice = pair_choices(model, sim_v_all, context_v_all, valid_all)
+        gnss_cam_all = torch.from_numpy(sequence_gnss_cam(seq, segment, rotvecs_all[0], choice)).to(device)
+
     outputs: list[np.ndarray] = []
     shift_parts: dict[str, list[np.ndarray]] = {"shift_v": [], "shift_g": []}
     for first in range(0, windows, batch_size):
@@ -138,14 +143,45 @@ def predict_sequence(
         pose = model.decode(model.fuse(f_v_w, al["align_v"], al["align_g"], f_g))
         if model.prior.enabled:
             rotvecs = None if rotvecs_all is None else rotvecs_all[0][idx]
-            pose = pose + model.prior_from_rotvecs(rotvecs, al.get("weights_v"), gnss_w)
+            pose = pose + model.prior_from_rotvecs(rotvecs, al.get("weights_v"), gnss_w,
+                                                   None if gnss_cam_all is None else gnss_cam_all[idx])
         outputs.append(pose.float().cpu().numpy())
         for key in shift_parts:
             if key in al:
                 shift_parts[key].append(al[key].cpu().numpy())
         bar.update(len(starts))
     bar.close()
-    return _finish(seq, np.concatenate(outputs), shift_parts, cfg, delay)
+    result = _finish(seq, np.concatenate(outputs), shift_parts, cfg, delay)
+    if gnss_cam_all is not None:
+        result["gnss_cam"] = gnss_cam_all.cpu().numpy()
+    return result
+
+
+def pair_choices(model: torch.nn.Module, sim_v_all: torch.Tensor | None, context_v_all: torch.Tensor | None,
+                 valid_all: torch.Tensor) -> torch.Tensor:
+    """(P,) the candidate each pair's prior uses, where that does not depend on the window:
+    index 0 of the encoded candidates without DTA (the shift-0 window), else the masked
+    argmax of the pair's own (context "pair") or the stream's (context "stream") scores."""
+    if not model.use_dta:
+        return torch.zeros(valid_all.shape[0], dtype=torch.int64, device=valid_all.device)
+    scores = context_v_all if model.dta_v.context == "stream" else sim_v_all
+    if model.dta_v.context == "window" or scores is None:
+        raise ValueError("per-pair choices need dta.context 'pair' or 'stream'")
+    # the argmax DeepTemporalAlignment.select takes (logits = scores / tau, masked)
+    logits = (scores / model.dta_v.tau).masked_fill(~_guard_valid(valid_all), MASK_VALUE)
+    return torch.argmax(logits, dim=-1)
+
+
+def sequence_gnss_cam(seq: KittiSequence, segment: Any, rotvecs: torch.Tensor, choice: torch.Tensor) -> np.ndarray:
+    """(P, 3) float32 camera-frame GNSS steps of a whole sequence (the "gnss_step" prior's
+    input): the stream's orientation is composed from each pair's chosen gyro rotation
+    (rotvecs (P, J, 3) float64), started at the sequence's first ground-truth pose as the
+    evaluated trajectory is (dap.geometry.GnssFrame)."""
+    phi = rotvecs.gather(1, choice[:, None, None].expand(-1, 1, 3))[:, 0]
+    rotations = geometry.so3_exp(phi.to(torch.float64)).cpu().numpy()
+    steps = segment.gnss[:len(rotations), :3].astype(np.float64)
+    cam = geometry.gnss_camera_steps(rotations, steps, segment.gnss_valid[:len(rotations)], seq.poses[0, :3, :3])
+    return cam.astype(np.float32)
 
 
 @torch.inference_mode()
@@ -156,19 +192,27 @@ def predict_sequence_windowed(
     delay: int = 0,
     batch_size: int = 16,
     device: str = "cpu",
+    gnss_cam: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
     """Reference for `predict_sequence`: the same protocol, every window run from its raw
     inputs through the whole model (slow: each pair is encoded N times). With
     dta.context "stream" each window is its own stream here (forward sees one window),
-    so only the other contexts give `predict_sequence`'s outputs."""
+    so only the other contexts give `predict_sequence`'s outputs. gnss_cam (P, 3): the
+    camera-frame GNSS steps to feed (default: the windows' own, oriented by the ground
+    truth as in training)."""
     model.eval()
     dataset = WindowDataset.from_config([seq], cfg, stride=1, delay=delay)
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=0)
     outputs: list[np.ndarray] = []
     shift_parts: dict[str, list[np.ndarray]] = {"shift_v": [], "shift_g": []}
+    n = cfg["seq_len"] - 1
     for batch in loader:
+        cam = batch["gnss_cam"]
+        if gnss_cam is not None:
+            idx = batch["frame_index"][:, None] + torch.arange(n)[None]
+            cam = torch.from_numpy(gnss_cam)[idx]
         out = model(batch["images"].to(device), batch["imu"].to(device), batch["gnss"].to(device),
-                    imu_valid=batch["imu_valid"].to(device), pair_dt=batch["pair_dt"].to(device))
+                    imu_valid=batch["imu_valid"].to(device), pair_dt=batch["pair_dt"].to(device), gnss_cam=cam.to(device))
         outputs.append(out["pose"].float().cpu().numpy())
         for key in shift_parts:
             if key in out:

@@ -34,7 +34,7 @@ from .checkpoint import CheckpointError, git_commit, load_checkpoint_model
 from .config import ConfigError, load_config, n_pairs
 from .golden import (FIXTURES_DIR, GoldenError, draw_inputs, forward_reference, random_inputs, random_model,
                      reference_mode, write_fixtures, write_golden)
-from .model import DAPPose, needs_pair_dt
+from .model import DAPPose, needs_gnss_cam, needs_pair_dt
 from .weights import WeightsError, is_dropped_key, read_weights, save_weights, weights_metadata
 
 ONNX_OPSET = 17
@@ -89,6 +89,7 @@ def onnx_io_names(cfg: dict[str, Any]) -> tuple[list[str], list[str]]:
     rotation_dta = use_dta and cfg["dta"].get("score", "cosine") == "rotation"
     inputs = ["images", "imu"] + (["gnss"] if vig else []) + (["imu_valid"] if use_dta else [])
     inputs += ["pair_dt"] if needs_pair_dt(cfg) else []
+    inputs += ["gnss_cam"] if needs_gnss_cam(cfg) else []
     outputs = ["pose"] + (["shift_v"] if use_dta else []) + (["shift_g"] if use_dta and vig and not rotation_dta else [])
     return inputs, outputs
 
@@ -104,7 +105,7 @@ class InferenceGraph(nn.Module):
     def forward(self, *args: torch.Tensor) -> tuple[torch.Tensor, ...]:
         named = dict(zip(self.input_names, args))
         out = self.model(named["images"], named["imu"], named.get("gnss"), named.get("imu_valid"), align_mode="hard",
-                         pair_dt=named.get("pair_dt"))
+                         pair_dt=named.get("pair_dt"), gnss_cam=named.get("gnss_cam"))
         return tuple(out[k] for k in self.output_names)
 
 

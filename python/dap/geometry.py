@@ -220,3 +220,58 @@ def integrate_gyro(imu: Any, pair_dt: Any, rot_cam_imu: Any = None) -> Any:
     for i in range(1, intervals):
         rot = rot @ steps[..., i, :, :]
     return c @ rot @ xp.swapaxes(c, -1, -2) if xp is np else c @ rot @ c.transpose(-1, -2)
+
+
+# --------------------------------------------------------------------------------------
+# GNSS steps in the camera frame (the model's "gnss_step" translation prior)
+# --------------------------------------------------------------------------------------
+
+# World (camera 0: x right, y down, z forward) -> ENU before the heading: east = x,
+# north = z, up = -y (camera 0 level and looking north).
+WORLD_TO_ENU_LEVEL = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+
+
+class GnssFrame:
+    """Causal camera-frame GNSS steps of a stream (the Rust twin: stream/gnss_frame.rs).
+
+    A GNSS step d_k (ENU, frame k -> k+1) in camera k's frame is c_k = R_k^T A^T d_k, with
+    R_k the world-from-camera-k orientation composed from the pairs' rotations since the
+    stream's start (world = camera 0, taken as level) and A = Rz(psi) WORLD_TO_ENU_LEVEL the
+    world-to-ENU rotation. The one unknown, the heading psi, is fitted causally: the
+    least-squares angle that turns the camera's forward axes onto the GNSS steps so far
+    (running sums of the horizontal cross and dot products, each forward axis weighted by
+    its step's length: a vehicle moves along its heading). A pair without a fix holds the
+    last camera-frame step (zero before the first fix). The world positions these steps
+    compose to follow the GNSS track whatever the orientation drift, as the learning-free
+    gyro + GNSS baseline's do (which fits psi on the whole trajectory instead).
+    """
+
+    def __init__(self, start_rotation: np.ndarray | None = None) -> None:
+        self.rotation = np.eye(3) if start_rotation is None else np.array(start_rotation, dtype=np.float64)
+        self.cross = 0.0
+        self.dot = 0.0
+        self.last = np.zeros(3)
+
+    def step(self, relative_rotation: np.ndarray, enu_step: np.ndarray, valid: bool) -> np.ndarray:
+        """Pair k: its rotation (camera k -> k+1) and ENU step -> its camera-frame step (3,)."""
+        if valid:
+            d = np.asarray(enu_step, dtype=np.float64)
+            forward = WORLD_TO_ENU_LEVEL @ self.rotation[:, 2] * math.sqrt(float(d @ d))
+            self.cross += forward[0] * d[1] - forward[1] * d[0]
+            self.dot += forward[0] * d[0] + forward[1] * d[1]
+            psi = math.atan2(self.cross, self.dot)
+            c, s = math.cos(psi), math.sin(psi)
+            enu_from_world = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ WORLD_TO_ENU_LEVEL
+            self.last = self.rotation.T @ (enu_from_world.T @ d)
+        out = self.last.copy()
+        self.rotation = self.rotation @ np.asarray(relative_rotation, dtype=np.float64)
+        return out
+
+
+def gnss_camera_steps(relative_rotations: np.ndarray, enu_steps: np.ndarray, valid: np.ndarray,
+                      start_rotation: np.ndarray | None = None) -> np.ndarray:
+    """(P, 3, 3) pair rotations, (P, 3) ENU steps, (P,) validity -> (P, 3) float64 camera-frame
+    steps of a stream started at `start_rotation` (GnssFrame)."""
+    frame = GnssFrame(start_rotation)
+    return np.stack([frame.step(r, d, bool(v)) for r, d, v in zip(relative_rotations, enu_steps, valid)]) \
+        if len(valid) else np.zeros((0, 3))

@@ -23,7 +23,7 @@ from torch import nn
 
 from . import geometry
 from .config import config_to_json, copy_config, load_config, n_candidates, n_pairs
-from .model import DAPPose, needs_pair_dt
+from .model import DAPPose, needs_gnss_cam, needs_pair_dt
 from .weights import FORMAT_VERSION, check_format, read_safetensors, save_weights, write_safetensors
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -136,6 +136,9 @@ def random_inputs(cfg: dict[str, Any], batch: int, generator: torch.Generator) -
     if needs_pair_dt(cfg):
         # KITTI's frame clock: ~0.0965 s intervals with jitter
         out["pair_dt"] = 0.09 + 0.02 * torch.rand(batch, n, generator=generator)
+    if needs_gnss_cam(cfg):
+        # camera-frame GNSS steps: about a metre forward
+        out["gnss_cam"] = torch.randn(batch, n, 3, generator=generator) * 0.2 + torch.tensor([0.0, 0.0, 1.0])
     return out
 
 
@@ -159,7 +162,8 @@ def argmax_margin(sim: torch.Tensor, valid: torch.Tensor) -> float:
 
 def forward_reference(model: DAPPose, inputs: dict[str, torch.Tensor], intermediates: bool = False) -> dict[str, torch.Tensor]:
     return model(inputs["images"], inputs["imu"], inputs.get("gnss"), inputs["imu_valid"],
-                 align_mode="hard", return_intermediates=intermediates, pair_dt=inputs.get("pair_dt"))
+                 align_mode="hard", return_intermediates=intermediates, pair_dt=inputs.get("pair_dt"),
+                 gnss_cam=inputs.get("gnss_cam"))
 
 
 @contextlib.contextmanager
@@ -265,6 +269,8 @@ def golden_tensors(model: DAPPose, inputs: dict[str, torch.Tensor]) -> dict[str,
         g["input.gnss"] = inputs["gnss"]
     if "pair_dt" in inputs:
         g["input.pair_dt"] = inputs["pair_dt"]
+    if "gnss_cam" in inputs:
+        g["input.gnss_cam"] = inputs["gnss_cam"]
     g["visual"] = out["visual"]
     g["inertial"] = out["inertial"]
     if "gnss" in out:
@@ -331,6 +337,8 @@ def golden_inputs(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         out["gnss"] = tensors["input.gnss"]
     if "input.pair_dt" in tensors:
         out["pair_dt"] = tensors["input.pair_dt"]
+    if "input.gnss_cam" in tensors:
+        out["gnss_cam"] = tensors["input.gnss_cam"]
     return out
 
 
@@ -380,7 +388,7 @@ FIXTURES: dict[str, dict[str, Any]] = {
     # so the decay shows within N = 7 pairs; shifts -6..9 (J = 16).
     "tiny_rot": {**_FIXTURE_COMMON, "name": "tiny-fixture-rot", "image_height": 16, "image_width": 28,
                  "seq_len": 8, "offset_min": -6, "offset_max": 9, "dta.layers": 1, "dta.score": "rotation",
-                 "dta.context": "stream", "dta.memory_pairs": 3},
+                 "dta.context": "stream", "dta.memory_pairs": 3, "prior.translation": "gnss_step"},
 }
 FIXTURE_SEEDS = {"tiny_vig": 101, "tiny_vi": 202, "tiny_nodta": 303, "tiny_rot": 404}  # weights seed; inputs use seed + 1
 FIXTURE_BATCH = {"tiny_vig": 2, "tiny_vi": 1, "tiny_nodta": 1, "tiny_rot": 1}

@@ -84,6 +84,9 @@ class _Segment:
     rel_trans: np.ndarray  # (F-1, 3) float32
     rel_rot: np.ndarray  # (F-1, 3, 3) float32
     pair_dt: np.ndarray  # (F-1,) float32 frame intervals (s) from times.txt
+    # (F-1, 3) float32 GNSS steps in each pair's first camera frame, oriented with the
+    # ground-truth rotations (training input of the "gnss_step" prior; dap.geometry.GnssFrame)
+    gnss_cam: np.ndarray
 
 
 def _gnss_pairs(seq: KittiSequence) -> tuple[np.ndarray, np.ndarray]:
@@ -260,6 +263,8 @@ class WindowDataset(Dataset):
             rel_trans=rel[:, :3, 3].astype(np.float32),
             rel_rot=rel[:, :3, :3].astype(np.float32),
             pair_dt=np.diff(seq.times).astype(np.float32),
+            gnss_cam=geometry.gnss_camera_steps(rel[:, :3, :3], gnss[:, :3], gnss_valid,
+                                                seq.poses[0, :3, :3]).astype(np.float32),
         )
 
     def set_epoch(self, epoch: int) -> None:
@@ -338,6 +343,7 @@ class WindowDataset(Dataset):
             "rel_trans": torch.from_numpy(seg.rel_trans[pairs].copy()),
             "rel_rot": torch.from_numpy(seg.rel_rot[pairs].copy()),
             "pair_dt": torch.from_numpy(seg.pair_dt[pairs].copy()),
+            "gnss_cam": torch.from_numpy(seg.gnss_cam[pairs].copy()),
             "shift_index": torch.full(
                 (self.seq_len - 1,),
                 index_of_shift(int(np.clip(d + self.lag_of(seg.seq.name), self.offset_min, self.offset_max)),

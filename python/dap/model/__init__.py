@@ -11,7 +11,7 @@
 """
 
 from .bcf import BiLevelCrossModalFusion
-from .dap_pose import DAPPose, count_parameters, needs_pair_dt
+from .dap_pose import DAPPose, count_parameters, needs_gnss_cam, needs_pair_dt
 from .decoder import PoseDecoder
 from .dta import Alignment, DeepTemporalAlignment, cosine_similarity
 from .gnss import GnssEncoder
@@ -32,6 +32,7 @@ __all__ = [
     "causal_mask",
     "cosine_similarity",
     "count_parameters",
+    "needs_gnss_cam",
     "needs_pair_dt",
     "sinusoidal_position_encoding",
     "visual_feature_map_size",

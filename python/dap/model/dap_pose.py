@@ -79,6 +79,13 @@ class DAPPose(nn.Module):
         self.bcf = BiLevelCrossModalFusion(d_v, d_i, d_g, cfg)
         self.decoder = PoseDecoder(self.bcf.fused_dim, cfg)
         self.prior = MotionPrior(cfg)
+        if self.prior.translation == "gnss_step":
+            # The stream's orientation that turns GNSS steps into camera frames is composed
+            # from the rotation prior of each pair's own candidate choice (dap.evaluate).
+            if self.prior.rotation != "gyro":
+                raise ValueError("prior.translation 'gnss_step' needs prior.rotation 'gyro'")
+            if self.use_dta and str(cfg["dta"].get("context", "pair")) == "window":
+                raise ValueError("prior.translation 'gnss_step' needs per-pair DTA choices: dta.context 'pair' or 'stream'")
         if self.prior.enabled:
             # The decoder starts as a zero residual: the untrained model is the prior.
             nn.init.zeros_(self.decoder.head.weight)
@@ -188,25 +195,28 @@ class DAPPose(nn.Module):
         return candidate_rotvecs(imu if self.use_dta else self.shift0_imu(imu), pair_dt)
 
     def prior_from_rotvecs(self, rotvecs: torch.Tensor | None, weights: torch.Tensor | None,
-                           gnss: torch.Tensor | None) -> torch.Tensor:
+                           gnss: torch.Tensor | None, gnss_cam: torch.Tensor | None = None) -> torch.Tensor:
         """Motion prior (B, N, 6) from prior_rotvecs, the dta_v selection weights (B, N, J)
-        (None without DTA: the shift-0 candidate) and the GNSS input."""
+        (None without DTA: the shift-0 candidate), the GNSS input and (prior translation
+        "gnss_step") the camera-frame GNSS steps."""
         if self.prior.rotation == "none":
             rotvecs = None
-        return self.prior(rotvecs, weights if self.use_dta else None, gnss if self.has_gnss else None)
+        return self.prior(rotvecs, weights if self.use_dta else None, gnss if self.has_gnss else None, gnss_cam)
 
     def prior_pose(self, imu: torch.Tensor, pair_dt: torch.Tensor, weights: torch.Tensor | None,
-                   gnss: torch.Tensor | None) -> torch.Tensor:
+                   gnss: torch.Tensor | None, gnss_cam: torch.Tensor | None = None) -> torch.Tensor:
         """Motion prior (B, N, 6) from the raw inputs (imu as given to forward)."""
-        return self.prior_from_rotvecs(self.prior_rotvecs(imu, pair_dt), weights, gnss)
+        return self.prior_from_rotvecs(self.prior_rotvecs(imu, pair_dt), weights, gnss, gnss_cam)
 
     # --- the whole model ----------------------------------------------------------------
 
     def forward(self, images: torch.Tensor, imu: torch.Tensor, gnss: torch.Tensor | None = None,
                 imu_valid: torch.Tensor | None = None, align_mode: str | None = None,
-                return_intermediates: bool = False, pair_dt: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+                return_intermediates: bool = False, pair_dt: torch.Tensor | None = None,
+                gnss_cam: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """images (B, S, 3, H, W), imu (B, N, J, 11, 6), gnss (B, N, 4), imu_valid (B, N, J) bool,
-        pair_dt (B, N) frame intervals in seconds (default imu_per_frame x 10 ms; used by the prior).
+        pair_dt (B, N) frame intervals in seconds (default imu_per_frame x 10 ms; used by the prior),
+        gnss_cam (B, N, 3) the GNSS steps in the pairs' camera frames (prior translation "gnss_step").
 
         align_mode: None = gumbel when training, hard argmax in eval; or "gumbel" |
         "softmax" | "hard" explicitly.
@@ -238,7 +248,7 @@ class DAPPose(nn.Module):
         pose = self.decode(fused)
         prior = None
         if self.prior.enabled:
-            prior = self.prior_from_rotvecs(rotvecs, al.get("weights_v"), gnss)
+            prior = self.prior_from_rotvecs(rotvecs, al.get("weights_v"), gnss, gnss_cam)
             pose = pose + prior
         out: dict[str, torch.Tensor] = {"pose": pose}
         if self.use_dta and self.dta_score == "rotation":
@@ -272,6 +282,12 @@ def needs_pair_dt(cfg: dict[str, Any]) -> bool:
     rotation-scored DTA integrates the gyro over them."""
     rotation_dta = bool(cfg["use_dta"]) and cfg["dta"].get("score", "cosine") == "rotation"
     return MotionPrior(cfg).enabled or rotation_dta
+
+
+def needs_gnss_cam(cfg: dict[str, Any]) -> bool:
+    """The model reads the camera-frame GNSS steps (input `gnss_cam`): prior translation
+    "gnss_step" in a VIG model."""
+    return MotionPrior(cfg).translation == "gnss_step"
 
 
 def count_parameters(model: nn.Module, trainable_only: bool = False) -> int:

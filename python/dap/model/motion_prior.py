@@ -8,6 +8,10 @@ scores like the learning-free fusion and training can only start from there):
     rotation    "gyro": R_k = C exp(phi_1) ... exp(phi_10) C^T, phi_i the midpoint gyro rate
                 of the selected IMU candidate times pair_dt / 10 (dap.geometry.integrate_gyro;
                 C = R_CAM_IMU); its Euler angles are added to the decoder's (rx, ry, rz).
+    translation "gnss_step": t_k = the pair's GNSS step in its first camera frame (input
+                `gnss_cam`, computed outside the network by dap.geometry.GnssFrame from the
+                stream's own orientation and a causally fitted ENU heading): the world
+                positions then follow the GNSS track, as the learning-free fusion's do.
     translation "gnss_speed": t_k = s_k exp(phi_k / 2) e_z, i.e. a chord of length s_k
                 along the camera's forward axis turned by half the prior rotation (a
                 vehicle moving along its heading). s_k = |mean of the valid GNSS steps of
@@ -40,7 +44,7 @@ from torch import nn
 from dap import geometry
 
 ROTATION_PRIORS = ("none", "gyro")
-TRANSLATION_PRIORS = ("none", "gnss_speed")
+TRANSLATION_PRIORS = ("none", "gnss_speed", "gnss_step")
 
 
 def prior_options(cfg: dict[str, Any]) -> tuple[str, str]:
@@ -106,10 +110,11 @@ class MotionPrior(nn.Module):
         return self.rotation != "none" or self.translation != "none"
 
     def forward(self, rotvecs: torch.Tensor | None, weights: torch.Tensor | None,
-                gnss: torch.Tensor | None) -> torch.Tensor:
+                gnss: torch.Tensor | None, gnss_cam: torch.Tensor | None = None) -> torch.Tensor:
         """rotvecs (B, N, J, 3) per-candidate gyro rotation vectors (or None when the
         rotation prior is off); weights (B, N, J) selection weights (one-hot when hard;
-        None with J = 1); gnss (B, N, 4) or None. Returns (B, N, 6) float32."""
+        None with J = 1); gnss (B, N, 4) or None; gnss_cam (B, N, 3) the GNSS steps in the
+        pairs' camera frames ("gnss_step"). Returns (B, N, 6) float32."""
         if rotvecs is not None:
             b, n = rotvecs.shape[:2]
         elif gnss is not None:
@@ -134,6 +139,10 @@ class MotionPrior(nn.Module):
             forward = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64, device=phi.device)
             chord = geometry.so3_exp(0.5 * phi) @ forward
             trans = gnss_speed(gnss)[..., None] * chord
+        elif self.translation == "gnss_step":
+            if gnss_cam is None:
+                raise ValueError("the gnss_step translation prior needs the camera-frame GNSS steps (gnss_cam)")
+            trans = gnss_cam.to(torch.float64)
         if self.rotation == "none":
             euler = torch.zeros_like(euler)
         return torch.cat([euler, trans.to(torch.float32)], dim=-1)

@@ -118,9 +118,10 @@ impl Model {
         self.model.config.offset_max
     }
 
-    /// forward(images, imu, gnss=None, imu_valid=None, pair_dt=None) -> dict[str, numpy.ndarray]
-    /// (pair_dt: (B, N) frame intervals in seconds for the motion prior; None = nominal)
-    #[pyo3(signature = (images, imu, gnss=None, imu_valid=None, pair_dt=None))]
+    /// forward(images, imu, gnss=None, imu_valid=None, pair_dt=None, gnss_cam=None) -> dict[str, numpy.ndarray]
+    /// (pair_dt: (B, N) frame intervals in seconds for the motion prior; None = nominal;
+    /// gnss_cam: (B, N, 3) GNSS steps in the pairs' camera frames, prior translation "gnss_step")
+    #[pyo3(signature = (images, imu, gnss=None, imu_valid=None, pair_dt=None, gnss_cam=None))]
     fn forward<'py>(
         &self,
         py: Python<'py>,
@@ -129,8 +130,10 @@ impl Model {
         gnss: Option<&Bound<'py, PyAny>>,
         imu_valid: Option<&Bound<'py, PyAny>>,
         pair_dt: Option<&Bound<'py, PyAny>>,
+        gnss_cam: Option<&Bound<'py, PyAny>>,
     ) -> PyResult<Bound<'py, PyDict>> {
         let pair_dt = pair_dt.filter(|d| !d.is_none()).map(|d| to_tensor(d, "pair_dt")).transpose()?;
+        let gnss_cam = gnss_cam.filter(|d| !d.is_none()).map(|d| to_tensor(d, "gnss_cam")).transpose()?;
         let images = to_tensor(images, "images")?;
         let imu = to_tensor(imu, "imu")?;
         let gnss = gnss.filter(|g| !g.is_none()).map(|g| to_tensor(g, "gnss")).transpose()?;
@@ -149,7 +152,16 @@ impl Model {
         };
         let model = &self.model;
         let out = py
-            .detach(|| model.forward_timed(&images, &imu, gnss.as_ref(), valid.as_deref(), pair_dt.as_ref().map(|t| t.data())))
+            .detach(|| {
+                model.forward_full(
+                    &images,
+                    &imu,
+                    gnss.as_ref(),
+                    valid.as_deref(),
+                    pair_dt.as_ref().map(|t| t.data()),
+                    gnss_cam.as_ref().map(|t| t.data()),
+                )
+            })
             .map_err(value_error)?;
         let dict = PyDict::new(py);
         for (name, t) in out.named() {

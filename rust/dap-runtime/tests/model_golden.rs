@@ -66,8 +66,9 @@ fn run_fixture(name: &str) -> Vec<(String, f64)> {
     let gnss = g.has("input.gnss").then(|| g.f32("input.gnss"));
     let (valid, _) = g.weights.get_bool("input.imu_valid").unwrap_or_else(|e| panic!("{e}"));
     let pair_dt = g.has("input.pair_dt").then(|| g.f32("input.pair_dt").into_data());
+    let gnss_cam = g.has("input.gnss_cam").then(|| g.f32("input.gnss_cam").into_data());
     let out = model
-        .forward_timed(&images, &imu, gnss.as_ref(), Some(&valid), pair_dt.as_deref())
+        .forward_full(&images, &imu, gnss.as_ref(), Some(&valid), pair_dt.as_deref(), gnss_cam.as_deref())
         .unwrap_or_else(|e| panic!("{name}: forward: {e}"));
     let named: HashMap<String, NamedTensor> = out.named().into_iter().collect();
 
@@ -224,6 +225,7 @@ fn stages_equal_forward() {
         imu: &sel.imu,
         gnss: Some(&gnss),
         pair_dt: Some(&pair_dt),
+        gnss_cam: None,
     };
     let bcf = model.fuse(&window).unwrap();
     assert_eq!(bcf.fused.max_abs_diff(&full.bcf.fused).unwrap(), 0.0);

@@ -363,6 +363,9 @@ impl ModelConfig {
             }
             // the VI variant has no GNSS: its translation prior is off (python MotionPrior)
             let translation = if modalities == Modalities::Vig { translation } else { TranslationPrior::None };
+            if translation == TranslationPrior::GnssStep && rotation != RotationPrior::Gyro {
+                return Err(err("prior.translation 'gnss_step' needs prior.rotation 'gyro'"));
+            }
             (MotionPrior { rotation, translation }, scale)
         } else {
             (MotionPrior::NONE, [1.0; 6])
@@ -389,6 +392,10 @@ impl ModelConfig {
             json,
         };
         cfg.check_values()?;
+        if cfg.needs_gnss_cam() && cfg.use_dta && cfg.dta.context == DtaContext::Window {
+            // the stream's orientation needs each pair's choice before its window runs
+            return Err(err("prior.translation 'gnss_step' needs per-pair DTA choices: dta.context 'pair' or 'stream'"));
+        }
         Ok(cfg)
     }
 
@@ -539,6 +546,12 @@ impl ModelConfig {
     /// (a rotation-scored DTA serves both branches with one selection).
     pub fn has_dta_g(&self) -> bool {
         self.use_dta && self.has_gnss() && self.dta.score == DtaScore::Cosine
+    }
+
+    /// The model reads the camera-frame GNSS steps (python `needs_gnss_cam`): prior
+    /// translation "gnss_step".
+    pub fn needs_gnss_cam(&self) -> bool {
+        self.prior.translation == TranslationPrior::GnssStep
     }
 
     /// The model reads the pairs' frame intervals (python `needs_pair_dt`): its prior or a

@@ -109,6 +109,8 @@ pub struct Window<'a> {
     /// B*N frame intervals (s) of the pairs, for the motion prior (None = the nominal
     /// imu_per_frame x 10 ms).
     pub pair_dt: Option<&'a [f32]>,
+    /// B*N*3 GNSS steps in the pairs' camera frames (prior translation "gnss_step").
+    pub gnss_cam: Option<&'a [f32]>,
 }
 
 /// A tensor of the golden naming scheme (docs/EXPORT.md), in its golden dtype.
@@ -565,6 +567,14 @@ impl DapPose {
         let dts = self.checked_pair_dt(window.pair_dt, b, n, "decode")?;
         let per = self.config.imu_window() * 6;
         let rot_cam_imu = motion_prior::r_cam_imu();
+        let gnss_cam = match window.gnss_cam {
+            Some(c) if c.len() == b * n * 3 => Some(c),
+            Some(c) => return Err(Error::shape("decode", format!("{} gnss_cam values for ({b}, {n}, 3)", c.len()))),
+            None if self.config.needs_gnss_cam() => {
+                return Err(Error::invalid("decode", "prior.translation 'gnss_step' needs the camera-frame GNSS steps (gnss_cam)"))
+            }
+            None => None,
+        };
         let mut out = Vec::with_capacity(b * n * POSE_DIM);
         for bi in 0..b {
             let speeds = match window.gnss {
@@ -583,7 +593,8 @@ impl DapPose {
                 } else {
                     nalgebra::Vector3::zeros()
                 };
-                out.extend_from_slice(&self.config.prior.pose(rotvec, speeds[k]));
+                let cam = gnss_cam.map_or([0.0; 3], |c| [c[p * 3], c[p * 3 + 1], c[p * 3 + 2]]);
+                out.extend_from_slice(&self.config.prior.pose(rotvec, speeds[k], cam));
             }
         }
         Ok(out)
@@ -631,6 +642,20 @@ impl DapPose {
         gnss: Option<&Tensor>,
         imu_valid: Option<&[bool]>,
         pair_dt: Option<&[f32]>,
+    ) -> Result<Output> {
+        self.forward_full(images, imu, gnss, imu_valid, pair_dt, None)
+    }
+
+    /// [`DapPose::forward_timed`] with the camera-frame GNSS steps (B*N*3, prior
+    /// translation "gnss_step"; python's `gnss_cam`).
+    pub fn forward_full(
+        &self,
+        images: &Tensor,
+        imu: &Tensor,
+        gnss: Option<&Tensor>,
+        imu_valid: Option<&[bool]>,
+        pair_dt: Option<&[f32]>,
+        gnss_cam: Option<&[f32]>,
     ) -> Result<Output> {
         let (b, n) = match *images.shape() {
             [b, s, 3, _, _] if s >= 2 => (b, s - 1),
@@ -692,6 +717,7 @@ impl DapPose {
             imu: &imu_sel,
             gnss: if self.has_gnss() { gnss } else { None },
             pair_dt,
+            gnss_cam,
         };
         let bcf = self.fuse(&window)?;
         let (pose, prior) = self.decode_with_prior(&window, &bcf.fused)?;

@@ -32,6 +32,9 @@ pub enum RotationPrior {
 pub enum TranslationPrior {
     None,
     GnssSpeed,
+    /// The pair's GNSS step in its first camera frame (input `gnss_cam`, from the stream's
+    /// orientation and a causal heading fit: stream/gnss_frame.rs).
+    GnssStep,
 }
 
 impl RotationPrior {
@@ -49,8 +52,9 @@ impl TranslationPrior {
         match name {
             "none" => Ok(Self::None),
             "gnss_speed" => Ok(Self::GnssSpeed),
+            "gnss_step" => Ok(Self::GnssStep),
             other => Err(Error::Config(format!(
-                "prior.translation must be 'none' or 'gnss_speed', got '{other}'"
+                "prior.translation must be 'none', 'gnss_speed' or 'gnss_step', got '{other}'"
             ))),
         }
     }
@@ -179,14 +183,15 @@ impl MotionPrior {
     }
 
     /// Prior pose (rx, ry, rz, tx, ty, tz) of one pair from its selected rotation vector
-    /// (ignored unless the rotation prior is on) and its causal GNSS speed.
-    pub fn pose(&self, rotvec: Vector3<f64>, speed: f64) -> [f32; 6] {
+    /// (ignored unless the rotation prior is on), its causal GNSS speed and its camera-frame
+    /// GNSS step (the one the translation prior uses).
+    pub fn pose(&self, rotvec: Vector3<f64>, speed: f64, gnss_cam: [f32; 3]) -> [f32; 6] {
         let phi = if self.rotation == RotationPrior::Gyro { rotvec } else { Vector3::zeros() };
         let euler = if self.rotation == RotationPrior::Gyro { euler_f32(&so3_exp(&phi)) } else { [0.0; 3] };
-        let trans = if self.translation == TranslationPrior::GnssSpeed {
-            so3_exp(&(phi * 0.5)) * Vector3::new(0.0, 0.0, 1.0) * speed
-        } else {
-            Vector3::zeros()
+        let trans = match self.translation {
+            TranslationPrior::GnssSpeed => so3_exp(&(phi * 0.5)) * Vector3::new(0.0, 0.0, 1.0) * speed,
+            TranslationPrior::GnssStep => Vector3::new(gnss_cam[0] as f64, gnss_cam[1] as f64, gnss_cam[2] as f64),
+            TranslationPrior::None => Vector3::zeros(),
         };
         [euler[0], euler[1], euler[2], trans.x as f32, trans.y as f32, trans.z as f32]
     }

@@ -40,6 +40,8 @@ use crate::input::Event;
 use crate::model::{CandidateShifts, DapPose, Window};
 use crate::model::config::DtaContext;
 use crate::model::dta::{guard_valid, StreamContext};
+use crate::model::motion_prior;
+use super::gnss_frame::GnssFrame;
 use crate::pose;
 use crate::tensor::Tensor;
 
@@ -78,6 +80,8 @@ struct PairState {
     robust_sel_g: Option<usize>,
     gnss: [f32; 4],
     gnss_valid: bool,
+    /// The GNSS step in camera k's frame (prior translation "gnss_step"; else zeros).
+    gnss_cam: [f32; 3],
     times: StageTimes,
 }
 
@@ -112,6 +116,8 @@ pub struct Engine<'m> {
     history_g: RunningMedian,
     /// dta.context "stream": dta_v's decayed score sums over every pair so far.
     stream_v: Option<StreamContext>,
+    /// prior translation "gnss_step": the stream's orientation and heading fit.
+    gnss_frame: Option<GnssFrame>,
     /// The latest medians of history_v / history_g.
     robust_now: (Option<f64>, Option<f64>),
     pose: Isometry3<f64>,
@@ -150,6 +156,7 @@ impl<'m> Engine<'m> {
                 Some(DtaContext::Stream { memory_pairs }) => Some(StreamContext::new(memory_pairs, model.encoded_shifts().len())),
                 _ => None,
             },
+            gnss_frame: model.config.needs_gnss_cam().then(GnssFrame::default),
             robust_now: (None, None),
             pose: Isometry3::identity(),
             emitted_window: false,
@@ -561,6 +568,22 @@ impl<'m> Engine<'m> {
         if !gnss_valid {
             self.stats.gnss_outage_pairs += 1;
         }
+        // the camera-frame GNSS step: the orientation so far turns it; then this pair's prior
+        // rotation (the candidate its prior will use) joins the orientation
+        let gnss_cam = match self.gnss_frame.as_mut() {
+            Some(frame) => {
+                let robust = self.opts.offset_mode == OffsetMode::Robust;
+                let chosen = if robust { robust_sel_v.or(shift_v) } else { shift_v }.unwrap_or(0);
+                let l6 = self.model.config.imu_window() * 6;
+                let window = imu.data().get(chosen * l6..(chosen + 1) * l6).ok_or_else(|| {
+                    StreamError::Model(Error::shape("stream", format!("candidate {chosen} outside the pair's windows")))
+                })?;
+                let rot = motion_prior::integrate_gyro(window, pair_dt, &motion_prior::r_cam_imu())?;
+                let rel = motion_prior::so3_exp(&motion_prior::so3_log(&rot));
+                frame.step(&rel, [gnss[0] as f64, gnss[1] as f64, gnss[2] as f64], gnss_valid)
+            }
+            None => [0.0; 3],
+        };
 
         self.pairs.push(PairState {
             index: k,
@@ -578,6 +601,7 @@ impl<'m> Engine<'m> {
             robust_sel_g: None,
             gnss,
             gnss_valid,
+            gnss_cam,
             times,
         });
         self.stats.pairs += 1;
@@ -620,6 +644,7 @@ impl<'m> Engine<'m> {
         let imu = Tensor::new(imu, &[1, n, jn, l, 6])?;
         let gnss = Tensor::new(gnss, &[1, n, 4])?;
         let pair_dt: Vec<f32> = self.pairs.iter().map(|p| p.pair_dt).collect();
+        let gnss_cam: Vec<f32> = self.pairs.iter().flat_map(|p| p.gnss_cam).collect();
 
         // GNSS features and dta_g: per window
         let start = Instant::now();
@@ -676,6 +701,7 @@ impl<'m> Engine<'m> {
             imu: &selection.imu,
             gnss: model.has_gnss().then_some(&gnss),
             pair_dt: Some(&pair_dt),
+            gnss_cam: model.config.needs_gnss_cam().then_some(gnss_cam.as_slice()),
         };
         let bcf = model.fuse(&window)?;
         let bcf_ms = ms(start);

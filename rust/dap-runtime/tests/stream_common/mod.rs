@@ -15,7 +15,9 @@ use dap_runtime::stream::gnss::{pair_feature, Mercator};
 use dap_runtime::stream::{Engine, EngineOptions, FrameOutput, WarningKind};
 use dap_runtime::model::config::DtaContext;
 use dap_runtime::model::dta::{guard_valid, StreamContext};
+use dap_runtime::model::motion_prior;
 use dap_runtime::model::Window;
+use dap_runtime::stream::gnss_frame::GnssFrame;
 use dap_runtime::{DapPose, Tensor};
 
 pub const BASE: i64 = 1_600_000_000_000_000_000;
@@ -210,6 +212,10 @@ pub fn reference(model: &DapPose, s: &Synth, opts: &RefOptions) -> Reference {
     };
     // per pair of the sequence: (chosen candidate, margin of its stream scores)
     let mut chosen: Vec<(usize, f32)> = Vec::new();
+    // prior translation "gnss_step": each pair's camera-frame GNSS step, from the stream's
+    // orientation (the chosen candidates' gyro) and heading fit, started at identity
+    let mut gnss_frame = GnssFrame::default();
+    let mut gnss_cam: Vec<[f32; 3]> = Vec::new();
     for start in 0..=(s.frames() - sl) {
         let mut img = Vec::new();
         for f in &frames[start..start + sl] {
@@ -237,16 +243,21 @@ pub fn reference(model: &DapPose, s: &Synth, opts: &RefOptions) -> Reference {
         }
         let imu = Tensor::new(imu, &[1, n, jn, R + 1, 6]).expect("imu");
         let mut g = Vec::with_capacity(n * 4);
+        let mut fixes = Vec::with_capacity(n);
         for k in 0..n {
-            let (f, _) = pair_feature(enu[start + k], enu[start + k + 1]);
+            let (f, fix) = pair_feature(enu[start + k], enu[start + k + 1]);
             g.extend_from_slice(&f);
+            fixes.push(fix);
         }
         let gnss = Tensor::new(g, &[1, n, 4]).expect("gnss");
         // the pairs' frame intervals, as the engine takes them from the frame stamps
         let pair_dt: Vec<f32> =
             (0..n).map(|k| ((s.times_ns[start + k + 1] - s.times_ns[start + k]) as f64 * 1e-9) as f32).collect();
+        // (with the "gnss_step" prior the poses are recomputed below from the stream's steps)
+        let zeros = vec![0.0f32; n * 3];
         let mut o = model
-            .forward_timed(&images, &imu, model.has_gnss().then_some(&gnss), Some(&valid), Some(&pair_dt))
+            .forward_full(&images, &imu, model.has_gnss().then_some(&gnss), Some(&valid), Some(&pair_dt),
+                model.config.needs_gnss_cam().then_some(zeros.as_slice()))
             .expect("forward");
         if let (Some(ctx), Some(dta_v)) = (stream.as_mut(), model.dta_v.as_ref()) {
             // the stream's choices: each new pair's raw scores join the stream's sums
@@ -262,6 +273,15 @@ pub fn reference(model: &DapPose, s: &Synth, opts: &RefOptions) -> Reference {
             }
             let index: Vec<usize> = (0..n).map(|k| chosen[start + k].0).collect();
             let sel = model.select(&o.inertial, &imu, &index, None).expect("select");
+            let l6 = (R + 1) * 6;
+            for k in gnss_cam.len().saturating_sub(start)..n {
+                let w = &sel.imu.data()[k * l6..(k + 1) * l6];
+                let rot = motion_prior::integrate_gyro(w, pair_dt[k], &motion_prior::r_cam_imu()).expect("gyro");
+                let rel = motion_prior::so3_exp(&motion_prior::so3_log(&rot));
+                let row = &gnss.data()[k * 4..k * 4 + 4];
+                gnss_cam.push(gnss_frame.step(&rel, [row[0] as f64, row[1] as f64, row[2] as f64], fixes[k]));
+            }
+            let cam: Vec<f32> = (0..n).flat_map(|k| gnss_cam[start + k]).collect();
             let window = Window {
                 visual: &o.visual,
                 gnss_features: o.gnss.as_ref(),
@@ -270,6 +290,7 @@ pub fn reference(model: &DapPose, s: &Synth, opts: &RefOptions) -> Reference {
                 imu: &sel.imu,
                 gnss: model.has_gnss().then_some(&gnss),
                 pair_dt: Some(&pair_dt),
+                gnss_cam: model.config.needs_gnss_cam().then_some(cam.as_slice()),
             };
             let bcf = model.fuse(&window).expect("fuse");
             o.pose = model.decode(&window, &bcf.fused).expect("decode");

@@ -1,0 +1,76 @@
+//! `GnssFrame`: causal camera-frame GNSS steps of a stream, twin of python's
+//! `dap.geometry.GnssFrame` (the input of the "gnss_step" translation prior).
+//!
+//! Pair k's ENU step d_k in camera k's frame is c_k = R_k^T A^T d_k: R_k is the
+//! world-from-camera-k orientation composed from the pairs' prior rotations since the
+//! stream's start (world = camera 0, taken as level), A = Rz(psi) WORLD_TO_ENU_LEVEL, and the
+//! heading psi is the causal least-squares angle turning the camera's forward axes (each
+//! weighted by its step's length) onto the GNSS steps so far. A pair without a fix holds the
+//! last step (zero before the first fix). f64 throughout, the same steps as python.
+
+use nalgebra::{Matrix3, Vector3};
+
+/// World (camera 0: x right, y down, z forward) -> level ENU: east = x, north = z, up = -y.
+pub fn world_to_enu_level() -> Matrix3<f64> {
+    Matrix3::new(1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, -1.0, 0.0)
+}
+
+#[derive(Clone, Debug)]
+pub struct GnssFrame {
+    rotation: Matrix3<f64>,
+    cross: f64,
+    dot: f64,
+    last: Vector3<f64>,
+}
+
+impl Default for GnssFrame {
+    fn default() -> Self {
+        Self::new(Matrix3::identity())
+    }
+}
+
+impl GnssFrame {
+    pub fn new(start_rotation: Matrix3<f64>) -> Self {
+        Self { rotation: start_rotation, cross: 0.0, dot: 0.0, last: Vector3::zeros() }
+    }
+
+    /// Pair k: its rotation (camera k -> k+1), ENU step and fix flag -> its camera-frame step.
+    pub fn step(&mut self, relative_rotation: &Matrix3<f64>, enu_step: [f64; 3], valid: bool) -> [f32; 3] {
+        if valid {
+            let d = Vector3::new(enu_step[0], enu_step[1], enu_step[2]);
+            let forward = world_to_enu_level() * self.rotation.column(2) * d.dot(&d).sqrt();
+            self.cross += forward[0] * d[1] - forward[1] * d[0];
+            self.dot += forward[0] * d[0] + forward[1] * d[1];
+            let psi = self.cross.atan2(self.dot);
+            let (s, c) = psi.sin_cos();
+            let enu_from_world = Matrix3::new(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0) * world_to_enu_level();
+            self.last = self.rotation.transpose() * (enu_from_world.transpose() * d);
+        }
+        let out = [self.last.x as f32, self.last.y as f32, self.last.z as f32];
+        self.rotation *= relative_rotation;
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_straight_drive_at_any_heading_moves_along_the_camera_axis() {
+        let psi = 0.5f64;
+        let mut f = GnssFrame::default();
+        for _ in 0..5 {
+            let c = f.step(&Matrix3::identity(), [psi.sin() * 2.0, psi.cos() * 2.0, 0.0], true);
+            assert!((c[0].abs() + c[1].abs()) < 1e-6 && (c[2] - 2.0).abs() < 1e-6, "{c:?}");
+        }
+        // an outage holds the last step
+        assert_eq!(f.step(&Matrix3::identity(), [0.0; 3], false), [0.0, 0.0, 2.0]);
+    }
+
+    #[test]
+    fn no_fix_yet_gives_zero() {
+        let mut f = GnssFrame::default();
+        assert_eq!(f.step(&Matrix3::identity(), [1.0, 1.0, 0.0], false), [0.0; 3]);
+    }
+}
