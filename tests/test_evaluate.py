@@ -127,6 +127,7 @@ def test_cached_evaluation_equals_the_windowed_protocol(sequence, variant: str) 
     """Encoding each pair once per sequence gives the poses and shifts of running every
     window through the whole model (for the contexts a window holds: not "stream")."""
     cfg = load_config("tiny")
+    cfg["prior"]["translation"] = "gnss_speed"  # the window context leaves per-pair choices open
     window_dta = {**cfg["dta"], "context": "window"}
     changes = {
         "rotation_window": {"dta": window_dta},

@@ -126,7 +126,7 @@ def test_onnx_graph_and_parity_at_other_batches(tiny_export: Path) -> None:
     proto = onnx.load(str(path))
     onnx.checker.check_model(proto)
     assert proto.opset_import[0].version >= 17
-    assert [i.name for i in proto.graph.input] == ["images", "imu", "gnss", "imu_valid", "pair_dt"]
+    assert [i.name for i in proto.graph.input] == ["images", "imu", "gnss", "imu_valid", "pair_dt", "gnss_cam"]
     # tiny's one rotation-scored DTA: no dta_g, so no shift_g (the paper's DTA: tiny_vig)
     assert [o.name for o in proto.graph.output] == ["pose", "shift_v"]
     pose_dims = [d.dim_param or d.dim_value for d in proto.graph.output[0].type.tensor_type.shape.dim]

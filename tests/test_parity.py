@@ -141,6 +141,11 @@ def test_gnss_step_prior(rt: Any, tmp_path: Path) -> None:
     model = random_model(tiny(**{"prior.translation": "gnss_step"}), 5)
     worst = check_model(rt, model, tmp_path, batch=2, seed=170, label="tiny-gnss_step")
     assert "prior" in worst
+    # without gnss_cam a window is a stream of its own in both runtimes
+    inputs = draw_inputs(model, 2, 171).inputs
+    inputs.pop("gnss_cam")
+    m = rt.Model(str(export(model, tmp_path)))
+    compare(torch_reference(model, inputs), rust_forward(m, inputs), "tiny-gnss_step-window")
 
 
 @pytest.mark.parametrize("seed", [0, 1])

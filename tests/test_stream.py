@@ -81,25 +81,11 @@ def make_sequence(tmp: Path, name: str, uniform: bool, **kwargs) -> Path:
     return root
 
 
-@torch.inference_mode()
-def emitted_margins(model, seq, cfg, delay: int) -> dict[str, np.ndarray]:
-    """Per emitted pair and DTA head: best minus second-best valid similarity."""
-    ds = WindowDataset.from_config([seq], cfg, stride=1, delay=delay)
-    n = cfg["seq_len"] - 1
-    out: dict[str, list[float]] = {"shift_v": [], "shift_g": []}
-    for w in range(len(ds)):
-        item = ds[w]
-        res = model(item["images"][None], item["imu"][None], item["gnss"][None], imu_valid=item["imu_valid"][None])
-        pairs = range(n) if w == 0 else [n - 1]
-        for key, sim_key in (("shift_v", "sim_v"), ("shift_g", "sim_g")):
-            if res.get(sim_key) is None:
-                continue
-            for k in pairs:
-                valid = item["imu_valid"][k].numpy()
-                valid = valid if valid.any() else np.ones_like(valid)
-                s = np.sort(res[sim_key][0, k].numpy()[valid])[::-1]
-                out[key].append(float(s[0] - s[1]) if len(s) > 1 else np.inf)
-    return {k: np.array(v) for k, v in out.items()}
+def emitted_margins(pred: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Per emitted pair and DTA head: how far the choice led the runner-up (the evaluator's
+    selection_margins; inf where the head is absent, so every difference there fails)."""
+    pairs = len(pred["relative"])
+    return {f"shift_{b}": pred.get(f"margin_{b}", np.full(pairs, np.inf)) for b in ("v", "g")}
 
 
 def run(binary: Path, *args, check: bool = True) -> subprocess.CompletedProcess:
@@ -120,7 +106,7 @@ def compare(tmp: Path, records: list[dict], poses_txt: Path, pred: dict, margins
     np.testing.assert_allclose(rel, pred["relative"], atol=TOL, rtol=0)
     for key in ("shift_v", "shift_g"):
         got = np.array([r[key] for r in records[1:]], dtype=np.float64)
-        differ = got != pred[key]
+        differ = (got != pred[key]) & ~(np.isnan(got) & np.isnan(pred[key]))  # NaN: no such head
         ties = margins[key] < TIE
         assert not (differ & ~ties).any(), f"{key} differs at pairs {np.where(differ & ~ties)[0]}"
         assert differ.sum() <= 2, f"{key}: {differ.sum()} near ties flipped"
@@ -142,7 +128,7 @@ def test_mcap_matches_evaluator(binary, tiny, tmp_path, uniform, delay_s):
     seq = load_sequence(root, "00")
     delay = int(round(delay_s * 100))
     pred = predict_sequence(model, seq, cfg, delay=delay, progress=False)
-    margins = emitted_margins(model, seq, cfg, delay)
+    margins = emitted_margins(pred)
     rec = tmp_path / "seq.mcap"
     convert_sequence(root, "00", rec, imu_delay=delay_s)
     poses, log = tmp_path / "poses.txt", tmp_path / "frames.jsonl"
@@ -158,7 +144,7 @@ def test_kitti_folder_matches_evaluator(binary, tiny, tmp_path):
     root = make_sequence(tmp_path, "04", True, gnss_outages=[11])
     seq = load_sequence(root, "04")
     pred = predict_sequence(model, seq, cfg, delay=5, progress=False)
-    margins = emitted_margins(model, seq, cfg, 5)
+    margins = emitted_margins(pred)
     poses, log = tmp_path / "poses.txt", tmp_path / "frames.jsonl"
     # ROOT + --sequence, IMU delayed by 50 ms on the way in
     run(binary, "--weights", weights, "--input", root, "--sequence", "04", "--imu-delay", "0.05",
@@ -175,7 +161,7 @@ def test_larger_images_are_resized_like_the_trainer(binary, tiny, tmp_path):
     root = make_sequence(tmp_path, "00", False, height=128, width=256)  # 2x the model input
     seq = load_sequence(root, "00")
     pred = predict_sequence(model, seq, cfg, delay=0, progress=False)
-    margins = emitted_margins(model, seq, cfg, 0)
+    margins = emitted_margins(pred)
     rec = tmp_path / "raw.mcap"
     convert_sequence(root, "00", rec, image_format="raw", compression="lz4")
     poses, log = tmp_path / "poses.txt", tmp_path / "frames.jsonl"
@@ -202,7 +188,7 @@ def test_no_gnss_needs_allow_no_gnss(binary, tiny, tmp_path):
     assert proc.returncode == 1 and "--allow-no-gnss" in proc.stderr, proc.stderr
     # with it: zeros, as the trainer feeds a sequence without gnss/
     pred = predict_sequence(model, seq, cfg, delay=0, progress=False)
-    margins = emitted_margins(model, seq, cfg, 0)
+    margins = emitted_margins(pred)
     poses, log = tmp_path / "poses.txt", tmp_path / "frames.jsonl"
     proc = run(binary, "--weights", weights, "--input", rec, "--allow-no-gnss", "--output", poses, "--log", log, "--quiet")
     assert "zeros" in proc.stderr

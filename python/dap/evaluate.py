@@ -131,6 +131,7 @@ def predict_sequence(
 
     outputs: list[np.ndarray] = []
     shift_parts: dict[str, list[np.ndarray]] = {"shift_v": [], "shift_g": []}
+    margin_parts: dict[str, list[np.ndarray]] = {"margin_v": [], "margin_g": []}
     for first in range(0, windows, batch_size):
         starts = torch.arange(first, min(first + batch_size, windows), device=device)
         idx = starts[:, None] + torch.arange(n, device=device)[None]  # (B, N) pair indices
@@ -149,12 +150,32 @@ def predict_sequence(
         for key in shift_parts:
             if key in al:
                 shift_parts[key].append(al[key].cpu().numpy())
+        for branch in ("v", "g"):
+            if f"sim_{branch}" in al:
+                margin_parts[f"margin_{branch}"].append(selection_margins(al[f"sim_{branch}"], valid_all[idx]))
         bar.update(len(starts))
     bar.close()
     result = _finish(seq, np.concatenate(outputs), shift_parts, cfg, delay)
+    for key, parts in margin_parts.items():
+        if parts:
+            # how far each emitted pair's choice led the runner-up (near ties may flip between runtimes)
+            w = np.concatenate(parts)
+            result[key] = np.concatenate([w[0], w[1:, -1]])
     if gnss_cam_all is not None:
         result["gnss_cam"] = gnss_cam_all.cpu().numpy()
     return result
+
+
+def selection_margins(scores: torch.Tensor, valid: torch.Tensor) -> np.ndarray:
+    """(B, N, J) the scores a selection saw -> (B, N) best minus second-best valid score
+    (inf with one valid candidate)."""
+    ok = _guard_valid(valid)
+    masked = scores.masked_fill(~ok, float("-inf"))
+    top = masked.topk(min(2, scores.shape[-1]), dim=-1).values
+    if top.shape[-1] < 2:
+        return np.full(scores.shape[:2], np.inf)
+    gap = top[..., 0] - top[..., 1]
+    return torch.where(torch.isinf(top[..., 1]), torch.full_like(gap, float("inf")), gap).cpu().numpy()
 
 
 def pair_choices(model: torch.nn.Module, sim_v_all: torch.Tensor | None, context_v_all: torch.Tensor | None,

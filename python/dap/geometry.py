@@ -232,7 +232,7 @@ WORLD_TO_ENU_LEVEL = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0
 
 
 class GnssFrame:
-    """Causal camera-frame GNSS steps of a stream (the Rust twin: stream/gnss_frame.rs).
+    """Causal camera-frame GNSS steps of a stream (the Rust twin: model/gnss_frame.rs).
 
     A GNSS step d_k (ENU, frame k -> k+1) in camera k's frame is c_k = R_k^T A^T d_k, with
     R_k the world-from-camera-k orientation composed from the pairs' rotations since the

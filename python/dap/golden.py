@@ -368,6 +368,7 @@ _FIXTURE_COMMON: dict[str, Any] = {
     # the paper's DTA unless a fixture says otherwise (tiny.json's default may differ)
     "dta.score": "cosine",
     "dta.context": "window",
+    "prior.translation": "gnss_speed",
 }
 FIXTURES: dict[str, dict[str, Any]] = {
     # VIG with both DTAs: 20x36 images (odd intermediate sizes: 20 -> 10 -> 5 -> 3 -> 2 -> 1,

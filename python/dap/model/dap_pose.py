@@ -39,8 +39,11 @@ from __future__ import annotations
 import copy
 from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
+
+from dap import geometry
 
 from ..config import load_config, n_candidates, validate_config, zero_shift_index
 from .bcf import BiLevelCrossModalFusion
@@ -208,6 +211,23 @@ class DAPPose(nn.Module):
         """Motion prior (B, N, 6) from the raw inputs (imu as given to forward)."""
         return self.prior_from_rotvecs(self.prior_rotvecs(imu, pair_dt), weights, gnss, gnss_cam)
 
+    def window_gnss_cam(self, rotvecs: torch.Tensor, weights: torch.Tensor | None, gnss: torch.Tensor) -> torch.Tensor:
+        """(B, N, 3) camera-frame GNSS steps of windows that are streams of their own
+        (dap.geometry.GnssFrame from identity at the window's first frame), oriented by the
+        rotation prior's selected rotations; a GNSS row with norm 0 is an outage. No
+        gradient flows through them (an input, as the evaluator's are)."""
+        with torch.no_grad():
+            if weights is None or not self.use_dta:
+                phi = rotvecs[:, :, 0]
+            else:
+                w = weights.to(torch.float64)[..., None]
+                phi = torch.where(w > 0, w * rotvecs, torch.zeros_like(rotvecs)).sum(dim=2)
+            rotations = geometry.so3_exp(phi.to(torch.float64)).cpu().numpy()
+            rows = gnss.detach().to(torch.float64).cpu().numpy()
+            cam = np.stack([geometry.gnss_camera_steps(rotations[b], rows[b, :, :3], rows[b, :, 3] > 0)
+                            for b in range(rows.shape[0])])
+        return torch.from_numpy(cam.astype(np.float32)).to(gnss.device)
+
     # --- the whole model ----------------------------------------------------------------
 
     def forward(self, images: torch.Tensor, imu: torch.Tensor, gnss: torch.Tensor | None = None,
@@ -248,6 +268,8 @@ class DAPPose(nn.Module):
         pose = self.decode(fused)
         prior = None
         if self.prior.enabled:
+            if gnss_cam is None and self.prior.translation == "gnss_step":
+                gnss_cam = self.window_gnss_cam(rotvecs, al.get("weights_v"), gnss)
             prior = self.prior_from_rotvecs(rotvecs, al.get("weights_v"), gnss, gnss_cam)
             pose = pose + prior
         out: dict[str, torch.Tensor] = {"pose": pose}

@@ -12,6 +12,9 @@ scores like the learning-free fusion and training can only start from there):
                 `gnss_cam`, computed outside the network by dap.geometry.GnssFrame from the
                 stream's own orientation and a causally fitted ENU heading): the world
                 positions then follow the GNSS track, as the learning-free fusion's do.
+                Without that input a window is a stream of its own: its steps come from the
+                window's selected gyro rotations from identity and its GNSS rows (a row with
+                norm 0 is an outage), DAPPose.window_gnss_cam.
     translation "gnss_speed": t_k = s_k exp(phi_k / 2) e_z, i.e. a chord of length s_k
                 along the camera's forward axis turned by half the prior rotation (a
                 vehicle moving along its heading). s_k = |mean of the valid GNSS steps of

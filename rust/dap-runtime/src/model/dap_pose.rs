@@ -28,6 +28,7 @@ use crate::model::config::{CandidateShifts, ModelConfig};
 use crate::model::decoder::{PoseDecoder, POSE_DIM};
 use crate::model::dta::{gather_candidates, Alignment, DeepTemporalAlignment};
 use crate::model::gnss::GnssEncoder;
+use crate::model::gnss_frame::GnssFrame;
 use crate::model::inertial::InertialEncoder;
 use crate::model::motion_prior::{self, RotationPrior, TranslationPrior};
 use crate::model::visual::VisualEncoder;
@@ -570,13 +571,15 @@ impl DapPose {
         let gnss_cam = match window.gnss_cam {
             Some(c) if c.len() == b * n * 3 => Some(c),
             Some(c) => return Err(Error::shape("decode", format!("{} gnss_cam values for ({b}, {n}, 3)", c.len()))),
-            None if self.config.needs_gnss_cam() => {
-                return Err(Error::invalid("decode", "prior.translation 'gnss_step' needs the camera-frame GNSS steps (gnss_cam)"))
-            }
             None => None,
         };
+        // without gnss_cam a window is a stream of its own (python DAPPose.window_gnss_cam)
+        let mut window_frame = (gnss_cam.is_none() && self.config.needs_gnss_cam()).then(GnssFrame::default);
         let mut out = Vec::with_capacity(b * n * POSE_DIM);
         for bi in 0..b {
+            if let Some(f) = window_frame.as_mut() {
+                *f = GnssFrame::default();
+            }
             let speeds = match window.gnss {
                 Some(g) if self.config.prior.translation == TranslationPrior::GnssSpeed => {
                     let rows: Vec<[f32; 4]> =
@@ -593,7 +596,15 @@ impl DapPose {
                 } else {
                     nalgebra::Vector3::zeros()
                 };
-                let cam = gnss_cam.map_or([0.0; 3], |c| [c[p * 3], c[p * 3 + 1], c[p * 3 + 2]]);
+                let cam = match (gnss_cam, window_frame.as_mut(), window.gnss) {
+                    (Some(c), _, _) => [c[p * 3], c[p * 3 + 1], c[p * 3 + 2]],
+                    (None, Some(f), Some(g)) => {
+                        let row = &g.data()[p * 4..p * 4 + 4];
+                        let rel = motion_prior::so3_exp(&rotvec);
+                        f.step(&rel, [row[0] as f64, row[1] as f64, row[2] as f64], row[3] > 0.0)
+                    }
+                    _ => [0.0; 3],
+                };
                 out.extend_from_slice(&self.config.prior.pose(rotvec, speeds[k], cam));
             }
         }

@@ -9,6 +9,8 @@ pub mod dap_pose;
 pub mod decoder;
 pub mod dta;
 pub mod gnss;
+/// The camera-frame GNSS steps of the "gnss_step" prior (python: dap.geometry.GnssFrame).
+pub mod gnss_frame;
 pub mod inertial;
 pub mod motion_prior;
 pub mod visual;

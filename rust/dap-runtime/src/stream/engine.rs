@@ -41,7 +41,7 @@ use crate::model::{CandidateShifts, DapPose, Window};
 use crate::model::config::DtaContext;
 use crate::model::dta::{guard_valid, StreamContext};
 use crate::model::motion_prior;
-use super::gnss_frame::GnssFrame;
+use crate::model::gnss_frame::GnssFrame;
 use crate::pose;
 use crate::tensor::Tensor;
 

@@ -8,7 +8,6 @@
 //! - [`buffers`]: the bounded ring, the timestamped buffer, the frame grid, the IMU buffer
 //!   and its resampling.
 //! - [`gnss`]: KITTI Mercator, GNSS fixes, positions at camera stamps, the pair input.
-//! - [`gnss_frame`]: the GNSS steps in the camera frame (input of the "gnss_step" prior).
 //! - [`offset`]: the running (median) offset estimate.
 //! - [`output`]: KITTI / TUM pose files, the JSON-lines log, the PoseStamped MCAP writer,
 //!   latency statistics.
@@ -16,7 +15,6 @@
 pub mod buffers;
 pub mod engine;
 pub mod gnss;
-pub mod gnss_frame;
 pub mod offset;
 pub mod output;
 pub mod types;

@@ -17,7 +17,7 @@ use dap_runtime::model::config::DtaContext;
 use dap_runtime::model::dta::{guard_valid, StreamContext};
 use dap_runtime::model::motion_prior;
 use dap_runtime::model::Window;
-use dap_runtime::stream::gnss_frame::GnssFrame;
+use dap_runtime::model::gnss_frame::GnssFrame;
 use dap_runtime::{DapPose, Tensor};
 
 pub const BASE: i64 = 1_600_000_000_000_000_000;
