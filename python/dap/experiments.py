@@ -32,6 +32,7 @@ scores, exported weights). `--docs FILE` copies tables.md (and the charts) there
 from __future__ import annotations
 
 import argparse
+import gc
 import hashlib
 import json
 import math
@@ -284,6 +285,8 @@ def evaluate_job(job: TrainingJob, sequences: list[KittiSequence], delays: list[
                "data_fingerprint": short_hash(job.fingerprint)}
         _write_json(cache_dir / f"delay{d:+d}.json", {"key": key, "summary": summary})
         results[delay_s] = summary
+        tqdm.write(f"  evaluated {job.name} at {delay_s:+.1f} s: t_rel {summary['mean_t_rel']:.2f} % / r_rel "
+                   f"{summary['mean_r_rel']:.2f} deg/100 m ({summary['seconds']:.0f} s)")
     return results
 
 
@@ -591,9 +594,15 @@ def export_models(jobs: list[TrainingJob], folder: Path) -> dict[str, str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     if not args.quick and args.data is None:
-        raise SystemExit("error: --data is required (or --quick)")
+        parser.error("--data is required (or --quick)")
+    for name in ("epochs", "stride"):
+        if getattr(args, name) is not None and getattr(args, name) < 1:
+            parser.error(f"--{name} must be >= 1")
+    if args.threads < 0:
+        parser.error("--threads must be >= 0")
     started = time.time()
     torch.set_num_threads(max(1, args.threads))
     command = " ".join(["python -m dap.experiments", *(argv if argv is not None else sys.argv[1:])])
@@ -613,6 +622,10 @@ def main(argv: list[str] | None = None) -> int:
         data = args.data
         train_seqs, test_seqs = args.train_sequences or KITTI_TRAIN, args.test_sequences or KITTI_TEST
         epochs, stride = args.epochs, args.stride or 1
+    missing = [n for n in dict.fromkeys([*train_seqs, *test_seqs]) if not times_path(data, n).is_file()]
+    if missing:
+        raise SystemExit(f"error: --data {data}: no sequence {', '.join(missing)} ({times_path(data, missing[0])} "
+                         "not found)")
     fingerprint = data_fingerprint(data, train_seqs + test_seqs)
     data_hash = short_hash(fingerprint)
     train_args = {"epochs": epochs, "stride": stride, "train_sequences": list(train_seqs),
@@ -624,6 +637,7 @@ def main(argv: list[str] | None = None) -> int:
     for i, job in enumerate(jobs, 1):
         print(f"[{i}/{len(jobs)}] {job.spec.label}, seed {job.seed}", flush=True)
         run_training(job, args.threads, args.device, args.quiet)
+        gc.collect()  # the training's image cache goes before the next one loads its own
 
     sequences = [load_sequence(data, name) for name in test_seqs]
     delays_of = {k: sorted({*((0.0,) if "1" in tables and k in TABLE1_MODELS else ()),
