@@ -19,10 +19,14 @@ FORBIDDEN = [
     ("dap.export", "dap.evaluate"),
     ("dap.checkpoint", "dap.train"),
     ("dap.weights", "dap.model"),
+    # the experiments command drives train / evaluate / export; none of them knows it
+    ("dap.train", "dap.experiments"),
+    ("dap.evaluate", "dap.experiments"),
+    ("dap.export", "dap.experiments"),
 ]
 LOWER = ("dap.config", "dap.geometry", "dap.weights", "dap.checkpoint", "dap.golden", "dap.losses", "dap.metrics",
          "dap.timing", "dap.data", "dap.model", "dap.baselines")
-ENTRY_POINTS = ("dap.train", "dap.evaluate", "dap.export")
+ENTRY_POINTS = ("dap.train", "dap.evaluate", "dap.export", "dap.experiments")
 
 
 def module_name(path: Path) -> str:
