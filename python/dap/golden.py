@@ -369,6 +369,7 @@ _FIXTURE_COMMON: dict[str, Any] = {
     "dta.score": "cosine",
     "dta.context": "window",
     "prior.translation": "gnss_speed",
+    "prior.residual_scale": [0.0, 0.0, 0.0, 1.0, 1.0, 1.0],
 }
 FIXTURES: dict[str, dict[str, Any]] = {
     # VIG with both DTAs: 20x36 images (odd intermediate sizes: 20 -> 10 -> 5 -> 3 -> 2 -> 1,
