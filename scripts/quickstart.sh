@@ -34,9 +34,9 @@ else
     echo "== no KITTI ground truth at $KITTI: procedural demo sequence (synthetic)"
     "$PY" -m dap.data.generate --sequences $SEQ --frames 600 --seed 90 --out "$DEMO" --quiet
 fi
-# The shipped and the default models have DTA off (synchronised streams; the learned DTA does
-# not find the offset yet, docs/RESULTS.md), so the demo stream keeps the IMU on time.
-DELAY="${DAP_DEMO_IMU_DELAY:-0}"
+# The shipped model's DTA finds the IMU offset (docs/RESULTS.md): the demo stream delays the
+# IMU by 0.1 s. (The procedural fallback uses the default model, which has DTA off.)
+DELAY="${DAP_DEMO_IMU_DELAY:-0.1}"
 STREAM="$DEMO/$SEQ-imu-delay-$DELAY.mcap"
 "$PY" -m dap.data.to_mcap --sequence "$DEMO" $SEQ --imu-delay "$DELAY" --out "$STREAM"
 mkdir -p "$RUN/stream"
