@@ -373,8 +373,9 @@ def test_shipped_trained_model(rt: Any) -> None:
 
     path = Path(__file__).resolve().parents[1] / "models" / "tiny-semireal.safetensors"
     model, cfg = load_exported(path)
-    assert cfg["name"] == "tiny-nodta" and cfg["modalities"] == "VIG" and not cfg["use_dta"]
-    assert cfg["prior"]["rotation"] == "gyro" and cfg["inertial"]["normalize"]
+    assert cfg["name"] == "tiny" and cfg["modalities"] == "VIG" and cfg["use_dta"]
+    assert (cfg["dta"]["score"], cfg["dta"]["context"]) == ("rotation", "stream")
+    assert cfg["prior"]["rotation"] == "gyro" and cfg["prior"]["translation"] == "gnss_step" and cfg["inertial"]["normalize"]
     inputs = draw_inputs(model, 2, 0, MARGIN, require_mask_effect=False).inputs
     m = rt.Model(str(path))
     assert json.loads(m.config) == cfg
