@@ -2,9 +2,12 @@
 //! problem (and every offending tensor), never a panic. The files are built from the bytes
 //! of the committed fixture tests/fixtures/model_tiny_vig.safetensors in a temp dir.
 
+mod input_common;
+
 use std::path::PathBuf;
 
 use dap_runtime::{DapPose, Error, WeightError, WeightProblem};
+use input_common::peak_rss;
 use serde_json::{json, Map, Value};
 
 fn fixture_bytes() -> Vec<u8> {
@@ -333,16 +336,6 @@ fn every_problem_at_once() {
 
 // ---------------------------------------------------------------------------------------
 // hostile sizes and values (issue 12): errors before anything large is allocated
-
-/// Peak resident memory of this test process (VmHWM), in bytes.
-fn peak_rss() -> u64 {
-    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    status
-        .lines()
-        .find_map(|l| l.strip_prefix("VmHWM:"))
-        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<u64>().ok())
-        .map_or(0, |kb| kb * 1024)
-}
 
 #[test]
 fn absurd_config_sizes_are_config_errors() {

@@ -9,7 +9,7 @@ mod input_common;
 use std::path::{Path, PathBuf};
 
 use dap_runtime::input::{Event, McapSource, TopicOptions};
-use input_common::{fixture, scratch};
+use input_common::{fixture, peak_rss, scratch};
 
 const MAGIC: &[u8] = b"\x89MCAP0\r\n";
 
@@ -201,16 +201,6 @@ fn wrapping_and_short_record_lengths_are_errors() {
     let p = write(&dir, "no_schema.mcap", &unindexed(&[header(), channel(1, 9, "/imu/data")]));
     expect_error(&p, &["names schema 9"]);
     let _ = std::fs::remove_dir_all(&dir);
-}
-
-/// Peak resident memory of this test process (VmHWM), in bytes.
-fn peak_rss() -> u64 {
-    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    status
-        .lines()
-        .find_map(|l| l.strip_prefix("VmHWM:"))
-        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<u64>().ok())
-        .map_or(0, |kb| kb * 1024)
 }
 
 #[test]

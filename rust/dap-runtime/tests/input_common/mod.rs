@@ -51,3 +51,13 @@ pub fn compare(a: &[u8], b: &[u8]) -> (u8, f64) {
     let eq = a.iter().zip(b).filter(|(x, y)| x == y).count();
     (max, eq as f64 / a.len().max(1) as f64)
 }
+
+/// Peak resident memory of this test process (VmHWM), in bytes.
+pub fn peak_rss() -> u64 {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmHWM:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<u64>().ok())
+        .map_or(0, |kb| kb * 1024)
+}
