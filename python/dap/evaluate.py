@@ -25,7 +25,7 @@ from dap import geometry
 from dap.baselines import BASELINE_LABELS, baseline_relative_poses, measure_imu_lag
 from dap.data.kitti import KittiSequence, load_sequence
 from dap.data.windows import WindowDataset
-from dap.model.dta import MASK_VALUE, _guard_valid, stream_context
+from dap.model.dta import _guard_valid, stream_context
 from dap.timing import IMU_RATE_HZ  # delays are counted in 10 ms IMU samples (docs/DESIGN.md section 2)
 
 from dap.metrics import kitti_errors, plot_trajectory, shift_accuracy, write_kitti_poses, write_tum_poses
@@ -188,9 +188,7 @@ def pair_choices(model: torch.nn.Module, sim_v_all: torch.Tensor | None, context
     scores = context_v_all if model.dta_v.context == "stream" else sim_v_all
     if model.dta_v.context == "window" or scores is None:
         raise ValueError("per-pair choices need dta.context 'pair' or 'stream'")
-    # the argmax DeepTemporalAlignment.select takes (logits = scores / tau, masked)
-    logits = (scores / model.dta_v.tau).masked_fill(~_guard_valid(valid_all), MASK_VALUE)
-    return torch.argmax(logits, dim=-1)
+    return model.dta_v.choose(scores, valid_all)
 
 
 def sequence_gnss_cam(seq: KittiSequence, segment: Any, rotvecs: torch.Tensor, choice: torch.Tensor) -> np.ndarray:

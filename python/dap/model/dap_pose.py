@@ -51,7 +51,7 @@ from .decoder import PoseDecoder
 from .dta import Alignment, DeepTemporalAlignment
 from .gnss import GnssEncoder
 from .inertial import InertialEncoder
-from .motion_prior import MotionPrior, candidate_rotvecs
+from .motion_prior import MotionPrior, candidate_rotvecs, selected_rotvecs
 from .visual import VisualEncoder
 
 
@@ -217,11 +217,7 @@ class DAPPose(nn.Module):
         rotation prior's selected rotations; a GNSS row with norm 0 is an outage. No
         gradient flows through them (an input, as the evaluator's are)."""
         with torch.no_grad():
-            if weights is None or not self.use_dta:
-                phi = rotvecs[:, :, 0]
-            else:
-                w = weights.to(torch.float64)[..., None]
-                phi = torch.where(w > 0, w * rotvecs, torch.zeros_like(rotvecs)).sum(dim=2)
+            phi = selected_rotvecs(rotvecs, weights if self.use_dta else None)
             rotations = geometry.so3_exp(phi.to(torch.float64)).cpu().numpy()
             rows = gnss.detach().to(torch.float64).cpu().numpy()
             cam = np.stack([geometry.gnss_camera_steps(rotations[b], rows[b, :, :3], rows[b, :, 3] > 0)

@@ -151,11 +151,20 @@ class DeepTemporalAlignment(nn.Module):
         out = self.decoder(q, mem, memory_key_padding_mask=pad)  # (B*N, 1, D_l)
         return cosine_similarity(out, mem).reshape(b, n, j)
 
-    def select(self, sim: torch.Tensor, refs: torch.Tensor, valid: torch.Tensor | None, mode: str) -> Alignment:
-        """Turn similarities into an aligned feature (see module doc for the modes)."""
+    def logits(self, sim: torch.Tensor, valid: torch.Tensor | None) -> torch.Tensor:
+        """Selection logits: sim / tau, MASK_VALUE where a candidate is invalid."""
         logits = sim / self.tau
         if valid is not None:
             logits = logits.masked_fill(~_guard_valid(valid), MASK_VALUE)
+        return logits
+
+    def choose(self, sim: torch.Tensor, valid: torch.Tensor | None) -> torch.Tensor:
+        """The hard choice: argmax of the masked logits (first maximum on ties), int64."""
+        return torch.argmax(self.logits(sim, valid), dim=-1)
+
+    def select(self, sim: torch.Tensor, refs: torch.Tensor, valid: torch.Tensor | None, mode: str) -> Alignment:
+        """Turn similarities into an aligned feature (see module doc for the modes)."""
+        logits = self.logits(sim, valid)
         shift = torch.argmax(logits, dim=-1)  # first maximum on ties
         if mode == "hard":
             idx = shift[..., None, None].expand(-1, -1, 1, refs.shape[-1])

@@ -78,6 +78,16 @@ def candidate_rotvecs(imu: torch.Tensor, pair_dt: torch.Tensor) -> torch.Tensor:
     return rotation_log(geometry.integrate_gyro(imu, dt))
 
 
+def selected_rotvecs(rotvecs: torch.Tensor, weights: torch.Tensor | None) -> torch.Tensor:
+    """(B, N, J, 3) candidate rotation vectors, (B, N, J) selection weights (None: J = 1)
+    -> (B, N, 3) the selection's rotation vectors; candidates the selection leaves out
+    add exactly 0, whatever their contents."""
+    if weights is None:
+        return rotvecs[:, :, 0]
+    w = weights.to(torch.float64)[..., None]
+    return torch.where(w > 0, w * rotvecs, torch.zeros_like(rotvecs)).sum(dim=2)
+
+
 def gnss_speed(gnss: torch.Tensor) -> torch.Tensor:
     """(B, N, 4) GNSS steps (dx, dy, dz, norm) -> (B, N) float64 causal mean step length."""
     steps = gnss[..., :3].to(torch.float64)
@@ -128,12 +138,7 @@ class MotionPrior(nn.Module):
         if self.rotation == "gyro":
             if rotvecs is None:
                 raise ValueError("the gyro rotation prior needs the IMU candidates")
-            if weights is None:
-                phi = rotvecs[:, :, 0]
-            else:
-                # candidates the selection leaves out add exactly 0, whatever their contents
-                w = weights.to(torch.float64)[..., None]
-                phi = torch.where(w > 0, w * rotvecs, torch.zeros_like(rotvecs)).sum(dim=2)
+            phi = selected_rotvecs(rotvecs, weights)
         euler = geometry.matrix_to_euler(geometry.so3_exp(phi).to(torch.float32))
         trans = torch.zeros_like(phi)
         if self.translation == "gnss_speed":

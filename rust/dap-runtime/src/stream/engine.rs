@@ -574,12 +574,17 @@ impl<'m> Engine<'m> {
             Some(frame) => {
                 let robust = self.opts.offset_mode == OffsetMode::Robust;
                 let chosen = if robust { robust_sel_v.or(shift_v) } else { shift_v }.unwrap_or(0);
-                let l6 = self.model.config.imu_window() * 6;
-                let window = imu.data().get(chosen * l6..(chosen + 1) * l6).ok_or_else(|| {
-                    StreamError::Model(Error::shape("stream", format!("candidate {chosen} outside the pair's windows")))
-                })?;
-                let rot = motion_prior::integrate_gyro(window, pair_dt, &motion_prior::r_cam_imu())?;
-                let rel = motion_prior::so3_exp(&motion_prior::so3_log(&rot));
+                let outside = || StreamError::Model(Error::shape("stream", format!("candidate {chosen} outside the pair's windows")));
+                // a rotation-scored DTA integrated every candidate already
+                let rotvec = match rotvecs.as_deref() {
+                    Some(r) => *r.get(chosen).ok_or_else(outside)?,
+                    None => {
+                        let l6 = self.model.config.imu_window() * 6;
+                        let window = imu.data().get(chosen * l6..(chosen + 1) * l6).ok_or_else(outside)?;
+                        motion_prior::so3_log(&motion_prior::integrate_gyro(window, pair_dt, &motion_prior::r_cam_imu())?)
+                    }
+                };
+                let rel = motion_prior::so3_exp(&rotvec);
                 frame.step(&rel, [gnss[0] as f64, gnss[1] as f64, gnss[2] as f64], gnss_valid)
             }
             None => [0.0; 3],
