@@ -12,6 +12,8 @@ of --gap-ms after each run lets spinning worker threads go to sleep):
 
     rust      the runtime's bench example (rust/dap-runtime/examples/bench.rs) on the
               safetensors export: no Python in the process
+    rust_direct the same with DAP_WINOGRAD=off: every fp32 conv direct (im2col packing +
+              GEMM), i.e. without the Winograd F(2x2, 3x3) path of the 3x3 stride-1 convs
     rust_gemm the same with DAP_SGEMM=gemm: the runtime's fallback path without its
               AVX-512 kernels (im2col + the gemm crate, AVX2/FMA), i.e. the runtime as it
               was before them
@@ -58,7 +60,7 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 BENCH_EXAMPLE = ROOT / "target" / "release" / "examples" / "bench"
-RUNTIMES = ("rust", "rust_gemm", "rust_bf16", "bindings", "torch", "torch_bf16", "ort")
+RUNTIMES = ("rust", "rust_direct", "rust_gemm", "rust_bf16", "bindings", "torch", "torch_bf16", "ort")
 # Extra ratio columns besides rust/<peer>: (numerator, denominator).
 EXTRA_RATIOS = (("rust_bf16", "torch_bf16"), ("rust_bf16", "torch"), ("rust_bf16", "rust"))
 TASKS = ("window", "step", "visual_pair", "visual_window", "inertial_pair", "inertial_window",
@@ -430,6 +432,7 @@ def bench_config(config: str, args: argparse.Namespace) -> dict[str, Any]:
     common = ["--threads", str(args.threads)]
     specs = {
         "rust": ([str(BENCH_EXAMPLE), str(model), str(inputs)], rust_env),
+        "rust_direct": ([str(BENCH_EXAMPLE), str(model), str(inputs)], dict(rust_env, DAP_WINOGRAD="off")),
         "rust_gemm": ([str(BENCH_EXAMPLE), str(model), str(inputs)], dict(rust_env, DAP_SGEMM="gemm")),
         "rust_bf16": ([str(BENCH_EXAMPLE), str(model), str(inputs), "--precision", "bf16"], rust_env),
         "bindings": (me + ["--worker", "bindings", str(model), str(inputs)] + common, rust_env),

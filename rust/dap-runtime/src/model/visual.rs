@@ -93,9 +93,11 @@ impl std::fmt::Debug for Scratch {
 }
 
 /// torch's `ConvBlock` with its BatchNorm folded in: one conv with a fused LeakyReLU.
-fn conv_block(scope: &Scope, cin: usize, cout: usize, layer: &Layer) -> Result<Conv2d> {
+/// `out_hw`: the layer's output size at the config's image size (it picks the conv's
+/// algorithm).
+fn conv_block(scope: &Scope, cin: usize, cout: usize, layer: &Layer, out_hw: (usize, usize)) -> Result<Conv2d> {
     let bn = BatchNorm::load(&scope.pp("bn"), cout, NORM_EPS)?;
-    Ok(Conv2d::load(&scope.pp("conv"), cin, cout, layer.kernel, layer.stride, layer.padding(), false)?
+    Ok(Conv2d::load_for(&scope.pp("conv"), cin, cout, layer.kernel, layer.stride, layer.padding(), false, Some(out_hw))?
         .fold_batch_norm(&bn)?
         .with_activation(Activation::LeakyRelu(LEAKY_SLOPE)))
 }
@@ -122,9 +124,11 @@ impl VisualEncoder {
     pub fn load(scope: &Scope, cfg: &ModelConfig) -> Result<Self> {
         check_config(cfg)?;
         let mut cin = 6;
+        let mut hw = (cfg.image_height, cfg.image_width);
         let mut convs = Vec::with_capacity(VISUAL_LAYOUT.len());
         for (layer, &cout) in VISUAL_LAYOUT.iter().zip(&cfg.visual.channels) {
-            convs.push(conv_block(&scope.pp(layer.name), cin, cout, layer)?);
+            hw = layer.geom().output_hw(hw.0, hw.1)?;
+            convs.push(conv_block(&scope.pp(layer.name), cin, cout, layer, hw)?);
             cin = cout;
         }
         let (fh, fw) = visual_feature_map_size(cfg.image_height, cfg.image_width)?;

@@ -15,6 +15,7 @@ use crate::ops::activation::Activation;
 use crate::ops::matmul::matmul_strided;
 use crate::ops::norm::BatchNorm;
 use crate::ops::gemm::{self, bf16::PackedLhsBf16, Epilogue, Lhs, Out, PackedLhs, Precision, Rhs, NR};
+use crate::ops::winograd::{self, WinogradWeight};
 use crate::tensor::Tensor;
 use crate::weights::Scope;
 
@@ -185,6 +186,8 @@ enum ConvWeight {
     /// bf16, rounded once at construction; a folded BatchNorm's per-channel scale stays
     /// fp32 and is applied in the epilogue (`row_scale`).
     Bf16 { packed: PackedLhsBf16, row_scale: Option<Vec<f32>> },
+    /// fp32 3x3 stride-1: transformed for the Winograd conv (ops/winograd.rs).
+    Winograd(WinogradWeight),
 }
 
 /// `nn.Conv2d` (groups 1, dilation 1, zero padding), optionally with a folded BatchNorm
@@ -199,8 +202,13 @@ pub struct Conv2d {
     activation: Activation,
 }
 
-/// The weight as the backend and the load's precision want it.
-fn store_weight(weight: Tensor) -> ConvWeight {
+/// Below this many input channels a 3x3 stride-1 conv stays direct (the transforms would
+/// outweigh the saved multiply-adds).
+const WINOGRAD_MIN_CIN: usize = 16;
+
+/// The weight as the backend, the load's precision and the geometry want it (`out_hw`:
+/// the output size the conv will run at, when the model knows it).
+fn store_weight(weight: Tensor, stride: [usize; 2], out_hw: Option<(usize, usize)>) -> ConvWeight {
     if !gemm::enabled() {
         return ConvWeight::Dense(weight);
     }
@@ -209,7 +217,10 @@ fn store_weight(weight: Tensor) -> ConvWeight {
     match gemm::load_precision() {
         // load_precision is Bf16 only inside with_precision, which checked the CPU.
         Precision::Bf16 => ConvWeight::Bf16 { packed: PackedLhsBf16::new(weight.data(), m, k), row_scale: None },
-        Precision::Fp32 => ConvWeight::Packed(PackedLhs::new(weight.data(), m, k)),
+        Precision::Fp32 => match winograd::tile_for(out_hw) {
+            Some(tile) if s[2] == 3 && s[3] == 3 && stride == [1, 1] && s[1] >= WINOGRAD_MIN_CIN => ConvWeight::Winograd(WinogradWeight::new(weight.data(), s[0], s[1], tile)),
+            _ => ConvWeight::Packed(PackedLhs::new(weight.data(), m, k)),
+        },
     }
 }
 
@@ -234,7 +245,7 @@ impl<'a> ConvInput<'a> {
     }
 
     #[inline]
-    fn image(&self, i: usize) -> &'a [f32] {
+    pub(crate) fn image(&self, i: usize) -> &'a [f32] {
         let len = self.c * self.h * self.w;
         let off = self.offsets.map_or(i * len, |o| o[i]);
         &self.data[off..off + len]
@@ -321,6 +332,13 @@ fn im2col_pack(inp: &ConvInput, g: &ConvGeom, wo: usize, plane: usize, k0: usize
 
 impl Conv2d {
     pub fn new(weight: Tensor, bias: Option<Vec<f32>>, stride: [usize; 2], padding: [usize; 2]) -> Result<Self> {
+        Self::new_for(weight, bias, stride, padding, None)
+    }
+
+    /// As [`Conv2d::new`] for a conv that will run at output size `out_hw` (it picks the
+    /// Winograd tile of a 3x3 stride-1 conv, [`winograd::tile_for`]); any input size still
+    /// works.
+    pub fn new_for(weight: Tensor, bias: Option<Vec<f32>>, stride: [usize; 2], padding: [usize; 2], out_hw: Option<(usize, usize)>) -> Result<Self> {
         let s = weight.expect_rank("Conv2d::new", 4)?;
         let (cout, kh, kw) = (s[0], s[2], s[3]);
         if let Some(b) = &bias {
@@ -335,15 +353,29 @@ impl Conv2d {
             return Err(Error::invalid("Conv2d::new", "empty kernel"));
         }
         let shape = [s[0], s[1], kh, kw];
-        Ok(Self { weight: store_weight(weight), shape, bias, geom: ConvGeom { kernel: [kh, kw], stride, padding }, activation: Activation::Identity })
+        Ok(Self { weight: store_weight(weight, stride, out_hw), shape, bias, geom: ConvGeom { kernel: [kh, kw], stride, padding }, activation: Activation::Identity })
     }
 
     /// Reads `weight` (cout, cin, k, k) and, when `bias`, `bias` (cout,) from `scope`.
     #[allow(clippy::too_many_arguments)]
     pub fn load(scope: &Scope, cin: usize, cout: usize, k: usize, stride: usize, padding: usize, bias: bool) -> Result<Self> {
+        Self::load_for(scope, cin, cout, k, stride, padding, bias, None)
+    }
+
+    /// As [`Conv2d::load`], for output size `out_hw` ([`Conv2d::new_for`]).
+    #[allow(clippy::too_many_arguments)]
+    pub fn load_for(scope: &Scope, cin: usize, cout: usize, k: usize, stride: usize, padding: usize, bias: bool, out_hw: Option<(usize, usize)>) -> Result<Self> {
         let w = scope.get("weight", &[cout, cin, k, k]);
         let b = if bias { Some(scope.get("bias", &[cout]).into_data()) } else { None };
-        Self::new(w, b, [stride, stride], [padding, padding])
+        Self::new_for(w, b, [stride, stride], [padding, padding], out_hw)
+    }
+
+    /// The Winograd tile of this conv, None for a direct one.
+    pub fn winograd_tile(&self) -> Option<winograd::WinogradTile> {
+        match &self.weight {
+            ConvWeight::Winograd(wg) => Some(wg.tile()),
+            _ => None,
+        }
     }
 
     /// The conv followed by `bn` as one conv (eval mode): what the runtime does at load.
@@ -359,6 +391,10 @@ impl Conv2d {
             ConvWeight::Packed(mut p) => {
                 p.scale_rows(bn.scale());
                 ConvWeight::Packed(p)
+            }
+            ConvWeight::Winograd(mut wg) => {
+                wg.scale_rows(bn.scale());
+                ConvWeight::Winograd(wg)
             }
             ConvWeight::Bf16 { packed, row_scale } => {
                 let s = match row_scale {
@@ -406,6 +442,7 @@ impl Conv2d {
             ConvWeight::Dense(w) => w.numel() * 4,
             ConvWeight::Packed(p) => p.bytes(),
             ConvWeight::Bf16 { packed, .. } => packed.bytes(),
+            ConvWeight::Winograd(wg) => wg.bytes(),
         }
     }
     pub fn bias(&self) -> Option<&[f32]> {
@@ -506,6 +543,10 @@ impl Conv2d {
         let (lhs, row_scale) = match &self.weight {
             ConvWeight::Packed(p) => (Lhs::Packed(p), None),
             ConvWeight::Bf16 { packed, row_scale } => (Lhs::PackedBf16(packed), row_scale.as_deref()),
+            ConvWeight::Winograd(wg) => {
+                let ho = plane / wo.max(1);
+                return wg.forward(inp, self.geom.padding, ho, wo, self.bias.as_deref(), self.activation, out);
+            }
             ConvWeight::Dense(_) => unreachable!("forward_packed runs on packed weights"),
         };
         let b = inp.b;

@@ -11,6 +11,7 @@ pub mod position;
 pub mod reduce;
 pub mod gemm;
 pub mod transformer;
+pub mod winograd;
 
 pub use activation::{leaky_relu, relu, softmax_in_place, softmax_last, Activation, LEAKY_SLOPE};
 pub use attention::{AttnMask, MultiheadAttention};

@@ -133,6 +133,22 @@ impl PackedRhs {
     pub fn cols(&self) -> usize {
         self.n
     }
+
+    /// An empty operand to be filled in the packed layout by its producer (a Winograd
+    /// transform writes its tiles straight into it): no packing copy.
+    pub(crate) fn empty() -> Self {
+        Self { buf: AlignedBuf::default(), k: 0, n: 0 }
+    }
+
+    /// Reshapes to (k, n) (the buffer only grows) and returns the packed floats to fill:
+    /// element (kk, j) at `(j / NR * k + kk) * NR + j % NR`, columns past n included
+    /// (the kernel reads them; their results are never stored).
+    pub(crate) fn fill(&mut self, k: usize, n: usize) -> &mut [f32] {
+        self.buf.resize(n.div_ceil(NR) * k * NR);
+        self.k = k;
+        self.n = n;
+        self.buf.as_mut_slice()
+    }
 }
 
 /// Fills packed A strips `s0..s1` of an m-row operand, depth `k0..k0+kc`, from row-major
