@@ -208,7 +208,7 @@ const WINOGRAD_MIN_CIN: usize = 16;
 
 /// The weight as the backend, the load's precision and the geometry want it (`out_hw`:
 /// the output size the conv will run at, when the model knows it).
-fn store_weight(weight: Tensor, stride: [usize; 2], out_hw: Option<(usize, usize)>) -> ConvWeight {
+fn store_weight(weight: Tensor, stride: [usize; 2], padding: [usize; 2], out_hw: Option<(usize, usize)>) -> ConvWeight {
     if !gemm::enabled() {
         return ConvWeight::Dense(weight);
     }
@@ -218,7 +218,9 @@ fn store_weight(weight: Tensor, stride: [usize; 2], out_hw: Option<(usize, usize
         // load_precision is Bf16 only inside with_precision, which checked the CPU.
         Precision::Bf16 => ConvWeight::Bf16 { packed: PackedLhsBf16::new(weight.data(), m, k), row_scale: None },
         Precision::Fp32 => match winograd::tile_for(out_hw) {
-            Some(tile) if s[2] == 3 && s[3] == 3 && stride == [1, 1] && s[1] >= WINOGRAD_MIN_CIN => ConvWeight::Winograd(WinogradWeight::new(weight.data(), s[0], s[1], tile)),
+            Some(tile) if s[1] >= WINOGRAD_MIN_CIN && s[2..] == [3, 3] && stride == [1, 1] => ConvWeight::Winograd(WinogradWeight::new(weight.data(), s[0], s[1], tile)),
+            // conv2 / conv3 of FlowNetS, in their polyphase form (ops/winograd.rs)
+            Some(tile) if s[1] >= WINOGRAD_MIN_CIN && s[2..] == [5, 5] && stride == [2, 2] && padding == [2, 2] => ConvWeight::Winograd(WinogradWeight::new_k5s2(weight.data(), s[0], s[1], tile)),
             _ => ConvWeight::Packed(PackedLhs::new(weight.data(), m, k)),
         },
     }
@@ -353,7 +355,7 @@ impl Conv2d {
             return Err(Error::invalid("Conv2d::new", "empty kernel"));
         }
         let shape = [s[0], s[1], kh, kw];
-        Ok(Self { weight: store_weight(weight, stride, out_hw), shape, bias, geom: ConvGeom { kernel: [kh, kw], stride, padding }, activation: Activation::Identity })
+        Ok(Self { weight: store_weight(weight, stride, padding, out_hw), shape, bias, geom: ConvGeom { kernel: [kh, kw], stride, padding }, activation: Activation::Identity })
     }
 
     /// Reads `weight` (cout, cin, k, k) and, when `bias`, `bias` (cout,) from `scope`.
@@ -545,7 +547,8 @@ impl Conv2d {
             ConvWeight::Bf16 { packed, row_scale } => (Lhs::PackedBf16(packed), row_scale.as_deref()),
             ConvWeight::Winograd(wg) => {
                 let ho = plane / wo.max(1);
-                return wg.forward(inp, self.geom.padding, ho, wo, self.bias.as_deref(), self.activation, out);
+                let pad = if wg.phases() == 4 { [1, 1] } else { self.geom.padding };
+                return wg.forward(inp, pad, ho, wo, self.bias.as_deref(), self.activation, out);
             }
             ConvWeight::Dense(_) => unreachable!("forward_packed runs on packed weights"),
         };

@@ -105,7 +105,7 @@ pub fn tile_for(out_hw: Option<(usize, usize)>) -> Option<WinogradTile> {
 /// V and M of one block of tile rows stay within this many bytes (L2/L3-resident).
 const BLOCK_BYTES: usize = 6 << 20;
 
-/// A 3x3 stride-1 conv's weight in the Winograd domain: t^2 packed (cout, cin) matrices.
+/// A conv's weight in the Winograd domain: t^2 packed (cout, phases * cin) matrices.
 #[derive(Clone, Debug)]
 pub struct WinogradWeight {
     tile: WinogradTile,
@@ -113,12 +113,49 @@ pub struct WinogradWeight {
     u: Vec<PackedLhs>,
     cout: usize,
     cin: usize,
+    /// 1: a 3x3 stride-1 conv; 4: a 5x5 stride-2 conv as one 3x3 stride-1 conv over the
+    /// four polyphase components of its input ([`WinogradWeight::new_k5s2`]).
+    phases: usize,
 }
 
 impl WinogradWeight {
-    /// Transforms torch's (cout, cin, 3, 3) weight (`U = G g G^T` in f64, rounded once).
+    /// Transforms torch's (cout, cin, 3, 3) weight of a stride-1 conv (`U = G g G^T` in
+    /// f64, rounded once).
     pub fn new(weight: &[f32], cout: usize, cin: usize, tile: WinogradTile) -> Self {
         assert_eq!(weight.len(), cout * cin * 9, "WinogradWeight: {} values for {cout}x{cin}x3x3", weight.len());
+        Self { phases: 1, ..Self::transform(weight, cout, cin, tile) }
+    }
+
+    /// A 5x5 stride-2 conv (padding 2) as a 3x3 stride-1 conv (padding 1) over the input's
+    /// four polyphase components x[2i + py][2j + px]: output (o, p) reads input rows
+    /// 2o - 2 .. 2o + 2, i.e. rows o - 1 .. o + 1 of the even-row phase (taps 0, 2, 4) and
+    /// of the odd-row phase (taps 1, 3, and a zero), and the same for columns. The 3x3
+    /// sub-kernels hold 25 of their 36 taps; with F(4x4) that is 4 x 36 / 16 = 9 products
+    /// per output and input channel against the direct conv's 25.
+    pub fn new_k5s2(weight: &[f32], cout: usize, cin: usize, tile: WinogradTile) -> Self {
+        assert_eq!(weight.len(), cout * cin * 25, "WinogradWeight: {} values for {cout}x{cin}x5x5", weight.len());
+        // (cout, 4 * cin, 3, 3): channel phase * cin + ci, phase = py * 2 + px
+        let mut w3 = vec![0.0f32; cout * 4 * cin * 9];
+        for oc in 0..cout {
+            for phase in 0..4 {
+                let (py, px) = (phase / 2, phase % 2);
+                for ic in 0..cin {
+                    for a in 0..3 {
+                        for b in 0..3 {
+                            let (ky, kx) = (2 * a + py, 2 * b + px);
+                            if ky < 5 && kx < 5 {
+                                w3[((oc * 4 + phase) * cin + ic) * 9 + a * 3 + b] = weight[((oc * cin + ic) * 5 + ky) * 5 + kx];
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        Self { cin, phases: 4, ..Self::transform(&w3, cout, 4 * cin, tile) }
+    }
+
+    /// U_ξ of a (cout, cin, 3, 3) weight.
+    fn transform(weight: &[f32], cout: usize, cin: usize, tile: WinogradTile) -> Self {
         let t = tile.t();
         let g = tile.g();
         let mut u = vec![vec![0.0f32; cout * cin]; t * t];
@@ -126,13 +163,13 @@ impl WinogradWeight {
             for ic in 0..cin {
                 let w = &weight[(oc * cin + ic) * 9..][..9];
                 // G g (t x 3), then (G g) G^T (t x t).
-                let mut gw = vec![[0.0f64; 3]; t];
-                for (i, row) in gw.iter_mut().enumerate() {
+                let mut gw = [[0.0f64; 3]; 6];
+                for (i, row) in gw.iter_mut().enumerate().take(t) {
                     for (b, v) in row.iter_mut().enumerate() {
                         *v = (0..3).map(|a| g[i][a] * w[a * 3 + b] as f64).sum();
                     }
                 }
-                for (i, gwi) in gw.iter().enumerate() {
+                for (i, gwi) in gw.iter().enumerate().take(t) {
                     for j in 0..t {
                         let v: f64 = (0..3).map(|b| gwi[b] * g[j][b]).sum();
                         u[i * t + j][oc * cin + ic] = v as f32;
@@ -141,7 +178,12 @@ impl WinogradWeight {
             }
         }
         let u = u.iter().map(|m| PackedLhs::new(m, cout, cin)).collect();
-        Self { tile, u, cout, cin }
+        Self { tile, u, cout, cin, phases: 1 }
+    }
+
+    /// 4 for a 5x5 stride-2 conv in its polyphase form, else 1.
+    pub fn phases(&self) -> usize {
+        self.phases
     }
 
     pub fn tile(&self) -> WinogradTile {
@@ -158,14 +200,17 @@ impl WinogradWeight {
         self.u.iter().map(|u| u.bytes()).sum()
     }
 
-    /// `out` = act(conv(inp) + bias) as (b, cout, ho, wo) for a 3x3 stride-1 conv with
-    /// zero padding `pad`; (ho, wo) is the conv's output size.
+    /// `out` = act(conv(inp) + bias) as (b, cout, ho, wo); (ho, wo) is the conv's output
+    /// size, `pad` the zero padding of the 3x3 stride-1 conv (of the polyphase components
+    /// for a 5x5 stride-2 one: 1).
     ///
     /// Requires the AVX-512 backend ([`gemm::enabled`]): weights are transformed only then.
     #[allow(clippy::too_many_arguments)]
     pub(crate) fn forward(&self, inp: &ConvInput, pad: [usize; 2], ho: usize, wo: usize, bias: Option<&[f32]>, act: Activation, out: &mut Vec<f32>) {
         let (m, t) = (self.tile.m(), self.tile.t());
-        let (cin, cout, b) = (self.cin, self.cout, inp.b);
+        let (cout, b) = (self.cout, inp.b);
+        // channels of V: phase * inp.c + ci
+        let cin = self.phases * self.cin;
         let (th, tw) = (ho.div_ceil(m), wo.div_ceil(m));
         out.clear();
         out.resize(b * cout * ho * wo, 0.0);
@@ -175,7 +220,8 @@ impl WinogradWeight {
         }
         let per_row = t * t * cin.max(cout) * tw * 4;
         let rb = (BLOCK_BYTES / per_row.max(1)).clamp(1, rows_total);
-        let geo = Geo { m, t, h: inp.h, w: inp.w, ho, wo, tw, pad };
+        let step = if self.phases == 4 { 2 } else { 1 };
+        let geo = Geo { m, t, h: inp.h, w: inp.w, step, ho, wo, tw, pad };
         let threads = rayon::current_num_threads().max(1);
         let out_ptr = SendMut(out.as_mut_ptr());
         with_bufs(t * t, |v, mbuf| {
@@ -183,41 +229,14 @@ impl WinogradWeight {
             while r0 < rows_total {
                 let r1 = (r0 + rb).min(rows_total);
                 let n = (r1 - r0) * tw;
-                let strips = n.div_ceil(NR);
                 // Phase 1: V_ξ (cin, n), written in the packed B layout, channels in parallel.
                 let vptr: Vec<SendMut> = v.iter_mut().map(|p| SendMut(p.fill(cin, n).as_mut_ptr())).collect();
                 let chunk = cin.div_ceil(4 * threads).max(1);
                 (0..cin.div_ceil(chunk)).into_par_iter().with_max_len(1).for_each(|c| {
-                    let mut scratch = TransformScratch::new(t, tw);
-                    for ci in c * chunk..((c + 1) * chunk).min(cin) {
-                        for r in r0..r1 {
-                            let (bi, ty) = (r / th, r % th);
-                            let x = inp.image(bi);
-                            let plane = &x[ci * inp.h * inp.w..(ci + 1) * inp.h * inp.w];
-                            input_tiles(self.tile, &geo, plane, inp.shift, ty, &mut scratch);
-                            // column of tile tx: (r - r0) * tw + tx
-                            for (xi, vp) in vptr.iter().enumerate() {
-                                let src = &scratch.v[xi * tw..(xi + 1) * tw];
-                                // runs of columns inside one NR strip are contiguous
-                                let mut tx = 0;
-                                while tx < tw {
-                                    let col = (r - r0) * tw + tx;
-                                    let len = (NR - col % NR).min(tw - tx);
-                                    // SAFETY: (ci, col..col+len) is inside V_ξ's (cin, n)
-                                    // packed buffer, written by this task alone.
-                                    unsafe { std::ptr::copy_nonoverlapping(src.as_ptr().add(tx), vp.ptr().add((col / NR * cin + ci) * NR + col % NR), len) };
-                                    tx += len;
-                                }
-                            }
-                        }
-                        // zero the padding columns of the last strip (read by the kernel)
-                        for vp in &vptr {
-                            for col in n..strips * NR {
-                                // SAFETY: as above, inside the last strip of row ci.
-                                unsafe { *vp.ptr().add(((strips - 1) * cin + ci) * NR + col % NR) = 0.0 };
-                            }
-                        }
-                    }
+                    let cis = c * chunk..((c + 1) * chunk).min(cin);
+                    // SAFETY: the AVX-512 backend runs (weights are transformed only then);
+                    // tasks write disjoint rows (channels) of the V_ξ buffers behind vptr.
+                    unsafe { self.input_chunk(&geo, inp, cis, r0..r1, th, &vptr, n) };
                 });
                 // Phase 2: M_ξ (cout, n) = U_ξ @ V_ξ, one task per ξ.
                 if mbuf.len() < t * t * cout * n {
@@ -236,22 +255,99 @@ impl WinogradWeight {
                 let mview: &[f32] = mbuf;
                 let chunk = cout.div_ceil(4 * threads).max(1);
                 (0..cout.div_ceil(chunk)).into_par_iter().with_max_len(1).for_each(|c| {
-                    let mut scratch = TransformScratch::new(t, tw);
-                    for co in c * chunk..((c + 1) * chunk).min(cout) {
-                        let bo = bias.map_or(0.0, |bv| bv[co]);
-                        for r in r0..r1 {
-                            let (bi, ty) = (r / th, r % th);
-                            let first = co * n + (r - r0) * tw;
-                            output_tiles(self.tile, &geo, mview, cout * n, first, &mut scratch);
-                            // SAFETY: plane (bi, co) of `out`, written by this task alone.
-                            let plane = unsafe { std::slice::from_raw_parts_mut(out_ptr.ptr().add((bi * cout + co) * ho * wo), ho * wo) };
-                            store_tiles(&geo, ty, &scratch.o, bo, act, plane);
-                        }
-                    }
+                    let cos = c * chunk..((c + 1) * chunk).min(cout);
+                    // SAFETY: as above; tasks write disjoint output planes (channels).
+                    unsafe { self.output_chunk(&geo, mview, cos, r0..r1, th, n, bias, act, out_ptr) };
                 });
                 r0 = r1;
             }
         });
+    }
+
+    /// Phase 1 for input channels `cis` (of phases * cin) and tile rows `rows`: V_ξ rows
+    /// in the packed B layout, the last strip's padding columns zeroed.
+    ///
+    /// # Safety
+    /// AVX-512F is present; `vptr[ξ]` points at V_ξ's packed (phases * cin, n) buffer whose
+    /// rows `cis` no other thread touches.
+    #[target_feature(enable = "avx512f")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn input_chunk(&self, geo: &Geo, inp: &ConvInput, cis: std::ops::Range<usize>, rows: std::ops::Range<usize>, th: usize, vptr: &[SendMut], n: usize) {
+        let (t, tw) = (geo.t, geo.tw);
+        let cin = self.phases * self.cin;
+        let strips = n.div_ceil(NR);
+        let mut scratch = TransformScratch::new(t, tw);
+        for ci in cis {
+            let (phase, ic) = (ci / self.cin, ci % self.cin);
+            for r in rows.clone() {
+                let (bi, ty) = (r / th, r % th);
+                let x = inp.image(bi);
+                let plane = &x[ic * inp.h * inp.w..(ic + 1) * inp.h * inp.w];
+                input_tiles(self.tile, geo, plane, inp.shift, ty, [phase / 2, phase % 2], &mut scratch);
+                // column of tile tx: (r - rows.start) * tw + tx
+                for (xi, vp) in vptr.iter().enumerate() {
+                    let src = &scratch.v[xi * tw..(xi + 1) * tw];
+                    // runs of columns inside one NR strip are contiguous
+                    let mut tx = 0;
+                    while tx < tw {
+                        let col = (r - rows.start) * tw + tx;
+                        let len = (NR - col % NR).min(tw - tx);
+                        // SAFETY: (ci, col..col+len) is inside V_ξ's packed buffer, row ci
+                        // is this call's alone.
+                        unsafe { copy_run(src.as_ptr().add(tx), vp.ptr().add((col / NR * cin + ci) * NR + col % NR), len) };
+                        tx += len;
+                    }
+                }
+            }
+            // zero the padding columns of the last strip (read by the kernel)
+            for vp in vptr {
+                for col in n..strips * NR {
+                    // SAFETY: as above, inside the last strip of row ci.
+                    unsafe { *vp.ptr().add(((strips - 1) * cin + ci) * NR + col % NR) = 0.0 };
+                }
+            }
+        }
+    }
+
+    /// Phase 3 for output channels `cos` and tile rows `rows`: output transform, bias,
+    /// activation, into the (b, cout, ho, wo) output at `out`.
+    ///
+    /// # Safety
+    /// AVX-512F is present; the output planes of channels `cos` are this call's alone.
+    #[target_feature(enable = "avx512f")]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn output_chunk(&self, geo: &Geo, mview: &[f32], cos: std::ops::Range<usize>, rows: std::ops::Range<usize>, th: usize, n: usize, bias: Option<&[f32]>, act: Activation, out: SendMut) {
+        let (cout, tw, plane_len) = (self.cout, geo.tw, geo.ho * geo.wo);
+        let mut scratch = TransformScratch::new(geo.t, tw);
+        for co in cos {
+            let bo = bias.map_or(0.0, |bv| bv[co]);
+            for r in rows.clone() {
+                let (bi, ty) = (r / th, r % th);
+                let first = co * n + (r - rows.start) * tw;
+                output_tiles(self.tile, geo, mview, cout * n, first, &mut scratch);
+                // SAFETY: plane (bi, co) of the output, this call's alone.
+                let plane = unsafe { std::slice::from_raw_parts_mut(out.ptr().add((bi * cout + co) * plane_len), plane_len) };
+                store_tiles(geo, ty, &scratch.o, bo, act, plane);
+            }
+        }
+    }
+}
+
+/// `len` (<= NR) floats from `src` to `dst` with masked AVX-512 moves (a memcpy call per
+/// 8-32 floats cost more than the copy).
+///
+/// # Safety
+/// AVX-512F; both ranges valid and disjoint.
+#[inline(always)]
+unsafe fn copy_run(src: *const f32, dst: *mut f32, len: usize) {
+    use std::arch::x86_64::*;
+    let mut k = 0;
+    while k < len {
+        let n = (len - k).min(16);
+        let mask: __mmask16 = if n == 16 { 0xffff } else { (1u16 << n) - 1 };
+        // SAFETY: lanes < n are inside both ranges (caller).
+        unsafe { _mm512_mask_storeu_ps(dst.add(k), mask, _mm512_maskz_loadu_ps(mask, src.add(k))) };
+        k += 16;
     }
 }
 
@@ -259,8 +355,11 @@ impl WinogradWeight {
 struct Geo {
     m: usize,
     t: usize,
+    /// the input image
     h: usize,
     w: usize,
+    /// 1, or 2 for the polyphase components of a stride-2 conv
+    step: usize,
     ho: usize,
     wo: usize,
     tw: usize,
@@ -269,10 +368,8 @@ struct Geo {
 
 /// Per-task work rows, tw lanes each.
 struct TransformScratch {
-    /// t padded input rows of tw*m + 2 (input transform)
+    /// t padded input rows, each as m phases of tw + 1 (input transform)
     rows: Vec<f32>,
-    /// t x t rows: gathered d[i][j] (input) / M rows after the first pass (output)
-    a: Vec<f32>,
     /// t x t rows after the first 1-D pass
     b: Vec<f32>,
     /// V[ξ] rows (t x t)
@@ -284,63 +381,69 @@ struct TransformScratch {
 impl TransformScratch {
     fn new(t: usize, tw: usize) -> Self {
         let m = t - 2;
-        Self { rows: vec![0.0; t * (tw * m + 2)], a: vec![0.0; t * t * tw], b: vec![0.0; t * t * tw], v: vec![0.0; t * t * tw], o: vec![0.0; m * m * tw] }
+        Self { rows: vec![0.0; t * m * (tw + 1)], b: vec![0.0; t * t * tw], v: vec![0.0; t * t * tw], o: vec![0.0; m * m * tw] }
     }
 }
 
-/// V[ξy*t + ξx][tx] of tile row `ty` of one channel plane (h x w) into `s.v`.
-fn input_tiles(tile: WinogradTile, g: &Geo, plane: &[f32], shift: f32, ty: usize, s: &mut TransformScratch) {
+/// V[ξy*t + ξx][tx] of tile row `ty` of one channel plane (h x w) into `s.v`; with
+/// step 2 of its polyphase component `phase` = [py, px] (pixels (step*i + py, step*j + px)).
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn input_tiles(tile: WinogradTile, g: &Geo, plane: &[f32], shift: f32, ty: usize, phase: [usize; 2], s: &mut TransformScratch) {
     let (m, t, tw) = (g.m, g.t, g.tw);
-    let wp = tw * m + 2;
-    // padded input rows iy = ty*m + i - pad_h, columns u = ix + pad_w
+    let st = g.step;
+    // the component's size
+    let (hp, wq) = (g.h.saturating_sub(phase[0]).div_ceil(st), g.w.saturating_sub(phase[1]).div_ceil(st));
+    // Padded input rows iy = ty*m + i - pad_h, columns u = ix + pad_w, stored split by
+    // u % m: phase q holds u = q, q + m, ... (tw + 1 values), so that tap j of tile tx,
+    // u = tx*m + j, is element tx + j / m of phase j % m: every tap row is a slice.
+    let pl = tw + 1;
     for i in 0..t {
-        let row = &mut s.rows[i * wp..(i + 1) * wp];
+        let row = &mut s.rows[i * m * pl..(i + 1) * m * pl];
         let iy = (ty * m + i) as isize - g.pad[0] as isize;
         row.fill(0.0);
-        if iy >= 0 && (iy as usize) < g.h {
-            let src = &plane[iy as usize * g.w..(iy as usize + 1) * g.w];
-            // u in [pad_w, pad_w + w) holds pixel u - pad_w
-            let u0 = g.pad[1].min(wp);
-            let u1 = (g.pad[1] + g.w).min(wp);
-            for (d, &v) in row[u0..u1].iter_mut().zip(src) {
-                *d = v + shift;
-            }
-        }
-    }
-    // d[i][j][tx] = row_i[tx*m + j]
-    for i in 0..t {
-        let row = &s.rows[i * wp..(i + 1) * wp];
-        for j in 0..t {
-            let d = &mut s.a[(i * t + j) * tw..(i * t + j + 1) * tw];
-            for (tx, v) in d.iter_mut().enumerate() {
-                *v = row[tx * m + j];
+        if iy >= 0 && (iy as usize) < hp {
+            let sy = st * iy as usize + phase[0];
+            let src = &plane[sy * g.w..(sy + 1) * g.w];
+            // u in [pad_w, pad_w + wq) holds pixel u - pad_w of the component
+            let u1 = (g.pad[1] + wq).min(m * pl);
+            for (k, &v) in src[phase[1]..].iter().step_by(st).take(u1.saturating_sub(g.pad[1])).enumerate() {
+                let u = g.pad[1] + k;
+                row[(u % m) * pl + u / m] = v + shift;
             }
         }
     }
     // rows: b[i][ξx] = B^T over j of d[i][j]; columns: v[ξy][ξx] = B^T over i of b[i][ξx]
     for i in 0..t {
-        bt(tile, &s.a[i * t * tw..], tw, &mut s.b[i * t * tw..], tw, tw);
+        let row = &s.rows[i * m * pl..(i + 1) * m * pl];
+        let taps: [&[f32]; 6] = std::array::from_fn(|j| if j < t { &row[(j % m) * pl + j / m..][..tw] } else { &row[..0] });
+        bt(tile, &taps, &mut s.b[i * t * tw..], tw, tw);
     }
     for xx in 0..t {
-        bt(tile, &s.b[xx * tw..], t * tw, &mut s.v[xx * tw..], t * tw, tw);
+        let taps: [&[f32]; 6] = std::array::from_fn(|i| if i < t { &s.b[(i * t + xx) * tw..][..tw] } else { &s.b[..0] });
+        bt(tile, &taps, &mut s.v[xx * tw..], t * tw, tw);
     }
 }
 
 /// O[a][b][tx] of one tile row from M: element (ξ, lane tx) at `mb[ξ * xi_stride + first + tx]`.
+#[inline(always)]
 fn output_tiles(tile: WinogradTile, g: &Geo, mb: &[f32], xi_stride: usize, first: usize, s: &mut TransformScratch) {
     let (m, t, tw) = (g.m, g.t, g.tw);
     // columns: b[a][ξx] = A^T over ξy of M[ξy][ξx]  (rows ξy are t * xi_stride apart)
     for xx in 0..t {
-        at(tile, &mb[xx * xi_stride + first..], t * xi_stride, &mut s.b[xx * tw..], t * tw, tw);
+        let rows: [&[f32]; 6] = std::array::from_fn(|i| if i < t { &mb[(i * t + xx) * xi_stride + first..][..tw] } else { &mb[..0] });
+        at(tile, &rows, &mut s.b[xx * tw..], t * tw, tw);
     }
     // rows: o[a][b'] = A^T over ξx of b[a][ξx]
     for a in 0..m {
-        at(tile, &s.b[a * t * tw..], tw, &mut s.o[a * m * tw..], tw, tw);
+        let rows: [&[f32]; 6] = std::array::from_fn(|j| if j < t { &s.b[(a * t + j) * tw..][..tw] } else { &s.b[..0] });
+        at(tile, &rows, &mut s.o[a * m * tw..], tw, tw);
     }
 }
 
 /// Writes tile row `ty` (o[a][b][tx]: pixel (ty*m + a, tx*m + b)) + bias, activated, into
 /// one output plane, clipped at the bottom and right edges.
+#[inline(always)]
 fn store_tiles(g: &Geo, ty: usize, o: &[f32], bias: f32, act: Activation, plane: &mut [f32]) {
     let (m, tw) = (g.m, g.tw);
     for a in 0..m {
@@ -349,22 +452,21 @@ fn store_tiles(g: &Geo, ty: usize, o: &[f32], bias: f32, act: Activation, plane:
             break;
         }
         let row = &mut plane[oy * g.wo..(oy + 1) * g.wo];
-        for b in 0..m {
+        for b in 0..m.min(g.wo) {
             let src = &o[(a * m + b) * tw..(a * m + b + 1) * tw];
-            for (tx, &v) in src.iter().enumerate() {
-                let ox = tx * m + b;
-                if ox < g.wo {
-                    row[ox] = act.apply(v + bias);
-                }
+            // pixels b, b + m, ... of the row (the iterator stops at the right edge)
+            for (d, &v) in row[b..].iter_mut().step_by(m).zip(src) {
+                *d = v + bias;
             }
         }
+        act.apply_slice(row);
     }
 }
 
-/// The t rows of `s` (`ss` apart, `l` lanes each) through B^T into t rows of `d` (`ds` apart).
-#[inline]
-fn bt(tile: WinogradTile, s: &[f32], ss: usize, d: &mut [f32], ds: usize, l: usize) {
-    let r = |i: usize| &s[i * ss..i * ss + l];
+/// The t rows `s[..t]` (`l` lanes each) through B^T into t rows of `d` (`ds` apart).
+#[inline(always)]
+fn bt(tile: WinogradTile, s: &[&[f32]; 6], d: &mut [f32], ds: usize, l: usize) {
+    let r = |i: usize| &s[i][..l];
     match tile {
         WinogradTile::F2 => {
             let (s0, s1, s2, s3) = (r(0), r(1), r(2), r(3));
@@ -391,10 +493,10 @@ fn bt(tile: WinogradTile, s: &[f32], ss: usize, d: &mut [f32], ds: usize, l: usi
     }
 }
 
-/// The t rows of `s` (`ss` apart) through A^T into m rows of `d` (`ds` apart).
-#[inline]
-fn at(tile: WinogradTile, s: &[f32], ss: usize, d: &mut [f32], ds: usize, l: usize) {
-    let r = |i: usize| &s[i * ss..i * ss + l];
+/// The t rows `s[..t]` through A^T into m rows of `d` (`ds` apart).
+#[inline(always)]
+fn at(tile: WinogradTile, s: &[&[f32]; 6], d: &mut [f32], ds: usize, l: usize) {
+    let r = |i: usize| &s[i][..l];
     match tile {
         WinogradTile::F2 => {
             let (s0, s1, s2, s3) = (r(0), r(1), r(2), r(3));
@@ -511,6 +613,61 @@ mod tests {
                 };
                 for (i, ((&g, &v), &mg)) in out.iter().zip(&want).zip(&mag).enumerate() {
                     assert!((g as f64 - v).abs() <= bound * (1.0 + mg), "{tile:?} b{b} {cin}->{cout} {h}x{w} p{p} [{i}]: {g} vs {v} (|terms| {mg})");
+                }
+            }
+        }
+    }
+
+    /// f64 direct 5x5 stride-2 conv, padding 2.
+    fn naive_k5s2(x: &[f32], wt: &[f32], b: usize, cin: usize, cout: usize, h: usize, w: usize) -> (Vec<f64>, Vec<f64>, usize, usize) {
+        let (ho, wo) = ((h - 1) / 2 + 1, (w - 1) / 2 + 1);
+        let mut y = vec![0.0f64; b * cout * ho * wo];
+        let mut mag = vec![0.0f64; b * cout * ho * wo];
+        for n in 0..b {
+            for o in 0..cout {
+                for oy in 0..ho {
+                    for ox in 0..wo {
+                        let (mut acc, mut am) = (0.0f64, 0.0f64);
+                        for c in 0..cin {
+                            for i in 0..5 {
+                                for j in 0..5 {
+                                    let (iy, ix) = ((2 * oy + i) as isize - 2, (2 * ox + j) as isize - 2);
+                                    if iy >= 0 && ix >= 0 && (iy as usize) < h && (ix as usize) < w {
+                                        let t = x[((n * cin + c) * h + iy as usize) * w + ix as usize] as f64 * wt[((o * cin + c) * 5 + i) * 5 + j] as f64;
+                                        acc += t;
+                                        am += t.abs();
+                                    }
+                                }
+                            }
+                        }
+                        y[((n * cout + o) * ho + oy) * wo + ox] = acc;
+                        mag[((n * cout + o) * ho + oy) * wo + ox] = am;
+                    }
+                }
+            }
+        }
+        (y, mag, ho, wo)
+    }
+
+    /// The polyphase form of a 5x5 stride-2 conv against the direct one: odd and even
+    /// sizes (the odd-phase components are one shorter), both tiles.
+    #[test]
+    fn stride2_k5_matches_direct_conv() {
+        if !gemm::enabled() {
+            eprintln!("SKIP winograd stride2_k5_matches_direct_conv: no AVX-512");
+            return;
+        }
+        for tile in [WinogradTile::F2, WinogradTile::F4] {
+            for &(b, cin, cout, h, w) in &[(1, 3, 5, 9, 11), (2, 16, 20, 16, 32), (1, 7, 33, 5, 4), (1, 4, 4, 1, 3)] {
+                let x = pseudo(b * cin * h * w, 6);
+                let wt = pseudo(cout * cin * 25, 7);
+                let (want, mag, ho, wo) = naive_k5s2(&x, &wt, b, cin, cout, h, w);
+                let ww = WinogradWeight::new_k5s2(&wt, cout, cin, tile);
+                let mut out = Vec::new();
+                ww.forward(&ConvInput { data: &x, offsets: None, b, c: cin, h, w, shift: 0.0 }, [1, 1], ho, wo, None, Activation::Identity, &mut out);
+                let bound = if tile == WinogradTile::F2 { 2e-6 } else { 2e-5 };
+                for (i, ((&g, &v), &mg)) in out.iter().zip(&want).zip(&mag).enumerate() {
+                    assert!((g as f64 - v).abs() <= bound * (1.0 + mg), "{tile:?} b{b} {cin}->{cout} {h}x{w} [{i}]: {g} vs {v}");
                 }
             }
         }
