@@ -6,7 +6,8 @@
 //! cargo bench -p dap-runtime --bench ops -- sgemm conv   # some groups
 //! ```
 //!
-//! Groups: `sgemm` (GFLOP/s of the fp32 kernel with packed / row-major B, the bf16 kernel,
+//! Groups: `winograd` (interleaved A/B of the fp32 conv algorithms on the layers they apply
+//! to), `sgemm` (GFLOP/s of the fp32 kernel with packed / row-major B, the bf16 kernel,
 //! the gemm crate), `conv` (the paper's FlowNetS layers and the inertial Conv1d layers,
 //! fp32 and bf16, one pair and a batch of `DAP_B`, default 10), `blocking` (interleaved A/B
 //! of (kc, nc) settings on the paper layers), `attention` (MultiheadAttention at the
@@ -113,6 +114,51 @@ fn conv() {
     }
 }
 
+/// Interleaved A/B of the fp32 conv algorithms on the paper layers they apply to: direct
+/// (im2col packing + GEMM) vs Winograd F(2x2) / F(4x4), and F(4x4) at two V/M block sizes;
+/// medians of 9 rounds, one pair and a batch of DAP_B.
+fn winograd() {
+    use dap_runtime::ops::winograd::{set_block_bytes, WinogradTile, BLOCK_BYTES};
+    if !gemm::enabled() {
+        println!("## winograd: skipped (no AVX-512 backend)");
+        return;
+    }
+    let b: usize = std::env::var("DAP_B").ok().and_then(|v| v.parse().ok()).unwrap_or(10);
+    let variants: [(&str, Option<WinogradTile>, usize); 5] =
+        [("direct", None, 0), ("f2", Some(WinogradTile::F2), 0), ("f4", Some(WinogradTile::F4), 0), ("f4/16MiB", Some(WinogradTile::F4), 16 << 20), ("f4/64MiB", Some(WinogradTile::F4), 64 << 20)];
+    for batch in [1, b] {
+        println!("## winograd A/B, paper layers, batch {batch} (ms, median of 9 interleaved rounds): {:?} (default block {} MiB)", variants.map(|v| v.0), BLOCK_BYTES >> 20);
+        for &(cin, cout, k, s, h, w) in PAPER_LAYERS.iter().filter(|l| (l.2 == 3 && l.3 == 1) || (l.2 == 5 && l.3 == 2)) {
+            let x = pseudo(&[batch, cin, h, w], 1);
+            let wt = pseudo(&[cout, cin, k, k], 2);
+            let convs: Vec<Conv2d> = variants
+                .iter()
+                .map(|v| Conv2d::new_with_tile(wt.clone(), Some(vec![0.1; cout]), [s, s], [k / 2, k / 2], v.1).unwrap_or_else(|e| panic!("{e}")).with_activation(Activation::LeakyRelu(0.1)))
+                .collect();
+            let mut times = vec![Vec::new(); variants.len()];
+            for round in 0..10 {
+                for (i, c) in convs.iter().enumerate() {
+                    set_block_bytes(variants[i].2);
+                    let t = Instant::now();
+                    drop(c.forward(&x));
+                    if round > 0 {
+                        times[i].push(t.elapsed().as_secs_f64());
+                    }
+                }
+            }
+            set_block_bytes(0);
+            let med: Vec<String> = times
+                .iter_mut()
+                .map(|t| {
+                    t.sort_by(f64::total_cmp);
+                    format!("{:8.2}", t[t.len() / 2] * 1e3)
+                })
+                .collect();
+            println!("{cin:>4}->{cout:<4} k{k} s{s} {h}x{w}: {}", med.join(" "));
+        }
+    }
+}
+
 fn blocking() {
     if !gemm::enabled() {
         println!("## blocking: skipped (no AVX-512 backend)");
@@ -163,6 +209,9 @@ fn main() {
     }
     if want("conv") {
         conv();
+    }
+    if want("winograd") {
+        winograd();
     }
     if want("blocking") {
         blocking();

@@ -206,9 +206,15 @@ pub struct Conv2d {
 /// outweigh the saved multiply-adds).
 const WINOGRAD_MIN_CIN: usize = 16;
 
+/// A 5x5 stride-2 conv goes polyphase Winograd from this many output channels: below, the
+/// transforms of its 4x input channels outweigh the saved products. Interleaved A/B
+/// (`cargo bench --bench ops -- winograd`, Sapphire Rapids class, 2 threads, one pair):
+/// conv3 (128 -> 256) 15.2 ms vs 20.3 direct; conv2 (64 -> 128) 17.3 vs 14.9.
+const WINOGRAD_K5_MIN_COUT: usize = 256;
+
 /// The weight as the backend, the load's precision and the geometry want it (`out_hw`:
 /// the output size the conv will run at, when the model knows it).
-fn store_weight(weight: Tensor, stride: [usize; 2], padding: [usize; 2], out_hw: Option<(usize, usize)>) -> ConvWeight {
+fn store_weight(weight: Tensor, stride: [usize; 2], padding: [usize; 2], tile: Option<winograd::WinogradTile>) -> ConvWeight {
     if !gemm::enabled() {
         return ConvWeight::Dense(weight);
     }
@@ -217,10 +223,10 @@ fn store_weight(weight: Tensor, stride: [usize; 2], padding: [usize; 2], out_hw:
     match gemm::load_precision() {
         // load_precision is Bf16 only inside with_precision, which checked the CPU.
         Precision::Bf16 => ConvWeight::Bf16 { packed: PackedLhsBf16::new(weight.data(), m, k), row_scale: None },
-        Precision::Fp32 => match winograd::tile_for(out_hw) {
+        Precision::Fp32 => match tile {
             Some(tile) if s[1] >= WINOGRAD_MIN_CIN && s[2..] == [3, 3] && stride == [1, 1] => ConvWeight::Winograd(WinogradWeight::new(weight.data(), s[0], s[1], tile)),
-            // conv2 / conv3 of FlowNetS, in their polyphase form (ops/winograd.rs)
-            Some(tile) if s[1] >= WINOGRAD_MIN_CIN && s[2..] == [5, 5] && stride == [2, 2] && padding == [2, 2] => ConvWeight::Winograd(WinogradWeight::new_k5s2(weight.data(), s[0], s[1], tile)),
+            // conv3 of FlowNetS in its polyphase form (ops/winograd.rs)
+            Some(tile) if s[0] >= WINOGRAD_K5_MIN_COUT && s[1] >= WINOGRAD_MIN_CIN && s[2..] == [5, 5] && stride == [2, 2] && padding == [2, 2] => ConvWeight::Winograd(WinogradWeight::new_k5s2(weight.data(), s[0], s[1], tile)),
             _ => ConvWeight::Packed(PackedLhs::new(weight.data(), m, k)),
         },
     }
@@ -341,6 +347,13 @@ impl Conv2d {
     /// Winograd tile of a 3x3 stride-1 conv, [`winograd::tile_for`]); any input size still
     /// works.
     pub fn new_for(weight: Tensor, bias: Option<Vec<f32>>, stride: [usize; 2], padding: [usize; 2], out_hw: Option<(usize, usize)>) -> Result<Self> {
+        Self::new_with_tile(weight, bias, stride, padding, winograd::tile_for(out_hw))
+    }
+
+    /// As [`Conv2d::new`] with the algorithm given: `Some(tile)` runs a 3x3 stride-1 or a
+    /// 5x5 stride-2 (padding 2) fp32 conv with at least 16 input channels as a Winograd
+    /// conv with that tile, `None` (or any other conv) directly (A/B comparisons, tests).
+    pub fn new_with_tile(weight: Tensor, bias: Option<Vec<f32>>, stride: [usize; 2], padding: [usize; 2], tile: Option<winograd::WinogradTile>) -> Result<Self> {
         let s = weight.expect_rank("Conv2d::new", 4)?;
         let (cout, kh, kw) = (s[0], s[2], s[3]);
         if let Some(b) = &bias {
@@ -355,7 +368,7 @@ impl Conv2d {
             return Err(Error::invalid("Conv2d::new", "empty kernel"));
         }
         let shape = [s[0], s[1], kh, kw];
-        Ok(Self { weight: store_weight(weight, stride, padding, out_hw), shape, bias, geom: ConvGeom { kernel: [kh, kw], stride, padding }, activation: Activation::Identity })
+        Ok(Self { weight: store_weight(weight, stride, padding, tile), shape, bias, geom: ConvGeom { kernel: [kh, kw], stride, padding }, activation: Activation::Identity })
     }
 
     /// Reads `weight` (cout, cin, k, k) and, when `bias`, `bias` (cout,) from `scope`.

@@ -102,8 +102,26 @@ pub fn tile_for(out_hw: Option<(usize, usize)>) -> Option<WinogradTile> {
     }
 }
 
-/// V and M of one block of tile rows stay within this many bytes (L2/L3-resident).
-const BLOCK_BYTES: usize = 6 << 20;
+/// V and M of one block of tile rows stay within this many bytes. Larger blocks mean
+/// fewer fork-joins and U_ξ read fewer times; `cargo bench --bench ops -- winograd`
+/// (interleaved, Sapphire Rapids class, 2 threads) measured F(4x4) on conv4_1, batch 10,
+/// at 208 / 90 / 65 / 56 / 54 ms for 1 / 2 / 6 / 16 / 64 MiB.
+pub const BLOCK_BYTES: usize = 16 << 20;
+
+static BLOCK_OVERRIDE: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+
+fn block_bytes() -> usize {
+    match BLOCK_OVERRIDE.load(std::sync::atomic::Ordering::Relaxed) {
+        0 => BLOCK_BYTES,
+        v => v,
+    }
+}
+
+/// Overrides [`BLOCK_BYTES`] for A/B timing in one process (`benches/ops.rs`); 0 restores it.
+#[doc(hidden)]
+pub fn set_block_bytes(bytes: usize) {
+    BLOCK_OVERRIDE.store(bytes, std::sync::atomic::Ordering::Relaxed);
+}
 
 /// A conv's weight in the Winograd domain: t^2 packed (cout, phases * cin) matrices.
 #[derive(Clone, Debug)]
@@ -219,7 +237,7 @@ impl WinogradWeight {
             return;
         }
         let per_row = t * t * cin.max(cout) * tw * 4;
-        let rb = (BLOCK_BYTES / per_row.max(1)).clamp(1, rows_total);
+        let rb = (block_bytes() / per_row.max(1)).clamp(1, rows_total);
         let step = if self.phases == 4 { 2 } else { 1 };
         let geo = Geo { m, t, h: inp.h, w: inp.w, step, ho, wo, tw, pad };
         let threads = rayon::current_num_threads().max(1);
