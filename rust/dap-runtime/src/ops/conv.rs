@@ -729,6 +729,57 @@ mod tests {
         }
     }
 
+    /// The Winograd forms (F(2x2), F(4x4), the polyphase 5x5 stride-2) through the Conv2d
+    /// API, with a folded BatchNorm and the activation, against the direct reference.
+    #[test]
+    fn winograd_convs_match_naive() {
+        use crate::ops::winograd::WinogradTile;
+        if !gemm::enabled() {
+            eprintln!("SKIP winograd_convs_match_naive: no AVX-512 (Winograd runs on the AVX-512 backend only)");
+            return;
+        }
+        let col = |n: usize, f: &dyn Fn(f32) -> f32| -> Vec<f32> { (0..n).map(|i| f(i as f32)).collect() };
+        for &(k, s, p, cin, cout) in &[(3, 1, 1, 16, 20), (5, 2, 2, 16, 256)] {
+            let x = pseudo(&[2, cin, 11, 13], 8);
+            let wt = pseudo(&[cout, cin, k, k], 9);
+            let bn = BatchNorm::new(&col(cout, &|i| 0.5 + i * 0.01), &col(cout, &|i| i * 0.002 - 0.2), &col(cout, &|i| (i * 0.07).sin()), &col(cout, &|i| 0.3 + i * 0.005), 1e-5).unwrap();
+            let want = naive(&x, &wt, None, [s, s], [p, p]);
+            let plane = want.numel() / (2 * cout);
+            for tile in [Some(WinogradTile::F2), Some(WinogradTile::F4), None] {
+                let conv = Conv2d::new_with_tile(wt.clone(), None, [s, s], [p, p], tile).unwrap().fold_batch_norm(&bn).unwrap().with_activation(Activation::LeakyRelu(0.1));
+                assert_eq!(conv.winograd_tile(), tile, "k{k} s{s}: the requested algorithm");
+                let got = conv.forward(&x).unwrap();
+                for (idx, (&g, &v)) in got.data().iter().zip(want.data()).enumerate() {
+                    let o = (idx / plane) % cout;
+                    let v = v * bn.scale()[o] + bn.shift()[o];
+                    let v = if v < 0.0 { 0.1 * v } else { v };
+                    assert!((g - v).abs() <= 1e-4 * (1.0 + v.abs()), "k{k} s{s} {tile:?} [{idx}]: {g} vs {v}");
+                }
+            }
+        }
+    }
+
+    /// The automatic choice: F(4x4) where a map holds a full 32-column strip of 4x4 tiles,
+    /// F(2x2) below; the polyphase form only from 256 outputs; everything else direct.
+    #[test]
+    fn winograd_tile_follows_the_output_size() {
+        use crate::ops::winograd::WinogradTile;
+        if !gemm::enabled() || std::env::var("DAP_WINOGRAD").is_ok() {
+            eprintln!("SKIP winograd_tile_follows_the_output_size: no AVX-512, or DAP_WINOGRAD forces a choice");
+            return;
+        }
+        let conv = |cout: usize, cin: usize, k: usize, s: usize, hw: (usize, usize)| {
+            Conv2d::new_for(Tensor::zeros(&[cout, cin, k, k]), None, [s, s], [k / 2, k / 2], Some(hw)).unwrap().winograd_tile()
+        };
+        assert_eq!(conv(32, 32, 3, 1, (16, 32)), Some(WinogradTile::F4));
+        assert_eq!(conv(32, 32, 3, 1, (8, 16)), Some(WinogradTile::F2));
+        assert_eq!(conv(32, 8, 3, 1, (16, 32)), None, "too few input channels");
+        assert_eq!(conv(32, 32, 3, 2, (16, 32)), None, "3x3 stride 2 stays direct");
+        assert_eq!(conv(256, 32, 5, 2, (32, 64)), Some(WinogradTile::F4));
+        assert_eq!(conv(128, 64, 5, 2, (64, 128)), None, "5x5 stride 2 below 256 outputs stays direct");
+        assert_eq!(conv(64, 6, 7, 2, (128, 256)), None);
+    }
+
     #[test]
     fn conv_rejects_bad_inputs() {
         let conv = Conv2d::new(Tensor::zeros(&[2, 3, 3, 3]), None, [1, 1], [0, 0]).unwrap();
