@@ -124,8 +124,8 @@ fn winograd() {
         return;
     }
     let b: usize = std::env::var("DAP_B").ok().and_then(|v| v.parse().ok()).unwrap_or(10);
-    let variants: [(&str, Option<WinogradTile>, usize); 5] =
-        [("direct", None, 0), ("f2", Some(WinogradTile::F2), 0), ("f4", Some(WinogradTile::F4), 0), ("f4/16MiB", Some(WinogradTile::F4), 16 << 20), ("f4/64MiB", Some(WinogradTile::F4), 64 << 20)];
+    let variants: [(&str, Option<WinogradTile>, usize); 4] =
+        [("direct", None, 0), ("f2", Some(WinogradTile::F2), 0), ("f4", Some(WinogradTile::F4), 0), ("f4/6MiB", Some(WinogradTile::F4), 6 << 20)];
     for batch in [1, b] {
         println!("## winograd A/B, paper layers, batch {batch} (ms, median of 9 interleaved rounds): {:?} (default block {} MiB)", variants.map(|v| v.0), BLOCK_BYTES >> 20);
         for &(cin, cout, k, s, h, w) in PAPER_LAYERS.iter().filter(|l| (l.2 == 3 && l.3 == 1) || (l.2 == 5 && l.3 == 2)) {

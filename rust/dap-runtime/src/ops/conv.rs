@@ -226,7 +226,7 @@ fn store_weight(weight: Tensor, stride: [usize; 2], padding: [usize; 2], tile: O
         Precision::Fp32 => match tile {
             Some(tile) if s[1] >= WINOGRAD_MIN_CIN && s[2..] == [3, 3] && stride == [1, 1] => ConvWeight::Winograd(WinogradWeight::new(weight.data(), s[0], s[1], tile)),
             // conv3 of FlowNetS in its polyphase form (ops/winograd.rs)
-            Some(tile) if s[0] >= WINOGRAD_K5_MIN_COUT && s[1] >= WINOGRAD_MIN_CIN && s[2..] == [5, 5] && stride == [2, 2] && padding == [2, 2] => ConvWeight::Winograd(WinogradWeight::new_k5s2(weight.data(), s[0], s[1], tile)),
+            Some(tile) if s[1] >= WINOGRAD_MIN_CIN && s[2..] == [5, 5] && stride == [2, 2] && padding == [2, 2] => ConvWeight::Winograd(WinogradWeight::new_k5s2(weight.data(), s[0], s[1], tile)),
             _ => ConvWeight::Packed(PackedLhs::new(weight.data(), m, k)),
         },
     }
@@ -347,7 +347,9 @@ impl Conv2d {
     /// Winograd tile of a 3x3 stride-1 conv, [`winograd::tile_for`]); any input size still
     /// works.
     pub fn new_for(weight: Tensor, bias: Option<Vec<f32>>, stride: [usize; 2], padding: [usize; 2], out_hw: Option<(usize, usize)>) -> Result<Self> {
-        Self::new_with_tile(weight, bias, stride, padding, winograd::tile_for(out_hw))
+        let polyphase = weight.shape().get(2) == Some(&5);
+        let tile = if polyphase && weight.shape()[0] < WINOGRAD_K5_MIN_COUT { None } else { winograd::tile_for(out_hw) };
+        Self::new_with_tile(weight, bias, stride, padding, tile)
     }
 
     /// As [`Conv2d::new`] with the algorithm given: `Some(tile)` runs a 3x3 stride-1 or a

@@ -423,11 +423,21 @@ fn input_tiles(tile: WinogradTile, g: &Geo, plane: &[f32], shift: f32, ty: usize
         if iy >= 0 && (iy as usize) < hp {
             let sy = st * iy as usize + phase[0];
             let src = &plane[sy * g.w..(sy + 1) * g.w];
-            // u in [pad_w, pad_w + wq) holds pixel u - pad_w of the component
+            // u in [pad_w, pad_w + wq) holds pixel u - pad_w of the component; phase q
+            // holds u = q + k*m, i.e. every (m * step)-th source pixel
             let u1 = (g.pad[1] + wq).min(m * pl);
-            for (k, &v) in src[phase[1]..].iter().step_by(st).take(u1.saturating_sub(g.pad[1])).enumerate() {
-                let u = g.pad[1] + k;
-                row[(u % m) * pl + u / m] = v + shift;
+            for q in 0..m {
+                let k0 = g.pad[1].saturating_sub(q).div_ceil(m);
+                let u0 = q + k0 * m;
+                if u0 >= u1 {
+                    continue;
+                }
+                let cnt = (u1 - u0).div_ceil(m);
+                let first = phase[1] + st * (u0 - g.pad[1]);
+                let dst = &mut row[q * pl + k0..q * pl + k0 + cnt];
+                for (d, &v) in dst.iter_mut().zip(src[first..].iter().step_by(st * m)) {
+                    *d = v + shift;
+                }
             }
         }
     }
