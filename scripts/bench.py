@@ -62,12 +62,27 @@ ROOT = Path(__file__).resolve().parents[1]
 BENCH_EXAMPLE = ROOT / "target" / "release" / "examples" / "bench"
 RUNTIMES = ("rust", "rust_direct", "rust_gemm", "rust_bf16", "bindings", "torch", "torch_bf16", "ort")
 # Extra ratio columns besides rust/<peer>: (numerator, denominator).
-EXTRA_RATIOS = (("rust_bf16", "torch_bf16"), ("rust_bf16", "torch"), ("rust_bf16", "rust"))
+EXTRA_RATIOS = [("rust_bf16", "torch_bf16"), ("rust_bf16", "torch"), ("rust_bf16", "rust")]
 TASKS = ("window", "step", "visual_pair", "visual_window", "inertial_pair", "inertial_window",
          "gnss", "dta_pair", "dta_window", "bcf", "decoder")
 
 
 # ----------------------------------------------------------------------------- shared helpers
+
+
+def parse_variant(spec: str, specs: dict[str, Any]) -> tuple[str, str, dict[str, str]]:
+    """`NAME=BASE:VAR=VALUE[,VAR=VALUE]` -> (NAME, BASE, {VAR: VALUE}); BASE must be a runtime."""
+    try:
+        name, rest = spec.split("=", 1)
+        base, assigns = rest.split(":", 1)
+        env = dict(a.split("=", 1) for a in assigns.split(",") if a)
+    except ValueError:
+        raise SystemExit(f"--variant {spec!r}: expected NAME=BASE:VAR=VALUE[,VAR=VALUE]")
+    if base not in specs:
+        raise SystemExit(f"--variant {spec!r}: unknown base runtime {base!r} (one of {', '.join(specs)})")
+    if not name or name in specs:
+        raise SystemExit(f"--variant {spec!r}: the name must be new")
+    return name, base, env
 
 
 def status_kib(key: str) -> int | None:
@@ -441,6 +456,14 @@ def bench_config(config: str, args: argparse.Namespace) -> dict[str, Any]:
         "ort": (me + ["--worker", "ort", str(onnx), str(inputs)] + common, base_env),
     }
     runtimes = [r for r in RUNTIMES if r in args.runtimes]
+    # --variant NAME=BASE:VAR=VALUE[,VAR=VALUE]: BASE's worker with extra environment
+    for spec in args.variant:
+        name, base, env_extra = parse_variant(spec, specs)
+        argv, env = specs[base]
+        specs[name] = (argv, dict(env, **env_extra))
+        runtimes.append(name)
+        if (name, base) not in EXTRA_RATIOS:
+            EXTRA_RATIOS.append((name, base))
     if "rust_bf16" in runtimes and not machine_info()["avx512_bf16"]:
         print("== rust_bf16 left out: this CPU has no AVX512-BF16 (the runtime refuses --precision bf16)", file=sys.stderr)
         runtimes.remove("rust_bf16")
@@ -551,8 +574,9 @@ def cpu_line(m: dict[str, Any]) -> str:
 def markdown(results: dict[str, Any]) -> str:
     lines = [cpu_line(results["machine"]), ""]
     for config, res in results["configs"].items():
-        rts = [r for r in RUNTIMES if r in res["runtimes"]]
+        rts = [r for r in RUNTIMES if r in res["runtimes"]] + [r for r in res["runtimes"] if r not in RUNTIMES]
         ratio_names = [f"rust/{r}" for r in rts if r != "rust"] + [f"{a}/{b}" for a, b in EXTRA_RATIOS if a in rts and b in rts]
+        ratio_names = [n for n in ratio_names if any(n in t.get("ratios", {}) for t in res["tasks"].values())]
         lines.append(f"### {config} ({res['runs']} timed runs per cell, median / p90 ms)\n")
         lines.append("| task | " + " | ".join(rts) + " | " + " | ".join(ratio_names) + " |")
         lines.append("|---" * (len(rts) + len(ratio_names) + 1) + "|")
@@ -574,7 +598,8 @@ def markdown(results: dict[str, Any]) -> str:
         lines.append(f"SGEMM {pk.get('n')}^3: " + ", ".join(f"{k} {v:.1f}" for k, v in pk.items() if k.endswith("gflops") and v))
         for task, per in res["visual_gflops"].items():
             lines.append(f"visual GFLOP/s ({task}, {res['visual_flops']['total'] / 1e9:.2f} GFLOP per pair): " +
-                         ", ".join(f"{r} {v['gflops']:.1f} ({100 * v['of_peak']:.0f} % of peak)" for r, v in per.items()))
+                         ", ".join(f"{r} {v['gflops']:.1f}" + (f" ({100 * v['of_peak']:.0f} % of peak)" if v.get("of_peak") is not None else "")
+                                   for r, v in per.items()))
         ld = res["load"]
         lines.append(f"other processes: {ld['other_processes_cpus']:.2f} CPUs on average over {ld['wall_s']:.0f} s, "
                      f"steal {ld['steal_s']:.1f} s; pose max |diff| vs torch: " +
@@ -592,6 +617,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--runtimes", nargs="+", default=list(RUNTIMES), choices=RUNTIMES)
     p.add_argument("--tasks", nargs="+", default=list(TASKS), choices=TASKS)
+    p.add_argument("--variant", action="append", default=[], metavar="NAME=BASE:VAR=VALUE[,VAR=VALUE]",
+                   help="one more runtime: BASE's worker with these environment variables, interleaved with the "
+                        "others (A/B of a tuning knob, e.g. rust_kc512=rust_bf16:DAP_BF16_KC=512); repeatable")
     p.add_argument("--gap-ms", type=float, default=20.0, help="pause after each timed run")
     p.add_argument("--input-seed", type=int, default=0)
     p.add_argument("--sgemm-size", type=int, default=2048)
