@@ -194,7 +194,9 @@ def worker_torch(model_path: Path, inputs_path: Path, threads: int, bf16: bool =
         fv_new = model.encode_visual_pairs(pair)
         fi_new = model.encode_inertial(imu[:, k:k + 1])
         fg = model.encode_gnss(gnss) if gnss is not None else None
-        al = model.align(fv_new, fi_new, fg[:, k:k + 1] if fg is not None else None, valid[:, k:k + 1], mode="hard")
+        # a rotation-scored DTA compares against the candidates' gyro (None otherwise)
+        rotvecs = model.prior_rotvecs(imu[:, k:k + 1], model.default_pair_dt(imu.shape[0], 1))
+        al = model.align(fv_new, fi_new, fg[:, k:k + 1] if fg is not None else None, valid[:, k:k + 1], mode="hard", rotvecs=rotvecs)
         fv = torch.cat([f_v[:, 1:], fv_new], dim=1)
         av = torch.cat([align_v[:, 1:], al["align_v"]], dim=1)
         ag = torch.cat([align_g[:, 1:], al["align_g"]], dim=1)
@@ -215,8 +217,10 @@ def worker_torch(model_path: Path, inputs_path: Path, threads: int, bf16: bool =
         "inertial_window": lambda: model.encode_inertial(imu),
         "gnss": lambda: model.encode_gnss(gnss) if gnss is not None else None,
         "dta_pair": lambda: model.align(f_v[:, k:k + 1], f_i[:, k:k + 1], f_g[:, k:k + 1] if f_g is not None else None,
-                                        valid[:, k:k + 1], mode="hard"),
-        "dta_window": lambda: model.align(f_v, f_i, f_g, valid, mode="hard"),
+                                        valid[:, k:k + 1], mode="hard",
+                                        rotvecs=model.prior_rotvecs(imu[:, k:k + 1], model.default_pair_dt(imu.shape[0], 1))),
+        "dta_window": lambda: model.align(f_v, f_i, f_g, valid, mode="hard",
+                                          rotvecs=model.prior_rotvecs(imu, model.default_pair_dt(imu.shape[0], n))),
         "bcf": lambda: model.fuse(f_v, align_v, align_g, f_g),
         "decoder": lambda: model.decode(fused),
     }
@@ -553,8 +557,13 @@ def bench_config(config: str, args: argparse.Namespace) -> dict[str, Any]:
     if ref is not None:
         import numpy as np
 
+        # With a motion prior (tiny) the Rust step's decode adds the prior of the cached
+        # window, the torch step's does not: only the window forward is comparable there.
+        kinds = ("window", "step") if (cfg.get("prior") or {}).get("rotation") in (None, "none") else ("window",)
+        if len(kinds) == 1:
+            print(f"== {config}: step poses not compared (motion prior: the workers' step decodes differ)", file=sys.stderr)
         for n, p in poses.items():
-            for kind in ("window", "step"):
+            for kind in kinds:
                 if kind in p and kind in ref:
                     parity[f"{n}.{kind}"] = float(np.max(np.abs(np.asarray(p[kind]) - np.asarray(ref[kind]))))
     result["pose_max_abs_diff_vs_torch"] = parity

@@ -118,7 +118,9 @@ impl Bench {
         let f_g = self.inp.gnss.as_ref().map(|g| m.encode_gnss(g).unwrap());
         let f_g_new = f_g.as_ref().map(|g| pairs(g, k, 1));
         let valid = self.valid_pair(k);
-        let al = m.align(&f_v_new, &f_i_new, f_g_new.as_ref(), Some(&valid), None).unwrap();
+        // a rotation-scored DTA compares against the candidates' gyro (None otherwise)
+        let rotvecs = m.dta_rotvecs(&imu_new, None).unwrap();
+        let al = m.align(&f_v_new, &f_i_new, f_g_new.as_ref(), Some(&valid), rotvecs.as_deref()).unwrap();
         let f_v = slide(&self.cache.f_v, &f_v_new);
         let align_v = slide(&self.cache.align_v, &al.align_v);
         let align_g = slide(&self.cache.align_g, al.align_g_or_v());
@@ -163,10 +165,12 @@ impl Bench {
             "dta_pair" => {
                 let valid = self.valid_pair(k);
                 let f_g = c.f_g.as_ref().map(|g| pairs(g, k, 1));
-                m.align(&pairs(&c.f_v, k, 1), &pairs(&c.f_i, k, 1), f_g.as_ref(), Some(&valid), None).unwrap();
+                let rotvecs = m.dta_rotvecs(&pairs(&self.inp.imu, k, 1), None).unwrap();
+                m.align(&pairs(&c.f_v, k, 1), &pairs(&c.f_i, k, 1), f_g.as_ref(), Some(&valid), rotvecs.as_deref()).unwrap();
             }
             "dta_window" => {
-                m.align(&c.f_v, &c.f_i, c.f_g.as_ref(), Some(&self.inp.valid), None).unwrap();
+                let rotvecs = m.dta_rotvecs(&self.inp.imu, None).unwrap();
+                m.align(&c.f_v, &c.f_i, c.f_g.as_ref(), Some(&self.inp.valid), rotvecs.as_deref()).unwrap();
             }
             "bcf" => {
                 m.fuse(&self.window_inputs(&c.f_v, &c.align_v, &c.align_g, c.f_g.as_ref())).unwrap();

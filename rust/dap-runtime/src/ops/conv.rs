@@ -344,11 +344,14 @@ impl Conv2d {
     }
 
     /// As [`Conv2d::new`] for a conv that will run at output size `out_hw` (it picks the
-    /// Winograd tile of a 3x3 stride-1 conv, [`winograd::tile_for`]); any input size still
-    /// works.
+    /// algorithm: Winograd for the big 3x3 stride-1 and 5x5 stride-2 convs,
+    /// [`winograd::tile_for`]; [`Conv2d::new`] and an unknown size give the direct conv);
+    /// any input size still works.
     pub fn new_for(weight: Tensor, bias: Option<Vec<f32>>, stride: [usize; 2], padding: [usize; 2], out_hw: Option<(usize, usize)>) -> Result<Self> {
-        let polyphase = weight.shape().get(2) == Some(&5);
-        let tile = if polyphase && weight.shape()[0] < WINOGRAD_K5_MIN_COUT { None } else { winograd::tile_for(out_hw) };
+        let s = weight.shape();
+        let polyphase = s.get(2) == Some(&5);
+        let macs = s.iter().product::<usize>() * out_hw.map_or(0, |(h, w)| h * w);
+        let tile = if polyphase && s.first().is_some_and(|&c| c < WINOGRAD_K5_MIN_COUT) { None } else { winograd::tile_for(out_hw, macs) };
         Self::new_with_tile(weight, bias, stride, padding, tile)
     }
 
@@ -762,7 +765,8 @@ mod tests {
     }
 
     /// The automatic choice: F(4x4) where a map holds a full 32-column strip of 4x4 tiles,
-    /// F(2x2) below; the polyphase form only from 256 outputs; everything else direct.
+    /// F(2x2) below; the polyphase form only from 256 outputs; small convs and everything
+    /// else direct.
     #[test]
     fn winograd_tile_follows_the_output_size() {
         use crate::ops::winograd::WinogradTile;
@@ -773,13 +777,19 @@ mod tests {
         let conv = |cout: usize, cin: usize, k: usize, s: usize, hw: (usize, usize)| {
             Conv2d::new_for(Tensor::zeros(&[cout, cin, k, k]), None, [s, s], [k / 2, k / 2], Some(hw)).unwrap().winograd_tile()
         };
-        assert_eq!(conv(32, 32, 3, 1, (16, 32)), Some(WinogradTile::F4));
-        assert_eq!(conv(32, 32, 3, 1, (8, 16)), Some(WinogradTile::F2));
-        assert_eq!(conv(32, 8, 3, 1, (16, 32)), None, "too few input channels");
-        assert_eq!(conv(32, 32, 3, 2, (16, 32)), None, "3x3 stride 2 stays direct");
-        assert_eq!(conv(256, 32, 5, 2, (32, 64)), Some(WinogradTile::F4));
-        assert_eq!(conv(128, 64, 5, 2, (64, 128)), None, "5x5 stride 2 below 256 outputs stays direct");
-        assert_eq!(conv(64, 6, 7, 2, (128, 256)), None);
+        // the paper model's layers
+        assert_eq!(conv(256, 256, 3, 1, (32, 64)), Some(WinogradTile::F4), "conv3_1");
+        assert_eq!(conv(512, 512, 3, 1, (16, 32)), Some(WinogradTile::F4), "conv4_1");
+        assert_eq!(conv(512, 512, 3, 1, (8, 16)), Some(WinogradTile::F2), "conv5_1");
+        assert_eq!(conv(256, 128, 5, 2, (32, 64)), Some(WinogradTile::F4), "conv3");
+        assert_eq!(conv(128, 64, 5, 2, (64, 128)), None, "conv2: 5x5 stride 2 below 256 outputs stays direct");
+        assert_eq!(conv(512, 256, 3, 2, (16, 32)), None, "conv4: 3x3 stride 2 stays direct");
+        assert_eq!(conv(64, 6, 7, 2, (128, 256)), None, "conv1");
+        // the tiny model's conv3_1 (1.2 M multiply-adds) and too few input channels
+        assert_eq!(conv(32, 32, 3, 1, (8, 16)), None, "below winograd::MIN_MACS");
+        assert_eq!(conv(512, 8, 3, 1, (64, 64)), None, "too few input channels");
+        // an unknown size (Conv2d::new) stays direct
+        assert_eq!(Conv2d::new(Tensor::zeros(&[512, 512, 3, 3]), None, [1, 1], [1, 1]).unwrap().winograd_tile(), None);
     }
 
     #[test]

@@ -87,17 +87,27 @@ fn mode() -> Option<Option<WinogradTile>> {
     })
 }
 
-/// The tile a 3x3 stride-1 fp32 conv with output (ho, wo) (None: unknown) is built with,
-/// or None for the direct conv. Auto: F(4x4) where one image has at least one full GEMM
-/// column strip of 4x4 tiles (NR = 32: 16 x 32 outputs and more, i.e. conv3_1 and conv4_1
-/// of the paper model), else F(2x2) (F(4x4) on an 8 x 16 map would compute 8 tiles in a
-/// 32-wide strip). Measured in docs/BENCHMARKS.md.
-pub fn tile_for(out_hw: Option<(usize, usize)>) -> Option<WinogradTile> {
+/// Below this many multiply-adds per image (direct conv) a conv stays direct: the three
+/// fork-joins and t^2 small products of a Winograd conv cost more than they save. The
+/// tiny model's 3x3 convs (~1.2 M) ran 1.3x slower as Winograd (tiny window 17.1 vs
+/// 12.9 ms, interleaved); the paper model's smallest (conv5_1, 302 M) 1.2x faster.
+pub const MIN_MACS: usize = 1 << 24;
+
+/// The tile a 3x3 stride-1 (or polyphase 5x5 stride-2) fp32 conv running at output size
+/// (ho, wo) with `macs` direct multiply-adds per image is built with, or None for the
+/// direct conv. Auto: direct below [`MIN_MACS`] or when the size is unknown; F(4x4) where
+/// one image has at least one full GEMM column strip of 4x4 tiles (NR = 32: 16 x 32
+/// outputs and more, i.e. conv3, conv3_1 and conv4_1 of the paper model), else F(2x2)
+/// (F(4x4) on an 8 x 16 map would compute 8 tiles in a 32-wide strip). `DAP_WINOGRAD`
+/// forces a choice for every eligible conv. Measured in docs/BENCHMARKS.md.
+pub fn tile_for(out_hw: Option<(usize, usize)>, macs: usize) -> Option<WinogradTile> {
     match mode() {
         Some(forced) => forced,
         None => match out_hw {
+            Some(_) if macs < MIN_MACS => None,
             Some((ho, wo)) if ho.div_ceil(4) * wo.div_ceil(4) >= NR => Some(WinogradTile::F4),
-            _ => Some(WinogradTile::F2),
+            Some(_) => Some(WinogradTile::F2),
+            None => None,
         },
     }
 }
