@@ -379,6 +379,28 @@ unsafe fn copy_run(src: *const f32, dst: *mut f32, len: usize) {
     }
 }
 
+/// `dst[k] = src[k * stride] + shift` for k < cnt, 16 at a time with AVX-512 gathers
+/// (the strided fill of the padded rows was the input transform's hot loop as scalar code).
+///
+/// # Safety
+/// AVX-512F; `src[k * stride]` for k < cnt readable, `dst[..cnt]` writable.
+#[target_feature(enable = "avx512f")]
+unsafe fn gather_run(src: *const f32, stride: usize, cnt: usize, shift: f32, dst: *mut f32) {
+    use std::arch::x86_64::*;
+    let lanes = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+    let idx = _mm512_mullo_epi32(lanes, _mm512_set1_epi32(stride as i32));
+    let sv = _mm512_set1_ps(shift);
+    let mut k = 0;
+    while k < cnt {
+        let n = (cnt - k).min(16);
+        let mask: __mmask16 = if n == 16 { 0xffff } else { (1u16 << n) - 1 };
+        // SAFETY: lanes < n read src[(k + lane) * stride], inside the caller's range.
+        let v = unsafe { _mm512_mask_i32gather_ps::<4>(_mm512_setzero_ps(), mask, idx, src.add(k * stride)) };
+        unsafe { _mm512_mask_storeu_ps(dst.add(k), mask, _mm512_add_ps(v, sv)) };
+        k += 16;
+    }
+}
+
 /// Geometry of one conv call.
 struct Geo {
     m: usize,
@@ -442,12 +464,12 @@ fn input_tiles(tile: WinogradTile, g: &Geo, plane: &[f32], shift: f32, ty: usize
                 if u0 >= u1 {
                     continue;
                 }
-                let cnt = (u1 - u0).div_ceil(m);
                 let first = phase[1] + st * (u0 - g.pad[1]);
+                // pixels first, first + st*m, ... (all inside the row: u1 <= pad_w + wq)
+                let cnt = (u1 - u0).div_ceil(m).min(src.len().saturating_sub(first).div_ceil(st * m));
                 let dst = &mut row[q * pl + k0..q * pl + k0 + cnt];
-                for (d, &v) in dst.iter_mut().zip(src[first..].iter().step_by(st * m)) {
-                    *d = v + shift;
-                }
+                // SAFETY: cnt values at stride st*m from src[first] lie inside src, dst holds cnt.
+                unsafe { gather_run(src.as_ptr().add(first), st * m, cnt, shift, dst.as_mut_ptr()) };
             }
         }
     }
