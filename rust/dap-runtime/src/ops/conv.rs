@@ -489,7 +489,7 @@ impl Conv2d {
             ConvWeight::Dense(w) => w.data(),
             _ => {
                 let mut out = Vec::new();
-                self.forward_packed(&ConvInput::dense(x.data(), b, c, h, w), wo, plane, &mut out);
+                self.forward_into(&ConvInput::dense(x.data(), b, c, h, w), &mut out)?;
                 return Tensor::new(out, &shape);
             }
         };
@@ -550,14 +550,28 @@ impl Conv2d {
                 out.clear();
                 out.extend_from_slice(y.data());
             }
-            _ => self.forward_packed(inp, wo, ho * wo, out),
+            _ => {
+                let len = inp.b * self.out_channels() * ho * wo;
+                out.clear();
+                out.reserve(len);
+                // SAFETY: out has capacity for the (b, cout, ho, wo) output, every element of
+                // which forward_packed writes exactly once; hence set_len.
+                unsafe {
+                    self.forward_packed(inp, wo, ho * wo, out.as_mut_ptr());
+                    out.set_len(len);
+                }
+            }
         }
         Ok((ho, wo))
     }
 
     /// The AVX-512 path: one product over the columns of every image, im2col packed
     /// straight into the kernel's B layout, bias + activation in the kernel's epilogue.
-    fn forward_packed(&self, inp: &ConvInput, wo: usize, plane: usize, out: &mut Vec<f32>) {
+    ///
+    /// # Safety
+    /// `out` is valid for writes of the (b, cout, plane) output, which this call writes
+    /// completely (every element exactly once).
+    unsafe fn forward_packed(&self, inp: &ConvInput, wo: usize, plane: usize, out: *mut f32) {
         let cout = self.out_channels();
         let k = self.shape[1] * self.shape[2] * self.shape[3];
         let (lhs, row_scale) = match &self.weight {
@@ -566,7 +580,8 @@ impl Conv2d {
             ConvWeight::Winograd(wg) => {
                 let ho = plane / wo.max(1);
                 let pad = if wg.phases() == 4 { [1, 1] } else { self.geom.padding };
-                return wg.forward(inp, pad, ho, wo, self.bias.as_deref(), self.activation, out);
+                // SAFETY: forwarded (the whole (b, cout, ho, wo) output).
+                return unsafe { wg.forward(inp, pad, ho, wo, self.bias.as_deref(), self.activation, out) };
             }
             ConvWeight::Dense(_) => unreachable!("forward_packed runs on packed weights"),
         };
@@ -578,16 +593,11 @@ impl Conv2d {
         // Columns of all images go into one product when no NR strip crosses an image
         // (plane a multiple of NR, or one image); otherwise through a (cout, B*plane) buffer.
         let merged = b == 1 || plane.is_multiple_of(NR);
-        out.clear();
-        out.reserve(b * cout * plane);
         if merged {
-            let dst = Out { ptr: out.as_mut_ptr(), ldc: plane, plane, batch_stride: cout * plane };
-            // SAFETY: enabled() (packed weights exist only then; bf16 ones only with a bf16 kernel); the gemm writes every element of
-            // the (b, cout, plane) output exactly once (no accumulate), so set_len follows.
-            unsafe {
-                gemm::gemm(cout, n, k, lhs, Rhs::Packer(&packer), dst, &epi, true);
-                out.set_len(b * cout * plane);
-            }
+            let dst = Out { ptr: out, ldc: plane, plane, batch_stride: cout * plane };
+            // SAFETY: enabled() (packed weights exist only then; bf16 ones only with a bf16
+            // kernel); the gemm writes every element of the (b, cout, plane) output once.
+            unsafe { gemm::gemm(cout, n, k, lhs, Rhs::Packer(&packer), dst, &epi, true) };
         } else {
             let mut tmp: Vec<f32> = Vec::with_capacity(cout * n);
             // SAFETY: as above, for the (cout, n) matrix.
@@ -597,7 +607,8 @@ impl Conv2d {
             }
             for bi in 0..b {
                 for o in 0..cout {
-                    out.extend_from_slice(&tmp[o * n + bi * plane..][..plane]);
+                    // SAFETY: image bi, channel o of the caller's (b, cout, plane) output.
+                    unsafe { std::ptr::copy_nonoverlapping(tmp.as_ptr().add(o * n + bi * plane), out.add((bi * cout + o) * plane), plane) };
                 }
             }
         }

@@ -232,16 +232,17 @@ impl WinogradWeight {
     /// size, `pad` the zero padding of the 3x3 stride-1 conv (of the polyphase components
     /// for a 5x5 stride-2 one: 1).
     ///
-    /// Requires the AVX-512 backend ([`gemm::enabled`]): weights are transformed only then.
+    /// # Safety
+    /// The AVX-512 backend runs ([`gemm::enabled`]: weights are transformed only then);
+    /// `out` is valid for writes of the (b, cout, ho, wo) output, all of which this call
+    /// writes.
     #[allow(clippy::too_many_arguments)]
-    pub(crate) fn forward(&self, inp: &ConvInput, pad: [usize; 2], ho: usize, wo: usize, bias: Option<&[f32]>, act: Activation, out: &mut Vec<f32>) {
+    pub(crate) unsafe fn forward(&self, inp: &ConvInput, pad: [usize; 2], ho: usize, wo: usize, bias: Option<&[f32]>, act: Activation, out: *mut f32) {
         let (m, t) = (self.tile.m(), self.tile.t());
         let (cout, b) = (self.cout, inp.b);
         // channels of V: phase * inp.c + ci
         let cin = self.phases * self.cin;
         let (th, tw) = (ho.div_ceil(m), wo.div_ceil(m));
-        out.clear();
-        out.resize(b * cout * ho * wo, 0.0);
         let rows_total = b * th;
         if rows_total == 0 || tw == 0 {
             return;
@@ -251,7 +252,7 @@ impl WinogradWeight {
         let step = if self.phases == 4 { 2 } else { 1 };
         let geo = Geo { m, t, h: inp.h, w: inp.w, step, ho, wo, tw, pad };
         let threads = rayon::current_num_threads().max(1);
-        let out_ptr = SendMut(out.as_mut_ptr());
+        let out_ptr = SendMut(out);
         with_bufs(t * t, |v, mbuf| {
             let mut r0 = 0;
             while r0 < rows_total {
@@ -613,6 +614,16 @@ mod tests {
         (0..len).map(|i| (((i * 2654435761 + seed * 97) % 1000) as f32 / 500.0) - 1.0).collect()
     }
 
+    /// The forward into a NaN-filled buffer (so an element left unwritten shows).
+    #[allow(clippy::too_many_arguments)]
+    fn run(ww: &WinogradWeight, inp: &ConvInput, pad: [usize; 2], ho: usize, wo: usize, bias: Option<&[f32]>, act: Activation) -> Vec<f32> {
+        let mut out = vec![f32::NAN; inp.b * ww.cout * ho * wo];
+        // SAFETY: gemm::enabled() (checked by every test), out holds the whole output.
+        unsafe { ww.forward(inp, pad, ho, wo, bias, act, out.as_mut_ptr()) };
+        assert!(out.iter().all(|v| !v.is_nan()), "every output element is written");
+        out
+    }
+
     /// f64 direct 3x3 stride-1 conv (cross-correlation, as torch) with zero padding.
     #[allow(clippy::too_many_arguments)]
     fn naive(x: &[f32], wt: &[f32], bias: &[f32], b: usize, cin: usize, cout: usize, h: usize, w: usize, p: usize, shift: f32) -> (Vec<f64>, Vec<f64>, usize, usize) {
@@ -664,8 +675,7 @@ mod tests {
                 let (want, mag, ho, wo) = naive(&x, &wt, &bias, b, cin, cout, h, w, p, shift);
                 let ww = WinogradWeight::new(&wt, cout, cin, tile);
                 let inp = ConvInput { data: &x, offsets: None, b, c: cin, h, w, shift };
-                let mut out = Vec::new();
-                pool.install(|| ww.forward(&inp, [p, p], ho, wo, Some(&bias), Activation::Identity, &mut out));
+                let out = pool.install(|| run(&ww, &inp, [p, p], ho, wo, Some(&bias), Activation::Identity));
                 assert_eq!(out.len(), want.len());
                 let bound = match tile {
                     WinogradTile::F2 => 2e-6,
@@ -723,8 +733,7 @@ mod tests {
                 let wt = pseudo(cout * cin * 25, 7);
                 let (want, mag, ho, wo) = naive_k5s2(&x, &wt, b, cin, cout, h, w);
                 let ww = WinogradWeight::new_k5s2(&wt, cout, cin, tile);
-                let mut out = Vec::new();
-                ww.forward(&ConvInput { data: &x, offsets: None, b, c: cin, h, w, shift: 0.0 }, [1, 1], ho, wo, None, Activation::Identity, &mut out);
+                let out = run(&ww, &ConvInput { data: &x, offsets: None, b, c: cin, h, w, shift: 0.0 }, [1, 1], ho, wo, None, Activation::Identity);
                 let bound = if tile == WinogradTile::F2 { 2e-6 } else { 2e-5 };
                 for (i, ((&g, &v), &mg)) in out.iter().zip(&want).zip(&mag).enumerate() {
                     assert!((g as f64 - v).abs() <= bound * (1.0 + mg), "{tile:?} b{b} {cin}->{cout} {h}x{w} [{i}]: {g} vs {v}");
@@ -744,12 +753,10 @@ mod tests {
         let x = pseudo(b * cin * h * w, 4);
         let wt = pseudo(cout * cin * 9, 5);
         let ww = WinogradWeight::new(&wt, cout, cin, WinogradTile::F2);
-        let mut all = Vec::new();
-        ww.forward(&ConvInput { data: &x, offsets: None, b, c: cin, h, w, shift: 0.0 }, [1, 1], h, w, None, Activation::LeakyRelu(0.1), &mut all);
+        let all = run(&ww, &ConvInput { data: &x, offsets: None, b, c: cin, h, w, shift: 0.0 }, [1, 1], h, w, None, Activation::LeakyRelu(0.1));
         for i in 0..b {
-            let mut one = Vec::new();
             let off = [i * cin * h * w];
-            ww.forward(&ConvInput { data: &x, offsets: Some(&off), b: 1, c: cin, h, w, shift: 0.0 }, [1, 1], h, w, None, Activation::LeakyRelu(0.1), &mut one);
+            let one = run(&ww, &ConvInput { data: &x, offsets: Some(&off), b: 1, c: cin, h, w, shift: 0.0 }, [1, 1], h, w, None, Activation::LeakyRelu(0.1));
             assert_eq!(one[..], all[i * cout * h * w..(i + 1) * cout * h * w], "image {i}");
         }
     }
