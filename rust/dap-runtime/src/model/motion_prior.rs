@@ -103,7 +103,7 @@ pub fn euler_f32(r: &Matrix3<f64>) -> [f32; 3] {
 /// Camera-frame rotation of one IMU window (`window`: L samples x 6 channels, row-major)
 /// spanning one frame interval of `pair_dt` seconds.
 pub fn integrate_gyro(window: &[f32], pair_dt: f32, rot_cam_imu: &Matrix3<f64>) -> Result<Matrix3<f64>> {
-    if window.len() < 12 || window.len() % 6 != 0 {
+    if window.len() < 12 || !window.len().is_multiple_of(6) {
         return Err(Error::shape("motion_prior", format!("an IMU window needs >= 2 samples of 6 channels, got {} values", window.len())));
     }
     let samples = window.len() / 6;
@@ -125,7 +125,7 @@ pub fn integrate_gyro(window: &[f32], pair_dt: f32, rot_cam_imu: &Matrix3<f64>) 
 
 /// Rotation vectors of every candidate of one pair: `candidates` is J windows of L x 6.
 pub fn candidate_rotvecs(candidates: &[f32], num_candidates: usize, pair_dt: f32) -> Result<Vec<Vector3<f64>>> {
-    if num_candidates == 0 || candidates.len() % num_candidates != 0 {
+    if num_candidates == 0 || !candidates.len().is_multiple_of(num_candidates) {
         return Err(Error::shape("motion_prior", format!(
             "{} IMU values do not split into {num_candidates} candidate windows",
             candidates.len()
