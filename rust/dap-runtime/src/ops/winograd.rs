@@ -182,12 +182,14 @@ impl WinogradWeight {
         Self { cin, phases: 4, ..Self::transform(&w3, cout, 4 * cin, tile) }
     }
 
-    /// U_ξ of a (cout, cin, 3, 3) weight.
+    /// U_ξ of a (cout, cin, 3, 3) weight (output channels in parallel: the paper model's
+    /// transforms were a third of its load time on one thread).
     fn transform(weight: &[f32], cout: usize, cin: usize, tile: WinogradTile) -> Self {
         let t = tile.t();
         let g = tile.g();
-        let mut u = vec![vec![0.0f32; cout * cin]; t * t];
-        for oc in 0..cout {
+        // [oc][ξ][ic], then one (cout, cin) matrix per ξ
+        let mut per_oc = vec![0.0f32; cout * t * t * cin];
+        per_oc.par_chunks_mut((t * t * cin).max(1)).enumerate().for_each(|(oc, dst)| {
             for ic in 0..cin {
                 let w = &weight[(oc * cin + ic) * 9..][..9];
                 // G g (t x 3), then (G g) G^T (t x t).
@@ -200,12 +202,18 @@ impl WinogradWeight {
                 for (i, gwi) in gw.iter().enumerate().take(t) {
                     for j in 0..t {
                         let v: f64 = (0..3).map(|b| gwi[b] * g[j][b]).sum();
-                        u[i * t + j][oc * cin + ic] = v as f32;
+                        dst[(i * t + j) * cin + ic] = v as f32;
                     }
                 }
             }
-        }
-        let u = u.iter().map(|m| PackedLhs::new(m, cout, cin)).collect();
+        });
+        let u = (0..t * t)
+            .into_par_iter()
+            .map(|xi| {
+                let m: Vec<f32> = (0..cout).flat_map(|oc| per_oc[(oc * t * t + xi) * cin..][..cin].iter().copied()).collect();
+                PackedLhs::new(&m, cout, cin)
+            })
+            .collect();
         Self { tile, u, cout, cin, phases: 1 }
     }
 
