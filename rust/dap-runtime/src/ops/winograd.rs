@@ -1,6 +1,7 @@
 //! Winograd convolution F(m x m, 3 x 3) (Lavin & Gray, "Fast Algorithms for Convolutional
-//! Neural Networks", 2016) for the fp32 3x3 stride-1 convs (conv3_1, conv4_1, conv5_1 of
-//! FlowNetS: a third of the visual encoder's FLOPs).
+//! Neural Networks", 2016) for the big fp32 3x3 stride-1 convs (conv3_1, conv4_1, conv5_1 of
+//! FlowNetS: a third of the visual encoder's FLOPs) and, over the four polyphase components
+//! of its input, the 5x5 stride-2 conv3 ([`WinogradWeight::new_k5s2`]; another 22 %).
 //!
 //! `Y = A^T [ (G g G^T) ⊙ (B^T d B) ] A` per output tile of m x m pixels, from an input tile
 //! d of t x t = (m + 2) x (m + 2) pixels. Over all channels the elementwise product is t^2
@@ -18,11 +19,12 @@
 //! Work runs over blocks of tile rows (V and M of a block stay within [`BLOCK_BYTES`]); in
 //! each block three parallel phases: input transform over channels, the t^2 products (one
 //! rayon task each), output transform over output channels. The 1-D transforms run on rows
-//! of tiles (one lane per tile), which the compiler vectorises.
+//! of tiles (one lane per tile) inside AVX-512 functions, which the compiler vectorises;
+//! the strided fill of the padded input rows uses gathers.
 //!
 //! Accuracy: F(2x2) adds one rounding per transform stage (|error| ~ 1e-7 relative to the
 //! sum of |terms|, as the direct sum); F(4x4)'s transforms have entries up to 8 and 1/24,
-//! so its error is ~10x larger (measured in the tests below and in docs/BENCHMARKS.md).
+//! so its error is ~10x larger (bounded in the tests below; parity in docs/RUNTIME.md).
 //! `DAP_WINOGRAD=off|f2|f4|auto` picks the algorithm at load (default auto, [`tile_for`]).
 
 use std::cell::RefCell;
