@@ -33,10 +33,10 @@ from dap.metrics import kitti_errors  # noqa: E402
 BINARY = ROOT / "target" / "release" / "dap-pose"
 
 
-def run(weights: Path, seq_dir: Path, precision: str, delay: float, work: Path) -> tuple[np.ndarray, list[dict[str, Any]]]:
-    poses, log = work / f"poses-{precision}.txt", work / f"log-{precision}.jsonl"
+def run(weights: Path, seq_dir: Path, precision: str, delay: float, work: Path) -> tuple[np.ndarray, list[dict[str, Any]], dict[str, Any]]:
+    poses, log, summary = work / f"poses-{precision}.txt", work / f"log-{precision}.jsonl", work / f"summary-{precision}.json"
     cmd = [str(BINARY), "run", "--weights", str(weights), "--input", str(seq_dir), "--output", str(poses),
-           "--log", str(log), "--threads", "1", "--quiet", "--precision", precision]
+           "--log", str(log), "--summary-json", str(summary), "--threads", "1", "--quiet", "--precision", precision]
     if delay:
         cmd += ["--imu-delay", str(delay)]
     r = subprocess.run(cmd, capture_output=True, text=True)
@@ -45,7 +45,7 @@ def run(weights: Path, seq_dir: Path, precision: str, delay: float, work: Path) 
         # 2: this CPU cannot run bf16 (the binary says so); 1: anything else
         sys.exit(2 if "bf16 needs" in r.stderr else 1)
     records = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
-    return read_poses(poses), records
+    return read_poses(poses), records, json.loads(summary.read_text())
 
 
 def main() -> int:
@@ -72,11 +72,13 @@ def main() -> int:
         t32, tb = err["fp32"]["t_rel"], err["bf16"]["t_rel"]
         row = {"sequence": seq, "frames": len(gt), "t_rel_fp32": t32, "t_rel_bf16": tb, "t_rel_change_rel": (tb - t32) / t32,
                "r_rel_fp32": err["fp32"]["r_rel"], "r_rel_bf16": err["bf16"]["r_rel"], "dta_agree": agree, "dta_pairs": len(pairs),
-               "relative_pose_max_abs_diff": rel_d}
+               "relative_pose_max_abs_diff": rel_d,
+               # as the binary reported them (its summary): what actually ran
+               "kernels": {p: f"{res[p][2]['precision']} ({res[p][2]['kernel']})" for p in res}}
         rows.append(row)
         print(f"{seq}: t_rel {t32:.3f} -> {tb:.3f} % ({100 * row['t_rel_change_rel']:+.2f} % relative), "
               f"r_rel {row['r_rel_fp32']:.3f} -> {row['r_rel_bf16']:.3f}, DTA choice agreement {agree}/{len(pairs)}, "
-              f"relative pose max |d| {rel_d:.2e}", flush=True)
+              f"relative pose max |d| {rel_d:.2e}; ran {row['kernels']['fp32']} vs {row['kernels']['bf16']}", flush=True)
     print("\n| sequence | frames | t_rel fp32 % | t_rel bf16 % | change (relative) | r_rel fp32 / bf16 deg/100 m | DTA choice agreement | relative pose max abs diff |")
     print("|---|---|---|---|---|---|---|---|")
     for r in rows:

@@ -446,6 +446,15 @@ fn summary_json(
             "name": c.name, "modalities": c.modalities.as_str(), "height": c.image_height, "width": c.image_width,
             "seq_len": c.seq_len, "offset_min": c.offset_min, "offset_max": c.offset_max, "use_dta": c.use_dta,
         },
+        // what the heavy products ran with (the flag was checked against the CPU at load)
+        "precision": args.precision.to_ascii_lowercase(),
+        "kernel": if args.precision.eq_ignore_ascii_case("bf16") {
+            dap_runtime::ops::gemm::bf16::kernel().map_or("none", |k| k.name())
+        } else if dap_runtime::ops::gemm::enabled() {
+            "avx512"
+        } else {
+            "gemm crate"
+        },
         "offset_mode": format!("{:?}", args.offset_mode).to_lowercase(),
         "lookahead": format!("{:?}", args.lookahead).to_lowercase(),
         "lookahead_imu_s": lookahead_s,
@@ -487,11 +496,13 @@ fn summary_text(s: &serde_json::Value) -> String {
     out.push_str(&format!("dap-pose run: {}\n", s["input"].as_str().unwrap_or("")));
     let m = &s["model"];
     out.push_str(&format!(
-        "  model {} {} {}x{}, offset mode {}, lookahead {} (IMU look-ahead {:.2} s)\n",
+        "  model {} {} {}x{}, {} ({} kernels), offset mode {}, lookahead {} (IMU look-ahead {:.2} s)\n",
         m["name"].as_str().unwrap_or("?"),
         m["modalities"].as_str().unwrap_or("?"),
         m["height"],
         m["width"],
+        s["precision"].as_str().unwrap_or("?"),
+        s["kernel"].as_str().unwrap_or("?"),
         s["offset_mode"].as_str().unwrap_or("?"),
         s["lookahead"].as_str().unwrap_or("?"),
         s["lookahead_imu_s"].as_f64().unwrap_or(0.0)
