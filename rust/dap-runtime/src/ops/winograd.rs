@@ -153,7 +153,7 @@ impl WinogradWeight {
     /// f64, rounded once).
     pub fn new(weight: &[f32], cout: usize, cin: usize, tile: WinogradTile) -> Self {
         assert_eq!(weight.len(), cout * cin * 9, "WinogradWeight: {} values for {cout}x{cin}x3x3", weight.len());
-        Self { phases: 1, ..Self::transform(weight, cout, cin, tile) }
+        Self::transform(weight, cout, cin, tile)
     }
 
     /// A 5x5 stride-2 conv (padding 2) as a 3x3 stride-1 conv (padding 1) over the input's
@@ -634,10 +634,21 @@ mod tests {
         out
     }
 
-    /// f64 direct 3x3 stride-1 conv (cross-correlation, as torch) with zero padding.
+    /// The reference conv's geometry: kernel k x k, stride, zero padding, and a shift added
+    /// to every real input pixel (before the padding, as the visual encoder's `x - 0.5`).
+    struct RefConv {
+        k: usize,
+        stride: usize,
+        pad: usize,
+        shift: f32,
+    }
+
+    /// f64 direct conv (cross-correlation, as torch) of x (b, cin, h, w) with wt (cout, cin,
+    /// k, k) + bias: (output, sum of |terms| per output, ho, wo).
     #[allow(clippy::too_many_arguments)]
-    fn naive(x: &[f32], wt: &[f32], bias: &[f32], b: usize, cin: usize, cout: usize, h: usize, w: usize, p: usize, shift: f32) -> (Vec<f64>, Vec<f64>, usize, usize) {
-        let (ho, wo) = (h + 2 * p - 2, w + 2 * p - 2);
+    fn naive(x: &[f32], wt: &[f32], bias: &[f32], b: usize, cin: usize, cout: usize, h: usize, w: usize, g: RefConv) -> (Vec<f64>, Vec<f64>, usize, usize) {
+        let RefConv { k, stride, pad: p, shift } = g;
+        let (ho, wo) = ((h + 2 * p - k) / stride + 1, (w + 2 * p - k) / stride + 1);
         let mut y = vec![0.0f64; b * cout * ho * wo];
         let mut mag = vec![0.0f64; b * cout * ho * wo];
         for n in 0..b {
@@ -646,12 +657,12 @@ mod tests {
                     for ox in 0..wo {
                         let (mut acc, mut am) = (bias[o] as f64, (bias[o] as f64).abs());
                         for c in 0..cin {
-                            for i in 0..3 {
-                                for j in 0..3 {
-                                    let (iy, ix) = ((oy + i) as isize - p as isize, (ox + j) as isize - p as isize);
+                            for i in 0..k {
+                                for j in 0..k {
+                                    let (iy, ix) = ((stride * oy + i) as isize - p as isize, (stride * ox + j) as isize - p as isize);
                                     if iy >= 0 && ix >= 0 && (iy as usize) < h && (ix as usize) < w {
                                         let xv = (x[((n * cin + c) * h + iy as usize) * w + ix as usize] + shift) as f64;
-                                        let t = xv * wt[((o * cin + c) * 3 + i) * 3 + j] as f64;
+                                        let t = xv * wt[((o * cin + c) * k + i) * k + j] as f64;
                                         acc += t;
                                         am += t.abs();
                                     }
@@ -682,7 +693,7 @@ mod tests {
                 let wt = pseudo(cout * cin * 9, 2);
                 let bias = pseudo(cout, 3);
                 let shift = if cin == 3 { -0.5 } else { 0.0 };
-                let (want, mag, ho, wo) = naive(&x, &wt, &bias, b, cin, cout, h, w, p, shift);
+                let (want, mag, ho, wo) = naive(&x, &wt, &bias, b, cin, cout, h, w, RefConv { k: 3, stride: 1, pad: p, shift });
                 let ww = WinogradWeight::new(&wt, cout, cin, tile);
                 let inp = ConvInput { data: &x, offsets: None, b, c: cin, h, w, shift };
                 let out = pool.install(|| run(&ww, &inp, [p, p], ho, wo, Some(&bias), Activation::Identity));
@@ -698,37 +709,6 @@ mod tests {
         }
     }
 
-    /// f64 direct 5x5 stride-2 conv, padding 2.
-    fn naive_k5s2(x: &[f32], wt: &[f32], b: usize, cin: usize, cout: usize, h: usize, w: usize) -> (Vec<f64>, Vec<f64>, usize, usize) {
-        let (ho, wo) = ((h - 1) / 2 + 1, (w - 1) / 2 + 1);
-        let mut y = vec![0.0f64; b * cout * ho * wo];
-        let mut mag = vec![0.0f64; b * cout * ho * wo];
-        for n in 0..b {
-            for o in 0..cout {
-                for oy in 0..ho {
-                    for ox in 0..wo {
-                        let (mut acc, mut am) = (0.0f64, 0.0f64);
-                        for c in 0..cin {
-                            for i in 0..5 {
-                                for j in 0..5 {
-                                    let (iy, ix) = ((2 * oy + i) as isize - 2, (2 * ox + j) as isize - 2);
-                                    if iy >= 0 && ix >= 0 && (iy as usize) < h && (ix as usize) < w {
-                                        let t = x[((n * cin + c) * h + iy as usize) * w + ix as usize] as f64 * wt[((o * cin + c) * 5 + i) * 5 + j] as f64;
-                                        acc += t;
-                                        am += t.abs();
-                                    }
-                                }
-                            }
-                        }
-                        y[((n * cout + o) * ho + oy) * wo + ox] = acc;
-                        mag[((n * cout + o) * ho + oy) * wo + ox] = am;
-                    }
-                }
-            }
-        }
-        (y, mag, ho, wo)
-    }
-
     /// The polyphase form of a 5x5 stride-2 conv against the direct one: odd and even
     /// sizes (the odd-phase components are one shorter), both tiles.
     #[test]
@@ -741,7 +721,7 @@ mod tests {
             for &(b, cin, cout, h, w) in &[(1, 3, 5, 9, 11), (2, 16, 20, 16, 32), (1, 7, 33, 5, 4), (1, 4, 4, 1, 3)] {
                 let x = pseudo(b * cin * h * w, 6);
                 let wt = pseudo(cout * cin * 25, 7);
-                let (want, mag, ho, wo) = naive_k5s2(&x, &wt, b, cin, cout, h, w);
+                let (want, mag, ho, wo) = naive(&x, &wt, &vec![0.0; cout], b, cin, cout, h, w, RefConv { k: 5, stride: 2, pad: 2, shift: 0.0 });
                 let ww = WinogradWeight::new_k5s2(&wt, cout, cin, tile);
                 let out = run(&ww, &ConvInput { data: &x, offsets: None, b, c: cin, h, w, shift: 0.0 }, [1, 1], ho, wo, None, Activation::Identity);
                 let bound = if tile == WinogradTile::F2 { 2e-6 } else { 2e-5 };
