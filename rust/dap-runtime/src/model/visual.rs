@@ -131,7 +131,8 @@ impl VisualEncoder {
             convs.push(conv_block(&scope.pp(layer.name), cin, cout, layer, hw)?);
             cin = cout;
         }
-        let (fh, fw) = visual_feature_map_size(cfg.image_height, cfg.image_width)?;
+        // conv6's output size (visual_feature_map_size, from the loop above)
+        let (fh, fw) = hw;
         let fc = Linear::load(&scope.pp("fc"), cin * fh * fw, cfg.visual.feature_dim, true)?;
         let mut it = convs.into_iter();
         let mut next = || it.next().ok_or_else(|| Error::invalid("VisualEncoder", "visual.channels needs 9 entries"));

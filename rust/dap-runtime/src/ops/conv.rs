@@ -186,7 +186,8 @@ enum ConvWeight {
     /// bf16, rounded once at construction; a folded BatchNorm's per-channel scale stays
     /// fp32 and is applied in the epilogue (`row_scale`).
     Bf16 { packed: PackedLhsBf16, row_scale: Option<Vec<f32>> },
-    /// fp32 3x3 stride-1: transformed for the Winograd conv (ops/winograd.rs).
+    /// fp32 3x3 stride-1 or 5x5 stride-2: transformed for the Winograd conv
+    /// (ops/winograd.rs).
     Winograd(WinogradWeight),
 }
 
@@ -206,14 +207,8 @@ pub struct Conv2d {
 /// outweigh the saved multiply-adds).
 const WINOGRAD_MIN_CIN: usize = 16;
 
-/// A 5x5 stride-2 conv goes polyphase Winograd from this many output channels: below, the
-/// transforms of its 4x input channels outweigh the saved products. Interleaved A/B
-/// (`cargo bench --bench ops -- winograd`, Sapphire Rapids class, 2 threads, one pair):
-/// conv3 (128 -> 256) 15.2 ms vs 20.3 direct; conv2 (64 -> 128) 17.3 vs 14.9.
-const WINOGRAD_K5_MIN_COUT: usize = 256;
-
-/// The weight as the backend, the load's precision and the geometry want it (`out_hw`:
-/// the output size the conv will run at, when the model knows it).
+/// The weight as the backend, the load's precision and the geometry want it (`tile`: the
+/// Winograd tile asked for, used where the geometry allows it).
 fn store_weight(weight: Tensor, stride: [usize; 2], padding: [usize; 2], tile: Option<winograd::WinogradTile>) -> ConvWeight {
     if !gemm::enabled() {
         return ConvWeight::Dense(weight);
@@ -349,9 +344,8 @@ impl Conv2d {
     /// any input size still works.
     pub fn new_for(weight: Tensor, bias: Option<Vec<f32>>, stride: [usize; 2], padding: [usize; 2], out_hw: Option<(usize, usize)>) -> Result<Self> {
         let s = weight.shape();
-        let polyphase = s.get(2) == Some(&5);
         let macs = s.iter().product::<usize>() * out_hw.map_or(0, |(h, w)| h * w);
-        let tile = if polyphase && s.first().is_some_and(|&c| c < WINOGRAD_K5_MIN_COUT) { None } else { winograd::tile_for(out_hw, macs) };
+        let tile = winograd::tile_for(s.get(2).copied().unwrap_or(0), s.first().copied().unwrap_or(0), out_hw, macs);
         Self::new_with_tile(weight, bias, stride, padding, tile)
     }
 

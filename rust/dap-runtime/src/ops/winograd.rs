@@ -95,18 +95,26 @@ fn mode() -> Option<Option<WinogradTile>> {
 /// 12.9 ms, interleaved); the paper model's smallest (conv5_1, 302 M) 1.2x faster.
 pub const MIN_MACS: usize = 1 << 24;
 
-/// The tile a 3x3 stride-1 (or polyphase 5x5 stride-2) fp32 conv running at output size
-/// (ho, wo) with `macs` direct multiply-adds per image is built with, or None for the
-/// direct conv. Auto: direct below [`MIN_MACS`] or when the size is unknown; F(4x4) where
+/// A 5x5 stride-2 conv goes polyphase Winograd (auto) from this many output channels:
+/// below, the transforms of its 4x input channels outweigh the saved products.
+/// Interleaved A/B (`cargo bench --bench ops -- winograd`, Sapphire Rapids class, 2
+/// threads, one pair): conv3 (128 -> 256) 13.2 ms vs 14.6 direct; conv2 (64 -> 128) 13.2 vs
+/// 13.5, and 202 vs 187 ms at batch 10.
+pub const K5_MIN_COUT: usize = 256;
+
+/// The tile a 3x3 stride-1 (or polyphase 5x5 stride-2) fp32 conv with a k x k kernel and
+/// `cout` outputs, running at output size (ho, wo) with `macs` direct multiply-adds per
+/// image, is built with, or None for the direct conv. Auto: direct below [`MIN_MACS`], for
+/// a 5x5 kernel below [`K5_MIN_COUT`] outputs, or when the size is unknown; F(4x4) where
 /// one image has at least one full GEMM column strip of 4x4 tiles (NR = 32: 16 x 32
 /// outputs and more, i.e. conv3, conv3_1 and conv4_1 of the paper model), else F(2x2)
 /// (F(4x4) on an 8 x 16 map would compute 8 tiles in a 32-wide strip). `DAP_WINOGRAD`
 /// forces a choice for every eligible conv. Measured in docs/BENCHMARKS.md.
-pub fn tile_for(out_hw: Option<(usize, usize)>, macs: usize) -> Option<WinogradTile> {
+pub fn tile_for(kernel: usize, cout: usize, out_hw: Option<(usize, usize)>, macs: usize) -> Option<WinogradTile> {
     match mode() {
         Some(forced) => forced,
         None => match out_hw {
-            Some(_) if macs < MIN_MACS => None,
+            Some(_) if macs < MIN_MACS || (kernel == 5 && cout < K5_MIN_COUT) => None,
             Some((ho, wo)) if ho.div_ceil(4) * wo.div_ceil(4) >= NR => Some(WinogradTile::F4),
             Some(_) => Some(WinogradTile::F2),
             None => None,
