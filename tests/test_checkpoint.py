@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import pickle
 import random
+from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
@@ -164,3 +165,24 @@ def test_version_1_checkpoints_still_load_and_resume_their_rng(tmp_path: Path) -
     C.set_rng_state(state["rng"][0])
     got = (random.random(), float(np.random.rand()), torch.rand(2))
     assert got[:2] == want[:2] and torch.equal(got[2], want[2])
+
+
+@pytest.mark.parametrize("protocol", [0, 2, 4, 5])
+def test_the_pickle_scan_names_every_global_without_running_it(tmp_path: Path, protocol: int) -> None:
+    """The refusal is ours, not torch's wording: GLOBAL (protocols 0-3) and STACK_GLOBAL with
+    memoised operands (4-5) are both resolved to module.name."""
+    marker = tmp_path / "code-ran"
+    data = pickle.dumps({"a": _RunsCode(marker), "b": [_RunsCode(marker)], "c": OrderedDict()}, protocol=protocol)
+    names = C.pickle_globals(data)
+    assert names.count("posix.mkdir") >= 1 and "collections.OrderedDict" in names, names
+    path = tmp_path / f"p{protocol}.pt"
+    path.write_bytes(data)
+    assert C.refused_global(path) == "posix.mkdir"
+    assert not marker.exists()
+    with pytest.raises(ValueError):
+        C.pickle_globals(b"\x80\x04not a pickle")
+
+
+def test_a_saved_checkpoint_names_only_allowed_globals(tmp_path: Path) -> None:
+    C.save_checkpoint(tmp_path / "good.pt", {**_model_state(), "rng": [C.rng_state()]})
+    assert C.refused_global(tmp_path / "good.pt") is None

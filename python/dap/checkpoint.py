@@ -22,9 +22,11 @@ from __future__ import annotations
 
 import os
 import pickle
+import pickletools
 import random
 import re
 import subprocess
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -121,6 +123,87 @@ def _numpy_array_globals() -> list[Any]:
     return [multiarray._reconstruct, np.ndarray, np.dtype, type(np.dtype(np.uint32))]
 
 
+# What a torch.save of tensors and plain data names: torch's own rebuild functions, storage
+# and dtype classes, OrderedDict, the bytes codec of protocol 2, and (version 1 files only)
+# numpy's array reconstructor. The scan below refuses any other global by name, before
+# torch reads the file, so the message does not depend on torch's wording; torch.load's
+# weights_only unpickler still enforces its own allow-list after it.
+_ALLOWED_GLOBAL_PREFIXES = ("torch.", "numpy.core.multiarray.", "numpy._core.multiarray.")
+_ALLOWED_GLOBALS = frozenset({"collections.OrderedDict", "_codecs.encode", "numpy.ndarray", "numpy.dtype",
+                              "builtins.set", "builtins.frozenset", "builtins.bytearray", "builtins.complex",
+                              "builtins.slice"})
+_NUMPY_DTYPE_CLASS = re.compile(r"numpy(\._core|\.core)?\.dtypes?\.\w+DType$|numpy\.dtypes\.\w+$")
+_MAX_PICKLE_SCAN = 1 << 28  # bytes of one pickle scanned: a checkpoint's data.pkl is far smaller
+_STRING_OPS = frozenset({"SHORT_BINUNICODE", "BINUNICODE", "BINUNICODE8", "UNICODE", "SHORT_BINSTRING",
+                         "BINSTRING", "STRING"})
+
+
+def _global_allowed(name: str) -> bool:
+    return (name in _ALLOWED_GLOBALS or name.startswith(_ALLOWED_GLOBAL_PREFIXES)
+            or bool(_NUMPY_DTYPE_CLASS.match(name)))
+
+
+def pickle_globals(data: bytes) -> list[str]:
+    """Every global ("module.name") a pickle names, read from its opcodes without building
+    anything. A STACK_GLOBAL whose operands are not literal strings is "<computed>".
+    Raises ValueError on a malformed pickle."""
+    names: list[str] = []
+    memo: dict[int, str | None] = {}
+    pushed: list[str | None] = []  # the values of the recent pushes (None: not a string)
+    try:
+        for op, arg, _ in pickletools.genops(data):
+            if op.name in ("GLOBAL", "INST"):
+                module, _, attr = str(arg).partition(" ")
+                names.append(f"{module}.{attr}")
+                pushed.append(None)
+            elif op.name == "STACK_GLOBAL":
+                module, attr = (pushed[-2], pushed[-1]) if len(pushed) >= 2 else (None, None)
+                names.append(f"{module}.{attr}" if module is not None and attr is not None else "<computed>")
+                pushed.append(None)
+            elif op.name in _STRING_OPS:
+                pushed.append(arg.decode("latin-1") if isinstance(arg, bytes) else str(arg))
+            elif op.name in ("BINPUT", "LONG_BINPUT", "PUT"):
+                memo[int(arg)] = pushed[-1] if pushed else None
+            elif op.name == "MEMOIZE":
+                memo[len(memo)] = pushed[-1] if pushed else None
+            elif op.name in ("BINGET", "LONG_BINGET", "GET"):
+                pushed.append(memo.get(int(arg)))
+            elif op.name not in ("FRAME", "PROTO"):
+                pushed.append(None)
+            del pushed[:-2]
+    except Exception as exc:  # noqa: BLE001 - pickletools raises ValueError and others on garbage
+        raise ValueError(str(exc)) from exc
+    return names
+
+
+def refused_global(path: Path) -> str | None:
+    """The first global outside the checkpoint allow-list that the file's pickles name
+    (torch's zip container: each *.pkl member; otherwise the file as one pickle), or None.
+    Files that are not pickles at all are left to torch.load's own error."""
+    pickles: list[bytes] = []
+    if zipfile.is_zipfile(path):
+        try:
+            with zipfile.ZipFile(path) as archive:
+                for info in archive.infolist():
+                    if info.filename.endswith(".pkl") and info.file_size <= _MAX_PICKLE_SCAN:
+                        with archive.open(info) as member:
+                            pickles.append(member.read(_MAX_PICKLE_SCAN))
+        except (zipfile.BadZipFile, OSError, ValueError, RuntimeError, EOFError):
+            return None
+    else:
+        with open(path, "rb") as f:
+            pickles.append(f.read(_MAX_PICKLE_SCAN))
+    for data in pickles:
+        try:
+            names = pickle_globals(data)
+        except ValueError:
+            continue
+        for name in names:
+            if not _global_allowed(name):
+                return name
+    return None
+
+
 def _named_global(exc: BaseException) -> str | None:
     # torch names the object either as "GLOBAL module.name" or as "but got <class '...'>".
     found = re.search(r"GLOBAL ([\w.]+)|but got <class '([\w.]+)'>", str(exc))
@@ -162,6 +245,10 @@ def load_checkpoint(path: str | Path, require: tuple[str, ...] = ("config", "mod
         raise CheckpointError(f"{path}: checkpoint not found")
     if path.stat().st_size == 0:
         raise CheckpointError(f"{path}: empty file, not a checkpoint")
+    refused = refused_global(path)
+    if refused is not None:
+        raise CheckpointError(f"{path}: refused: the file names {refused}, not a tensor or plain data "
+                              "(a crafted file or another program's checkpoint); nothing in it was run")
     try:
         state = _load_weights_only(path, map_location)
     except pickle.UnpicklingError as exc:
