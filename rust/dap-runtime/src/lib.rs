@@ -11,6 +11,8 @@ pub mod ops;
 pub mod pose;
 pub mod stream;
 pub mod tensor;
+#[doc(hidden)]
+pub mod test_support;
 pub mod weights;
 
 pub use error::{Error, Result};

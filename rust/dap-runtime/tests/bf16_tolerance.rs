@@ -42,7 +42,7 @@ fn diffs(got: &[f64], want: &[f64]) -> (f64, f64) {
 #[test]
 fn bf16_matches_fp32_and_pytorch_within_bounds() {
     if let Err(e) = Precision::Bf16.check() {
-        eprintln!("SKIP bf16_matches_fp32_and_pytorch_within_bounds: {e}");
+        dap_runtime::test_support::skip("bf16_tolerance::bf16_matches_fp32_and_pytorch_within_bounds", &e.to_string());
         return;
     }
     eprintln!("bf16 kernel: {:?} ({})", bf16::kernel(), bf16::cpu_summary());

@@ -201,7 +201,7 @@ fn real_kitti_imu_mat_when_available() {
         .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/kitti"));
     let path = root.join("imus/04.mat");
     let Ok(bytes) = std::fs::read(&path) else {
-        println!("skipped: {} not present", path.display());
+        dap_runtime::test_support::skip("input_kitti::real_kitti_imu_mat_when_available", &format!("{} not present (set DAP_KITTI_ROOT)", path.display()));
         return;
     };
     let m = mat::read_matrix(&bytes, "imu_data_interp").expect("real KITTI mat");

@@ -745,7 +745,7 @@ mod tests {
     fn winograd_convs_match_naive() {
         use crate::ops::winograd::WinogradTile;
         if !gemm::enabled() {
-            eprintln!("SKIP winograd_convs_match_naive: no AVX-512 (Winograd runs on the AVX-512 backend only)");
+            crate::test_support::skip("ops::conv::winograd_convs_match_naive", "no AVX-512 backend (Winograd runs on it only)");
             return;
         }
         let col = |n: usize, f: &dyn Fn(f32) -> f32| -> Vec<f32> { (0..n).map(|i| f(i as f32)).collect() };
@@ -775,8 +775,12 @@ mod tests {
     #[test]
     fn winograd_tile_follows_the_output_size() {
         use crate::ops::winograd::WinogradTile;
-        if !gemm::enabled() || std::env::var("DAP_WINOGRAD").is_ok() {
-            eprintln!("SKIP winograd_tile_follows_the_output_size: no AVX-512, or DAP_WINOGRAD forces a choice");
+        if !gemm::enabled() {
+            crate::test_support::skip("ops::conv::winograd_tile_follows_the_output_size", "no AVX-512 backend (Winograd runs on it only)");
+            return;
+        }
+        if std::env::var("DAP_WINOGRAD").is_ok() {
+            crate::test_support::skip("ops::conv::winograd_tile_follows_the_output_size", "DAP_WINOGRAD forces a choice");
             return;
         }
         let conv = |cout: usize, cin: usize, k: usize, s: usize, hw: (usize, usize)| {
@@ -821,7 +825,7 @@ mod tests {
     #[test]
     fn bf16_conv_with_folded_batch_norm_matches_rounded_reference() {
         if gemm::Precision::Bf16.check().is_err() {
-            eprintln!("SKIP bf16_conv_with_folded_batch_norm_matches_rounded_reference: no AVX512-BF16 on this CPU");
+            crate::test_support::skip("ops::conv::bf16_conv_with_folded_batch_norm_matches_rounded_reference", "no AVX512-BF16 on this CPU");
             return;
         }
         let r = |v: f32| gemm::bf16::from_bf16(gemm::bf16::to_bf16(v)) as f64;

@@ -691,7 +691,7 @@ mod tests {
     #[test]
     fn matches_direct_conv() {
         if !gemm::enabled() {
-            eprintln!("SKIP winograd matches_direct_conv: no AVX-512 (the Winograd path needs the AVX-512 backend)");
+            crate::test_support::skip("ops::winograd::matches_direct_conv", "no AVX-512 backend (the Winograd path needs it)");
             return;
         }
         let pool = rayon::ThreadPoolBuilder::new().num_threads(3).build().unwrap();
@@ -722,7 +722,7 @@ mod tests {
     #[test]
     fn stride2_k5_matches_direct_conv() {
         if !gemm::enabled() {
-            eprintln!("SKIP winograd stride2_k5_matches_direct_conv: no AVX-512");
+            crate::test_support::skip("ops::winograd::stride2_k5_matches_direct_conv", "no AVX-512 backend (the Winograd path needs it)");
             return;
         }
         for tile in [WinogradTile::F2, WinogradTile::F4] {
@@ -744,7 +744,7 @@ mod tests {
     #[test]
     fn single_image_equals_its_batch() {
         if !gemm::enabled() {
-            eprintln!("SKIP winograd single_image_equals_its_batch: no AVX-512");
+            crate::test_support::skip("ops::winograd::single_image_equals_its_batch", "no AVX-512 backend (the Winograd path needs it)");
             return;
         }
         let (b, cin, cout, h, w) = (3, 24, 40, 18, 36);

@@ -734,7 +734,7 @@ mod tests {
     #[test]
     fn kernels_match_rounded_reference() {
         let Some(native) = kernel() else {
-            eprintln!("SKIP kernels_match_rounded_reference: no AVX512-BF16 on this CPU ({})", cpu_summary());
+            crate::test_support::skip("ops::gemm::bf16::kernels_match_rounded_reference", &format!("no AVX512-BF16 on this CPU ({})", cpu_summary()));
             return;
         };
         let pool = rayon::ThreadPoolBuilder::new().num_threads(3).build().unwrap();
@@ -759,8 +759,10 @@ mod tests {
                 }
             }
         }
-        // The AVX512-BF16 kernel alone, on the same tiles (the AMX one ran above when present).
-        if native == Bf16Kernel::Amx {
+        // The AVX512-BF16 kernel against the AMX one, on the same tiles (only AMX CPUs have both).
+        if native != Bf16Kernel::Amx {
+            crate::test_support::skip("ops::gemm::bf16::kernels_match_rounded_reference (AVX512-BF16 vs AMX part)", &format!("no AMX on this CPU ({})", cpu_summary()));
+        } else {
             let (m, k, n) = (32, 96, 32);
             let a = pseudo(m * k, 5);
             let b = pseudo(k * n, 6);
@@ -787,7 +789,7 @@ mod tests {
     #[test]
     fn small_rows_dot_matches_rounded_reference() {
         if kernel().is_none() {
-            eprintln!("SKIP small_rows_dot_matches_rounded_reference: no AVX512-BF16 on this CPU ({})", cpu_summary());
+            crate::test_support::skip("ops::gemm::bf16::small_rows_dot_matches_rounded_reference", &format!("no AVX512-BF16 on this CPU ({})", cpu_summary()));
             return;
         }
         for &(m, k, n) in &[(1, 5, 3), (3, 64, 9), (10, 300, 17)] {

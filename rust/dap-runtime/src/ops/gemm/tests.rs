@@ -25,6 +25,7 @@ fn pseudo(len: usize, seed: usize) -> Vec<f32> {
 #[test]
 fn all_operand_forms_match_naive() {
     if !enabled() {
+        crate::test_support::skip("ops::gemm::tests::all_operand_forms_match_naive", "no AVX-512 backend (these are its kernels)");
         return;
     }
     let pool = rayon::ThreadPoolBuilder::new().num_threads(3).build().unwrap();
@@ -91,6 +92,7 @@ fn pack_run_matches_scalar() {
 #[test]
 fn batched_planes() {
     if !enabled() {
+        crate::test_support::skip("ops::gemm::tests::batched_planes", "no AVX-512 backend (these are its kernels)");
         return;
     }
     // 3 "images" of plane 64 (two strips each), C laid out (b, m, plane).
