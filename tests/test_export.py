@@ -7,6 +7,7 @@ else uses the much smaller fixture architectures so the suite stays quick on a s
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -276,6 +277,10 @@ def test_committed_fixtures_exist_and_are_small() -> None:
     assert sum(p.stat().st_size for p in files) < 800 * 1024
 
 
+# Golden metadata computed from float outputs (machine-dependent in the last bits).
+FLOAT_METADATA = frozenset({"argmax_margin"})
+
+
 def test_fixtures_regenerate_to_the_committed_content(tmp_path: Path) -> None:
     """Weights and inputs must match bit for bit; outputs to float round-off (the last bits of
     a float sum depend on the CPU's SIMD kernels, so another machine may differ there)."""
@@ -284,7 +289,15 @@ def test_fixtures_regenerate_to_the_committed_content(tmp_path: Path) -> None:
         for committed, fresh in zip(G.fixture_paths(name), G.fixture_paths(name, tmp_path)):
             a, meta_a = W.read_safetensors(committed)
             b, meta_b = W.read_safetensors(fresh)
-            assert meta_a == meta_b, committed
+            assert set(meta_a) == set(meta_b), committed
+            for key in meta_a:
+                if key in FLOAT_METADATA:
+                    # Computed from the float outputs: same tolerance as the output tensors
+                    # (measured: 6e-8 between Sapphire Rapids and Zen 4 on a 4.8e-4 margin).
+                    assert math.isclose(float(meta_a[key]), float(meta_b[key]), rel_tol=1e-5, abs_tol=1e-6), (
+                        committed, key, meta_a[key], meta_b[key])
+                else:
+                    assert meta_a[key] == meta_b[key], (committed, key)
             assert set(a) == set(b), committed
             for key in a:
                 exact = committed.name.startswith("model_") or key.startswith("input.") or not a[key].is_floating_point()

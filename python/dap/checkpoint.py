@@ -50,7 +50,10 @@ class CheckpointError(ValueError):
 
 
 def git_commit() -> str | None:
-    """HEAD of the repository this package lives in (with -dirty), or None outside git."""
+    """HEAD of the repository this package lives in (with -dirty), or None outside git or
+    when installed (site-packages may sit inside some other repository)."""
+    if not (REPO_ROOT / "pyproject.toml").is_file() or not (REPO_ROOT / "python" / "dap").is_dir():
+        return None
     try:
         head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO_ROOT, capture_output=True, text=True, timeout=10)
         if head.returncode != 0:

@@ -1,7 +1,8 @@
 """Model / training configs: JSON files in models/ shared by Python and Rust.
 
-A config is a plain dict (exactly the JSON). `load_config("tiny")` reads
-models/tiny.json from the repository; `load_config("/some/file.json")` reads a path.
+A config is a plain dict (exactly the JSON). `load_config("tiny")` reads models/tiny.json
+(shipped inside the package as dap/configs/tiny.json: `models_dir`);
+`load_config("/some/file.json")` reads a path.
 Both are validated: every key the model, the losses and the trainer rely on must be
 present with a sensible type, so a typo fails at load time, not mid-training.
 
@@ -25,6 +26,7 @@ allowed (other tools may add their own), missing or mistyped required keys are n
 from __future__ import annotations
 
 import copy
+import importlib.resources
 import json
 import os
 from pathlib import Path
@@ -82,8 +84,10 @@ class ConfigError(ValueError):
 
 
 def models_dir() -> Path:
-    """The repository's models/ folder (python/dap/../../models)."""
-    return Path(__file__).resolve().parent.parent.parent / "models"
+    """The named configs' folder: the package's `configs` (in a checkout a link to the
+    repository's models/, in a wheel real files: package data), so a config name resolves
+    wherever the package is installed."""
+    return Path(str(importlib.resources.files("dap") / "configs"))
 
 
 def config_path(name: str) -> Path:

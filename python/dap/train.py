@@ -40,10 +40,22 @@ from dap.data.windows import WindowDataset, imu_channel_statistics, split_frame_
 from dap.losses import total_loss
 from dap.model import DAPPose, count_parameters
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
+# Where runs and generated data go: the working directory's runs/ and data/ (never the
+# install location), or the folders named by these environment variables.
+RUNS_DIR_ENV = "DAP_RUNS_DIR"
+DATA_DIR_ENV = "DAP_DATA_DIR"
+
+
+def runs_root() -> Path:
+    return Path(os.environ.get(RUNS_DIR_ENV) or "runs")
+
+
+def data_root() -> Path:
+    return Path(os.environ.get(DATA_DIR_ENV) or "data")
+
 
 # The embedded default: procedural sequences, tiny config, a few minutes on 2 CPU cores.
-DEFAULT_DATA_DIR = REPO_ROOT / "data" / "synthetic-default"
+DEFAULT_DATA_NAME = "synthetic-default"
 # The embedded default recipe: DTA off (the learned DTA does not find the offset yet,
 # docs/RESULTS.md), motion prior on.
 DEFAULT_CONFIG = "tiny-nodta"
@@ -91,7 +103,7 @@ def ensure_default_data(cfg: dict[str, Any], quiet: bool) -> Path:
     """Generate the embedded default data set once; later runs reuse it."""
     from dap.data.generate import generate_dataset
 
-    out = DEFAULT_DATA_DIR.with_name(f"{DEFAULT_DATA_DIR.name}-{cfg['image_height']}x{cfg['image_width']}")
+    out = (data_root() / f"{DEFAULT_DATA_NAME}-{cfg['image_height']}x{cfg['image_width']}").resolve()
     marker = out / "summary.json"
     if marker.exists():
         return out
@@ -189,7 +201,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, default=None, help="global batch size (split over ranks)")
     p.add_argument("--lr", type=float, default=None)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", type=Path, default=None, help="run folder (default runs/<config>-<time>)")
+    p.add_argument("--out", type=Path, default=None, help="run folder (default runs/<config>-<time> in the working directory, or under $DAP_RUNS_DIR)")
     p.add_argument("--resume", type=Path, default=None, help="run folder to continue from its last checkpoint")
     p.add_argument("--checkpoint-every", type=int, default=0, help="also checkpoint every N steps (0: per epoch only)")
     p.add_argument("--max-steps", type=int, default=0, help="stop after N optimizer steps in total (0: no limit)")
@@ -294,7 +306,7 @@ def prepare_run(args: argparse.Namespace, argv: list[str] | None) -> Run:
         "command": " ".join([Path(sys.executable).name, "-m", "dap.train", *(argv if argv is not None else sys.argv[1:])]),
         "started": time.strftime("%Y-%m-%d %H:%M:%S"),
     }
-    run_dir = args.out or REPO_ROOT / "runs" / f"{cfg['name']}-{time.strftime('%Y%m%d-%H%M%S')}"
+    run_dir = args.out or runs_root() / f"{cfg['name']}-{time.strftime('%Y%m%d-%H%M%S')}"
     return Run(cfg, info, run_dir)
 
 
