@@ -48,7 +48,7 @@ fi
 echo "== building the Rust workspace"
 # dap-py (the pyo3 bindings) is built by maturin below, with the extension-module feature;
 # building it here as well would compile pyo3 a second time for nothing.
-cargo build --release --locked --workspace --exclude dap-py --quiet
+cargo build --release $([ "$LATEST" = 1 ] || echo --locked) --workspace --exclude dap-py --quiet
 
 # Python bindings: rust/dap-py -> module `dap_runtime` in .venv (maturin develop, release,
 # same target/ as cargo). Skipped while the Rust sources and manifests are unchanged since
@@ -63,7 +63,7 @@ if [ ! -f "$rust_stamp" ] || [ "$(cat "$rust_stamp")" != "$rust_want" ] \
         "$VENV/bin/python" -m pip install --quiet "maturin>=1.9.4,<2"
     fi
     log="$(mktemp)"
-    if ! (cd rust/dap-py && VIRTUAL_ENV="$ROOT/$VENV" "$ROOT/$VENV/bin/maturin" develop --release --locked) >"$log" 2>&1; then
+    if ! (cd rust/dap-py && VIRTUAL_ENV="$ROOT/$VENV" "$ROOT/$VENV/bin/maturin" develop --release $([ "$LATEST" = 1 ] || echo --locked)) >"$log" 2>&1; then
         tail -n 60 "$log" >&2
         rm -f "$log"
         echo "error: building the dap_runtime Python bindings failed" >&2
