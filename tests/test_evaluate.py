@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -22,6 +23,7 @@ from dap.evaluate import (
     predict_sequence,
     predict_sequence_windowed,
 )
+from dap.metrics import kitti_errors
 from dap.model import DAPPose
 
 
@@ -83,9 +85,26 @@ def test_evaluate_writes_poses_and_plots(sequence, tmp_path: Path) -> None:
     assert kitti_rows.shape == (len(sequence.poses), 12)
 
 
-def test_constant_velocity_baseline_is_worse_than_truth(sequence) -> None:
-    cv = constant_velocity_errors([sequence], mean_motion([sequence]))
-    assert cv["mean_t_rel"] > 1.0
+def test_constant_velocity_baseline_against_a_hand_composition(sequence) -> None:
+    # Exact on a straight line at constant speed (one step of 1 m along z, 200 frames).
+    line = np.repeat(np.eye(4)[None], 200, axis=0)
+    line[:, 2, 3] = np.arange(200.0)
+    straight = dataclasses.replace(sequence, poses=line, times=np.arange(200) * 0.1)
+    motion = mean_motion([straight])
+    np.testing.assert_allclose(motion, [0, 0, 0, 0, 0, 1.0], atol=1e-12)
+    cv = constant_velocity_errors([straight], motion)
+    assert cv["mean_t_rel"] < 1e-9 and cv["mean_r_rel"] < 1e-9
+    # On the fabricated sequence: the mean step repeated from the first pose, composed here
+    # with plain matrix products, scored by the same metric.
+    motion = mean_motion([sequence])
+    step = geometry.euler_trans_to_pose(motion[None, :3], motion[None, 3:])[0]
+    poses = [sequence.poses[0]]
+    for _ in range(len(sequence.poses) - 1):
+        poses.append(poses[-1] @ step)
+    want = kitti_errors(sequence.poses, np.array(poses))
+    cv = constant_velocity_errors([sequence], motion)
+    assert cv["mean_t_rel"] == pytest.approx(want["t_rel"], rel=1e-9) and cv["mean_t_rel"] > 1.0
+    assert cv["mean_r_rel"] == pytest.approx(want["r_rel"], rel=1e-9)
 
 
 def test_cli_on_exported_weights_matches_the_pose_file_score(sequence, tmp_path: Path, capsys) -> None:

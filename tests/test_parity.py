@@ -12,16 +12,13 @@ ONNX vs PyTorch is covered by tests/test_export.py.
 The bindings are built by scripts/setup_env.sh. Without them these tests skip, except
 under CI=true, where a missing module is a failure.
 
-Timing (opt-in): DAP_PARITY_TIMING=1 RAYON_NUM_THREADS=2 .venv/bin/python -m pytest
-tests/test_parity.py -k timing -s  (paper window, batch 1, Rust vs PyTorch at 2 threads).
+Speed is measured by scripts/bench.py (docs/BENCHMARKS.md), not here.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import statistics
-import time
 from pathlib import Path
 from typing import Any
 
@@ -328,43 +325,6 @@ def test_config_mismatch_names_tensors(rt: Any, tmp_path: Path) -> None:
     msg = str(err.value)
     for name in ("inertial.fc.weight", "dta_v.ref_proj.weight", "bcf.proj_i_v.weight"):
         assert name in msg, msg
-
-
-# ----------------------------------------------------------------------------- timing (opt-in)
-
-
-@pytest.mark.skipif(not os.environ.get("DAP_PARITY_TIMING"), reason="timing: set DAP_PARITY_TIMING=1")
-def test_paper_window_timing(rt: Any, tmp_path: Path) -> None:
-    """One paper window (batch 1), median of 5 runs after a warm-up: Rust (rayon threads
-    from RAYON_NUM_THREADS) vs PyTorch at torch.set_num_threads(2), inference_mode."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(2)
-    try:
-        model = random_model(load_config("paper"), 0)
-        inputs = draw_inputs(model, 1, 800).inputs
-        m = rt.Model(str(export(model, tmp_path)))
-        args = [inputs[k].numpy() for k in ("images", "imu", "gnss", "imu_valid")]
-
-        def med(f) -> float:
-            f()
-            ts = []
-            for _ in range(5):
-                t = time.perf_counter()
-                f()
-                ts.append(time.perf_counter() - t)
-            return statistics.median(ts)
-
-        rust = med(lambda: m.forward(*args))
-        with torch.inference_mode():
-            fwd = lambda: model(inputs["images"], inputs["imu"], inputs["gnss"], inputs["imu_valid"], align_mode="hard")
-            torch_fast = med(fwd)
-            with reference_mode(model):
-                torch_ref = med(fwd)
-        print(f"\npaper window, batch 1: rust {rust * 1e3:.0f} ms, torch {torch_fast * 1e3:.0f} ms "
-              f"(fast path on) / {torch_ref * 1e3:.0f} ms (fast path off); "
-              f"RAYON_NUM_THREADS={os.environ.get('RAYON_NUM_THREADS', 'unset')}, torch threads 2")
-    finally:
-        torch.set_num_threads(threads)
 
 
 def test_shipped_trained_model(rt: Any) -> None:

@@ -4,7 +4,6 @@ antialiasing and determinism."""
 from __future__ import annotations
 
 import os
-import time
 from pathlib import Path
 
 import cv2
@@ -203,10 +202,8 @@ def test_world_along_a_real_kitti_trajectory():
     if not path.is_file():
         pytest.skip(f"real KITTI ground truth: {SHARED_KITTI} not present")
     poses = geometry.poses_from_kitti_rows(np.loadtxt(path))
-    start = time.perf_counter()
     world = build_world(poses, 0)
-    built = time.perf_counter() - start
-    assert built < 20.0 and world.road.nearest.size <= 8e6 and len(world.boxes) > 500
+    assert world.road.nearest.size <= 8e6 and len(world.boxes) > 500
     renderer = Renderer(world, CameraIntrinsics.kitti_scaled(128, 64))
     for k in (0, 2000, 4540):
         out = renderer.render(poses[k], k)

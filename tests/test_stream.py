@@ -31,7 +31,7 @@ import torch
 
 from conftest import make_kitti_sequence
 from dap import geometry
-from dap.config import load_config
+from dap.config import load_config, n_candidates
 from dap.data.kitti import load_sequence
 from dap.data.to_mcap import convert_sequence
 from dap.data.windows import WindowDataset
@@ -45,8 +45,10 @@ BIN = ROOT / "target" / "release" / "dap-pose"
 TOL = 1e-4
 TIE = 1e-6
 FRAMES = 36
-# weights seed 2 makes DTA pick shifts all over the range (positive ones too), so the
-# look-ahead and the masks at both sequence ends matter
+# Random tiny weights (seed 2, like every seed tried: 0-5) pick the range's upper edge +30 on
+# 32 of the 35 pairs of the delayed fabricated stream (3, 14 and 24 on the others): the
+# candidates that need the most IMU look-ahead, so the look-ahead and the masks at the
+# sequence end matter. That the shipped model finds a real delay is tests/test_offset_recovery.py.
 MODEL_SEED = 2
 
 
@@ -262,13 +264,17 @@ def test_robust_mode_uses_the_running_median(binary, tiny, tmp_path):
         "--offset-mode", "robust", "--offset-window", "9", "--quiet")
     records = read_log(log)[1:]
     shifts = [r["shift_v"] for r in records]
+    every_candidate = n_candidates(load_exported(weights)[1])
+    checked = 0
     for i, r in enumerate(records):
         med = float(np.median(shifts[max(0, i - 8): i + 1]))
         assert r["robust_v"] == med
         assert r["robust_v_s"] == pytest.approx(med * 0.01)
-        # the candidate used is the one nearest to the median (when that one is valid)
-        if r["valid_candidates"] == 51:
+        # the candidate used is the one nearest to the median (when every candidate is valid)
+        if r["valid_candidates"] == every_candidate:
             assert abs(r["selected_v"] - med) <= 0.5
+            checked += 1
+    assert checked >= len(records) // 2, (checked, len(records))
 
 
 def test_argument_errors(binary, tiny, tmp_path):
