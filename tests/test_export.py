@@ -211,7 +211,21 @@ def test_golden_matches_a_fresh_forward(tiny_export: Path) -> None:
     again = G.golden_tensors(model, G.golden_inputs(golden))
     assert set(again) == set(golden)
     for name, value in golden.items():
+        # Written from the in-memory model, recomputed from the reloaded file: the weights'
+        # round trip through safetensors is exact.
         assert again[name].dtype == value.dtype and torch.equal(again[name], value), name
+    # Independent of the golden writer: the model's plain forward (fast attention path
+    # allowed, no hooks) gives the same pose, and "poses" is the product of the pair poses.
+    inputs = G.golden_inputs(golden)
+    with torch.no_grad():
+        plain = model.eval()(inputs["images"], inputs["imu"], inputs.get("gnss"), inputs["imu_valid"],
+                             align_mode="hard", pair_dt=inputs.get("pair_dt"), gnss_cam=inputs.get("gnss_cam"))
+    torch.testing.assert_close(plain["pose"], golden["decoder.pose"], rtol=1e-5, atol=1e-6)
+    pair = golden["decoder.pose"][0].double().numpy()
+    absolute = [np.eye(4)]
+    for k in range(pair.shape[0]):
+        absolute.append(absolute[-1] @ euler_trans_to_pose(pair[k, :3], pair[k, 3:]))
+    np.testing.assert_allclose(golden["poses"][0].numpy(), np.stack(absolute), atol=1e-6)
 
     # names, shapes and dtypes of docs/EXPORT.md
     b, n, j = 1, 10, 61
