@@ -66,7 +66,7 @@ fn main() {
             poses += engine.push(&ev).map(|o| o.len()).unwrap_or(0);
         }
         let s = k as f64 * 0.1;
-        let fix = Event::Gnss { stamp_ns: t, lat: 49.0 + 7e-5 * s, lon: 8.4 + 1e-4 * s, alt: 110.0, status: GNSS_STATUS_FIX };
+        let fix = Event::Gnss { stamp_ns: t, lat: 49.0 + 7e-5 * s, lon: 8.4 + 1e-4 * s, alt: 110.0, status: GNSS_STATUS_FIX, covariance: None };
         poses += engine.push(&fix).map(|o| o.len()).unwrap_or(0);
         let img = Event::Image {
             stamp_ns: t,

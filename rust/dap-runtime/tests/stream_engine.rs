@@ -300,7 +300,7 @@ fn gnss_interpolated_absent_and_out_of_order() {
         let (a, b) = (p(k - 1), p(k));
         let stamp = BASE + k * 100_000_000 - 50_000_000;
         let [lat, lon, alt] = [0, 1, 2].map(|c| 0.5 * (a[c] + b[c]));
-        shifted.push(Event::Gnss { stamp_ns: stamp, lat, lon, alt, status: dap_runtime::input::GNSS_STATUS_FIX });
+        shifted.push(Event::Gnss { stamp_ns: stamp, lat, lon, alt, status: dap_runtime::input::GNSS_STATUS_FIX, covariance: None });
     }
     sort_events(&mut shifted);
     let (out, _) = run_engine(&model, &shifted, EngineOptions::default());
@@ -379,8 +379,8 @@ fn buffers_stay_bounded_on_a_long_stream() {
         } else {
             ev.push(Event::Imu { stamp_ns: BASE, accel: [0.0, 1.0, 9.81], gyro: [0.0; 3] });
         }
-        let dap_runtime::input::Event::Gnss { lat, lon, alt, status, .. } = s.gnss_event(0, 0) else { unreachable!() };
-        ev.push(Event::Gnss { stamp_ns: BASE + t, lat: lat + 1e-6 * k as f64, lon, alt, status });
+        let dap_runtime::input::Event::Gnss { lat, lon, alt, status, covariance, .. } = s.gnss_event(0, 0) else { unreachable!() };
+        ev.push(Event::Gnss { stamp_ns: BASE + t, lat: lat + 1e-6 * k as f64, lon, alt, status, covariance });
         let Event::Image { width, height, encoding, step, data, .. } = s.image_event(k % 2) else { unreachable!() };
         ev.push(Event::Image { stamp_ns: BASE + t, width, height, encoding, step, data });
         for x in &ev {

@@ -4,8 +4,14 @@
 //! ROOT/sequences/XX/times.txt         one time (s) per frame, strictly increasing
 //! ROOT/sequences/XX/image_2/%06d.png  one image per frame (read lazily, one at a time)
 //! ROOT/imus/XX.mat                    imu_data_interp, ((F-1)*10+1, 6) = ax ay az wx wy wz
-//! ROOT/gnss/XX.txt                    optional: `lat lon alt` per frame, `nan nan nan` = outage
+//! ROOT/gnss/XX.txt                    optional, one line per frame: `lat lon alt` (`nan nan nan`
+//!                                     = outage) or `lat lon alt status sigma_h sigma_v`
 //! ```
+//!
+//! A 6-column gnss file (`python -m dap.data.generate`, docs/CONVENTIONS.md "Generator")
+//! states each fix's status (1 fix, 0 outage, 2 no report at this frame) and its 1-sigma
+//! accuracy in metres (horizontal per axis, vertical; `nan` without a fix); every line has
+//! the same number of columns, as `dap.data.kitti.read_gnss_file` requires.
 //!
 //! Validation follows `dap.data.kitti` (same rules, errors naming the file and 1-based line
 //! or row). Ground-truth poses are not read (the runtime does not need them).
@@ -13,16 +19,36 @@
 //! Stamps (the convention of docs/STREAMS.md, identical to the MCAP converter minus its base
 //! epoch): frame k at round(t_k * 1e9) ns; IMU sample 10k + r at
 //! round((t_k + (r (t_(k+1) - t_k)) / 10) * 1e9) + delay ns. Events come in stamp order, ties
-//! IMU, GNSS, image. GNSS outages are events with status NO_FIX and NaN coordinates.
+//! IMU, GNSS, image. GNSS outages are events with status NO_FIX and NaN coordinates; a fix
+//! with a stated accuracy carries covariance diag(sigma_h^2, sigma_h^2, sigma_v^2)
+//! (DIAGONAL_KNOWN), one without (3-column file) none; a frame of status 2 yields no GNSS
+//! event (as `dap.data.to_mcap` writes no message for it).
 
 use std::path::{Path, PathBuf};
 
 use super::mat;
-use super::{Event, ImageEncoding, InputError, InputResult, StampNs, GNSS_STATUS_FIX, GNSS_STATUS_NO_FIX};
+use super::{Event, GnssCovariance, ImageEncoding, InputError, InputResult, StampNs, GNSS_STATUS_FIX, GNSS_STATUS_NO_FIX};
 
 pub const IMU_KEY: &str = "imu_data_interp";
 pub const IMU_PER_FRAME: usize = 10;
 const IMU_CHANNELS: [&str; 6] = ["ax", "ay", "az", "wx", "wy", "wz"];
+
+/// Status column of a 6-column gnss file: a fix.
+pub const GNSS_FILE_FIX: f64 = 1.0;
+/// Status column of a 6-column gnss file: an outage (the receiver reports no fix).
+pub const GNSS_FILE_OUTAGE: f64 = 0.0;
+/// Status column of a 6-column gnss file: no report at this frame (a receiver slower than the camera).
+pub const GNSS_FILE_NO_REPORT: f64 = 2.0;
+
+/// What a gnss file says about one frame besides `lat lon alt`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct GnssLine {
+    /// False for status 2 (no report at this frame: no GNSS event).
+    pub reported: bool,
+    /// Stated 1-sigma (horizontal per axis, vertical) in metres of a fix; None in a 3-column
+    /// file and without a fix.
+    pub sigma: Option<[f64; 2]>,
+}
 
 /// Options of a KITTI folder source.
 #[derive(Clone, Debug, Default)]
@@ -43,8 +69,10 @@ pub struct KittiSource {
     pub times: Vec<f64>,
     /// IMU rows (ax ay az wx wy wz), (frames-1)*10+1 of them.
     pub imu: Vec<[f64; 6]>,
-    /// GNSS `lat lon alt` per frame (NaN rows are outages), when gnss/XX.txt exists.
+    /// GNSS `lat lon alt` per frame (NaN rows: no fix), when gnss/XX.txt exists.
     pub gnss: Option<Vec<[f64; 3]>>,
+    /// Per frame, with `gnss`: whether a report is due and the stated accuracy.
+    pub gnss_lines: Option<Vec<GnssLine>>,
     pub image_paths: Vec<PathBuf>,
     pub imu_delay_ns: i64,
 }
@@ -99,6 +127,74 @@ fn read_table<const N: usize>(path: &Path, what: &str, allow_nan_rows: bool) -> 
         let finite = row.iter().all(|v| v.is_finite());
         let outage = allow_nan_rows && row.iter().all(|v| v.is_nan());
         if !(finite || outage) {
+            return Err(InputError::kitti(path, Some(i + 1), format!("non-finite value in {:?}", line.trim())));
+        }
+        out.push(row);
+    }
+    Ok(out)
+}
+
+/// gnss/XX.txt with 3 or 6 columns (module docs), validated like
+/// `dap.data.kitti.read_gnss_file`.
+fn read_gnss(path: &Path) -> InputResult<(Vec<[f64; 3]>, Vec<GnssLine>)> {
+    let text = read_text(path, "gnss")?;
+    let columns = text.lines().next().map_or(0, |l| l.split_whitespace().count());
+    if columns != 6 {
+        // 3 columns (the format before stated accuracies), or the 3-column reader's error
+        let fixes = read_table::<3>(path, "gnss", true)?;
+        let lines = vec![GnssLine { reported: true, sigma: None }; fixes.len()];
+        return Ok((fixes, lines));
+    }
+    let rows = read_table_with_nan::<6>(path, &text, "gnss")?;
+    let mut fixes = Vec::with_capacity(rows.len());
+    let mut lines = Vec::with_capacity(rows.len());
+    for (i, r) in rows.iter().enumerate() {
+        let err = |detail: String| InputError::kitti(path, Some(i + 1), detail);
+        let [lat, lon, alt, status, sh, sv] = *r;
+        if status == GNSS_FILE_FIX {
+            if ![lat, lon, alt].iter().all(|v| v.is_finite()) {
+                return Err(err("non-finite coordinate in a fix (status 1)".into()));
+            }
+            if !(sh.is_finite() && sv.is_finite() && sh >= 0.0 && sv >= 0.0) {
+                return Err(err(format!("stated accuracy [{sh}, {sv}] must be finite and >= 0")));
+            }
+            lines.push(GnssLine { reported: true, sigma: Some([sh, sv]) });
+        } else if status == GNSS_FILE_OUTAGE || status == GNSS_FILE_NO_REPORT {
+            if ![lat, lon, alt, sh, sv].iter().all(|v| v.is_nan()) {
+                return Err(err(format!("a line with status {status} (no fix) must read nan in every other column")));
+            }
+            lines.push(GnssLine { reported: status == GNSS_FILE_OUTAGE, sigma: None });
+        } else {
+            return Err(err(format!("status {status} is not 1 (fix), 0 (outage) or 2 (no report)")));
+        }
+        fixes.push([lat, lon, alt]);
+    }
+    Ok((fixes, lines))
+}
+
+/// `N` numbers per line of `text` (already read from `path`), NaN allowed anywhere (the caller
+/// checks where), infinities refused; trailing blank lines tolerated as in [`read_table`].
+fn read_table_with_nan<const N: usize>(path: &Path, text: &str, what: &str) -> InputResult<Vec<[f64; N]>> {
+    let mut lines: Vec<&str> = text.lines().collect();
+    while lines.last().is_some_and(|l| l.trim().is_empty()) {
+        lines.pop();
+    }
+    if lines.is_empty() {
+        return Err(InputError::kitti(path, None, format!("empty {what} file")));
+    }
+    let mut out = Vec::with_capacity(lines.len());
+    for (i, line) in lines.iter().enumerate() {
+        let fields: Vec<&str> = line.split_whitespace().collect();
+        if fields.len() != N {
+            return Err(InputError::kitti(path, Some(i + 1), format!("expected {N} numbers, found {}", fields.len())));
+        }
+        let mut row = [0.0; N];
+        for (v, f) in row.iter_mut().zip(&fields) {
+            *v = f
+                .parse::<f64>()
+                .map_err(|_| InputError::kitti(path, Some(i + 1), format!("not a number in {:?}", line.trim())))?;
+        }
+        if row.iter().any(|v| v.is_infinite()) {
             return Err(InputError::kitti(path, Some(i + 1), format!("non-finite value in {:?}", line.trim())));
         }
         out.push(row);
@@ -194,8 +290,9 @@ impl KittiSource {
         }
         let g_path = root.join("gnss").join(format!("{name}.txt"));
         let mut gnss = None;
+        let mut gnss_lines = None;
         if g_path.is_file() {
-            let fixes = read_table::<3>(&g_path, "gnss", true)?;
+            let (fixes, lines) = read_gnss(&g_path)?;
             if fixes.len() != times.len() {
                 return Err(InputError::kitti(
                     &g_path,
@@ -204,6 +301,7 @@ impl KittiSource {
                 ));
             }
             gnss = Some(fixes);
+            gnss_lines = Some(lines);
         }
         let mut images = image_paths(&seq_dir.join("image_2"), times.len())?;
         if let Some(n) = options.max_frames {
@@ -217,6 +315,9 @@ impl KittiSource {
             if let Some(g) = gnss.as_mut() {
                 g.truncate(n);
             }
+            if let Some(g) = gnss_lines.as_mut() {
+                g.truncate(n);
+            }
         }
         Ok(KittiSource {
             root: root.to_path_buf(),
@@ -224,6 +325,7 @@ impl KittiSource {
             times,
             imu,
             gnss,
+            gnss_lines,
             image_paths: images,
             imu_delay_ns: options.imu_delay_ns,
         })
@@ -317,10 +419,14 @@ impl Iterator for KittiEvents<'_> {
         let stamp_ns = frame_stamp.unwrap_or_default();
         if let (Some(g), false) = (&s.gnss, self.gnss_done) {
             self.gnss_done = true;
-            let [lat, lon, alt] = g[k];
-            let outage = !(lat.is_finite() && lon.is_finite() && alt.is_finite());
-            let status = if outage { GNSS_STATUS_NO_FIX } else { GNSS_STATUS_FIX };
-            return Some(Ok(Event::Gnss { stamp_ns, lat, lon, alt, status }));
+            let line = s.gnss_lines.as_ref().and_then(|l| l.get(k)).copied();
+            let reported = line.is_none_or(|l| l.reported);
+            if let (Some(&[lat, lon, alt]), true) = (g.get(k), reported) {
+                let outage = !(lat.is_finite() && lon.is_finite() && alt.is_finite());
+                let status = if outage { GNSS_STATUS_NO_FIX } else { GNSS_STATUS_FIX };
+                let covariance = line.and_then(|l| l.sigma).filter(|_| !outage).map(|[h, v]| GnssCovariance::diagonal(h, v));
+                return Some(Ok(Event::Gnss { stamp_ns, lat, lon, alt, status, covariance }));
+            }
         }
         self.next_frame += 1;
         self.gnss_done = false;

@@ -20,7 +20,7 @@ use mcap::sans_io::indexed_reader::{IndexedReadEvent, IndexedReader, IndexedRead
 
 use super::cdr::{self, CdrError};
 use super::mcap_linear::{chunk_records, peak_overlap, record_at, LinearReader, CHUNK_LIMIT};
-use super::{Event, ImageEncoding, InputError, InputResult};
+use super::{Event, GnssCovariance, ImageEncoding, InputError, InputResult};
 
 /// The longest record (compressed or decompressed chunk, message) accepted.
 pub const RECORD_LIMIT: usize = CHUNK_LIMIT;
@@ -434,6 +434,7 @@ impl McapSource {
                 lon: m.longitude,
                 alt: m.altitude,
                 status: m.status,
+                covariance: GnssCovariance::from_nav_sat_fix(m.position_covariance, m.position_covariance_type),
             }),
         };
         Some(event)

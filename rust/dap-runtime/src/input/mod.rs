@@ -40,6 +40,103 @@ pub const GNSS_STATUS_NO_FIX: i8 = -1;
 /// NavSatStatus.STATUS_FIX.
 pub const GNSS_STATUS_FIX: i8 = 0;
 
+/// NavSatFix.position_covariance_type: no stated accuracy.
+pub const COVARIANCE_TYPE_UNKNOWN: u8 = 0;
+/// NavSatFix.position_covariance_type: an approximated full covariance.
+pub const COVARIANCE_TYPE_APPROXIMATED: u8 = 1;
+/// NavSatFix.position_covariance_type: only the diagonal (east, north, up variances) is known.
+pub const COVARIANCE_TYPE_DIAGONAL_KNOWN: u8 = 2;
+/// NavSatFix.position_covariance_type: the full covariance is known.
+pub const COVARIANCE_TYPE_KNOWN: u8 = 3;
+/// The largest position variance accepted (m^2): a stated 1-sigma of 10 km. Larger values,
+/// like negative or non-finite ones, are hostile ([`GnssCovariance::check`]).
+pub const MAX_GNSS_VARIANCE_M2: f64 = 1e8;
+
+/// A fix's stated position covariance: ENU (east, north, up) in m^2, row-major, as
+/// NavSatFix.position_covariance, with its covariance type (APPROXIMATED, DIAGONAL_KNOWN or
+/// KNOWN; a fix of type UNKNOWN has none). Sources pass it on unvalidated (a hostile value
+/// must not end a stream); the stream engine checks it ([`GnssCovariance::check`]) and drops a
+/// fix whose covariance fails.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct GnssCovariance {
+    pub covariance: [f64; 9],
+    pub covariance_type: u8,
+}
+
+impl GnssCovariance {
+    /// diag(sigma_h^2, sigma_h^2, sigma_v^2), DIAGONAL_KNOWN: a 1-sigma of `sigma_h` (m) per
+    /// horizontal axis and `sigma_v` vertically.
+    pub fn diagonal(sigma_h: f64, sigma_v: f64) -> Self {
+        let (h, v) = (sigma_h * sigma_h, sigma_v * sigma_v);
+        Self { covariance: [h, 0.0, 0.0, 0.0, h, 0.0, 0.0, 0.0, v], covariance_type: COVARIANCE_TYPE_DIAGONAL_KNOWN }
+    }
+
+    /// From NavSatFix's fields: None for COVARIANCE_TYPE_UNKNOWN; for DIAGONAL_KNOWN the
+    /// off-diagonal entries are taken as 0 (only the diagonal is known); other types keep all
+    /// nine (an undefined type is kept too, for [`check`](Self::check) to refuse).
+    pub fn from_nav_sat_fix(covariance: [f64; 9], covariance_type: u8) -> Option<Self> {
+        match covariance_type {
+            COVARIANCE_TYPE_UNKNOWN => None,
+            COVARIANCE_TYPE_DIAGONAL_KNOWN => {
+                let mut c = [0.0; 9];
+                for i in [0, 4, 8] {
+                    c[i] = covariance[i];
+                }
+                Some(Self { covariance: c, covariance_type })
+            }
+            _ => Some(Self { covariance, covariance_type }),
+        }
+    }
+
+    /// East, north and up variances (m^2).
+    pub fn variances(&self) -> [f64; 3] {
+        [self.covariance[0], self.covariance[4], self.covariance[8]]
+    }
+
+    /// Stated 1-sigma per horizontal axis (m): sqrt of the mean of the east and north variances.
+    pub fn sigma_h(&self) -> f64 {
+        (0.5 * (self.covariance[0] + self.covariance[4])).sqrt()
+    }
+
+    /// Stated 1-sigma vertically (m).
+    pub fn sigma_v(&self) -> f64 {
+        self.covariance[8].sqrt()
+    }
+
+    /// Ok for a usable covariance: a defined type (1-3), every entry finite, variances in
+    /// [0, MAX_GNSS_VARIANCE_M2], symmetric and positive semi-definite (to a relative 1e-6).
+    /// The error says what is wrong.
+    pub fn check(&self) -> Result<(), String> {
+        let c = &self.covariance;
+        if !(COVARIANCE_TYPE_APPROXIMATED..=COVARIANCE_TYPE_KNOWN).contains(&self.covariance_type) {
+            return Err(format!("undefined position_covariance_type {}", self.covariance_type));
+        }
+        if let Some(v) = c.iter().find(|v| !v.is_finite()) {
+            return Err(format!("non-finite position covariance entry {v}"));
+        }
+        let d = self.variances();
+        if let Some(v) = d.iter().find(|&&v| !(0.0..=MAX_GNSS_VARIANCE_M2).contains(&v)) {
+            return Err(format!("position variance {v} m^2 outside [0, {MAX_GNSS_VARIANCE_M2:e}]"));
+        }
+        let scale = d.iter().fold(0.0f64, |a, &b| a.max(b));
+        let tol = 1e-6 * scale;
+        for (i, j) in [(0, 1), (0, 2), (1, 2)] {
+            let (a, b) = (c[3 * i + j], c[3 * j + i]);
+            if (a - b).abs() > tol {
+                return Err(format!("position covariance not symmetric ({a} vs {b} at ({i}, {j}))"));
+            }
+            if a * a > d[i] * d[j] + tol * scale {
+                return Err(format!("position covariance not positive semi-definite (entry ({i}, {j}) = {a})"));
+            }
+        }
+        let det = c[0] * (c[4] * c[8] - c[5] * c[7]) - c[1] * (c[3] * c[8] - c[5] * c[6]) + c[2] * (c[3] * c[7] - c[4] * c[6]);
+        if det < -tol * scale * scale {
+            return Err(format!("position covariance not positive semi-definite (determinant {det})"));
+        }
+        Ok(())
+    }
+}
+
 /// How the bytes of an [`Event::Image`] are encoded.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum ImageEncoding {
@@ -132,8 +229,10 @@ pub enum Event {
     /// frame x forward, y left, z up (docs/DESIGN.md section 2).
     Imu { stamp_ns: StampNs, accel: [f64; 3], gyro: [f64; 3] },
     /// One GNSS fix (degrees, degrees, metres). `status` < 0 (NO_FIX) or non-finite values
-    /// mark an outage; see [`Event::is_gnss_outage`].
-    Gnss { stamp_ns: StampNs, lat: f64, lon: f64, alt: f64, status: i8 },
+    /// mark an outage; see [`Event::is_gnss_outage`]. `covariance`: the stated position
+    /// covariance (None: not stated, NavSatFix type UNKNOWN or a 3-column gnss file), not
+    /// validated yet.
+    Gnss { stamp_ns: StampNs, lat: f64, lon: f64, alt: f64, status: i8, covariance: Option<GnssCovariance> },
 }
 
 /// The kind of an [`Event`] (and the order of kinds at equal stamps).

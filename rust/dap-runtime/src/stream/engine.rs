@@ -36,7 +36,7 @@ use super::types::{
 };
 use crate::error::Error;
 use crate::input::image::{self, ImageError};
-use crate::input::Event;
+use crate::input::{Event, GnssCovariance};
 use crate::model::{CandidateShifts, DapPose, Window};
 use crate::model::config::DtaContext;
 use crate::model::dta::{guard_valid, StreamContext};
@@ -80,6 +80,8 @@ struct PairState {
     robust_sel_g: Option<usize>,
     gnss: [f32; 4],
     gnss_valid: bool,
+    /// Stated covariance of the positions at frames k and k+1 (`GnssBuffer::accuracy_at`).
+    gnss_accuracy: [Option<GnssCovariance>; 2],
     /// The GNSS step in camera k's frame (prior translation "gnss_step"; else zeros).
     gnss_cam: [f32; 3],
     times: StageTimes,
@@ -110,8 +112,9 @@ pub struct Engine<'m> {
     prev_image: Option<Tensor>,
     pending: VecDeque<PendingFrame>,
     pairs: Ring<PairState>,
-    /// (frame index, position) of the frame whose GNSS position was resolved last.
-    last_position: Option<(usize, Option<[f64; 3]>)>,
+    /// (frame index, position, its stated covariance) of the frame whose GNSS position was
+    /// resolved last.
+    last_position: Option<(usize, Option<[f64; 3]>, Option<GnssCovariance>)>,
     history_v: RunningMedian,
     history_g: RunningMedian,
     /// dta.context "stream": dta_v's decayed score sums over every pair so far.
@@ -240,7 +243,9 @@ impl<'m> Engine<'m> {
         let t = stamp.saturating_sub(origin);
         match event {
             Event::Imu { accel, gyro, .. } => self.on_imu(t, [accel[0], accel[1], accel[2], gyro[0], gyro[1], gyro[2]]),
-            Event::Gnss { lat, lon, alt, .. } => self.on_gnss(t, *lat, *lon, *alt, event.is_gnss_outage()),
+            Event::Gnss { lat, lon, alt, covariance, .. } => {
+                self.on_gnss(t, *lat, *lon, *alt, event.is_gnss_outage(), *covariance)
+            }
             Event::Image { width, height, encoding, step, data, .. } => {
                 self.on_image(t, stamp, *encoding, *width, *height, *step, data)?
             }
@@ -328,9 +333,16 @@ impl<'m> Engine<'m> {
         }
     }
 
-    fn on_gnss(&mut self, t: i64, lat: f64, lon: f64, alt: f64, outage: bool) {
+    fn on_gnss(&mut self, t: i64, lat: f64, lon: f64, alt: f64, outage: bool, covariance: Option<GnssCovariance>) {
         self.stats.gnss_in += 1;
-        match self.gnss.push(t, lat, lon, alt, outage) {
+        // a fix's stated covariance must be usable; an outage's is ignored
+        let covariance = if outage { None } else { covariance };
+        if let Some(Err(why)) = covariance.map(|c| c.check()) {
+            self.stats.gnss_dropped += 1;
+            self.warn(WarningKind::GnssBadCovariance, t, format!("GNSS fix at {}: {why}: dropped", self.secs(t)));
+            return;
+        }
+        match self.gnss.push_with_accuracy(t, lat, lon, alt, outage, covariance) {
             GnssPush::Accepted => {}
             GnssPush::Duplicate => {
                 self.stats.gnss_dropped += 1;
@@ -555,15 +567,17 @@ impl<'m> Engine<'m> {
         };
 
         // GNSS input of the pair: positions at both frame stamps
-        let prev = match self.last_position {
-            Some((i, p)) if i == k => p,
+        let (prev, prev_accuracy) = match self.last_position {
+            Some((i, p, a)) if i == k => (p, a),
             _ => {
                 let t_prev = self.grid.stamp(k).or(if k == 0 { self.frame0_stamp } else { None });
-                t_prev.and_then(|t| self.position(t))
+                let p = t_prev.and_then(|t| self.position(t));
+                (p, t_prev.and_then(|t| p.and(self.gnss.accuracy_at(t))))
             }
         };
         let cur = self.position(frame.stamp);
-        self.last_position = Some((frame.index, cur));
+        let cur_accuracy = cur.and(self.gnss.accuracy_at(frame.stamp));
+        self.last_position = Some((frame.index, cur, cur_accuracy));
         let (gnss, gnss_valid) = pair_feature(prev, cur);
         if !gnss_valid {
             self.stats.gnss_outage_pairs += 1;
@@ -606,6 +620,7 @@ impl<'m> Engine<'m> {
             robust_sel_g: None,
             gnss,
             gnss_valid,
+            gnss_accuracy: [prev_accuracy, cur_accuracy],
             gnss_cam,
             times,
         });
@@ -733,6 +748,7 @@ impl<'m> Engine<'m> {
                 robust_v: None,
                 robust_g: None,
                 gnss_valid: false,
+                gnss_accuracy: [None, None],
                 valid_candidates: 0,
                 window_start,
                 times: StageTimes::default(),
@@ -765,6 +781,7 @@ impl<'m> Engine<'m> {
                 robust_v: p.robust_v,
                 robust_g: p.robust_g,
                 gnss_valid: p.gnss_valid,
+                gnss_accuracy: p.gnss_accuracy,
                 valid_candidates: p.valid.iter().filter(|&&v| v).count(),
                 window_start,
                 times,

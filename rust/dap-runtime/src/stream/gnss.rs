@@ -12,8 +12,14 @@
 //!   yet) is an outage.
 //! - Pair k: `(dx, dy, dz, |d|)` of position(k+1) - position(k) in f64, then f32; zeros and
 //!   `valid = false` when either position is an outage (what the trainer feeds the model).
+//! - Stated accuracy: each fix keeps the covariance its event stated (checked by the engine
+//!   before the fix is pushed); [`GnssBuffer::accuracy_at`] gives it at a camera stamp the
+//!   way [`GnssBuffer::at`] gives the position: the fix's own, or between two fixes their
+//!   covariances interpolated with the position's weights; None where either fix states
+//!   none or the position is an outage. The model does not read it (yet).
 
 use super::buffers::{Refused, Stamped, StampedBuffer, GRID_SNAP_NS};
+use crate::input::{GnssCovariance, COVARIANCE_TYPE_APPROXIMATED};
 
 /// The Earth radius of KITTI's devkit (m).
 pub const EARTH_RADIUS_M: f64 = 6378137.0;
@@ -51,11 +57,13 @@ impl Mercator {
     }
 }
 
-/// One fix: stamp (relative ns) and ENU metres, None for an outage.
+/// One fix: stamp (relative ns) and ENU metres, None for an outage; the stated position
+/// covariance (ENU, m^2) when the fix has one (never for an outage).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct GnssFix {
     pub stamp: i64,
     pub enu: Option<[f64; 3]>,
+    pub accuracy: Option<GnssCovariance>,
 }
 
 impl Stamped for GnssFix {
@@ -128,6 +136,20 @@ impl GnssBuffer {
 
     /// Add a fix; `outage` for NO_FIX status or non-finite coordinates.
     pub fn push(&mut self, stamp: i64, lat: f64, lon: f64, alt: f64, outage: bool) -> GnssPush {
+        self.push_with_accuracy(stamp, lat, lon, alt, outage, None)
+    }
+
+    /// [`push`](Self::push) with the fix's stated covariance (already checked; dropped for an
+    /// outage).
+    pub fn push_with_accuracy(
+        &mut self,
+        stamp: i64,
+        lat: f64,
+        lon: f64,
+        alt: f64,
+        outage: bool,
+        accuracy: Option<GnssCovariance>,
+    ) -> GnssPush {
         // checked before the fix can set the projection
         match self.fixes.check(stamp) {
             Err(Refused::Duplicate) => return GnssPush::Duplicate,
@@ -141,7 +163,8 @@ impl GnssBuffer {
         } else {
             None
         };
-        match self.fixes.push(GnssFix { stamp, enu }) {
+        let accuracy = accuracy.filter(|_| enu.is_some());
+        match self.fixes.push(GnssFix { stamp, enu, accuracy }) {
             Ok(()) => GnssPush::Accepted,
             Err(Refused::Duplicate) => GnssPush::Duplicate,
             Err(Refused::OutOfOrder) => GnssPush::OutOfOrder,
@@ -182,6 +205,33 @@ impl GnssBuffer {
             }
             _ => GnssAt::Outage,
         }
+    }
+}
+
+impl GnssBuffer {
+    /// Stated covariance of the position at camera stamp `t` (module docs): None when
+    /// [`at`](Self::at) gives an outage there or a fix involved states none.
+    pub fn accuracy_at(&self, t: i64) -> Option<GnssCovariance> {
+        let tf = t as f64;
+        let i = self.fixes.partition_point(|f| (f.stamp as f64) < tf - GRID_SNAP_NS);
+        if let Some(f) = self.fixes.get(i) {
+            if (f.stamp as f64) <= tf + GRID_SNAP_NS {
+                return f.accuracy;
+            }
+        }
+        let b = self.fixes.get(i)?;
+        let a = self.fixes.get(i.checked_sub(1)?)?;
+        if a.enu.is_none() || b.enu.is_none() || b.stamp - a.stamp > self.max_interval_ns {
+            return None;
+        }
+        let (ca, cb) = (a.accuracy?, b.accuracy?);
+        let w = (tf - a.stamp as f64) / (b.stamp - a.stamp) as f64;
+        let mut covariance = [0.0; 9];
+        for (c, (x, y)) in covariance.iter_mut().zip(ca.covariance.iter().zip(&cb.covariance)) {
+            *c = x + (y - x) * w;
+        }
+        let same = ca.covariance_type == cb.covariance_type;
+        Some(GnssCovariance { covariance, covariance_type: if same { ca.covariance_type } else { COVARIANCE_TYPE_APPROXIMATED } })
     }
 }
 
@@ -254,6 +304,31 @@ mod tests {
         assert_eq!(sparse.at(700_000_000), GnssAt::Outage);
         b.prune_before(350_000_000);
         assert_eq!(b.len(), 2);
+    }
+
+    #[test]
+    fn accuracy_follows_the_fixes() {
+        let mut b = GnssBuffer::new(1_000_000_000);
+        let c1 = GnssCovariance::diagonal(1.0, 2.0);
+        let c3 = GnssCovariance::diagonal(3.0, 4.0);
+        assert_eq!(b.push_with_accuracy(0, 49.0, 8.4, 100.0, false, Some(c1)), GnssPush::Accepted);
+        b.push_with_accuracy(100_000_000, 49.00001, 8.4, 100.0, false, Some(c3));
+        b.push_with_accuracy(200_000_000, f64::NAN, f64::NAN, f64::NAN, true, Some(c3));
+        b.push(300_000_000, 49.00003, 8.4, 100.0, false);
+        b.push_with_accuracy(400_000_000, 49.00004, 8.4, 100.0, false, Some(c1));
+        assert_eq!(b.accuracy_at(0), Some(c1));
+        assert_eq!(b.accuracy_at(100_000_300), Some(c3));
+        // between two stated fixes: the covariances interpolated like the position
+        let mid = b.accuracy_at(25_000_000).expect("interpolated");
+        assert_eq!(mid.variances(), [3.0, 3.0, 7.0]);
+        assert_eq!(mid.covariance_type, crate::input::COVARIANCE_TYPE_DIAGONAL_KNOWN);
+        // an outage states nothing, nor does a fix without a covariance, nor what it touches
+        assert_eq!(b.accuracy_at(200_000_000), None);
+        assert_eq!(b.accuracy_at(150_000_000), None);
+        assert_eq!(b.accuracy_at(300_000_000), None);
+        assert_eq!(b.accuracy_at(350_000_000), None);
+        assert_eq!(b.accuracy_at(450_000_000), None);
+        assert!((c3.sigma_h() - 3.0).abs() < 1e-12 && (c3.sigma_v() - 4.0).abs() < 1e-12);
     }
 
     #[test]

@@ -7,6 +7,7 @@ use nalgebra::Isometry3;
 
 use crate::error::Error;
 use crate::input::image::ImageError;
+use crate::input::GnssCovariance;
 use crate::model::IMU_PERIOD_NS;
 
 /// Which IMU candidate each DTA head's branch uses.
@@ -93,12 +94,13 @@ pub enum WarningKind {
     FrameUndecodable,
     GnssDuplicate,
     GnssOutOfOrder,
+    GnssBadCovariance,
     PendingOverflow,
     ShortStream,
 }
 
 impl WarningKind {
-    pub const ALL: [WarningKind; 14] = [
+    pub const ALL: [WarningKind; 15] = [
         WarningKind::ImuDuplicate,
         WarningKind::ImuOutOfOrder,
         WarningKind::ImuNonFinite,
@@ -111,6 +113,7 @@ impl WarningKind {
         WarningKind::FrameUndecodable,
         WarningKind::GnssDuplicate,
         WarningKind::GnssOutOfOrder,
+        WarningKind::GnssBadCovariance,
         WarningKind::PendingOverflow,
         WarningKind::ShortStream,
     ];
@@ -130,6 +133,7 @@ impl WarningKind {
             WarningKind::FrameUndecodable => "frame_undecodable",
             WarningKind::GnssDuplicate => "gnss_duplicate",
             WarningKind::GnssOutOfOrder => "gnss_out_of_order",
+            WarningKind::GnssBadCovariance => "gnss_bad_covariance",
             WarningKind::PendingOverflow => "pending_overflow",
             WarningKind::ShortStream => "short_stream",
         }
@@ -197,6 +201,10 @@ pub struct FrameOutput {
     pub robust_g: Option<f64>,
     /// False when the pair's GNSS input was zeros (outage at either end).
     pub gnss_valid: bool,
+    /// Stated covariance of the pair's GNSS positions at frame-1 and at this frame
+    /// (`GnssBuffer::accuracy_at`); None where no accuracy is stated or there is no position.
+    /// Carried for a model input that may use it; the model does not read it.
+    pub gnss_accuracy: [Option<GnssCovariance>; 2],
     /// Valid IMU candidates of the pair (of J).
     pub valid_candidates: usize,
     /// First pair of the emitting window.

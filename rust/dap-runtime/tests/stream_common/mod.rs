@@ -142,7 +142,7 @@ impl Synth {
     pub fn gnss_event(&self, k: usize, offset_ns: i64) -> Event {
         let [lat, lon, alt] = self.lla[k];
         let status = if lat.is_nan() { GNSS_STATUS_NO_FIX } else { GNSS_STATUS_FIX };
-        Event::Gnss { stamp_ns: BASE + self.times_ns[k] + offset_ns, lat, lon, alt, status }
+        Event::Gnss { stamp_ns: BASE + self.times_ns[k] + offset_ns, lat, lon, alt, status, covariance: None }
     }
 
     /// All events in stamp order (ties IMU, GNSS, image), IMU delayed by `delay` samples.
