@@ -6,8 +6,11 @@ Writes, per sequence XX (docs/DESIGN.md section 5):
     sequences/XX/times.txt          seconds, one per image (~10 Hz)
     poses/XX.txt                    3x4 row-major: camera of frame i -> camera 0 of frame 0
     imus/XX.mat                     key imu_data_interp, float64 ((F-1)*10+1, 6), 100 Hz
-    gnss/XX.txt                     `lat lon alt` per image, `nan nan nan` in an outage
-    summary.json                    seed, all options, per-sequence statistics, timings
+    gnss/XX.txt                     `lat lon alt status sigma_h sigma_v` per image
+                                    (docs/CONVENTIONS.md "Generator"; status 1 fix,
+                                    0 outage, 2 no report at this frame)
+    summary.json                    seed, all options (the GNSS profile and its effective
+                                    parameters under "gnss"), per-sequence statistics, timings
 
 Two sources of motion:
 - procedural (default): random vehicle drives (`dap.data.trajectory`) with a simulated
@@ -41,14 +44,24 @@ import numpy as np
 import scipy.io
 from tqdm import tqdm
 
-from dap.data.gnss_sim import GnssConfig, format_gnss, simulate_gnss
+from dap.data.gnss_sim import (
+    FIX_RATES_HZ,
+    PROFILES,
+    STATUS_FIX,
+    STATUS_NO_REPORT,
+    STATUS_OUTAGE,
+    GnssConfig,
+    format_gnss,
+    profile_config,
+    simulate_gnss_track,
+)
 from dap.data.imu_sim import ImuNoiseConfig, add_imu_noise, ideal_imu
 from dap.data.render import CameraIntrinsics, Renderer, WorldConfig, build_world
 from dap.data.trajectory import TrajectoryConfig, camera_poses_world, vehicle_trajectory
 from dap.geometry import poses_from_kitti_rows, poses_to_kitti_rows
 from dap.timing import IMU_PER_FRAME
 
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2  # 2: gnss/XX.txt states each fix's status and accuracy (6 columns)
 IMU_KEY = "imu_data_interp"
 DEFAULT_PROCEDURAL_SEQUENCES = ("00", "01", "02")
 
@@ -221,9 +234,9 @@ def generate_sequence(
     """Writes one sequence (motion files, GNSS, images) and returns its statistics."""
     start = time.perf_counter()
     write_motion(out, data)
-    lla, _ = simulate_gnss(data.poses[:, :3, 3], data.times, gnss, stream_rng(seq_seed, _STREAM_GNSS))
+    track = simulate_gnss_track(data.poses[:, :3, 3], data.times, gnss, stream_rng(seq_seed, _STREAM_GNSS))
     (out / "gnss").mkdir(parents=True, exist_ok=True)
-    (out / "gnss" / f"{data.name}.txt").write_text(format_gnss(lla))
+    (out / "gnss" / f"{data.name}.txt").write_text(format_gnss(track.lla, track.status, track.sigma))
 
     world = build_world(data.poses, seq_seed % (2**31), world_config)
     renderer = Renderer(world, intrinsics, supersample)
@@ -242,7 +255,11 @@ def generate_sequence(
             "source": data.source,
             "seed": seq_seed,
             "imu_model": data.imu_model,
-            "gnss_outage_frames": int(np.isnan(lla[:, 0]).sum()),
+            "gnss_outage_frames": int((track.status == STATUS_OUTAGE).sum()),
+            "gnss_fix_frames": int((track.status == STATUS_FIX).sum()),
+            "gnss_no_report_frames": int((track.status == STATUS_NO_REPORT).sum()),
+            # share of the frames inside an outage (whether a report was due there or not)
+            "gnss_outage_fraction": float(track.outage.mean()),
             "objects": len(world.boxes),
             "truncated_from": data.truncated_from,
         }
@@ -375,10 +392,15 @@ def format_summary(summary: dict) -> str:
         else:
             lines.append(f"IMU: {model.get('kind')}")
     gn = opts["gnss"]
+    rate = "one fix per frame" if gn.get("rate_hz") is None else f"{gn['rate_hz']:g} Hz"
     lines.append(
-        f"GNSS noise: {gn['sigma_h']:g} m horizontal, {gn['sigma_v']:g} m vertical; bias {gn['bias_std_h']:g}/{gn['bias_std_v']:g} m, "
-        f"tau {gn['bias_tau']:g} s; outage prob {gn['outage_prob']:g}/frame"
+        f"GNSS ({gn.get('profile', 'open-sky')}, {rate}): {gn['sigma_h']:g} m horizontal, {gn['sigma_v']:g} m vertical; "
+        f"bias {gn['bias_std_h']:g}/{gn['bias_std_v']:g} m, tau {gn['bias_tau']:g} s; outage prob {gn['outage_prob']:g}/frame, "
+        f"alternating outages {gn.get('outage_fraction', 0.0):g} of the time, {gn['outage_len_s'][0]:g}-{gn['outage_len_s'][1]:g} s"
     )
+    if summary["sequences"]:
+        lines.append("GNSS outage fraction: " + ", ".join(
+            f"{name} {st['gnss_outage_fraction']:.3f}" for name, st in summary["sequences"].items()))
     for name, reason in summary.get("skipped", {}).items():
         lines.append(f"skipped {name}: {reason}")
     return "\n".join(lines)
@@ -388,7 +410,7 @@ def format_summary(summary: dict) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    gd, idef = GnssConfig(), ImuNoiseConfig()
+    idef = ImuNoiseConfig()
     p = argparse.ArgumentParser(prog="python -m dap.data.generate", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--out", required=True, help="output folder (KITTI layout)")
@@ -403,16 +425,31 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-frames", type=int, default=None, help="truncate --from-kitti sequences to this many frames")
     p.add_argument("--supersample", type=int, default=2, help="render at this factor and reduce with INTER_AREA (antialiasing)")
     p.add_argument("--no-image-noise", action="store_true", help="no sensor noise on the images")
-    g = p.add_argument_group("GNSS")
-    g.add_argument("--gnss-sigma-h", type=float, default=gd.sigma_h, help="white noise per horizontal axis (m)")
-    g.add_argument("--gnss-sigma-v", type=float, default=gd.sigma_v, help="white noise vertical (m)")
-    g.add_argument("--gnss-bias-h", type=float, default=gd.bias_std_h, help="Gauss-Markov bias std horizontal (m)")
-    g.add_argument("--gnss-bias-v", type=float, default=gd.bias_std_v, help="Gauss-Markov bias std vertical (m)")
-    g.add_argument("--gnss-bias-tau", type=float, default=gd.bias_tau, help="bias time constant (s)")
-    g.add_argument("--gnss-outage-prob", type=float, default=gd.outage_prob, help="per-frame probability that an outage starts")
-    g.add_argument("--gnss-outage-len", type=float, nargs=2, default=list(gd.outage_len_s), metavar=("MIN", "MAX"),
-                   help="outage duration range (s)")
-    g.add_argument("--gnss-heading", type=float, default=gd.heading_deg, help="compass heading (deg) of camera 0's forward axis")
+    g = p.add_argument_group("GNSS", "a profile sets every value below; each flag given overrides the profile's value "
+                             "(docs/CONVENTIONS.md, 'Generator')")
+    g.add_argument("--gnss-profile", choices=sorted(PROFILES), default="open-sky",
+                   help="open-sky: 0.3/0.6 m white, 0.5/1.0 m bias (tau 60 s), no outages; urban: 1/2 m white, "
+                        "1.5/3 m bias (tau 30 s), 10-40 s outages 25 %% of the time")
+    g.add_argument("--gnss-rate", type=float, choices=FIX_RATES_HZ, default=argparse.SUPPRESS,
+                   help="fix rate (Hz); frames between fixes carry none (status 2); default: one fix per camera frame")
+
+    def per_profile(field: str) -> str:
+        values = {name: getattr(profile_config(name), field) for name in PROFILES}
+        return "; ".join(f"{name} {' '.join(f'{x:g}' for x in v) if isinstance(v, tuple) else f'{v:g}'}" for name, v in values.items())
+
+    for flag, field, text in (
+        ("--gnss-sigma-h", "sigma_h", "white noise per horizontal axis (m)"),
+        ("--gnss-sigma-v", "sigma_v", "white noise vertical (m)"),
+        ("--gnss-bias-h", "bias_std_h", "Gauss-Markov bias std per horizontal axis (m)"),
+        ("--gnss-bias-v", "bias_std_v", "Gauss-Markov bias std vertical (m)"),
+        ("--gnss-bias-tau", "bias_tau", "bias time constant (s)"),
+        ("--gnss-outage-prob", "outage_prob", "per-frame probability that an outage starts"),
+        ("--gnss-outage-fraction", "outage_fraction", "share of the time in alternating outages (0: none)"),
+        ("--gnss-heading", "heading_deg", "compass heading (deg) of camera 0's forward axis"),
+    ):
+        g.add_argument(flag, type=float, default=argparse.SUPPRESS, help=f"{text}; {per_profile(field)}")
+    g.add_argument("--gnss-outage-len", type=float, nargs=2, default=argparse.SUPPRESS, metavar=("MIN", "MAX"),
+                   help=f"outage duration range (s); {per_profile('outage_len_s')}")
     i = p.add_argument_group("IMU (procedural)")
     i.add_argument("--imu-accel-noise", type=float, default=idef.accel_noise_density, help="accelerometer noise density (m/s^2/sqrt(Hz))")
     i.add_argument("--imu-gyro-noise", type=float, default=idef.gyro_noise_density, help="gyroscope noise density (rad/s/sqrt(Hz))")
@@ -426,11 +463,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    gnss = GnssConfig(
-        sigma_h=args.gnss_sigma_h, sigma_v=args.gnss_sigma_v, bias_std_h=args.gnss_bias_h, bias_std_v=args.gnss_bias_v,
-        bias_tau=args.gnss_bias_tau, outage_prob=args.gnss_outage_prob, outage_len_s=tuple(args.gnss_outage_len),
-        heading_deg=args.gnss_heading,
-    )
+    flag = lambda name: getattr(args, name, None)  # noqa: E731 - absent when not given (SUPPRESS)
+    try:
+        gnss = profile_config(
+            args.gnss_profile, sigma_h=flag("gnss_sigma_h"), sigma_v=flag("gnss_sigma_v"), bias_std_h=flag("gnss_bias_h"),
+            bias_std_v=flag("gnss_bias_v"), bias_tau=flag("gnss_bias_tau"), outage_prob=flag("gnss_outage_prob"),
+            outage_fraction=flag("gnss_outage_fraction"), outage_len_s=flag("gnss_outage_len"),
+            heading_deg=flag("gnss_heading"), rate_hz=flag("gnss_rate"),
+        )
+    except ValueError as exc:
+        build_parser().error(str(exc))
     imu = ImuNoiseConfig(
         accel_noise_density=args.imu_accel_noise, gyro_noise_density=args.imu_gyro_noise, accel_bias_std=args.imu_accel_bias,
         gyro_bias_std=args.imu_gyro_bias, accel_bias_walk=args.imu_accel_walk, gyro_bias_walk=args.imu_gyro_walk,

@@ -7,8 +7,11 @@ Layout under a data root::
     ROOT/poses/XX.txt                    one row-major 3x4 pose per image (12 numbers)
     ROOT/imus/XX.mat                     MATLAB v5, key `imu_data_interp`,
                                          ((frames-1)*10+1, 6) = ax ay az wx wy wz, 100 Hz
-    ROOT/gnss/XX.txt                     optional: `lat lon alt` per image, `nan nan nan`
-                                         marks an outage
+    ROOT/gnss/XX.txt                     optional, one line per image: `lat lon alt`
+                                         (`nan nan nan` marks an outage), or
+                                         `lat lon alt status sigma_h sigma_v` (status 1 fix,
+                                         0 outage, 2 no report; stated 1-sigma in metres,
+                                         `nan` without a fix); see read_gnss_file
     ROOT/sequences/XX/calib_imu.txt      optional: `R_cam_imu: 9 numbers` (IMU -> rectified
                                          camera 0, row-major) and `T_cam_imu: 12 numbers`
                                          (3x4); absent: dap.geometry.R_CAM_IMU applies
@@ -35,6 +38,8 @@ IMU_KEY = "imu_data_interp"
 IMU_CHANNELS = ("ax", "ay", "az", "wx", "wy", "wz")
 CAM_IMU_CALIB_FILE = "calib_imu.txt"  # written by dap.data.import_kitti (docs/CONVENTIONS.md)
 ROTATION_TOLERANCE = 1e-3  # max |R R^T - I| of a calibrated rotation
+# Status column of a 6-column gnss/XX.txt (the generator's dap.data.gnss_sim.STATUS_*).
+GNSS_OUTAGE, GNSS_FIX, GNSS_NO_REPORT = 0, 1, 2
 
 
 class KittiFormatError(ValueError):
@@ -54,6 +59,25 @@ class KittiSequence:
     image_paths: list[Path] = field(default_factory=list)  # empty when images are absent
     # (3, 3) p_cam = R p_imu from sequences/XX/calib_imu.txt; None: dap.geometry.R_CAM_IMU applies
     cam_imu_rotation: np.ndarray | None = None
+    # Per frame, when gnss_lla is given (derived from it when not passed): (F,) int8 status
+    # GNSS_FIX / GNSS_OUTAGE / GNSS_NO_REPORT, (F,) bool valid (= status GNSS_FIX) and (F, 2)
+    # stated 1-sigma accuracy (horizontal per axis, vertical; m), NaN where unknown: no fix, or
+    # a 3-column file, which states none.
+    gnss_status: np.ndarray | None = None
+    gnss_valid: np.ndarray | None = None
+    gnss_sigma: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.gnss_lla is None:
+            return
+        frames = self.gnss_lla.shape[0]
+        if self.gnss_status is None:
+            finite = np.isfinite(self.gnss_lla).all(axis=1)
+            self.gnss_status = np.where(finite, GNSS_FIX, GNSS_OUTAGE).astype(np.int8)
+        if self.gnss_valid is None:
+            self.gnss_valid = self.gnss_status == GNSS_FIX
+        if self.gnss_sigma is None:
+            self.gnss_sigma = np.full((frames, 2), math.nan)
 
     @property
     def num_frames(self) -> int:
@@ -163,7 +187,73 @@ def read_poses(path: Path) -> np.ndarray:
 
 
 def read_gnss(path: Path) -> np.ndarray:
-    return _read_table(path, 3, "gnss", allow_nan_rows=True)
+    """(F, 3) lat lon alt of a 3- or 6-column gnss file, NaN rows where there is no fix."""
+    return read_gnss_file(path)[0]
+
+
+def read_gnss_file(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """gnss/XX.txt -> (lla (F, 3), status (F,) int8, sigma (F, 2)).
+
+    Every line has the same number of fields, 3 or 6:
+    - `lat lon alt`: a fix (all finite; status GNSS_FIX, sigma NaN: not stated) or
+      `nan nan nan` (an outage: GNSS_OUTAGE);
+    - `lat lon alt status sigma_h sigma_v`: status 1 (GNSS_FIX) with finite coordinates and
+      a stated 1-sigma accuracy >= 0 (m, horizontal per axis and vertical); status 0
+      (GNSS_OUTAGE, the receiver reports no fix) or 2 (GNSS_NO_REPORT, no report at this
+      frame: a receiver slower than the camera) with the five numbers `nan`.
+    Anything else is a KittiFormatError naming the 1-based line.
+    """
+    _require_file(path, "gnss")
+    try:
+        lines = path.read_bytes().decode("utf-8").splitlines()
+    except UnicodeDecodeError as exc:
+        raise KittiFormatError(f"{path}: gnss file is not text (byte {exc.start} is not UTF-8)") from None
+    except OSError as exc:
+        raise KittiFormatError(f"{path}: cannot read gnss file ({exc.strerror or exc})") from None
+    while lines and not lines[-1].strip():
+        lines.pop()
+    if not lines:
+        raise KittiFormatError(f"{path}: empty gnss file")
+    columns = len(lines[0].split())
+    if columns not in (3, 6):
+        raise KittiFormatError(f"{path}:1: expected 3 or 6 numbers, found {columns}")
+    if columns == 3:
+        lla = _read_table(path, 3, "gnss", allow_nan_rows=True)
+        status = np.where(np.isfinite(lla).all(axis=1), GNSS_FIX, GNSS_OUTAGE).astype(np.int8)
+        return lla, status, np.full((len(lla), 2), math.nan)
+    table = _read_table_nan(path, lines, 6)
+    lla, code, sigma = table[:, :3], table[:, 3], table[:, 4:]
+    for i in range(len(table)):
+        where = f"{path}:{i + 1}"
+        if code[i] == GNSS_FIX:
+            if not np.isfinite(lla[i]).all():
+                raise KittiFormatError(f"{where}: non-finite coordinate in a fix (status {GNSS_FIX})")
+            if not (np.isfinite(sigma[i]).all() and (sigma[i] >= 0).all()):
+                raise KittiFormatError(f"{where}: stated accuracy {sigma[i].tolist()} must be finite and >= 0")
+        elif code[i] in (GNSS_OUTAGE, GNSS_NO_REPORT):
+            if not np.isnan(table[i, [0, 1, 2, 4, 5]]).all():
+                raise KittiFormatError(f"{where}: a line with status {int(code[i])} (no fix) must read nan in every other column")
+        else:
+            raise KittiFormatError(
+                f"{where}: status {code[i]:g} is not {GNSS_FIX} (fix), {GNSS_OUTAGE} (outage) or {GNSS_NO_REPORT} (no report)"
+            )
+    return np.ascontiguousarray(lla), code.astype(np.int8), np.ascontiguousarray(sigma)
+
+
+def _read_table_nan(path: Path, lines: list[str], columns: int) -> np.ndarray:
+    """Like _read_table for `lines` already read, NaN allowed anywhere (checked by the caller)."""
+    out = np.empty((len(lines), columns), dtype=np.float64)
+    for i, line in enumerate(lines):
+        fields = line.split()
+        if len(fields) != columns:
+            raise KittiFormatError(f"{path}:{i + 1}: expected {columns} numbers, found {len(fields)}")
+        try:
+            out[i] = [float(x) for x in fields]
+        except ValueError:
+            raise KittiFormatError(f"{path}:{i + 1}: not a number in {line.strip()[:80]!r}") from None
+        if np.isinf(out[i]).any():
+            raise KittiFormatError(f"{path}:{i + 1}: non-finite value in {line.strip()[:80]!r}")
+    return out
 
 
 def read_imu(path: Path) -> np.ndarray:
@@ -335,14 +425,14 @@ def load_sequence(
             )
 
     g_path = gnss_path(root, name)
-    gnss = None
+    gnss = status = sigma = None
     if g_path.is_file():
-        gnss = read_gnss(g_path)
+        gnss, status, sigma = read_gnss_file(g_path)
         _check_frames(g_path, "GNSS fixes", gnss.shape[0], frames, t_path)
 
     images = _image_paths(root, name, frames, require_images)
     cam_imu = load_cam_imu_calibration(sequence_dir(root, name))
-    return KittiSequence(name, root, times, poses, imu, gnss, images, cam_imu)
+    return KittiSequence(name, root, times, poses, imu, gnss, images, cam_imu, gnss_status=status, gnss_sigma=sigma)
 
 
 def load_sequences(root: Path | str, names: list[str] | None = None, **kwargs) -> list[KittiSequence]:
