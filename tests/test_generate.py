@@ -15,7 +15,9 @@ import scipy.io
 from conftest import SHARED_KITTI
 from dap import geometry
 from dap.data import generate
-from dap.data.gnss_sim import GnssConfig, simulate_gnss, world_to_enu_rotation
+from dap.data import gnss_sim
+from dap.data import kitti as kitti_loader
+from dap.data.gnss_sim import GnssConfig, profile_config, simulate_gnss, simulate_gnss_track, world_to_enu_rotation
 from dap.data.imu_sim import GRAVITY, NOISE_FREE, ImuNoiseConfig, add_imu_noise, ideal_imu, strapdown
 from dap.data.trajectory import (
     TrajectoryConfig,
@@ -182,6 +184,96 @@ def test_gnss_outages_are_contiguous_nan_spans():
     assert "nan nan nan" in generate.format_gnss(lla)
 
 
+def _spans(mask: np.ndarray) -> list[tuple[int, int]]:
+    """[(first, last + 1)] frame index ranges of the True runs of `mask`."""
+    edges = np.diff(np.r_[0, mask.astype(int), 0])
+    return list(zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)))
+
+
+def _urban_track(hours: float = 3.0, dt: float = 0.1, seed: int = 11, **overrides):
+    """A standing receiver (true position 0) under the urban profile, `hours` long."""
+    times = np.arange(int(hours * 3600 / dt)) * dt
+    cfg = profile_config("urban", **overrides)
+    return times, cfg, simulate_gnss_track(np.zeros((len(times), 3)), times, cfg, np.random.default_rng(seed))
+
+
+def test_urban_outages_cover_a_quarter_of_the_time_in_10_to_40_s_spans():
+    times, cfg, track = _urban_track()
+    assert cfg.outage_fraction == 0.25 and cfg.outage_len_s == (10.0, 40.0) and cfg.outage_prob == 0.0
+    assert abs(track.outage.mean() - 0.25) < 0.05, track.outage.mean()
+    spans = _spans(track.outage)
+    interior = [(a, b) for a, b in spans if b < len(times)]  # the last one may be cut by the end
+    assert len(interior) > 50
+    lengths = np.array([times[b - 1] - times[a] + 0.1 for a, b in interior])
+    assert lengths.min() >= 10.0 - 0.1 - 1e-9 and lengths.max() <= 40.0 + 0.1 + 1e-9, (lengths.min(), lengths.max())
+    assert lengths.mean() == pytest.approx(25.0, abs=2.5)
+    # between outages the receiver has a fix for at least 0.5 x 75 s: they never merge
+    gaps = np.array([times[a2] - times[b1 - 1] for (_, b1), (a2, _) in zip(spans, spans[1:])])
+    assert gaps.min() > 37.0
+    assert not track.outage[0]
+    # status and NaN rows follow the outages; every fix states the profile's accuracy
+    assert np.array_equal(track.status == gnss_sim.STATUS_OUTAGE, track.outage)
+    assert np.array_equal(np.isnan(track.lla).all(1), track.outage) and np.isfinite(track.lla[~track.outage]).all()
+    np.testing.assert_allclose(track.sigma[~track.outage], np.tile([np.hypot(1.0, 1.5), np.hypot(2.0, 3.0)], (int((~track.outage).sum()), 1)))
+    assert np.isnan(track.sigma[track.outage]).all()
+
+
+def test_urban_noise_and_bias_statistics():
+    times, cfg, track = _urban_track()
+    valid = ~track.outage
+    err = np.full((len(times), 3), np.nan)
+    err[valid] = geometry.gnss_to_enu(np.vstack([[cfg.lat0, cfg.lon0, cfg.alt0], track.lla[valid]]))[1:]
+    # white part: consecutive fixes 0.1 s apart differ by ~sqrt(2) sigma (the bias barely moves in 0.1 s)
+    step = np.diff(err, axis=0)
+    step = step[np.isfinite(step).all(1)]
+    np.testing.assert_allclose(step.std(0) / np.sqrt(2), [1.0, 1.0, 2.0], rtol=0.03)
+    # total error std = the stated accuracy sqrt(sigma^2 + bias^2)
+    sh, sv = cfg.stated_sigma
+    np.testing.assert_allclose(np.nanstd(err, 0), [sh, sh, sv], rtol=0.1)
+    # the bias: covariance at a lag of tau is bias_std^2 / e (white noise is uncorrelated)
+    lag = int(round(cfg.bias_tau / 0.1))
+    both = np.isfinite(err[:-lag]).all(1) & np.isfinite(err[lag:]).all(1)
+    a, b = err[:-lag][both], err[lag:][both]
+    cov = ((a - a.mean(0)) * (b - b.mean(0))).mean(0)
+    np.testing.assert_allclose(cov, np.array([1.5, 1.5, 3.0]) ** 2 / np.e, rtol=0.3)
+    # and half a tau later it has decayed by exp(-1/2) more: tau is what the profile says
+    lag2 = int(round(1.5 * cfg.bias_tau / 0.1))
+    both2 = np.isfinite(err[:-lag2]).all(1) & np.isfinite(err[lag2:]).all(1)
+    a2, b2 = err[:-lag2][both2], err[lag2:][both2]
+    cov2 = ((a2 - a2.mean(0)) * (b2 - b2.mean(0))).mean(0)
+    assert 0.3 < cov2[:2].sum() / cov[:2].sum() < 0.9
+
+
+def test_profile_values_and_overrides():
+    assert profile_config("open-sky") == GnssConfig()
+    assert profile_config("open-sky").stated_sigma == pytest.approx((np.hypot(0.3, 0.5), np.hypot(0.6, 1.0)))
+    urban = profile_config("urban", sigma_h=0.7, outage_fraction=0.1, outage_len_s=[2, 3], rate_hz=None)
+    assert (urban.sigma_h, urban.sigma_v, urban.bias_std_h, urban.bias_tau) == (0.7, 2.0, 1.5, 30.0)
+    assert (urban.outage_fraction, urban.outage_len_s, urban.profile) == (0.1, (2.0, 3.0), "urban")
+    with pytest.raises(ValueError, match="profile"):
+        profile_config("rural")
+    with pytest.raises(ValueError, match="fraction"):
+        profile_config("urban", outage_fraction=1.0)
+
+
+@pytest.mark.parametrize("rate, every", [(10.0, 1), (5.0, 2), (1.0, 10)])
+def test_gnss_rate_reports_at_the_fix_epochs(rate, every):
+    pos, times = _positions(200)
+    cfg = GnssConfig(rate_hz=rate)
+    track = simulate_gnss_track(pos, times, cfg, np.random.default_rng(4))
+    reported = track.status != gnss_sim.STATUS_NO_REPORT
+    assert np.array_equal(np.flatnonzero(reported), np.arange(0, 200, every))
+    assert np.array_equal(np.isfinite(track.lla).all(1), reported)
+    # the errors are the per-frame model's, sampled: the rate does not change the fixes it keeps
+    full = simulate_gnss_track(pos, times, GnssConfig(), np.random.default_rng(4))
+    np.testing.assert_array_equal(track.lla[reported], full.lla[reported])
+    # on KITTI's ~10.36 Hz camera a 10 Hz receiver skips a frame now and then
+    kitti_times = np.arange(300) * 0.0965
+    k10 = gnss_sim.reporting_frames(kitti_times, 10.0)
+    assert 0.94 < k10.mean() < 0.99 and k10[0]
+    assert gnss_sim.reporting_frames(kitti_times, None).all()
+
+
 # --------------------------------------------------------------------------- data set
 
 
@@ -217,11 +309,94 @@ def test_layout_written_correctly(tmp_path):
     assert set(summary["timing"]) >= {"total_s", "frames_per_s", "sequences"}
 
 
+def _gnss_columns(path: Path) -> np.ndarray:
+    return np.array([[float(x) for x in line.split()] for line in path.read_text().splitlines()])
+
+
+def test_urban_profile_cli_writes_status_accuracy_and_metadata(tmp_path):
+    out = tmp_path / "urban"
+    generate.main(["--out", str(out), "--frames", "1500", "--sequences", "00", "--height", "16", "--width", "32",
+                   "--supersample", "1", "--gnss-profile", "urban", "--gnss-sigma-h", "0.8", "--gnss-rate", "5", "--quiet"])
+    summary = json.loads((out / "summary.json").read_text())
+    gn = summary["options"]["gnss"]
+    assert gn["profile"] == "urban" and gn["rate_hz"] == 5.0
+    assert (gn["sigma_h"], gn["sigma_v"], gn["bias_std_h"], gn["bias_std_v"], gn["bias_tau"]) == (0.8, 2.0, 1.5, 3.0, 30.0)
+    assert (gn["outage_fraction"], gn["outage_len_s"], gn["outage_prob"]) == (0.25, [10.0, 40.0], 0.0)
+    assert gn["stated_sigma_h"] == pytest.approx(np.hypot(0.8, 1.5)) and gn["stated_sigma_v"] == pytest.approx(np.hypot(2.0, 3.0))
+    rows = _gnss_columns(out / "gnss" / "00.txt")
+    assert rows.shape == (1500, 6)
+    status = rows[:, 3]
+    assert set(np.unique(status)) <= {0.0, 1.0, 2.0}
+    assert (status[1::2] == 2).all(), "5 Hz on a 10 Hz camera: every other frame has no report"
+    fix = status == 1
+    np.testing.assert_allclose(rows[fix, 4:], np.tile([round(np.hypot(0.8, 1.5), 4), round(np.hypot(2, 3), 4)], (fix.sum(), 1)))
+    assert np.isnan(rows[~fix][:, [0, 1, 2, 4, 5]]).all()
+    stats = summary["sequences"]["00"]
+    assert stats["gnss_outage_frames"] == int((status == 0).sum()) > 0
+    assert stats["gnss_no_report_frames"] == 750 and stats["gnss_fix_frames"] == int(fix.sum())
+    assert 0.05 < stats["gnss_outage_fraction"] < 0.6
+    # the loader exposes it
+    seq = kitti_loader.load_sequence(out, "00")
+    np.testing.assert_array_equal(seq.gnss_status, status.astype(np.int8))
+    np.testing.assert_array_equal(seq.gnss_valid, fix)
+    np.testing.assert_array_equal(seq.gnss_sigma[fix], rows[fix, 4:])
+
+
+def test_default_profile_keeps_the_fixes_of_before(tmp_path):
+    """open-sky + one fix per frame is the generator before profiles: the same lat lon alt."""
+    generate.generate_dataset(tmp_path, ["00"], seed=3, frames=40, gnss=GnssConfig(outage_prob=0.05), **SMALL)
+    rows = _gnss_columns(tmp_path / "gnss" / "00.txt")
+    data = generate.procedural_sequence("00", generate.sequence_seed(3, "00"), 40, generate.ImuNoiseConfig())
+    lla, _ = simulate_gnss(data.poses[:, :3, 3], data.times, GnssConfig(outage_prob=0.05),
+                           generate.stream_rng(generate.sequence_seed(3, "00"), generate._STREAM_GNSS))
+    old_text = generate.format_gnss(lla)  # the 3-column text the generator wrote before
+    assert [" ".join(line.split()[:3]) for line in (tmp_path / "gnss" / "00.txt").read_text().splitlines()] == old_text.splitlines()
+    assert set(rows[:, 3]) == {0.0, 1.0}
+
+
 def test_layout_loads_with_the_project_loader(tmp_path):
     kitti = pytest.importorskip("dap.data.kitti")
     generate.generate_dataset(tmp_path, ["03"], seed=4, frames=15, **SMALL)
     seq = kitti.load_sequence(tmp_path, "03")
     assert seq.num_frames == 15 and seq.imu.shape == (141, 6) and seq.gnss_lla.shape == (15, 3)
+
+
+def test_loader_reads_old_3_column_and_new_6_column_gnss_files(tmp_path):
+    generate.generate_dataset(tmp_path, ["00"], seed=1, frames=12, **SMALL)
+    path = tmp_path / "gnss" / "00.txt"
+    new_lines = path.read_text().splitlines()
+    # the format before stated accuracies: `lat lon alt`, `nan nan nan` for an outage
+    old_lines = [" ".join(line.split()[:3]) for line in new_lines]
+    old_lines[4] = "nan nan nan"
+    path.write_text("\n".join(old_lines) + "\n")
+    seq = kitti_loader.load_sequence(tmp_path, "00")
+    assert seq.gnss_lla.shape == (12, 3) and np.isnan(seq.gnss_lla[4]).all()
+    np.testing.assert_array_equal(seq.gnss_valid, np.arange(12) != 4)
+    np.testing.assert_array_equal(seq.gnss_status, np.where(np.arange(12) != 4, 1, 0))
+    assert seq.gnss_sigma.shape == (12, 2) and np.isnan(seq.gnss_sigma).all(), "3 columns state no accuracy"
+    # a hand-built sequence gets the same defaults
+    built = kitti_loader.KittiSequence("00", tmp_path, seq.times, seq.poses, None, seq.gnss_lla.copy())
+    np.testing.assert_array_equal(built.gnss_valid, seq.gnss_valid)
+    # the new form, and what is refused in it (each with its line)
+    bad = {
+        "mixed": (3, "nan nan nan"),
+        "status": (2, "49.0 8.4 110.0 3 0.5 1.0"),
+        "negative sigma": (2, "49.0 8.4 110.0 1 -0.5 1.0"),
+        "nan sigma": (2, "49.0 8.4 110.0 1 nan 1.0"),
+        "nan in a fix": (2, "49.0 nan 110.0 1 0.5 1.0"),
+        "numbers in an outage": (2, "49.0 8.4 110.0 0 nan nan"),
+        "inf": (2, "inf 8.4 110.0 1 0.5 1.0"),
+        "columns": (2, "49.0 8.4 110.0 1 0.5"),
+    }
+    for what, (line, text) in bad.items():
+        lines = list(new_lines)
+        lines[line - 1] = text
+        path.write_text("\n".join(lines) + "\n")
+        with pytest.raises(kitti_loader.KittiFormatError, match=rf"gnss/00\.txt:{line}: "):
+            kitti_loader.load_sequence(tmp_path, "00")
+    path.write_text("\n".join(new_lines) + "\n\n")
+    seq = kitti_loader.load_sequence(tmp_path, "00")
+    assert np.isfinite(seq.gnss_sigma).all() and seq.gnss_valid.all()
 
 
 def test_same_seed_gives_identical_files_and_other_seeds_differ(tmp_path):
