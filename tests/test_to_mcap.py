@@ -154,6 +154,74 @@ def test_gnss_fixes_and_outages(seq_root: Path, tmp_path: Path) -> None:
             assert msg.status.status == to_mcap.STATUS_FIX
             assert msg.status.service == to_mcap.SERVICE_GPS
             assert [msg.latitude, msg.longitude, msg.altitude] == seq.gnss_lla[k].tolist()
+        # a 3-column gnss file states no accuracy
+        assert msg.position_covariance_type == to_mcap.COVARIANCE_TYPE_UNKNOWN == 0
+        assert list(msg.position_covariance) == [0.0] * 9
+
+
+def _write_stated_gnss(root: Path) -> tuple[list[int], dict[int, tuple[float, float]]]:
+    """Rewrite gnss/00.txt in the 6-column form: frames 3, 4 outages, 6 without a report,
+    the others fixes with their own stated accuracy. Returns (status per frame, sigma of the fixes)."""
+    path = kitti.gnss_path(root, "00")
+    old = path.read_text().splitlines()
+    status, sigma, lines = [], {}, []
+    for k, line in enumerate(old):
+        if k in OUTAGES:
+            status.append(0)
+            lines.append("nan nan nan 0 nan nan")
+        elif k == 6:
+            status.append(2)
+            lines.append("nan nan nan 2 nan nan")
+        else:
+            status.append(1)
+            sigma[k] = (0.25 + 0.5 * k, 1.5 + k)
+            lines.append(f"{line} 1 {sigma[k][0]} {sigma[k][1]}")
+    path.write_text("\n".join(lines) + "\n")
+    return status, sigma
+
+
+def test_gnss_status_and_stated_covariance(seq_root: Path, tmp_path: Path) -> None:
+    status, sigma = _write_stated_gnss(seq_root)
+    seq = kitti.load_sequence(seq_root, "00")
+    out, info = _convert(seq_root, tmp_path)
+    fixes = _read(out)[TOPIC_GNSS]
+    reported = [k for k in range(FRAMES) if status[k] != 2]
+    assert info["counts"][TOPIC_GNSS] == len(fixes) == FRAMES - 1
+    frame_ns = BASE_EPOCH_NS + to_mcap.seconds_to_ns(seq.times)
+    assert [_stamp_ns(m) for *_, m in fixes] == [int(frame_ns[k]) for k in reported], "no message at frame 6"
+    for k, (_, _, _, msg) in zip(reported, fixes):
+        if status[k] == 0:
+            assert msg.status.status == to_mcap.STATUS_NO_FIX == -1
+            assert math.isnan(msg.latitude) and math.isnan(msg.longitude) and math.isnan(msg.altitude)
+            assert msg.position_covariance_type == 0 and list(msg.position_covariance) == [0.0] * 9
+        else:
+            assert msg.status.status == to_mcap.STATUS_FIX == 0
+            assert [msg.latitude, msg.longitude, msg.altitude] == seq.gnss_lla[k].tolist()
+            assert msg.position_covariance_type == to_mcap.COVARIANCE_TYPE_DIAGONAL_KNOWN == 2
+            sh, sv = sigma[k]
+            np.testing.assert_allclose(np.reshape(msg.position_covariance, (3, 3)), np.diag([sh * sh, sh * sh, sv * sv]), rtol=1e-15)
+
+
+def test_generated_urban_sequence_round_trip(tmp_path: Path) -> None:
+    """generate --gnss-profile urban --gnss-rate 5 -> to_mcap: status and covariance per frame."""
+    from dap.data import generate
+
+    root = tmp_path / "urban"
+    generate.main(["--out", str(root), "--frames", "700", "--sequences", "00", "--height", "12", "--width", "20",
+                   "--supersample", "1", "--gnss-profile", "urban", "--gnss-rate", "5", "--seed", "2", "--quiet"])
+    seq = kitti.load_sequence(root, "00")
+    assert (seq.gnss_status == kitti.GNSS_OUTAGE).any() and (seq.gnss_status == kitti.GNSS_FIX).any()
+    out, _ = _convert(root, tmp_path, image_format="raw")
+    fixes = _read(out)[TOPIC_GNSS]
+    reported = np.flatnonzero(seq.gnss_status != kitti.GNSS_NO_REPORT)
+    assert len(fixes) == len(reported) == 350
+    for k, (_, _, _, msg) in zip(reported, fixes):
+        if seq.gnss_valid[k]:
+            assert msg.status.status == 0 and msg.position_covariance_type == 2
+            sh, sv = seq.gnss_sigma[k]
+            assert list(msg.position_covariance) == [sh * sh, 0, 0, 0, sh * sh, 0, 0, 0, sv * sv]
+        else:
+            assert msg.status.status == -1 and msg.position_covariance_type == 0 and math.isnan(msg.latitude)
 
 
 def test_without_gnss_and_max_frames(tmp_path: Path) -> None:

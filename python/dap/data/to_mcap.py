@@ -7,8 +7,8 @@ recording that the Rust runtime (`dap_runtime::input`) and ordinary ROS tools re
     /camera/image_raw/compressed  sensor_msgs/msg/CompressedImage, png  (--image-format png,
                                   the PNG file's own bytes) or jpeg (--image-format jpeg)
     /imu/data                     sensor_msgs/msg/Imu, 100 Hz
-    /gnss/fix                     sensor_msgs/msg/NavSatFix, one per frame (when the
-                                  sequence has gnss/XX.txt)
+    /gnss/fix                     sensor_msgs/msg/NavSatFix, one per frame that has a
+                                  report (when the sequence has gnss/XX.txt)
 
 Stamps (docs/STREAMS.md): every stamp is BASE_EPOCH_NS + round(t * 1e9) with t in seconds
 of the sequence clock (times.txt), so recordings look like real ROS time
@@ -21,10 +21,14 @@ the image (the order `dap_runtime::input::kitti_dir` yields too).
 
 IMU: linear_acceleration = (ax, ay, az), angular_velocity = (wx, wy, wz) of
 imu_data_interp; orientation unknown (orientation_covariance[0] = -1, orientation 0 0 0 1);
-covariances 0 (unknown). GNSS outages (`nan nan nan` lines) are written, not skipped: status
-STATUS_NO_FIX (-1) with NaN latitude, longitude and altitude, so a reader sees one fix per
-frame and knows which frames had none. Valid fixes have STATUS_FIX (0), SERVICE_GPS,
-covariance type COVARIANCE_TYPE_UNKNOWN.
+covariances 0 (unknown). GNSS outages (`nan nan nan` lines, status 0 in a 6-column file)
+are written, not skipped: status STATUS_NO_FIX (-1) with NaN latitude, longitude and
+altitude and covariance type UNKNOWN, so a reader knows which frames had no fix. Valid
+fixes have STATUS_FIX (0) and SERVICE_GPS; with a stated accuracy (6-column gnss file)
+position_covariance = diag(sigma_h^2, sigma_h^2, sigma_v^2) (ENU, m^2) and
+COVARIANCE_TYPE_DIAGONAL_KNOWN (2), without one (3-column file) zeros and
+COVARIANCE_TYPE_UNKNOWN (0). Frames with status 2 (no report: the receiver is slower than
+the camera) get no message, as a real receiver publishes at its own rate.
 """
 
 from __future__ import annotations
@@ -127,6 +131,7 @@ NAVSATFIX_DEF = (
 )
 
 STATUS_NO_FIX, STATUS_FIX, SERVICE_GPS = -1, 0, 1
+COVARIANCE_TYPE_UNKNOWN, COVARIANCE_TYPE_DIAGONAL_KNOWN = 0, 2
 IMAGE_FORMATS = ("raw", "png", "jpeg")
 COMPRESSIONS = ("zstd", "lz4", "none")
 
@@ -199,16 +204,23 @@ def _imu_message(ns: int, row: np.ndarray) -> dict:
     }
 
 
-def _gnss_message(ns: int, lla: np.ndarray) -> dict:
+def _gnss_message(ns: int, lla: np.ndarray, sigma: np.ndarray | None = None) -> dict:
+    """NavSatFix of one frame; `sigma` = (horizontal per axis, vertical) stated 1-sigma (m),
+    NaN or None when not stated."""
     outage = not np.isfinite(lla).all()
+    stated = not outage and sigma is not None and bool(np.isfinite(sigma).all())
+    covariance = [0.0] * 9
+    if stated:
+        sh, sv = float(sigma[0]), float(sigma[1])
+        covariance[0], covariance[4], covariance[8] = sh * sh, sh * sh, sv * sv
     return {
         "header": _header(ns, FRAME_GNSS),
         "status": {"status": STATUS_NO_FIX if outage else STATUS_FIX, "service": SERVICE_GPS},
         "latitude": math.nan if outage else float(lla[0]),
         "longitude": math.nan if outage else float(lla[1]),
         "altitude": math.nan if outage else float(lla[2]),
-        "position_covariance": [0.0] * 9,
-        "position_covariance_type": 0,
+        "position_covariance": covariance,
+        "position_covariance_type": COVARIANCE_TYPE_DIAGONAL_KNOWN if stated else COVARIANCE_TYPE_UNKNOWN,
     }
 
 
@@ -245,6 +257,9 @@ def convert_sequence(
     num_imu = (frames - 1) * IMU_PER_FRAME + 1
     imu = seq.imu[:num_imu]
     gnss = None if seq.gnss_lla is None else seq.gnss_lla[:frames]
+    gnss_sigma = None if seq.gnss_sigma is None else seq.gnss_sigma[:frames]
+    # frames with a GNSS message: all but those without a report (a receiver slower than the camera)
+    gnss_frames = [] if gnss is None else [k for k in range(frames) if seq.gnss_status[k] != kitti.GNSS_NO_REPORT]
 
     frame_ns = BASE_EPOCH_NS + seconds_to_ns(times)
     imu_ns = BASE_EPOCH_NS + seconds_to_ns(imu_times(times, num_imu)) + int(seconds_to_ns(imu_delay))
@@ -252,8 +267,7 @@ def convert_sequence(
     # (stamp, rank, index): a total order; sorted() keeps it deterministic
     order = [(int(t), _RANK_IMU, i) for i, t in enumerate(imu_ns)]
     order += [(int(t), _RANK_IMAGE, k) for k, t in enumerate(frame_ns)]
-    if gnss is not None:
-        order += [(int(t), _RANK_GNSS, k) for k, t in enumerate(frame_ns)]
+    order += [(int(frame_ns[k]), _RANK_GNSS, k) for k in gnss_frames]
     order.sort()
 
     compression_type = {
@@ -280,7 +294,7 @@ def convert_sequence(
             if rank == _RANK_IMU:
                 topic, schema, msg = TOPIC_IMU, imu_schema, _imu_message(stamp, imu[index])
             elif rank == _RANK_GNSS:
-                topic, schema, msg = TOPIC_GNSS, gnss_schema, _gnss_message(stamp, gnss[index])
+                topic, schema, msg = TOPIC_GNSS, gnss_schema, _gnss_message(stamp, gnss[index], gnss_sigma[index])
             else:
                 _, msg = _image_message(seq.image_paths[index], image_format, jpeg_quality, stamp)
                 topic, schema = image_topic, image_schema
