@@ -2,13 +2,16 @@
 //! (weights + config in the metadata) and golden_<name>.safetensors (inputs and every
 //! module's output, written by `python -m dap.export --write-test-fixtures`; names in
 //! docs/EXPORT.md). Every golden tensor is compared: F32/F64 with
-//! |got - want| <= 1e-4 * max(1, |want|), argmax indices exactly.
+//! |got - want| <= 1e-4 * max(1, |want|), argmax indices exactly. `fixtures_match_pytorch`
+//! runs every fp32 backend this CPU has (`gemm::with_backend`): the portable one always, the
+//! AVX-512 kernels (and Winograd) where the CPU has AVX-512F, whatever `DAP_SGEMM` says.
 //! `cargo test --release -p dap-runtime --test model_golden -- --nocapture` prints the diffs.
 
 use std::collections::HashMap;
 use std::path::PathBuf;
 
 use dap_runtime::model::{DapPose, NamedTensor, Window};
+use dap_runtime::ops::gemm::{self, Backend};
 use dap_runtime::{Tensor, Weights};
 
 const TOL: f64 = 1e-4;
@@ -57,9 +60,17 @@ impl Golden {
     }
 }
 
-/// Runs fixture `name` and compares every golden tensor; returns (name, diff) per tensor.
-fn run_fixture(name: &str) -> Vec<(String, f64)> {
-    let model = DapPose::load(fixture_path(&format!("model_{name}.safetensors"))).unwrap_or_else(|e| panic!("{name}: {e}"));
+/// Runs fixture `name`, loaded on `backend`, and compares every golden tensor; returns
+/// (name, diff) per tensor.
+fn run_fixture(name: &str, backend: Backend) -> Vec<(String, f64)> {
+    let model = gemm::with_backend(backend, || DapPose::load(fixture_path(&format!("model_{name}.safetensors")))).unwrap_or_else(|e| panic!("{name}: {e}"));
+    // The model is in that backend's form (the forward below runs outside with_backend:
+    // each op keeps the backend it was built with): portable convs keep their dense weight.
+    let v = &model.visual;
+    for (conv, layer) in [(&v.conv1, "conv1"), (&v.conv3_1, "conv3_1"), (&v.conv6, "conv6")] {
+        assert_eq!(conv.weight().is_some(), backend == Backend::Portable, "{name} {backend:?}: visual.{layer} is not in the backend's form");
+    }
+    assert_eq!(v.fc.backend(), backend, "{name}: visual.fc");
     let g = Golden::open(name);
     let images = g.f32("input.images");
     let imu = g.f32("input.imu");
@@ -93,8 +104,8 @@ fn run_fixture(name: &str) -> Vec<(String, f64)> {
                 0.0
             }
         };
-        println!("{name:<11} {gname:<22} {d:.3e}");
-        assert!(d <= TOL, "{name}: {gname} differs by {d:e} (> {TOL:e}, relative to max(1, |ref|))");
+        println!("{name:<11} {:<8} {gname:<22} {d:.3e}", backend.name());
+        assert!(d <= TOL, "{name} ({backend:?}): {gname} differs by {d:e} (> {TOL:e}, relative to max(1, |ref|))");
         diffs.push((gname.clone(), d));
     }
     // Everything the runtime names must be in the golden file too (same naming scheme).
@@ -106,9 +117,16 @@ fn run_fixture(name: &str) -> Vec<(String, f64)> {
 
 #[test]
 fn fixtures_match_pytorch() {
-    for name in FIXTURES {
-        let diffs = run_fixture(name);
-        assert!(diffs.len() >= 10, "{name}: only {} golden tensors compared", diffs.len());
+    let backends = gemm::available_backends();
+    assert!(backends.contains(&Backend::Portable));
+    if !backends.contains(&Backend::Avx512) {
+        dap_runtime::test_support::skip("model_golden::fixtures_match_pytorch (AVX-512 backend)", "no AVX-512F on this CPU: the portable backend only");
+    }
+    for backend in backends {
+        for name in FIXTURES {
+            let diffs = run_fixture(name, backend);
+            assert!(diffs.len() >= 10, "{name} ({backend:?}): only {} golden tensors compared", diffs.len());
+        }
     }
 }
 

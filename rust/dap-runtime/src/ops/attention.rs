@@ -79,6 +79,8 @@ pub struct MultiheadAttention {
     out_proj: Linear,
     /// Row ranges of `in_proj_weight` packed on first large-M use: qkv, q, kv, k, v.
     packed: [LazyPacked; 5],
+    /// The fp32 backend of the projections, [`gemm::backend`] when it was built.
+    backend: gemm::Backend,
 }
 
 impl MultiheadAttention {
@@ -99,7 +101,7 @@ impl MultiheadAttention {
         if out_proj.in_features() != embed || out_proj.out_features() != embed {
             return Err(Error::shape("MultiheadAttention::new", format!("out_proj {}x{}, expected [{embed}, {embed}]", out_proj.out_features(), out_proj.in_features())));
         }
-        Ok(Self { embed, heads, in_proj_weight, in_proj_bias, out_proj, packed: Default::default() })
+        Ok(Self { embed, heads, in_proj_weight, in_proj_bias, out_proj, packed: Default::default(), backend: gemm::backend() })
     }
 
     /// Reads torch's `in_proj_weight`, `in_proj_bias`, `out_proj.weight`, `out_proj.bias`.
@@ -115,6 +117,10 @@ impl MultiheadAttention {
     }
     pub fn num_heads(&self) -> usize {
         self.heads
+    }
+    /// The backend of the projections (the one it was built with).
+    pub fn backend(&self) -> gemm::Backend {
+        self.backend
     }
 
     /// Projects `x` (rows, E) with rows [r0, r1) of the packed weight.
@@ -132,7 +138,7 @@ impl MultiheadAttention {
             (2, 3) => Some(4),
             _ => None,
         };
-        gemm::linear_into(x.data(), w, b, crate::ops::Activation::Identity, rows, e, r1 - r0, &mut y, slot.map(|i| &self.packed[i]))?;
+        gemm::linear_into(self.backend, x.data(), w, b, crate::ops::Activation::Identity, rows, e, r1 - r0, &mut y, slot.map(|i| &self.packed[i]))?;
         Ok(y)
     }
 
@@ -364,6 +370,22 @@ mod tests {
                 let d = want.iter().zip(have).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
                 assert!(d < 1e-5, "row {i}: {d}");
             }
+        }
+    }
+
+    /// Built inside `with_backend`, the projections stay on that backend when run outside it
+    /// (on rayon's threads too) and agree across backends.
+    #[test]
+    fn keeps_the_backend_it_was_built_with() {
+        let x = pseudo(&[2, 70, 16], 5);
+        let reference = mha(16, 4).self_attention(&x, AttnMask::causal(), None).unwrap();
+        for backend in gemm::available_backends() {
+            let m = gemm::with_backend(backend, || Ok(mha(16, 4))).unwrap();
+            assert_eq!((m.backend(), m.out_proj.backend()), (backend, backend));
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(3).build().unwrap();
+            let y = pool.install(|| m.self_attention(&x, AttnMask::causal(), None)).unwrap();
+            let d = y.max_abs_diff(&reference).unwrap();
+            assert!(d < 1e-5, "{backend:?}: {d}");
         }
     }
 

@@ -210,15 +210,16 @@ const WINOGRAD_MIN_CIN: usize = 16;
 /// The weight as the backend, the load's precision and the geometry want it (`tile`: the
 /// Winograd tile asked for, used where the geometry allows it).
 fn store_weight(weight: Tensor, stride: [usize; 2], padding: [usize; 2], tile: Option<winograd::WinogradTile>) -> ConvWeight {
-    if !gemm::enabled() {
-        return ConvWeight::Dense(weight);
-    }
     let s = weight.shape();
     let (m, k) = (s[0], s[1] * s[2] * s[3]);
-    match gemm::load_precision() {
-        // load_precision is Bf16 only inside with_precision, which checked the CPU.
-        Precision::Bf16 => ConvWeight::Bf16 { packed: PackedLhsBf16::new(weight.data(), m, k), row_scale: None },
-        Precision::Fp32 => match tile {
+    match (gemm::load_precision(), gemm::backend()) {
+        // load_precision is Bf16 only inside with_precision, which checked the CPU (AVX512-
+        // BF16, hence AVX-512F for the driver). bf16 has its own kernels whichever fp32
+        // backend is chosen: falling back to fp32 here would be a silent change of precision.
+        (Precision::Bf16, _) => ConvWeight::Bf16 { packed: PackedLhsBf16::new(weight.data(), m, k), row_scale: None },
+        // The portable backend has no packed or Winograd form: direct im2col + gemm crate.
+        (Precision::Fp32, gemm::Backend::Portable) => ConvWeight::Dense(weight),
+        (Precision::Fp32, gemm::Backend::Avx512) => match tile {
             Some(tile) if s[1] >= WINOGRAD_MIN_CIN && s[2..] == [3, 3] && stride == [1, 1] => ConvWeight::Winograd(WinogradWeight::new(weight.data(), s[0], s[1], tile)),
             // conv3 of FlowNetS in its polyphase form (ops/winograd.rs)
             Some(tile) if s[1] >= WINOGRAD_MIN_CIN && s[2..] == [5, 5] && stride == [2, 2] && padding == [2, 2] => ConvWeight::Winograd(WinogradWeight::new_k5s2(weight.data(), s[0], s[1], tile)),
@@ -589,8 +590,9 @@ impl Conv2d {
         let merged = b == 1 || plane.is_multiple_of(NR);
         if merged {
             let dst = Out { ptr: out, ldc: plane, plane, batch_stride: cout * plane };
-            // SAFETY: enabled() (packed weights exist only then; bf16 ones only with a bf16
-            // kernel); the gemm writes every element of the (b, cout, plane) output once.
+            // SAFETY: the CPU has AVX-512F (packed fp32 weights exist only on the AVX-512
+            // backend, bf16 ones only with a bf16 kernel, i.e. AVX512-BF16); the gemm writes
+            // every element of the (b, cout, plane) output once.
             unsafe { gemm::gemm(cout, n, k, lhs, Rhs::Packer(&packer), dst, &epi, true) };
         } else {
             let mut tmp: Vec<f32> = Vec::with_capacity(cout * n);
@@ -706,17 +708,28 @@ mod tests {
         Tensor::from_fn(shape, |i| (((i * 2654435761 + seed * 97) % 1000) as f32 / 500.0) - 1.0)
     }
 
+    /// A conv built on `backend` ([`gemm::with_backend`]), checked to be in that backend's
+    /// form: the portable one keeps the dense weight (direct im2col + gemm crate), the
+    /// AVX-512 one only its packed (or Winograd) copy.
+    fn conv_on(backend: gemm::Backend, build: impl FnOnce() -> Result<Conv2d>) -> Conv2d {
+        let conv = gemm::with_backend(backend, build).unwrap();
+        assert_eq!(conv.weight().is_some(), backend == gemm::Backend::Portable, "{backend:?}: the conv is not in its backend's form");
+        conv
+    }
+
     #[test]
     fn conv2d_matches_naive_over_geometries() {
-        for &(k, s, p, h, w) in &[(3, 1, 1, 7, 9), (3, 2, 1, 8, 8), (5, 2, 2, 9, 11), (7, 2, 3, 10, 13), (1, 1, 0, 4, 5), (3, 3, 0, 10, 7), (5, 1, 4, 3, 3)] {
-            let x = pseudo(&[2, 3, h, w], 1);
-            let wt = pseudo(&[4, 3, k, k], 2);
-            let bias = vec![0.5, -0.25, 0.0, 1.0];
-            let conv = Conv2d::new(wt.clone(), Some(bias.clone()), [s, s], [p, p]).unwrap();
-            let got = conv.forward(&x).unwrap();
-            let want = naive(&x, &wt, Some(&bias), [s, s], [p, p]);
-            let d = got.max_abs_diff(&want).unwrap();
-            assert!(d < 1e-4, "k{k} s{s} p{p} {h}x{w}: {d}");
+        for backend in gemm::available_backends() {
+            for &(k, s, p, h, w) in &[(3, 1, 1, 7, 9), (3, 2, 1, 8, 8), (5, 2, 2, 9, 11), (7, 2, 3, 10, 13), (1, 1, 0, 4, 5), (3, 3, 0, 10, 7), (5, 1, 4, 3, 3)] {
+                let x = pseudo(&[2, 3, h, w], 1);
+                let wt = pseudo(&[4, 3, k, k], 2);
+                let bias = vec![0.5, -0.25, 0.0, 1.0];
+                let conv = conv_on(backend, || Conv2d::new(wt.clone(), Some(bias.clone()), [s, s], [p, p]));
+                let got = conv.forward(&x).unwrap();
+                let want = naive(&x, &wt, Some(&bias), [s, s], [p, p]);
+                let d = got.max_abs_diff(&want).unwrap();
+                assert!(d < 1e-4, "{backend:?} k{k} s{s} p{p} {h}x{w}: {d}");
+            }
         }
     }
 
@@ -725,17 +738,19 @@ mod tests {
         // A 4-thread pool makes a single 130x160 image split into row blocks (and the batch
         // of 3 into per-image tasks), whatever the machine's core count.
         let pool = rayon::ThreadPoolBuilder::new().num_threads(4).build().unwrap();
-        for &(b, k, s, p) in &[(1, 3, 1, 1), (1, 7, 2, 3), (3, 5, 2, 2), (1, 1, 1, 0)] {
-            let x = pseudo(&[b, 3, 130, 160], 5);
-            let wt = pseudo(&[6, 3, k, k], 6);
-            let bias = vec![0.1, 0.2, -0.3, 0.0, 0.5, -0.5];
-            let conv = Conv2d::new(wt.clone(), Some(bias.clone()), [s, s], [p, p]).unwrap().with_activation(Activation::LeakyRelu(0.1));
-            let (ho, wo) = conv.geom().output_hw(130, 160).unwrap();
-            assert!(k == 1 || b > 1 || pool.install(|| rows_per_block(3 * k * k, ho, wo, b)) < ho);
-            let got = pool.install(|| conv.forward(&x)).unwrap();
-            let want = naive(&x, &wt, Some(&bias), [s, s], [p, p]).map(|v| if v < 0.0 { 0.1 * v } else { v });
-            let d = got.max_abs_diff(&want).unwrap();
-            assert!(d < 1e-4, "b{b} k{k} s{s}: {d}");
+        for backend in gemm::available_backends() {
+            for &(b, k, s, p) in &[(1, 3, 1, 1), (1, 7, 2, 3), (3, 5, 2, 2), (1, 1, 1, 0)] {
+                let x = pseudo(&[b, 3, 130, 160], 5);
+                let wt = pseudo(&[6, 3, k, k], 6);
+                let bias = vec![0.1, 0.2, -0.3, 0.0, 0.5, -0.5];
+                let conv = conv_on(backend, || Conv2d::new(wt.clone(), Some(bias.clone()), [s, s], [p, p])).with_activation(Activation::LeakyRelu(0.1));
+                let (ho, wo) = conv.geom().output_hw(130, 160).unwrap();
+                assert!(k == 1 || b > 1 || pool.install(|| rows_per_block(3 * k * k, ho, wo, b)) < ho);
+                let got = pool.install(|| conv.forward(&x)).unwrap();
+                let want = naive(&x, &wt, Some(&bias), [s, s], [p, p]).map(|v| if v < 0.0 { 0.1 * v } else { v });
+                let d = got.max_abs_diff(&want).unwrap();
+                assert!(d < 1e-4, "{backend:?} b{b} k{k} s{s}: {d}");
+            }
         }
     }
 
@@ -744,8 +759,8 @@ mod tests {
     #[test]
     fn winograd_convs_match_naive() {
         use crate::ops::winograd::WinogradTile;
-        if !gemm::enabled() {
-            crate::test_support::skip("ops::conv::winograd_convs_match_naive", "no AVX-512 backend (Winograd runs on it only)");
+        if gemm::Backend::Avx512.check().is_err() {
+            crate::test_support::skip("ops::conv::winograd_convs_match_naive", "no AVX-512F on this CPU (Winograd runs on the AVX-512 backend only)");
             return;
         }
         let col = |n: usize, f: &dyn Fn(f32) -> f32| -> Vec<f32> { (0..n).map(|i| f(i as f32)).collect() };
@@ -756,7 +771,7 @@ mod tests {
             let want = naive(&x, &wt, None, [s, s], [p, p]);
             let plane = want.numel() / (2 * cout);
             for tile in [Some(WinogradTile::F2), Some(WinogradTile::F4), None] {
-                let conv = Conv2d::new_with_tile(wt.clone(), None, [s, s], [p, p], tile).unwrap().fold_batch_norm(&bn).unwrap().with_activation(Activation::LeakyRelu(0.1));
+                let conv = conv_on(gemm::Backend::Avx512, || Conv2d::new_with_tile(wt.clone(), None, [s, s], [p, p], tile)).fold_batch_norm(&bn).unwrap().with_activation(Activation::LeakyRelu(0.1));
                 assert_eq!(conv.winograd_tile(), tile, "k{k} s{s}: the requested algorithm");
                 let got = conv.forward(&x).unwrap();
                 for (idx, (&g, &v)) in got.data().iter().zip(want.data()).enumerate() {
@@ -769,14 +784,42 @@ mod tests {
         }
     }
 
+    /// On the portable backend a conv asked for Winograd (explicitly or by its size) runs
+    /// direct (the Winograd code is AVX-512 only), with the folded BatchNorm and activation.
+    #[test]
+    fn portable_backend_runs_winograd_convs_direct() {
+        use crate::ops::winograd::WinogradTile;
+        let col = |n: usize, f: &dyn Fn(f32) -> f32| -> Vec<f32> { (0..n).map(|i| f(i as f32)).collect() };
+        let (cin, cout) = (16, 20);
+        let x = pseudo(&[2, cin, 11, 13], 8);
+        let wt = pseudo(&[cout, cin, 3, 3], 9);
+        let bn = BatchNorm::new(&col(cout, &|i| 0.5 + i * 0.01), &col(cout, &|i| i * 0.002 - 0.2), &col(cout, &|i| (i * 0.07).sin()), &col(cout, &|i| 0.3 + i * 0.005), 1e-5).unwrap();
+        let want = naive(&x, &wt, None, [1, 1], [1, 1]);
+        let plane = want.numel() / (2 * cout);
+        for tile in [Some(WinogradTile::F4), Some(WinogradTile::F2)] {
+            let conv = conv_on(gemm::Backend::Portable, || Conv2d::new_with_tile(wt.clone(), None, [1, 1], [1, 1], tile)).fold_batch_norm(&bn).unwrap().with_activation(Activation::LeakyRelu(0.1));
+            assert_eq!(conv.winograd_tile(), None);
+            let got = conv.forward(&x).unwrap();
+            for (idx, (&g, &v)) in got.data().iter().zip(want.data()).enumerate() {
+                let o = (idx / plane) % cout;
+                let v = v * bn.scale()[o] + bn.shift()[o];
+                let v = if v < 0.0 { 0.1 * v } else { v };
+                assert!((g - v).abs() <= 1e-4 * (1.0 + v.abs()), "{tile:?} [{idx}]: {g} vs {v}");
+            }
+        }
+        // the size-based choice too (conv4_1 of the paper model is F(4x4) on AVX-512)
+        let big = conv_on(gemm::Backend::Portable, || Conv2d::new_for(Tensor::zeros(&[512, 512, 3, 3]), None, [1, 1], [1, 1], Some((16, 32))));
+        assert_eq!(big.winograd_tile(), None);
+    }
+
     /// The automatic choice: F(4x4) where a map holds a full 32-column strip of 4x4 tiles,
     /// F(2x2) below; the polyphase form only from 256 outputs; small convs and everything
     /// else direct.
     #[test]
     fn winograd_tile_follows_the_output_size() {
         use crate::ops::winograd::WinogradTile;
-        if !gemm::enabled() {
-            crate::test_support::skip("ops::conv::winograd_tile_follows_the_output_size", "no AVX-512 backend (Winograd runs on it only)");
+        if gemm::Backend::Avx512.check().is_err() {
+            crate::test_support::skip("ops::conv::winograd_tile_follows_the_output_size", "no AVX-512F on this CPU (Winograd runs on the AVX-512 backend only)");
             return;
         }
         if std::env::var("DAP_WINOGRAD").is_ok() {
@@ -784,7 +827,7 @@ mod tests {
             return;
         }
         let conv = |cout: usize, cin: usize, k: usize, s: usize, hw: (usize, usize)| {
-            Conv2d::new_for(Tensor::zeros(&[cout, cin, k, k]), None, [s, s], [k / 2, k / 2], Some(hw)).unwrap().winograd_tile()
+            conv_on(gemm::Backend::Avx512, || Conv2d::new_for(Tensor::zeros(&[cout, cin, k, k]), None, [s, s], [k / 2, k / 2], Some(hw))).winograd_tile()
         };
         // the paper model's layers
         assert_eq!(conv(256, 256, 3, 1, (32, 64)), Some(WinogradTile::F4), "conv3_1");
@@ -798,7 +841,7 @@ mod tests {
         assert_eq!(conv(32, 32, 3, 1, (8, 16)), None, "below winograd::MIN_MACS");
         assert_eq!(conv(512, 8, 3, 1, (64, 64)), None, "too few input channels");
         // an unknown size (Conv2d::new) stays direct
-        assert_eq!(Conv2d::new(Tensor::zeros(&[512, 512, 3, 3]), None, [1, 1], [1, 1]).unwrap().winograd_tile(), None);
+        assert_eq!(conv_on(gemm::Backend::Avx512, || Conv2d::new(Tensor::zeros(&[512, 512, 3, 3]), None, [1, 1], [1, 1])).winograd_tile(), None);
     }
 
     #[test]

@@ -24,11 +24,13 @@ pub struct Linear {
     bias: Option<Vec<f32>>,
     inp: usize,
     out: usize,
+    /// The fp32 backend of its products, [`gemm::backend`] when it was built.
+    backend: gemm::Backend,
 }
 
 impl Linear {
-    /// A layer of `weight` (out, in); the precision is the one of the load in progress
-    /// ([`gemm::with_precision`]).
+    /// A layer of `weight` (out, in); the precision and the backend are the ones of the
+    /// load in progress ([`gemm::with_precision`], [`gemm::with_backend`]).
     pub fn new(weight: Tensor, bias: Option<Vec<f32>>) -> Result<Self> {
         let s = weight.expect_rank("Linear::new", 2)?;
         let (out, inp) = (s[0], s[1]);
@@ -42,7 +44,7 @@ impl Linear {
         } else {
             Weight::Fp32 { weight, packed: LazyPacked::default() }
         };
-        Ok(Self { weight, bias, inp, out })
+        Ok(Self { weight, bias, inp, out, backend: gemm::backend() })
     }
 
     /// Reads `weight` (out, in) and, when `bias`, `bias` (out,) from `scope`.
@@ -74,6 +76,10 @@ impl Linear {
             Weight::Bf16(_) => Precision::Bf16,
         }
     }
+    /// The backend of its fp32 products.
+    pub fn backend(&self) -> gemm::Backend {
+        self.backend
+    }
 
     /// (..., in) -> (..., out).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
@@ -103,7 +109,7 @@ impl Linear {
             return Err(Error::shape("Linear", format!("{} inputs / {} outputs for {rows} rows of {inp} -> {out}", x.len(), y.len())));
         }
         match &self.weight {
-            Weight::Fp32 { weight, packed } => gemm::linear_into(x, weight.data(), self.bias.as_deref(), act, rows, inp, out, y, Some(packed)),
+            Weight::Fp32 { weight, packed } => gemm::linear_into(self.backend, x, weight.data(), self.bias.as_deref(), act, rows, inp, out, y, Some(packed)),
             Weight::Bf16(w) => {
                 gemm::bf16::gemm_nt_bf16(x, rows, w, self.bias.as_deref(), act, y);
                 Ok(())
@@ -115,6 +121,28 @@ impl Linear {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Built inside `with_backend`, a layer keeps that backend outside it, on any thread.
+    #[test]
+    fn keeps_the_backend_it_was_built_with() {
+        let (rows, inp, out) = (40, 33, 19);
+        let w = Tensor::from_fn(&[out, inp], |i| ((i * 37 % 101) as f32 / 50.0) - 1.0);
+        let b: Vec<f32> = (0..out).map(|i| i as f32 * 0.1 - 0.5).collect();
+        let x = Tensor::from_fn(&[rows, inp], |i| ((i * 53 % 97) as f32 / 48.0) - 1.0);
+        for backend in gemm::available_backends() {
+            let l = gemm::with_backend(backend, || Linear::new(w.clone(), Some(b.clone()))).unwrap();
+            assert_eq!(l.backend(), backend);
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(3).build().unwrap();
+            let y = pool.install(|| l.forward(&x)).unwrap();
+            for r in 0..rows {
+                for o in 0..out {
+                    let want: f64 = b[o] as f64 + (0..inp).map(|k| x.data()[r * inp + k] as f64 * w.data()[o * inp + k] as f64).sum::<f64>();
+                    let got = y.data()[r * out + o] as f64;
+                    assert!((got - want).abs() < 1e-4, "{backend:?} ({r}, {o}): {got} vs {want}");
+                }
+            }
+        }
+    }
 
     #[test]
     fn linear_uses_torch_layout() {

@@ -636,7 +636,7 @@ mod tests {
     #[allow(clippy::too_many_arguments)]
     fn run(ww: &WinogradWeight, inp: &ConvInput, pad: [usize; 2], ho: usize, wo: usize, bias: Option<&[f32]>, act: Activation) -> Vec<f32> {
         let mut out = vec![f32::NAN; inp.b * ww.cout * ho * wo];
-        // SAFETY: gemm::enabled() (checked by every test), out holds the whole output.
+        // SAFETY: AVX-512F (checked by every test), out holds the whole output.
         unsafe { ww.forward(inp, pad, ho, wo, bias, act, out.as_mut_ptr()) };
         assert!(out.iter().all(|v| !v.is_nan()), "every output element is written");
         out
@@ -690,8 +690,10 @@ mod tests {
     /// a batch and several blocks of tile rows; error relative to the sum of |terms|.
     #[test]
     fn matches_direct_conv() {
-        if !gemm::enabled() {
-            crate::test_support::skip("ops::winograd::matches_direct_conv", "no AVX-512 backend (the Winograd path needs it)");
+        // The CPU, not the process's backend: these run the AVX-512 code directly, also
+        // under DAP_SGEMM=gemm.
+        if gemm::Backend::Avx512.check().is_err() {
+            crate::test_support::skip("ops::winograd::matches_direct_conv", "no AVX-512F on this CPU (the Winograd code needs it)");
             return;
         }
         let pool = rayon::ThreadPoolBuilder::new().num_threads(3).build().unwrap();
@@ -721,8 +723,10 @@ mod tests {
     /// sizes (the odd-phase components are one shorter), both tiles.
     #[test]
     fn stride2_k5_matches_direct_conv() {
-        if !gemm::enabled() {
-            crate::test_support::skip("ops::winograd::stride2_k5_matches_direct_conv", "no AVX-512 backend (the Winograd path needs it)");
+        // The CPU, not the process's backend: these run the AVX-512 code directly, also
+        // under DAP_SGEMM=gemm.
+        if gemm::Backend::Avx512.check().is_err() {
+            crate::test_support::skip("ops::winograd::stride2_k5_matches_direct_conv", "no AVX-512F on this CPU (the Winograd code needs it)");
             return;
         }
         for tile in [WinogradTile::F2, WinogradTile::F4] {
@@ -743,8 +747,10 @@ mod tests {
     /// A tile's result does not depend on the batch or the block it is computed in.
     #[test]
     fn single_image_equals_its_batch() {
-        if !gemm::enabled() {
-            crate::test_support::skip("ops::winograd::single_image_equals_its_batch", "no AVX-512 backend (the Winograd path needs it)");
+        // The CPU, not the process's backend: these run the AVX-512 code directly, also
+        // under DAP_SGEMM=gemm.
+        if gemm::Backend::Avx512.check().is_err() {
+            crate::test_support::skip("ops::winograd::single_image_equals_its_batch", "no AVX-512F on this CPU (the Winograd code needs it)");
             return;
         }
         let (b, cin, cout, h, w) = (3, 24, 40, 18, 36);

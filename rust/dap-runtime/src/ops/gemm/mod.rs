@@ -15,10 +15,13 @@
 //!   B block (KC x NC, in L2) and sweeping its rows over every NR strip (in L1); the last
 //!   k-block applies the epilogue (bias per row or column, activation) before the one store.
 //!
-//! Dispatch: [`backend`] is decided once per process: [`Backend::Avx512`] on x86-64 with
-//! AVX-512F unless `DAP_SGEMM=gemm` (A/B comparisons), else [`Backend::Portable`], the
-//! `gemm` crate through `ops::matmul`. [`linear_into`] is the entry of every `x @ W^T`
-//! (Linear, attention projections); a conv asks [`backend`] once, when it packs its weight.
+//! Dispatch: [`process_backend`] is decided once per process: [`Backend::Avx512`] on x86-64
+//! with AVX-512F unless `DAP_SGEMM=gemm` (A/B comparisons), else [`Backend::Portable`], the
+//! `gemm` crate through `ops::matmul`; [`with_backend`] overrides it for the ops built in
+//! its closure (tests run both backends in one process). Every op asks [`backend`] once,
+//! when it is built, and keeps the answer: a conv in the form of its weight (packed or
+//! Winograd for AVX-512, dense for portable), a Linear / attention layer as a field passed
+//! to [`linear_into`], the entry of every `x @ W^T`.
 
 use std::cell::Cell;
 use std::sync::OnceLock;
@@ -47,18 +50,79 @@ pub enum Backend {
     Portable,
 }
 
-/// The fp32 backend of this process (decided once).
+impl Backend {
+    /// Ok when this CPU can run it (the portable one runs everywhere).
+    pub fn check(self) -> Result<()> {
+        match self {
+            Backend::Portable => Ok(()),
+            Backend::Avx512 if cpu_avx512() => Ok(()),
+            Backend::Avx512 => Err(Error::invalid("backend", "the AVX-512 kernels need a CPU with AVX-512F; this one has none")),
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Backend::Avx512 => "avx512",
+            Backend::Portable => "portable",
+        }
+    }
+}
+
+/// The fp32 backend ops built now use: the one of a [`with_backend`] in progress on this
+/// thread, else the process's ([`process_backend`]).
 pub fn backend() -> Backend {
+    LOAD_BACKEND.with(|c| c.get()).unwrap_or_else(process_backend)
+}
+
+/// The fp32 backend of this process (decided once): AVX-512 when the CPU has AVX-512F and
+/// `DAP_SGEMM=gemm` does not force the portable one.
+pub fn process_backend() -> Backend {
     static ON: OnceLock<Backend> = OnceLock::new();
     *ON.get_or_init(|| {
         let forced_off = std::env::var("DAP_SGEMM").map(|v| v.eq_ignore_ascii_case("gemm")).unwrap_or(false);
-        if !forced_off && detect() { Backend::Avx512 } else { Backend::Portable }
+        if !forced_off && cpu_avx512() { Backend::Avx512 } else { Backend::Portable }
     })
+}
+
+/// Every backend this CPU runs, the portable one first (tests run each of them).
+pub fn available_backends() -> Vec<Backend> {
+    [Backend::Portable, Backend::Avx512].into_iter().filter(|b| b.check().is_ok()).collect()
 }
 
 /// Whether the AVX-512 kernels are used (`backend() == Backend::Avx512`).
 pub fn enabled() -> bool {
     backend() == Backend::Avx512
+}
+
+/// Whether this CPU has AVX-512F (what the AVX-512 code needs to be sound), whichever
+/// backend is chosen.
+pub(crate) fn cpu_avx512() -> bool {
+    static ON: OnceLock<bool> = OnceLock::new();
+    *ON.get_or_init(detect)
+}
+
+thread_local! {
+    static LOAD_BACKEND: Cell<Option<Backend>> = const { Cell::new(None) };
+}
+
+/// Runs `f` (a model or op construction) with `backend` for every conv / Linear /
+/// attention it builds, whatever the process's backend: each op keeps the backend it was
+/// built with and runs on it (on whichever thread), so a model loaded here runs on it
+/// afterwards too. The portable backend builds direct convs (no packed weights, no
+/// Winograd: both need AVX-512). Errors when the CPU cannot run `backend`
+/// ([`Backend::check`]). The setting is this thread's and ends with `f`; it lets tests run
+/// every kernel path on a machine whose process default is another.
+pub fn with_backend<R>(backend: Backend, f: impl FnOnce() -> Result<R>) -> Result<R> {
+    backend.check()?;
+    let prev = LOAD_BACKEND.with(|c| c.replace(Some(backend)));
+    struct Restore(Option<Backend>);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            LOAD_BACKEND.with(|c| c.set(self.0));
+        }
+    }
+    let _restore = Restore(prev);
+    f()
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -242,16 +306,20 @@ impl SendMut {
 }
 
 /// `y (rows, out) = act(x (rows, inp) @ w^T + bias)` for torch's (out, inp) weight: the one
-/// dispatch of every `x @ W^T` product (Linear, attention projections). AVX-512: few rows
+/// dispatch of every `x @ W^T` product (Linear, attention projections), on `backend` (the
+/// op's, chosen when it was built). AVX-512: few rows
 /// read `w` in place ([`gemm_nt_small`]), more rows use `w` packed (once, in `packed`, or
 /// per call without it) with bias and activation in the kernel's epilogue; portable: the
 /// `gemm` crate, bias seeded into `y`.
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn linear_into(x: &[f32], w: &[f32], bias: Option<&[f32]>, act: Activation, rows: usize, inp: usize, out: usize, y: &mut [f32], packed: Option<&LazyPacked>) -> Result<()> {
+pub(crate) fn linear_into(backend: Backend, x: &[f32], w: &[f32], bias: Option<&[f32]>, act: Activation, rows: usize, inp: usize, out: usize, y: &mut [f32], packed: Option<&LazyPacked>) -> Result<()> {
     if x.len() != rows * inp || w.len() != out * inp || y.len() != rows * out || bias.is_some_and(|b| b.len() != out) {
         return Err(Error::shape("linear", format!("x {} ({rows}x{inp}), w {} ({out}x{inp}), y {}, bias {:?}", x.len(), w.len(), y.len(), bias.map(|b| b.len()))));
     }
-    match backend() {
+    // An Avx512 backend was checked against the CPU when the op was built (with_backend
+    // and process_backend only hand it out with AVX-512F); checked again, the unsafe
+    // kernels below stay sound even for a caller that made one up.
+    match if backend == Backend::Avx512 && cpu_avx512() { Backend::Avx512 } else { Backend::Portable } {
         Backend::Avx512 => {
             let epi = Epilogue { bias_cols: bias, activation: act, ..Default::default() };
             // SAFETY: the AVX-512 backend holds; the slices have the extents checked above.

@@ -8,7 +8,7 @@ use rayon::prelude::*;
 
 use super::blocking::{strip_rows, KC};
 use super::kernel::{MR, NR};
-use super::{enabled, Rhs, SendMut};
+use super::{cpu_avx512, Rhs, SendMut};
 /// A 64-byte aligned f32 buffer (vector loads never split cache lines).
 #[derive(Clone, Default)]
 pub(crate) struct AlignedBuf {
@@ -266,7 +266,9 @@ impl std::fmt::Debug for LazyPacked {
 #[inline]
 pub(crate) fn pack_run(dst: &mut [f32], row: &[f32], ix0: isize, stride: usize, shift: f32) {
     #[cfg(target_arch = "x86_64")]
-    if (stride == 1 || stride == 2) && dst.len() <= 32 && enabled() {
+    // The CPU, not the backend: a packed conv (built for AVX-512) packs its columns here
+    // on rayon's threads, where a with_backend override of the loading thread is not seen.
+    if (stride == 1 || stride == 2) && dst.len() <= 32 && cpu_avx512() {
         // SAFETY: AVX-512F available; dst holds len elements; pack_run reads only indices
         // in [0, row.len()).
         unsafe { avx512::pack_run(dst.as_mut_ptr(), row.as_ptr(), row.len(), ix0, dst.len(), stride, shift) };
@@ -307,7 +309,7 @@ pub(crate) struct Im2colSegment {
 /// `dst` at least `(kc - 1) * NR + len` floats.
 pub(crate) unsafe fn im2col_segment(seg: &Im2colSegment, dst: *mut f32) -> bool {
     #[cfg(target_arch = "x86_64")]
-    if (seg.sw == 1 || seg.sw == 2) && seg.len <= NR && enabled() {
+    if (seg.sw == 1 || seg.sw == 2) && seg.len <= NR && cpu_avx512() {
         avx512::im2col_segment(seg, dst);
         return true;
     }

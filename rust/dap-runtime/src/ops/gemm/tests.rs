@@ -24,8 +24,9 @@ fn pseudo(len: usize, seed: usize) -> Vec<f32> {
 
 #[test]
 fn all_operand_forms_match_naive() {
-    if !enabled() {
-        crate::test_support::skip("ops::gemm::tests::all_operand_forms_match_naive", "no AVX-512 backend (these are its kernels)");
+    // The CPU, not the process's backend: the driver is tested also under DAP_SGEMM=gemm.
+    if !cpu_avx512() {
+        crate::test_support::skip("ops::gemm::tests::all_operand_forms_match_naive", "no AVX-512F on this CPU (these are the AVX-512 kernels)");
         return;
     }
     let pool = rayon::ThreadPoolBuilder::new().num_threads(3).build().unwrap();
@@ -91,8 +92,9 @@ fn pack_run_matches_scalar() {
 
 #[test]
 fn batched_planes() {
-    if !enabled() {
-        crate::test_support::skip("ops::gemm::tests::batched_planes", "no AVX-512 backend (these are its kernels)");
+    // The CPU, not the process's backend: the driver is tested also under DAP_SGEMM=gemm.
+    if !cpu_avx512() {
+        crate::test_support::skip("ops::gemm::tests::batched_planes", "no AVX-512F on this CPU (these are the AVX-512 kernels)");
         return;
     }
     // 3 "images" of plane 64 (two strips each), C laid out (b, m, plane).
@@ -113,4 +115,61 @@ fn batched_planes() {
             }
         }
     }
+}
+
+/// `x @ W^T + b` (the entry of every Linear and attention projection) on every backend this
+/// CPU runs, the portable one always: rows on both sides of SMALL_M (AVX-512: the in-place
+/// dot kernel and the packed driver), with and without a packed copy, bias and activation.
+#[test]
+fn linear_into_matches_naive_on_every_backend() {
+    let backends = available_backends();
+    assert_eq!(backends.first(), Some(&Backend::Portable), "the portable backend runs everywhere");
+    assert_eq!(backends.contains(&Backend::Avx512), cpu_avx512());
+    for backend in backends {
+        for &(rows, inp, out) in &[(1, 1, 1), (1, 37, 5), (SMALL_M, 64, 33), (SMALL_M + 1, 64, 33), (40, 129, 70), (200, 300, 17)] {
+            let x = pseudo(rows * inp, 1);
+            let w = pseudo(out * inp, 2);
+            let wt: Vec<f32> = (0..inp * out).map(|i| w[(i % out) * inp + i / out]).collect();
+            let base = naive(&x, &wt, rows, inp, out);
+            let bias = pseudo(out, 3);
+            for (with_bias, act) in [(false, Activation::Identity), (true, Activation::Identity), (true, Activation::LeakyRelu(0.1))] {
+                let want: Vec<f32> = base
+                    .iter()
+                    .enumerate()
+                    .map(|(i, &v)| {
+                        let v = if with_bias { v + bias[i % out] } else { v };
+                        if act == Activation::Identity || v >= 0.0 { v } else { 0.1 * v }
+                    })
+                    .collect();
+                let packed = LazyPacked::default();
+                for lazy in [None, Some(&packed), Some(&packed)] {
+                    let mut y = vec![f32::NAN; rows * out];
+                    linear_into(backend, &x, &w, with_bias.then_some(&bias[..]), act, rows, inp, out, &mut y, lazy).unwrap();
+                    let d = y.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+                    assert!(d < 1e-4, "{backend:?} {rows}x{inp}x{out} bias {with_bias} {act:?} packed {}: {d}", lazy.is_some());
+                }
+            }
+        }
+    }
+}
+
+/// `with_backend` sets what ops built inside it ask for, restores the previous setting
+/// afterwards (also nested and on error), and refuses AVX-512 on a CPU without it.
+#[test]
+fn with_backend_is_scoped_and_checked() {
+    let outer = backend();
+    let got = with_backend(Backend::Portable, || {
+        let inner = with_backend(Backend::Portable, || Ok(backend()))?;
+        Ok((backend(), inner))
+    });
+    assert_eq!(got.ok(), Some((Backend::Portable, Backend::Portable)));
+    assert_eq!(backend(), outer);
+    let failed: Result<()> = with_backend(Backend::Portable, || Err(Error::invalid("test", "fails inside")));
+    assert!(failed.is_err());
+    assert_eq!(backend(), outer);
+    match with_backend(Backend::Avx512, || Ok(backend())) {
+        Ok(b) => assert!(cpu_avx512() && b == Backend::Avx512),
+        Err(e) => assert!(!cpu_avx512() && e.to_string().contains("AVX-512F"), "{e}"),
+    }
+    assert_eq!(backend(), outer);
 }
