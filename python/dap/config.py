@@ -83,6 +83,12 @@ class ConfigError(ValueError):
     """A config file is missing a key or has an invalid value."""
 
 
+# What the GNSS encoder reads per pair: "enu" (dx, dy, dz, norm) of consecutive fixes in ENU
+# metres (the paper), or "camera": the same step turned into the pair's camera frame (the
+# "gnss_step" prior's input gnss_cam) and its norm, zeros for a pair without a fix.
+GNSS_FRAMES = ("enu", "camera")
+
+
 def models_dir() -> Path:
     """The named configs' folder: the package's `configs` (in a checkout a link to the
     repository's models/, in a wheel real files: package data), so a config name resolves
@@ -150,6 +156,16 @@ def validate_config(cfg: dict[str, Any]) -> dict[str, Any]:
             raise ConfigError(f"{section}.{dim_key}={dim} must be divisible by {section}.heads={heads}")
     if cfg["gnss"]["feature_dim"] % 2 != 0:
         raise ConfigError("gnss.feature_dim must be even (sin/cos position encoding)")
+    frame = cfg["gnss"].get("frame", "enu")
+    if frame not in GNSS_FRAMES:
+        raise ConfigError(f"gnss.frame must be one of {', '.join(GNSS_FRAMES)}, got {frame!r}")
+    if frame == "camera":
+        # The encoder then reads the prior's camera-frame steps, which follow the DTA's
+        # choice: only a model without a GNSS-side DTA (dta_g) can compute them first.
+        if (cfg.get("prior") or {}).get("translation") != "gnss_step":
+            raise ConfigError("gnss.frame 'camera' needs prior.translation 'gnss_step'")
+        if cfg["use_dta"] and cfg["dta"].get("score", "cosine") == "cosine" and cfg["modalities"] == "VIG":
+            raise ConfigError("gnss.frame 'camera' needs dta.score 'rotation' (no GNSS-side DTA) or use_dta false")
     if cfg["dta"]["tau"] <= 0:
         raise ConfigError("dta.tau must be > 0")
     for section in ("visual", "inertial", "gnss", "dta", "bcf"):

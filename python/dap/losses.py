@@ -54,6 +54,8 @@ DEFAULT_LOSS_CFG: dict[str, float] = {
     "rpmg_weight": 1.0,
     # weight of the rotation-scored DTA's head (visual_rotation_loss, centiradians)
     "lambda_visual_rotation": 1.0,
+    # weight of the composed-displacement term (window_displacement_loss); 0 = the paper's losses
+    "lambda_displacement": 0.0,
 }
 
 
@@ -271,6 +273,27 @@ def translation_loss(pred_trans: torch.Tensor, gt_trans: torch.Tensor) -> torch.
     return F.l1_loss(pred_trans, gt_trans.to(pred_trans.dtype))
 
 
+def window_displacement_loss(pred_trans: torch.Tensor, gt_trans: torch.Tensor, gt_rot: torch.Tensor) -> torch.Tensor:
+    """L1 of the composed displacements: position k = sum_{i<k} R_0..R_{i-1} t_i of every
+    pair prefix of the window in its first camera frame (rotations: the ground truth, so
+    only the translations are judged), mean over (batch, prefix, xyz).
+
+    What t_rel measures is translations composed over spans; a per-pair L1 alone lets a
+    residual trade a smaller per-pair error for errors that add up along the window."""
+    rot = gt_rot.to(pred_trans.dtype)
+    gt = gt_trans.to(pred_trans.dtype)
+    frame = torch.eye(3, dtype=pred_trans.dtype, device=pred_trans.device).expand(*pred_trans.shape[:-2], 3, 3)
+    pred_pos = torch.zeros_like(pred_trans[..., 0, :])
+    gt_pos = torch.zeros_like(pred_pos)
+    errors = []
+    for k in range(pred_trans.shape[-2]):
+        pred_pos = pred_pos + (frame @ pred_trans[..., k, :, None])[..., 0]
+        gt_pos = gt_pos + (frame @ gt[..., k, :, None])[..., 0]
+        errors.append((pred_pos - gt_pos).abs())
+        frame = frame @ rot[..., k, :, :]
+    return torch.stack(errors, dim=-2).mean()
+
+
 def chordal_loss(pred_rot: torch.Tensor, gt_rot: torch.Tensor) -> torch.Tensor:
     """||dR dR_gt^T - I||_F^2 per pair, mean over pairs; = 4 (1 - cos angle), zero iff equal."""
     eye = torch.eye(3, dtype=pred_rot.dtype, device=pred_rot.device)
@@ -337,7 +360,8 @@ def _cfg(cfg_loss: dict[str, Any] | None) -> dict[str, float]:
 
 def total_loss(outputs: dict[str, torch.Tensor], batch: dict[str, torch.Tensor],
                cfg_loss: dict[str, Any] | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """L_total = L_trans + lambda1 * L_rot + lambda2 * L_align.
+    """L_total = L_trans + lambda1 * L_rot + lambda2 * L_align (+ lambda_displacement * L_disp,
+    + lambda_visual_rotation * L_vrot).
 
     outputs: `pose` (B, N, 6) = (rx, ry, rz, tx, ty, tz); optional `sim_v`, `sim_g` (B, N, J).
     batch: `rel_trans` (B, N, 3), `rel_rot` (B, N, 3, 3), `shift_index` (B, N),
@@ -376,6 +400,10 @@ def total_loss(outputs: dict[str, torch.Tensor], batch: dict[str, torch.Tensor],
         l_align = l_align + term
 
     loss = l_trans + cfg["lambda1"] * l_rot + cfg["lambda2"] * l_align
+    if cfg["lambda_displacement"] > 0:
+        l_disp = window_displacement_loss(pose[..., 3:], gt_trans, gt_rot)
+        parts["displacement"] = l_disp.detach()
+        loss = loss + cfg["lambda_displacement"] * l_disp
     if vrot is not None:
         l_vrot = visual_rotation_loss(vrot, gt_rot)
         reversed_rot = outputs.get("visual_rotation_reversed")

@@ -36,9 +36,10 @@ from dap.checkpoint import (TRAINING_KEYS, CheckpointError, git_commit, load_che
 from dap.baselines import measure_imu_lag
 from dap.config import load_config
 from dap.data.kitti import KittiSequence, load_sequence
-from dap.data.windows import WindowDataset, imu_channel_statistics, split_frame_range
+from dap.data.windows import WindowDataset, drop_gnss, imu_channel_statistics, split_frame_range
 from dap.losses import total_loss
 from dap.model import DAPPose, count_parameters
+from dap.weights import is_dropped_key, read_weights
 
 # Where runs and generated data go: the working directory's runs/ and data/ (never the
 # install location), or the folders named by these environment variables.
@@ -203,6 +204,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=None, help="run folder (default runs/<config>-<time> in the working directory, or under $DAP_RUNS_DIR)")
     p.add_argument("--resume", type=Path, default=None, help="run folder to continue from its last checkpoint")
+    p.add_argument("--init", type=Path, default=None,
+                   help="start from these exported weights (a .safetensors of the same architecture) instead of a random init")
     p.add_argument("--checkpoint-every", type=int, default=0, help="also checkpoint every N steps (0: per epoch only)")
     p.add_argument("--max-steps", type=int, default=0, help="stop after N optimizer steps in total (0: no limit)")
     p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
@@ -302,6 +305,7 @@ def prepare_run(args: argparse.Namespace, argv: list[str] | None) -> Run:
         "test_sequences": args.test_sequences or (DEFAULT_TEST if embedded else KITTI_TEST),
         "val_fraction": args.val_fraction,
         "stride": args.stride,
+        "init": None if args.init is None else str(args.init),
         "device": args.device,
         "command": " ".join([Path(sys.executable).name, "-m", "dap.train", *(argv if argv is not None else sys.argv[1:])]),
         "started": time.strftime("%Y-%m-%d %H:%M:%S"),
@@ -340,6 +344,20 @@ def write_run_files(run: Run) -> None:
     (run.dir / "run.json").write_text(json.dumps(run.info, indent=2))
 
 
+def init_from_weights(model: DAPPose, path: Path) -> None:
+    """Load an export's tensors into a fresh model (fine-tuning); every tensor must match."""
+    try:
+        tensors, _, _ = read_weights(path)
+        device = next(model.parameters()).device
+        result = model.load_state_dict({k: v.to(device) for k, v in tensors.items()}, strict=False)
+    except (OSError, ValueError, RuntimeError, KeyError) as exc:
+        raise SystemExit(f"error: --init {path}: {' '.join(str(exc).split())[:300]}") from None
+    missing = [k for k in result.missing_keys if not is_dropped_key(k)]
+    if missing or result.unexpected_keys:
+        raise SystemExit(f"error: --init {path}: not this architecture (missing {missing[:3]}, "
+                         f"unexpected {result.unexpected_keys[:3]})")
+
+
 def build_training(run: Run, data: Data, device: str, ddp: Dist, workers: int) -> Training:
     """Model, optimizer, scheduler and samplers, restored from run.resume when resuming."""
     tcfg, seed = run.cfg["train"], run.info["seed"]
@@ -349,6 +367,8 @@ def build_training(run: Run, data: Data, device: str, ddp: Dist, workers: int) -
         mean, std = imu_channel_statistics(data.train_seqs, data.train_ranges)
         model.inertial.set_statistics(torch.from_numpy(mean), torch.from_numpy(std))
         run.info["imu_statistics"] = {"mean": mean.tolist(), "std": std.tolist()}
+    if run.info.get("init") and run.resume is None:
+        init_from_weights(model, Path(run.info["init"]))
     optimizer = torch.optim.AdamW(model.parameters(), lr=tcfg["lr"], weight_decay=tcfg.get("weight_decay", 0.01))
     scheduler = torch.optim.lr_scheduler.CosineAnnealingWarmRestarts(optimizer, T_0=tcfg["restart_period"])
     progress = Progress()
@@ -406,7 +426,11 @@ def train_epoch(run: Run, t: Training, data: Data, ddp: Dist, device: str, args:
     t.net.train()
     bar = tqdm(loader, desc=f"epoch {p.epoch + 1}/{cfg['train']['epochs']}", disable=args.quiet or not ddp.main,
                initial=p.batches_done, total=t.steps_per_epoch)
+    dropout = float(cfg["train"].get("gnss_dropout", 0.0))
     for batch in bar:
+        if dropout > 0:
+            # seeded by the step, so a resumed run draws the same outages
+            batch = drop_gnss(batch, dropout, torch.Generator().manual_seed(run.info["seed"] * 1_000_003 + p.global_step))
         loss, parts = forward_loss(t.net, to_device(batch, device), cfg)
         t.optimizer.zero_grad(set_to_none=True)
         loss.backward()

@@ -23,6 +23,7 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -453,3 +454,43 @@ def train_val_split(
     train = WindowDataset(seqs, frame_range=train_ranges, **dataset_kwargs)
     val = WindowDataset(seqs, frame_range=val_ranges, **dataset_kwargs)
     return train, val
+
+
+def drop_gnss(batch: dict[str, Any], prob: float, generator: torch.Generator) -> dict[str, Any]:
+    """GNSS outage augmentation of a training batch (train.gnss_dropout = prob).
+
+    Each window, with probability `prob`, loses its fixes on a random run of pairs (start
+    and length uniform; a quarter of the drops take the whole window): their GNSS rows
+    become zeros, as an outage's are, and their camera-frame steps `gnss_cam` hold the
+    last step before the run, as a stream's GnssFrame does (the first step after the run
+    when the run opens the window; for a whole window its first step or, half of the time,
+    zeros: a stream that never had a fix). The model then has to carry the translation from the camera and the
+    IMU exactly where the prior stops measuring it."""
+    if prob <= 0 or "gnss" not in batch:
+        return batch
+    gnss = batch["gnss"].clone()
+    cam = batch["gnss_cam"].clone() if "gnss_cam" in batch else None
+    b, n = gnss.shape[:2]
+    drop = torch.rand(b, generator=generator) < prob
+    whole = torch.rand(b, generator=generator) < 0.25
+    hold_whole = torch.rand(b, generator=generator) < 0.5
+    starts = torch.randint(0, n, (b,), generator=generator)
+    lengths = torch.randint(1, n + 1, (b,), generator=generator)
+    for w in torch.nonzero(drop).flatten().tolist():
+        a, e = (0, n) if whole[w] else (int(starts[w]), min(n, int(starts[w] + lengths[w])))
+        gnss[w, a:e] = 0
+        if cam is not None:
+            if a > 0:
+                held = cam[w, a - 1]
+            elif e < n:
+                held = cam[w, e]
+            else:  # the whole window: an older step held (its first as a stand-in), or none yet
+                held = cam[w, 0] if hold_whole[w] else torch.zeros_like(cam[w, 0])
+            cam[w, a:e] = held
+    out = dict(batch)
+    out["gnss"] = gnss
+    if cam is not None:
+        out["gnss_cam"] = cam
+    if "gnss_valid" in out:
+        out["gnss_valid"] = out["gnss_valid"] & (gnss[..., 3] > 0)
+    return out

@@ -127,6 +127,23 @@ class DAPPose(nn.Module):
             raise RuntimeError("this model has no GNSS branch (modalities 'VI')")
         return self.gnss(gnss)
 
+    @property
+    def gnss_in_camera_frame(self) -> bool:
+        """The GNSS encoder reads camera-frame steps (config gnss.frame "camera")."""
+        return self.has_gnss and self.config["gnss"].get("frame", "enu") == "camera"
+
+    def gnss_encoder_input(self, gnss: torch.Tensor, gnss_cam: torch.Tensor | None) -> torch.Tensor:
+        """What encode_gnss reads (B, N, 4): the GNSS rows as given (gnss.frame "enu"), or
+        (cx, cy, cz, |c|) of the camera-frame steps gnss_cam, zero on pairs without a fix
+        (rows with norm 0), where the prior holds an older step (gnss.frame "camera")."""
+        if not self.gnss_in_camera_frame:
+            return gnss
+        if gnss_cam is None:
+            raise ValueError("gnss.frame 'camera' needs the camera-frame GNSS steps")
+        valid = (gnss[..., 3:4] > 0).to(gnss_cam.dtype)
+        cam = gnss_cam * valid
+        return torch.cat([cam, torch.linalg.vector_norm(cam, dim=-1, keepdim=True)], dim=-1)
+
     def shift0_imu(self, imu: torch.Tensor) -> torch.Tensor:
         """The shift-0 candidate windows (B, N, 1, L, 6) (imu with J candidates or J = 1)."""
         j = imu.shape[2]
@@ -251,7 +268,8 @@ class DAPPose(nn.Module):
                 raise ValueError("gnss is required for modalities 'VIG'")
             if gnss.shape[:2] != (b, n):
                 raise ValueError(f"gnss leading dims {tuple(gnss.shape[:2])} != (B, N) = {(b, n)}")
-            f_g = self.encode_gnss(gnss)
+            if not self.gnss_in_camera_frame:
+                f_g = self.encode_gnss(gnss)
         if imu_valid is not None and self.use_dta:
             imu_valid = imu_valid.to(torch.bool)
             if imu_valid.shape != f_i.shape[:3]:
@@ -260,12 +278,15 @@ class DAPPose(nn.Module):
             pair_dt = self.default_pair_dt(b, n, imu.device)
         rotvecs = self.prior_rotvecs(imu, pair_dt)
         al = self.align(f_v, f_i, f_g, imu_valid if self.use_dta else None, align_mode, rotvecs=rotvecs)
+        if self.prior.enabled and gnss_cam is None and self.prior.translation == "gnss_step":
+            gnss_cam = self.window_gnss_cam(rotvecs, al.get("weights_v"), gnss)
+        if self.gnss_in_camera_frame:
+            # no GNSS-side DTA here (config check), so the alignment did not need f_g
+            f_g = self.encode_gnss(self.gnss_encoder_input(gnss, gnss_cam))
         fused = self.fuse(f_v, al["align_v"], al["align_g"], f_g)
         pose = self.decode(fused)
         prior = None
         if self.prior.enabled:
-            if gnss_cam is None and self.prior.translation == "gnss_step":
-                gnss_cam = self.window_gnss_cam(rotvecs, al.get("weights_v"), gnss)
             prior = self.prior_from_rotvecs(rotvecs, al.get("weights_v"), gnss, gnss_cam)
             pose = pose + prior
         out: dict[str, torch.Tensor] = {"pose": pose}

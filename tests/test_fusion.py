@@ -1,0 +1,152 @@
+"""The learned fusion's parts: the composed-displacement loss, the GNSS outage augmentation,
+the camera-frame GNSS encoder input and its config rules (models/tiny-fusion.json)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from dap.config import ConfigError, copy_config, load_config, models_dir, validate_config
+from dap.data.windows import drop_gnss
+from dap.losses import total_loss, window_displacement_loss
+from dap.model import DAPPose
+
+FUSION = models_dir() / "tiny-fusion.json"
+
+
+def _yaw(deg: float) -> torch.Tensor:
+    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+    return torch.tensor([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def test_displacement_loss_by_hand() -> None:
+    # Two pairs: 1 m forward, then a 90 degree turn, then 1 m forward in the new frame.
+    gt_rot = torch.stack([_yaw(90.0), torch.eye(3)])[None]
+    gt = torch.tensor([[[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]]])
+    assert window_displacement_loss(gt, gt, gt_rot) == 0
+    # The second step 0.5 m too long: position 1 exact, position 2 off by 0.5 m along the
+    # first frame's x axis (the second frame's z): mean over 2 prefixes x 3 axes = 0.5 / 6.
+    pred = torch.tensor([[[0.0, 0.0, 1.0], [0.0, 0.0, 1.5]]])
+    assert window_displacement_loss(pred, gt, gt_rot).item() == pytest.approx(0.5 / 6)
+    # An error on the first step is carried into every later position: 2 x 0.3 / 6.
+    pred = torch.tensor([[[0.3, 0.0, 1.0], [0.0, 0.0, 1.0]]])
+    assert window_displacement_loss(pred, gt, gt_rot).item() == pytest.approx(0.6 / 6)
+    # Errors that cancel over the window cost less: 0.3 m too far on the first step, taken
+    # back on the second (the turned frame's x axis is the first frame's -z): only prefix 1
+    # is off, 0.3 / 6, against 2 x 0.3 / 6 when nothing takes it back.
+    pred = torch.tensor([[[0.0, 0.0, 1.3], [0.0, 0.0, 1.0]]])
+    cancel = torch.tensor([[[0.0, 0.0, 1.3], [0.3, 0.0, 1.0]]])
+    assert window_displacement_loss(cancel, gt, gt_rot).item() == pytest.approx(0.3 / 6, abs=1e-7)
+    assert window_displacement_loss(pred, gt, gt_rot).item() == pytest.approx(0.6 / 6)
+
+
+def test_the_displacement_term_enters_the_total_loss_with_its_weight() -> None:
+    b, n = 2, 10
+    g = torch.Generator().manual_seed(0)
+    batch = {"rel_trans": torch.randn(b, n, 3, generator=g), "rel_rot": torch.eye(3).expand(b, n, 3, 3).clone()}
+    out = {"pose": torch.randn(b, n, 6, generator=g) * 0.01}
+    base, parts = total_loss(out, batch, {"lambda_displacement": 0.0})
+    assert "displacement" not in parts
+    loss, parts = total_loss(out, batch, {"lambda_displacement": 2.0})
+    want = window_displacement_loss(out["pose"][..., 3:], batch["rel_trans"], batch["rel_rot"])
+    assert parts["displacement"] == pytest.approx(float(want))
+    assert float(loss) == pytest.approx(float(base) + 2.0 * float(want), rel=1e-6)
+
+
+def _batch(b: int = 64, n: int = 10) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(1)
+    cam = torch.randn(b, n, 3, generator=g)
+    rows = torch.randn(b, n, 3, generator=g)
+    gnss = torch.cat([rows, rows.norm(dim=-1, keepdim=True)], -1)
+    return {"gnss": gnss, "gnss_cam": cam, "gnss_valid": torch.ones(b, n, dtype=torch.bool)}
+
+
+def test_gnss_dropout_makes_outages_the_way_a_stream_has_them() -> None:
+    batch = _batch()
+    out = drop_gnss(batch, 1.0, torch.Generator().manual_seed(3))
+    assert torch.equal(batch["gnss"], _batch()["gnss"]), "the input batch is left as it was"
+    n = batch["gnss"].shape[1]
+    whole = held_whole = 0
+    for w in range(batch["gnss"].shape[0]):
+        lost = out["gnss"][w, :, 3] == 0
+        assert lost.any(), "prob 1 drops fixes in every window"
+        idx = torch.nonzero(lost).flatten()
+        a, e = int(idx[0]), int(idx[-1]) + 1
+        assert lost[a:e].all() and not lost[:a].any() and not lost[e:].any(), "one run of pairs"
+        assert torch.equal(out["gnss_valid"][w], ~lost)
+        assert torch.equal(out["gnss"][w, ~lost], batch["gnss"][w, ~lost])
+        assert (out["gnss"][w, lost] == 0).all()
+        assert torch.equal(out["gnss_cam"][w, ~lost], batch["gnss_cam"][w, ~lost])
+        if a > 0:
+            want = batch["gnss_cam"][w, a - 1]
+        elif e < n:
+            want = batch["gnss_cam"][w, e]
+        else:
+            whole += 1
+            held_whole += int(bool((out["gnss_cam"][w] != 0).any()))
+            want = batch["gnss_cam"][w, 0] if (out["gnss_cam"][w] != 0).any() else torch.zeros(3)
+        assert torch.equal(out["gnss_cam"][w, a:e], want.expand(e - a, 3)), w
+    assert 0 < held_whole < whole, (held_whole, whole)
+    # Deterministic from the generator; prob 0 changes nothing.
+    again = drop_gnss(batch, 1.0, torch.Generator().manual_seed(3))
+    assert all(torch.equal(out[k], again[k]) for k in out)
+    assert drop_gnss(batch, 0.0, torch.Generator().manual_seed(3)) is batch
+
+
+def test_dropout_rate_follows_the_probability() -> None:
+    out = drop_gnss(_batch(b=2000), 0.3, torch.Generator().manual_seed(4))
+    dropped = (out["gnss"][..., 3] == 0).any(dim=1).float().mean().item()
+    assert abs(dropped - 0.3) < 0.04, dropped
+
+
+def test_the_camera_frame_encoder_input() -> None:
+    model = DAPPose(load_config(FUSION))
+    assert model.gnss_in_camera_frame
+    batch = _batch(b=2)
+    batch["gnss"][0, 4:7] = 0  # an outage: the prior holds, the encoder sees zeros
+    x = model.gnss_encoder_input(batch["gnss"], batch["gnss_cam"])
+    assert x.shape == (2, 10, 4)
+    assert (x[0, 4:7] == 0).all()
+    np.testing.assert_allclose(x[..., :3][batch["gnss"][..., 3] > 0], batch["gnss_cam"][batch["gnss"][..., 3] > 0])
+    np.testing.assert_allclose(x[..., 3], x[..., :3].norm(dim=-1), rtol=1e-6)
+    with pytest.raises(ValueError, match="camera-frame"):
+        model.gnss_encoder_input(batch["gnss"], None)
+    # The ENU variant reads the rows as they are.
+    enu = DAPPose(load_config("tiny"))
+    assert not enu.gnss_in_camera_frame and enu.gnss_encoder_input(batch["gnss"], None) is batch["gnss"]
+
+
+def test_the_encoder_input_changes_the_pose() -> None:
+    """The GNSS branch is not inert: another camera-frame step changes the learned output."""
+    torch.manual_seed(0)
+    model = DAPPose(load_config(FUSION)).eval()
+    with torch.no_grad():
+        for p in model.decoder.parameters():
+            p.normal_(0, 0.1)  # a trained decoder (the head starts at zero)
+    b, n, j = 1, 10, 61
+    images = torch.rand(b, n + 1, 3, 64, 128)
+    imu = torch.randn(b, n, j, 11, 6) * 0.01
+    gnss = _batch(b=b)["gnss"]
+    cam = _batch(b=b)["gnss_cam"]
+    with torch.no_grad():
+        a = model(images, imu, gnss, gnss_cam=cam, align_mode="hard")["pose"]
+        cam2 = cam.clone()
+        cam2[0, 3] += 1.0
+        c = model(images, imu, gnss, gnss_cam=cam2, align_mode="hard")["pose"]
+    # the prior moves pair 3 by exactly the change; the learned part moves pairs 3.. too
+    learned = (c - a)[..., 3:] - torch.nn.functional.one_hot(torch.tensor(3), n)[None, :, None] * torch.tensor([1.0, 0, 0])
+    assert learned[0, 3:].abs().max() > 1e-4 and learned[0, :3].abs().max() < 1e-6  # causal
+
+
+def test_camera_frame_needs_the_gnss_step_prior_and_no_gnss_side_dta() -> None:
+    cfg = load_config(FUSION)
+    validate_config(cfg)
+    with pytest.raises(ConfigError, match="gnss.frame"):
+        validate_config(copy_config(cfg, **{"gnss.frame": "body"}))
+    with pytest.raises(ConfigError, match="gnss_step"):
+        validate_config(copy_config(cfg, **{"prior.translation": "gnss_speed"}))
+    with pytest.raises(ConfigError, match="rotation"):
+        validate_config(copy_config(cfg, **{"dta.score": "cosine"}))
