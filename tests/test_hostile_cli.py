@@ -206,3 +206,23 @@ def test_hostile_unindexed_mcap_files(binary: Path, setup: dict[str, Path]) -> N
         p = setup["tmp"] / name
         p.write_bytes(data)
         expect_failure(dap(binary, *run_args(setup["weights"], p, out)), name, needle)
+
+
+@pytest.mark.parametrize("closed", ["stdout", "stderr"])
+def test_a_closed_output_pipe_ends_quietly(binary: Path, closed: str) -> None:
+    """`dap-pose inspect MODEL | head`: the reader closed the pipe; no panic, no backtrace."""
+    read_end, write_end = os.pipe()
+    os.close(read_end)  # closed before the first write: every write fails with EPIPE
+    try:
+        args = [str(binary), "inspect", str(ROOT / "models" / "tiny-semireal.safetensors"), "--tensors"]
+        if closed == "stdout":
+            proc = subprocess.run(args, stdout=write_end, stderr=subprocess.PIPE, timeout=60)
+            assert proc.returncode == 0 and proc.stderr == b"", proc.stderr.decode()
+        else:
+            # an error message to a closed stderr: the error's exit code, no panic
+            proc = subprocess.run([str(binary), "inspect", "/nonexistent.safetensors"], stdout=subprocess.PIPE,
+                                  stderr=write_end, timeout=60)
+            assert proc.returncode == 1, proc.returncode  # the error's own exit code
+            assert proc.stdout == b""
+    finally:
+        os.close(write_end)

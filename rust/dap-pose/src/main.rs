@@ -12,6 +12,42 @@ use std::process::ExitCode;
 use clap::{Args, Parser, Subcommand};
 use dap_runtime::{DapPose, Weights};
 
+/// `println!` that ends the process quietly (exit 0) when stdout is closed, as by
+/// `dap-pose inspect MODEL | head`: the reader has what it wanted, and a panic with a
+/// backtrace would be the wrong answer. Other write errors: one line on stderr, exit 1.
+macro_rules! say {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        if let Err(e) = writeln!(std::io::stdout().lock(), $($arg)*) {
+            crate::output_failed("stdout", &e);
+        }
+    }};
+}
+
+/// `eprintln!` / `eprint!` that never panic: with stderr closed a message is dropped and
+/// the command goes on to its own exit code (an error stays an error).
+macro_rules! tell {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        let _ = writeln!(std::io::stderr().lock(), $($arg)*);
+    }};
+}
+macro_rules! tell_raw {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        let _ = write!(std::io::stderr().lock(), $($arg)*);
+    }};
+}
+
+/// What `say!` does when a write to stdout fails.
+pub(crate) fn output_failed(stream: &str, e: &std::io::Error) -> ! {
+    if e.kind() == std::io::ErrorKind::BrokenPipe {
+        std::process::exit(0);
+    }
+    tell!("error: writing to {stream}: {e}");
+    std::process::exit(1);
+}
+
 mod run;
 
 #[derive(Parser, Debug)]
@@ -102,30 +138,30 @@ fn inspect(args: &InspectArgs) -> ExitCode {
     let weights = match Weights::open(path) {
         Ok(w) => w,
         Err(e) => {
-            eprintln!("error: {e}");
+            tell!("error: {e}");
             return ExitCode::FAILURE;
         }
     };
     let file_len = std::fs::metadata(path).map(|m| m.len() as usize).unwrap_or(0);
     let meta = weights.metadata().cloned().unwrap_or_default();
-    println!("weights:  {} ({} bytes)", path.display(), thousands(file_len));
-    println!("format:   {} version {}", meta.get("format").map_or("?", String::as_str), weights.version().unwrap_or("?"));
+    say!("weights:  {} ({} bytes)", path.display(), thousands(file_len));
+    say!("format:   {} version {}", meta.get("format").map_or("?", String::as_str), weights.version().unwrap_or("?"));
     for key in ["source", "git_commit"] {
         if let Some(v) = meta.get(key) {
-            println!("{:<9} {v}", format!("{key}:"));
+            say!("{:<9} {v}", format!("{key}:"));
         }
     }
     if let Some(cfg) = weights.config() {
         let shown = if args.with_comments { cfg.clone() } else { strip_comments(cfg) };
         let note = if args.with_comments { "" } else { " (comment keys \"_*\" left out; --with-comments shows them)" };
-        println!("config{note}:");
+        say!("config{note}:");
         match &shown {
             serde_json::Value::Object(m) => {
                 for (k, v) in m {
-                    println!("  {k}: {v}");
+                    say!("  {k}: {v}");
                 }
             }
-            other => println!("  {other}"),
+            other => say!("  {other}"),
         }
     }
 
@@ -152,29 +188,29 @@ fn inspect(args: &InspectArgs) -> ExitCode {
         }
     }
     let dtype_list: Vec<String> = dtypes.iter().map(|(d, n)| format!("{d} {n}")).collect();
-    println!("tensors:  {} ({})", thousands(names.len()), dtype_list.join(", "));
-    println!(
+    say!("tensors:  {} ({})", thousands(names.len()), dtype_list.join(", "));
+    say!(
         "values:   {} = {} parameters + {} BatchNorm running statistics",
         thousands(values),
         thousands(params),
         thousands(values - params)
     );
-    println!("data:     {} bytes ({})", thousands(bytes), human_bytes(bytes));
-    println!("modules:");
+    say!("data:     {} bytes ({})", thousands(bytes), human_bytes(bytes));
+    say!("modules:");
     for (m, (t, p, b)) in &modules {
-        println!("  {m:<10} {:>5} tensors {:>13} parameters {:>10}", t, thousands(*p), human_bytes(*b));
+        say!("  {m:<10} {:>5} tensors {:>13} parameters {:>10}", t, thousands(*p), human_bytes(*b));
     }
     if args.tensors {
-        println!("tensor list:");
+        say!("tensor list:");
         for name in &names {
             let shape = weights.shape_of(name).unwrap_or(&[]);
-            println!("  {name:<60} {:<4} {shape:?}", weights.dtype_of(name).unwrap_or_default());
+            say!("  {name:<60} {:<4} {shape:?}", weights.dtype_of(name).unwrap_or_default());
         }
     }
     match DapPose::from_weights(&weights) {
         Ok(model) => {
             let c = &model.config;
-            println!(
+            say!(
                 "model:    ok: {} {} {}x{}, S = {} frames, J = {} shifts ({}..{}), DTA {}",
                 c.name,
                 c.modalities.as_str(),
@@ -189,8 +225,8 @@ fn inspect(args: &InspectArgs) -> ExitCode {
             ExitCode::SUCCESS
         }
         Err(e) => {
-            println!("model:    FAILED, this runtime cannot build the model from the file:");
-            println!("{e}");
+            say!("model:    FAILED, this runtime cannot build the model from the file:");
+            say!("{e}");
             ExitCode::FAILURE
         }
     }

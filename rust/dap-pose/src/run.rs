@@ -129,9 +129,9 @@ impl WarningPrinter {
         let n = self.shown.entry(w.kind).or_default();
         *n += 1;
         if *n <= self.limit {
-            pb.suspend(|| eprintln!("warning: [{}] {} (stamp {} s)", w.kind, w.message, stamp_seconds(w.stamp_ns)));
+            pb.suspend(|| tell!("warning: [{}] {} (stamp {} s)", w.kind, w.message, stamp_seconds(w.stamp_ns)));
         } else if *n == self.limit + 1 {
-            pb.suspend(|| eprintln!("warning: [{}] further warnings of this kind are not shown (counted in the summary)", w.kind));
+            pb.suspend(|| tell!("warning: [{}] further warnings of this kind are not shown (counted in the summary)", w.kind));
         }
     }
 }
@@ -234,7 +234,7 @@ pub fn run(args: &RunArgs) -> ExitCode {
     match run_inner(args) {
         Ok(code) => code,
         Err(msg) => {
-            eprintln!("error: {msg}");
+            tell!("error: {msg}");
             ExitCode::FAILURE
         }
     }
@@ -290,7 +290,7 @@ fn run_inner(args: &RunArgs) -> Result<ExitCode, String> {
         },
     };
     if model.has_gnss() && !has_gnss_input {
-        eprintln!("warning: no GNSS input: the model's GNSS branch gets zeros (--allow-no-gnss)");
+        tell!("warning: no GNSS input: the model's GNSS branch gets zeros (--allow-no-gnss)");
     }
     let pb = progress(total_frames, args.quiet);
     let mut printer = WarningPrinter { shown: HashMap::new(), limit: 5 };
@@ -308,14 +308,14 @@ fn run_inner(args: &RunArgs) -> Result<ExitCode, String> {
                 non_finite_poses += 1;
                 if non_finite_poses <= 5 {
                     pb.suspend(|| {
-                        eprintln!(
+                        tell!(
                             "warning: [non_finite_pose] frame {} has a NaN or infinite pose (stamp {} s)",
                             f.frame,
                             stamp_seconds(f.stamp_ns)
                         )
                     });
                 } else if non_finite_poses == 6 {
-                    pb.suspend(|| eprintln!("warning: [non_finite_pose] further warnings of this kind are not shown"));
+                    pb.suspend(|| tell!("warning: [non_finite_pose] further warnings of this kind are not shown"));
                 }
             }
             outputs.write(&f, args)?;
@@ -392,7 +392,7 @@ fn run_inner(args: &RunArgs) -> Result<ExitCode, String> {
             .map_err(|e| format!("writing {}: {e}", p.display()))?;
     }
     if !args.quiet {
-        eprint!("{}", summary_text(&summary));
+        tell_raw!("{}", summary_text(&summary));
     }
     let stats = engine.stats();
     if stats.poses_out == 0 {
