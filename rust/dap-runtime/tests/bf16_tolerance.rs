@@ -2,9 +2,14 @@
 //! (tests/fixtures/model_<name>.safetensors + golden_<name>.safetensors) loaded with
 //! `Precision::Bf16` against the same model in fp32 and against PyTorch's golden tensors.
 //!
-//! Documented bounds, per golden tensor, with d = |bf16 - ref| and r = max(1, |ref|):
-//! - max d / r <= `MAX_REL` = 2e-2 and ||bf16 - ref|| / ||ref|| <= `REL_L2` = 1e-2;
-//! - DTA argmax indices equal (the fixtures' inputs are drawn with unambiguous maxima).
+//! Bounds per group of golden tensors ([`BOUNDS`]), with d = |bf16 - ref| and the tensor's
+//! scale s = rms(ref): max d / max(|ref|, s) (relative where |ref| is large, relative to the
+//! tensor's scale near zero: the poses have a median |ref| of 5e-3, where max(1, |ref|) would
+//! make a relative bound an absolute one 200x looser) and ||bf16 - ref|| / ||ref||; DTA argmax
+//! indices equal (the fixtures' inputs are drawn with unambiguous maxima). Every golden tensor
+//! must belong to a group. The bounds are ~15x the largest value measured over the fixtures
+//! and both references (written next to each), on AMD EPYC Zen 4 (AVX512-BF16 kernel, no AMX):
+//! `cargo test --release -p dap-runtime --test bf16_tolerance -- --nocapture` prints them.
 //!
 //! Skips, saying so, on a CPU without AVX512-BF16 (the flag is refused there).
 
@@ -15,8 +20,35 @@ use dap_runtime::model::{DapPose, NamedTensor};
 use dap_runtime::ops::gemm::{self, bf16, Precision};
 use dap_runtime::Weights;
 
-const MAX_REL: f64 = 2e-2;
-const REL_L2: f64 = 1e-2;
+/// Golden tensors (exact names, or prefixes ending in '.') with their bounds.
+struct Bound {
+    names: &'static [&'static str],
+    /// max d / max(|ref|, rms(ref))
+    max_rel: f64,
+    /// ||bf16 - ref|| / ||ref||
+    rel_l2: f64,
+}
+
+const BOUNDS: [Bound; 4] = [
+    // The output of the bf16 convs. Measured 1.38e-4 / 7.29e-5 (tiny_vig, both references).
+    Bound { names: &["visual"], max_rel: 2e-3, rel_l2: 1e-3 },
+    // Features computed from the visual ones (fp32 ops, bf16-rounded input). Measured
+    // 6.30e-5 / 3.65e-5 (tiny_vig step.bcf.self_v).
+    Bound { names: &["dta_v.sim", "bcf.fused", "step."], max_rel: 1e-3, rel_l2: 5e-4 },
+    // Poses and the decoder's output. Measured 2.56e-5 (tiny_vi poses) / 1.01e-5 (tiny_vi
+    // decoder.pose).
+    Bound { names: &["poses", "decoder.pose", "prior"], max_rel: 4e-4, rel_l2: 2e-4 },
+    // Outside the visual branch: bit-equal to fp32 (measured 0), fp32-level against PyTorch.
+    // Measured 1.04e-6 (tiny_vi inertial) / 3.12e-7 (tiny_vi align_v).
+    Bound { names: &["inertial", "gnss", "align_v", "align_g", "dta_g.sim"], max_rel: 2e-5, rel_l2: 5e-6 },
+];
+
+fn bound_of(key: &str) -> &'static Bound {
+    BOUNDS
+        .iter()
+        .find(|b| b.names.iter().any(|n| if n.ends_with('.') { key.starts_with(n) } else { key == *n }))
+        .unwrap_or_else(|| panic!("golden tensor {key} has no bound: measure it and add it to BOUNDS"))
+}
 const FIXTURES: [&str; 3] = ["tiny_vig", "tiny_vi", "tiny_nodta"];
 
 fn fixture(file: &str) -> PathBuf {
@@ -31,11 +63,15 @@ fn values(t: &NamedTensor) -> Vec<f64> {
     }
 }
 
-/// (max d / r, relative L2) of `got` against `want`.
+/// (max d / max(|ref|, rms(ref)), relative L2) of `got` against `want`; NaN anywhere is
+/// infinitely far.
 fn diffs(got: &[f64], want: &[f64]) -> (f64, f64) {
-    let max_rel = got.iter().zip(want).map(|(g, w)| (g - w).abs() / w.abs().max(1.0)).fold(0.0, f64::max);
-    let num = got.iter().zip(want).map(|(g, w)| (g - w) * (g - w)).sum::<f64>().sqrt();
     let den = want.iter().map(|w| w * w).sum::<f64>().sqrt();
+    // The scale floor; an all-zero reference leaves plain |d| (MIN_POSITIVE keeps 0 / 0 out).
+    let floor = (den / (want.len().max(1) as f64).sqrt()).max(f64::MIN_POSITIVE);
+    let far = |g: f64, w: f64| if g.is_nan() || w.is_nan() { f64::INFINITY } else { (g - w).abs() };
+    let max_rel = got.iter().zip(want).map(|(&g, &w)| far(g, w) / w.abs().max(floor)).fold(0.0, f64::max);
+    let num = got.iter().zip(want).map(|(&g, &w)| far(g, w).powi(2)).sum::<f64>().sqrt();
     (max_rel, if den > 0.0 { num / den } else { num })
 }
 
@@ -78,9 +114,12 @@ fn bf16_matches_fp32_and_pytorch_within_bounds() {
                 Some("F64") => g.get_f64(key).unwrap_or_else(|e| panic!("{e}")).0,
                 _ => get(key).data().iter().map(|&v| v as f64).collect(),
             };
+            let bound = bound_of(key);
+            assert_eq!(got.len(), want_torch.len(), "{name}: {key}: length");
             for (what, want) in [("fp32", values(ta)), ("PyTorch", want_torch)] {
                 let (m, l2) = diffs(&got, &want);
-                assert!(m <= MAX_REL && l2 <= REL_L2, "{name}: {key}: bf16 vs {what}: max rel {m:.3e} (bound {MAX_REL:e}), rel L2 {l2:.3e} (bound {REL_L2:e})");
+                println!("{name:<11} {key:<22} bf16 vs {what:<7} max rel {m:.3e} (bound {:.0e})  rel L2 {l2:.3e} (bound {:.0e})", bound.max_rel, bound.rel_l2);
+                assert!(m <= bound.max_rel && l2 <= bound.rel_l2, "{name}: {key}: bf16 vs {what}: max rel {m:.3e} (bound {:e}), rel L2 {l2:.3e} (bound {:e})", bound.max_rel, bound.rel_l2);
             }
             compared += 1;
         }

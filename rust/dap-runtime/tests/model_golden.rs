@@ -2,7 +2,8 @@
 //! (weights + config in the metadata) and golden_<name>.safetensors (inputs and every
 //! module's output, written by `python -m dap.export --write-test-fixtures`; names in
 //! docs/EXPORT.md). Every golden tensor is compared: F32/F64 with
-//! |got - want| <= 1e-4 * max(1, |want|), argmax indices exactly. `fixtures_match_pytorch`
+//! |got - want| <= `TOL` * max(|want|, rms(want)) (relative, and relative to the tensor's
+//! scale near zero: the poses have a median |want| of 5e-3), argmax indices exactly. `fixtures_match_pytorch`
 //! runs every fp32 backend this CPU has (`gemm::with_backend`): the portable one always, the
 //! AVX-512 kernels (and Winograd) where the CPU has AVX-512F, whatever `DAP_SGEMM` says.
 //! `cargo test --release -p dap-runtime --test model_golden -- --nocapture` prints the diffs.
@@ -14,7 +15,10 @@ use dap_runtime::model::{DapPose, NamedTensor, Window};
 use dap_runtime::ops::gemm::{self, Backend};
 use dap_runtime::{Tensor, Weights};
 
-const TOL: f64 = 1e-4;
+/// ~14x the largest measured: 1.47e-6 (tiny_rot inertial, both backends; poses 8.0e-7), on
+/// AMD EPYC Zen 4. Was 1e-4 * max(1, |want|), 100x the measured error and on the poses
+/// (|want| ~5e-3) an absolute bound: 2 % of a typical value.
+const TOL: f64 = 2e-5;
 const FIXTURES: [&str; 4] = ["tiny_vig", "tiny_vi", "tiny_nodta", "tiny_rot"];
 
 fn fixture_path(file: &str) -> PathBuf {
@@ -28,16 +32,19 @@ fn fixture_path(file: &str) -> PathBuf {
     path
 }
 
-/// Largest |got - want| / max(1, |want|) (NaN vs NaN equal, NaN vs number infinite).
-fn rel_diff(got: impl Iterator<Item = f64>, want: impl Iterator<Item = f64>) -> f64 {
+/// Largest |got - want| / max(|want|, rms(want)): relative where |want| is large, relative
+/// to the tensor's scale near zero (NaN vs NaN equal, NaN vs number infinite).
+fn rel_diff(got: impl Iterator<Item = f64>, want: &[f64]) -> f64 {
+    // An all-zero reference leaves plain |d| (MIN_POSITIVE keeps 0 / 0 out).
+    let floor = (want.iter().map(|w| w * w).sum::<f64>() / want.len().max(1) as f64).sqrt().max(f64::MIN_POSITIVE);
     got.zip(want)
-        .map(|(g, w)| {
+        .map(|(g, &w)| {
             if g.is_nan() && w.is_nan() {
                 0.0
             } else if g.is_nan() || w.is_nan() {
                 f64::INFINITY
             } else {
-                (g - w).abs() / w.abs().max(1.0)
+                (g - w).abs() / w.abs().max(floor)
             }
         })
         .fold(0.0, f64::max)
@@ -91,12 +98,12 @@ fn run_fixture(name: &str, backend: Backend) -> Vec<(String, f64)> {
         assert_eq!(got.shape(), want_shape.as_slice(), "{name}: {gname} shape");
         let d = match got {
             NamedTensor::F32(t) => {
-                let want = g.f32(gname);
-                rel_diff(t.data().iter().map(|&v| v as f64), want.data().iter().map(|&v| v as f64))
+                let want: Vec<f64> = g.f32(gname).data().iter().map(|&v| v as f64).collect();
+                rel_diff(t.data().iter().map(|&v| v as f64), &want)
             }
             NamedTensor::F64(v, _) => {
                 let (want, _) = g.weights.get_f64(gname).unwrap_or_else(|e| panic!("{e}"));
-                rel_diff(v.iter().copied(), want.into_iter())
+                rel_diff(v.iter().copied(), &want)
             }
             NamedTensor::I64(v, _) => {
                 let (want, _) = g.weights.get_i64(gname).unwrap_or_else(|e| panic!("{e}"));
@@ -105,7 +112,7 @@ fn run_fixture(name: &str, backend: Backend) -> Vec<(String, f64)> {
             }
         };
         println!("{name:<11} {:<8} {gname:<22} {d:.3e}", backend.name());
-        assert!(d <= TOL, "{name} ({backend:?}): {gname} differs by {d:e} (> {TOL:e}, relative to max(1, |ref|))");
+        assert!(d <= TOL, "{name} ({backend:?}): {gname} differs by {d:e} (> {TOL:e}, relative to max(|ref|, rms(ref)))");
         diffs.push((gname.clone(), d));
     }
     // Everything the runtime names must be in the golden file too (same naming scheme).

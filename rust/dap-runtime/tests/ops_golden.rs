@@ -8,8 +8,12 @@ use std::path::PathBuf;
 use dap_runtime::ops::*;
 use dap_runtime::{Result, Scope, Tensor, Weights, WeightsReport};
 
+/// Max abs diff per op: 14x the largest measured, 7.2e-7 (conv3; AMD EPYC Zen 4, AVX-512
+/// and DAP_SGEMM=gemm).
 const TOL: f32 = 1e-5;
-const TOL_TRANSFORMER: f32 = 1e-4;
+/// Transformer layers and stacks (outputs ~1 after their LayerNorms): 14x the largest
+/// measured, 7.2e-7 (encstack with DAP_SGEMM=gemm; 4.8e-7 with AVX-512). Was 1e-4, 140x.
+const TOL_TRANSFORMER: f32 = 1e-5;
 
 fn fixture() -> Weights {
     let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/ops_golden.safetensors");
