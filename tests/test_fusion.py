@@ -150,3 +150,31 @@ def test_camera_frame_needs_the_gnss_step_prior_and_no_gnss_side_dta() -> None:
         validate_config(copy_config(cfg, **{"prior.translation": "gnss_speed"}))
     with pytest.raises(ConfigError, match="rotation"):
         validate_config(copy_config(cfg, **{"dta.score": "cosine"}))
+
+
+def test_differenced_corrections_cancel_along_the_track() -> None:
+    """Composed over a window, the differenced form lands on the prior's positions plus the
+    last correction (turned into the world): no error adds up however large c is."""
+    from dap import geometry
+    from dap.model.motion_prior import MotionPrior
+
+    cfg = load_config(FUSION)
+    assert cfg["prior"]["residual_form"] == "differenced"
+    prior_module = MotionPrior(cfg)
+    g = torch.Generator().manual_seed(5)
+    n = 10
+    prior = torch.cat([torch.randn(1, n, 3, generator=g) * 0.05, torch.randn(1, n, 3, generator=g)], -1)
+    residual = torch.cat([torch.zeros(1, n, 3), torch.randn(1, n, 3, generator=g) * 2.0], -1)
+    pose = prior_module.combine(residual, prior).double().numpy()[0]
+    want = geometry.compose_poses(geometry.euler_trans_to_pose(prior.double().numpy()[0, :, :3],
+                                                               prior.double().numpy()[0, :, 3:]))
+    got = geometry.compose_poses(geometry.euler_trans_to_pose(pose[:, :3], pose[:, 3:]))
+    for k in range(n):
+        # frame k+1's position: the prior's plus R_k c_k (c in camera k's frame)
+        shift = want[k][:3, :3] @ residual[0, k, 3:].double().numpy()
+        np.testing.assert_allclose(got[k + 1][:3, 3], want[k + 1][:3, 3] + shift, atol=1e-5)
+    # the direct form adds the corrections up instead
+    direct = MotionPrior(copy_config(cfg, **{"prior.residual_form": "direct"})).combine(residual, prior)
+    d = direct.double().numpy()[0]
+    drift = geometry.compose_poses(geometry.euler_trans_to_pose(d[:, :3], d[:, 3:]))[-1][:3, 3] - want[-1][:3, 3]
+    assert np.linalg.norm(drift) > 2.0

@@ -288,7 +288,7 @@ class DAPPose(nn.Module):
         prior = None
         if self.prior.enabled:
             prior = self.prior_from_rotvecs(rotvecs, al.get("weights_v"), gnss, gnss_cam)
-            pose = pose + prior
+            pose = self.prior.combine(pose, prior)
         out: dict[str, torch.Tensor] = {"pose": pose}
         if self.use_dta and self.dta_score == "rotation":
             out["visual_rotation"] = self.dta_v.visual_rotation(f_v)

@@ -98,6 +98,24 @@ def gnss_speed(gnss: torch.Tensor) -> torch.Tensor:
     return torch.linalg.vector_norm(mean, dim=-1)
 
 
+# How the decoder's translation enters the pose: "direct", t_k = prior_k + r_k; or
+# "differenced", the decoder gives a position correction c_k of frame k+1 (in camera k's
+# frame) and t_k = prior_k + c_k - Rrel_{k-1}^T c_{k-1} (c_{-1} = 0; Rrel the pose's own
+# rotation of pair k-1). The corrections then cancel along the trajectory: the world
+# position after pair k is the prior's (the GNSS track) plus R_k c_k, so a learned
+# correction smooths each step without adding up over a segment (MotionPrior.combine).
+RESIDUAL_FORMS = ("direct", "differenced")
+
+
+def differenced_translation(pose: torch.Tensor, correction: torch.Tensor) -> torch.Tensor:
+    """pose (B, N, 6) = residual + prior, correction (B, N, 3) the decoder's translation ->
+    the pose with c_{k-1} taken back: t_k -= Rrel_{k-1}^T c_{k-1}, Rrel from pose's Euler angles."""
+    rot = geometry.euler_to_matrix(pose[..., :-1, :3])  # pairs 0 .. N-2
+    carried = (rot.transpose(-1, -2) @ correction[..., :-1, :, None])[..., 0]
+    carried = torch.cat([torch.zeros_like(carried[..., :1, :]), carried], dim=-2)
+    return torch.cat([pose[..., :3], pose[..., 3:] - carried], dim=-1)
+
+
 class MotionPrior(nn.Module):
     """Prior pose (B, N, 6) = (rx, ry, rz, tx, ty, tz) from the raw IMU and GNSS inputs."""
 
@@ -109,6 +127,9 @@ class MotionPrior(nn.Module):
             raise ValueError(f"prior.residual_scale must be 6 numbers (rx ry rz tx ty tz), got {scale!r}")
         # Per output channel, what the decoder's residual counts: 0 keeps the prior as is.
         self.residual_scale: tuple[float, ...] = tuple(float(v) for v in scale)
+        self.residual_form = str((cfg.get("prior") or {}).get("residual_form", "direct"))
+        if self.residual_form not in RESIDUAL_FORMS:
+            raise ValueError(f"prior.residual_form must be one of {RESIDUAL_FORMS}, got {self.residual_form!r}")
         if self.rotation not in ROTATION_PRIORS:
             raise ValueError(f"prior.rotation must be one of {ROTATION_PRIORS}, got {self.rotation!r}")
         if self.translation not in TRANSLATION_PRIORS:
@@ -121,6 +142,13 @@ class MotionPrior(nn.Module):
     @property
     def enabled(self) -> bool:
         return self.rotation != "none" or self.translation != "none"
+
+    def combine(self, residual: torch.Tensor, prior: torch.Tensor) -> torch.Tensor:
+        """The pose (B, N, 6) from the decoder's (scaled) residual and this prior."""
+        pose = residual + prior
+        if self.residual_form == "differenced":
+            pose = differenced_translation(pose, residual[..., 3:])
+        return pose
 
     def forward(self, rotvecs: torch.Tensor | None, weights: torch.Tensor | None,
                 gnss: torch.Tensor | None, gnss_cam: torch.Tensor | None = None) -> torch.Tensor:
