@@ -37,6 +37,44 @@ pub enum TranslationPrior {
     GnssStep,
 }
 
+/// prior.residual_form: how the decoder's translation enters the pose (python
+/// motion_prior.RESIDUAL_FORMS). `Differenced`: it is a position correction c_k of frame
+/// k+1 in camera k's frame, and t_k = prior_k + c_k - Rrel_(k-1)^T c_(k-1), so corrections
+/// cancel along the track ([`differenced_translation`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ResidualForm {
+    Direct,
+    Differenced,
+}
+
+impl ResidualForm {
+    pub fn parse(name: &str) -> Result<Self> {
+        match name {
+            "direct" => Ok(Self::Direct),
+            "differenced" => Ok(Self::Differenced),
+            other => Err(Error::Config(format!("prior.residual_form must be 'direct' or 'differenced', got '{other}'"))),
+        }
+    }
+}
+
+/// In place on one window's poses (N rows of (rx, ry, rz, tx, ty, tz) = residual + prior)
+/// with `correction` the decoder's (scaled) translation per pair: t_k -= Rrel_(k-1)^T
+/// c_(k-1), Rrel from row k-1's own Euler angles (python `differenced_translation`, f32
+/// there; the rotation here is formed in f64 and the product rounded to f32 once).
+pub fn differenced_translation(pose: &mut [f32], correction: &[[f32; 3]]) {
+    let rows = pose.len() / 6;
+    // back to front: row k needs row k-1's rotation, which this loop never changes
+    for k in (1..rows.min(correction.len())).rev() {
+        let prev = &pose[(k - 1) * 6..(k - 1) * 6 + 3];
+        let rot = crate::pose::euler_to_rotation(prev[0] as f64, prev[1] as f64, prev[2] as f64);
+        let c = Vector3::new(correction[k - 1][0] as f64, correction[k - 1][1] as f64, correction[k - 1][2] as f64);
+        let carried = rot.transpose() * c;
+        for (i, v) in carried.iter().enumerate() {
+            pose[k * 6 + 3 + i] -= *v as f32;
+        }
+    }
+}
+
 impl RotationPrior {
     pub fn parse(name: &str) -> Result<Self> {
         match name {
