@@ -258,7 +258,7 @@ fn kitti_folder_reads_3_and_6_column_gnss_files() {
         let mut l: Vec<String> = lines.iter().map(|s| s.to_string()).collect();
         l[line - 1] = text;
         std::fs::write(&g, l.join("\n") + "\n").expect("write");
-        let err = KittiSource::open(&dir, "00", &KittiOptions::default()).err().expect(expected).to_string();
+        let err = KittiSource::open(&dir, "00", &KittiOptions::default()).expect_err(expected).to_string();
         assert!(err.contains(&format!("00.txt:{line}: ")) && err.contains(expected), "{expected}: {err}");
     }
     let _ = std::fs::remove_dir_all(&dir);
