@@ -97,6 +97,28 @@ pub struct GnssConfig {
     pub heads: usize,
     pub ff_dim: usize,
     pub dropout: f64,
+    /// `gnss.frame` (optional, default "enu"): what the GNSS encoder reads.
+    pub frame: GnssInputFrame,
+}
+
+/// What the GNSS encoder reads per pair (python `config.GNSS_FRAMES`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum GnssInputFrame {
+    /// The GNSS rows (dx, dy, dz, norm) of consecutive fixes in ENU metres (the paper).
+    Enu,
+    /// (cx, cy, cz, |c|) of the pair's camera-frame GNSS step (the "gnss_step" prior's
+    /// input), zeros for a pair without a fix (GNSS row norm 0); needs prior.translation
+    /// "gnss_step" and no GNSS-side DTA (the steps follow the V-I alignment's choice).
+    Camera,
+}
+
+impl GnssInputFrame {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            GnssInputFrame::Enu => "enu",
+            GnssInputFrame::Camera => "camera",
+        }
+    }
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -311,6 +333,11 @@ impl ModelConfig {
             heads: g.positive("heads")?,
             ff_dim: g.positive("ff_dim")?,
             dropout: g.dropout()?,
+            frame: match if g.has("frame") { g.string("frame")? } else { "enu" } {
+                "enu" => GnssInputFrame::Enu,
+                "camera" => GnssInputFrame::Camera,
+                other => return Err(err(format!("gnss.frame must be one of enu, camera, got '{other}'"))),
+            },
         };
         let d = top.section("dta", "dta.")?;
         let dta = DtaConfig {
@@ -348,6 +375,8 @@ impl ModelConfig {
         };
         let dc = top.section("decoder", "decoder.")?;
         let decoder = DecoderConfig { channels: dc.positive_list("channels")?, kernel_size: dc.positive("kernel_size")? };
+        // python checks prior.translation as written (before the VI variant turns it off)
+        let mut gnss_step_written = false;
         let (prior, residual_scale) = if top.has("prior") {
             let p = top.section("prior", "prior.")?;
             let rotation = RotationPrior::parse(if p.has("rotation") { p.string("rotation")? } else { "none" })?;
@@ -361,6 +390,7 @@ impl ModelConfig {
                     *dst = f as f32;
                 }
             }
+            gnss_step_written = translation == TranslationPrior::GnssStep;
             // the VI variant has no GNSS: its translation prior is off (python MotionPrior)
             let translation = if modalities == Modalities::Vig { translation } else { TranslationPrior::None };
             if translation == TranslationPrior::GnssStep && rotation != RotationPrior::Gyro {
@@ -392,6 +422,16 @@ impl ModelConfig {
             json,
         };
         cfg.check_values()?;
+        if cfg.gnss.frame == GnssInputFrame::Camera {
+            // the encoder then reads the prior's camera-frame steps, which follow the DTA's
+            // choice: only a model without a GNSS-side DTA (dta_g) can compute them first
+            if !gnss_step_written {
+                return Err(err("gnss.frame 'camera' needs prior.translation 'gnss_step'"));
+            }
+            if cfg.has_dta_g() {
+                return Err(err("gnss.frame 'camera' needs dta.score 'rotation' (no GNSS-side DTA) or use_dta false"));
+            }
+        }
         if cfg.needs_gnss_cam() && cfg.use_dta && cfg.dta.context == DtaContext::Window {
             // the stream's orientation needs each pair's choice before its window runs
             return Err(err("prior.translation 'gnss_step' needs per-pair DTA choices: dta.context 'pair' or 'stream'"));
@@ -548,6 +588,12 @@ impl ModelConfig {
         self.use_dta && self.has_gnss() && self.dta.score == DtaScore::Cosine
     }
 
+    /// The GNSS encoder reads the camera-frame steps (python `gnss_in_camera_frame`):
+    /// VIG with gnss.frame "camera".
+    pub fn gnss_in_camera_frame(&self) -> bool {
+        self.has_gnss() && self.gnss.frame == GnssInputFrame::Camera
+    }
+
     /// The model reads the camera-frame GNSS steps (python `needs_gnss_cam`): prior
     /// translation "gnss_step".
     pub fn needs_gnss_cam(&self) -> bool {
@@ -632,7 +678,46 @@ mod tests {
         reject(|v| v["dta"]["tau"] = serde_json::json!(0), "dta.tau must be > 0");
         reject(|v| drop(v.as_object_mut().unwrap().remove("dta")), "missing section 'dta'");
         reject(|v| v["gnss"]["dropout"] = serde_json::json!(1.0), "gnss.dropout must be in [0, 1)");
+        reject(|v| v["gnss"]["frame"] = serde_json::json!("body"), "gnss.frame must be one of enu, camera, got 'body'");
         assert!(ModelConfig::from_json("[1]").is_err());
         assert!(ModelConfig::from_json("{").unwrap_err().to_string().contains("not valid JSON"));
+    }
+
+    #[test]
+    fn gnss_frame_camera_and_its_rules() {
+        // default enu, unchanged for the shipped configs
+        assert_eq!(ModelConfig::from_file(models_dir().join("tiny.json")).unwrap().gnss.frame, GnssInputFrame::Enu);
+        let fusion = ModelConfig::from_file(models_dir().join("tiny-fusion.json")).unwrap();
+        assert_eq!(fusion.gnss.frame, GnssInputFrame::Camera);
+        assert!(fusion.gnss_in_camera_frame() && fusion.needs_gnss_cam() && !fusion.has_dta_g());
+        assert_eq!(fusion.residual_scale, [0.0, 0.0, 0.0, 1.0, 1.0, 1.0]);
+        let camera = |v: &mut Value| v["gnss"]["frame"] = serde_json::json!("camera");
+        reject(
+            |v| {
+                camera(v);
+                v["prior"]["translation"] = serde_json::json!("gnss_speed");
+            },
+            "gnss.frame 'camera' needs prior.translation 'gnss_step'",
+        );
+        reject(
+            |v| {
+                camera(v);
+                v["prior"]["translation"] = serde_json::json!("gnss_step");
+                v["dta"]["score"] = serde_json::json!("cosine");
+                v["dta"]["context"] = serde_json::json!("pair");
+            },
+            "gnss.frame 'camera' needs dta.score 'rotation' (no GNSS-side DTA) or use_dta false",
+        );
+        // the cosine DTA without dta (use_dta false) or without GNSS (VI) has no GNSS-side DTA
+        for edit in [("use_dta", serde_json::json!(false)), ("modalities", serde_json::json!("VI"))] {
+            let mut v = tiny_value();
+            camera(&mut v);
+            v["prior"]["translation"] = serde_json::json!("gnss_step");
+            v["dta"]["score"] = serde_json::json!("cosine");
+            v["dta"]["context"] = serde_json::json!("pair");
+            v[edit.0] = edit.1;
+            let cfg = ModelConfig::from_json(&v.to_string()).unwrap();
+            assert_eq!(cfg.gnss_in_camera_frame(), cfg.has_gnss());
+        }
     }
 }

@@ -9,6 +9,14 @@
 //! bcf(visual, align_v, align_g, gnss) -> fused (B, N, F);  decoder(fused) -> pose (B, N, 6)
 //! ```
 //!
+//! What the GNSS encoder reads is `gnss.frame` (python `DAPPose.gnss_encoder_input`):
+//! "enu" (default) the GNSS rows (dx, dy, dz, norm) as given; "camera" (cx, cy, cz, |c|) of
+//! the pairs' camera-frame steps `gnss_cam` (the "gnss_step" prior's input; a window run
+//! without them uses its own, [`DapPose::window_gnss_cam`], from the selected candidates'
+//! gyro), zeroed on pairs whose GNSS row has norm 0 (no fix). The camera steps follow the
+//! V-I alignment's choice, so then the encoder runs after `align` (the config allows no
+//! GNSS-side DTA with that frame).
+//!
 //! Variants as in python: `use_dta` off = no dta modules, both branches use the shift-0
 //! candidate (imu may then carry J = 1 or all J windows); `modalities = "VI"` = no gnss /
 //! dta_g, BCF's G branch takes the visual features and align_v.
@@ -405,7 +413,40 @@ impl DapPose {
         imu.narrow(2, self.config.zero_shift_index(), 1)
     }
 
-    /// (B, N, 4) -> (B, N, D_G) (VIG only).
+    /// The GNSS encoder reads camera-frame steps (config gnss.frame "camera", VIG).
+    pub fn gnss_in_camera_frame(&self) -> bool {
+        self.has_gnss() && self.config.gnss_in_camera_frame()
+    }
+
+    /// What [`DapPose::encode_gnss`] reads (B, N, 4) (python `gnss_encoder_input`): the GNSS
+    /// rows `gnss` (B, N, 4) as given (gnss.frame "enu"), or (cx, cy, cz, |c|) of the
+    /// camera-frame steps `gnss_cam` (B*N*3), zero on pairs whose row has norm 0 (no fix;
+    /// the prior holds an older step there) (gnss.frame "camera"). f32 as torch:
+    /// c * valid, norm sqrt((x^2 + y^2) + z^2).
+    pub fn gnss_encoder_input(&self, gnss: &Tensor, gnss_cam: Option<&[f32]>) -> Result<Tensor> {
+        if !self.gnss_in_camera_frame() {
+            return Ok(gnss.clone());
+        }
+        let (b, n) = match *gnss.shape() {
+            [b, n, 4] => (b, n),
+            _ => return Err(Error::shape("gnss_encoder_input", format!("gnss {:?}, expected (B, N, 4)", gnss.shape()))),
+        };
+        let cam = gnss_cam.ok_or_else(|| Error::invalid("gnss_encoder_input", "gnss.frame 'camera' needs the camera-frame GNSS steps"))?;
+        if cam.len() != b * n * 3 {
+            return Err(Error::shape("gnss_encoder_input", format!("{} gnss_cam values for ({b}, {n}, 3)", cam.len())));
+        }
+        let mut rows = Vec::with_capacity(b * n * 4);
+        for (row, c) in gnss.data().chunks_exact(4).zip(cam.chunks_exact(3)) {
+            // python: gnss_cam * (norm > 0) as a float (a NaN step stays NaN, as there)
+            let valid = if row[3] > 0.0 { 1.0f32 } else { 0.0 };
+            let (x, y, z) = (c[0] * valid, c[1] * valid, c[2] * valid);
+            rows.extend_from_slice(&[x, y, z, ((x * x + y * y) + z * z).sqrt()]);
+        }
+        Tensor::new(rows, &[b, n, 4])
+    }
+
+    /// (B, N, 4) -> (B, N, D_G) (VIG only): the encoder on rows as
+    /// [`DapPose::gnss_encoder_input`] gives them.
     pub fn encode_gnss(&self, gnss: &Tensor) -> Result<Tensor> {
         match &self.gnss {
             Some(g) => g.forward(gnss),
@@ -444,9 +485,10 @@ impl DapPose {
         dta_v.forward(&target, &refs, Some(valid), rotvecs).map(Some)
     }
 
-    /// A stream's GNSS step over a window: the GNSS encoder on gnss (B, N, 4) and dta_g of
-    /// its features against inertial (B, N, J', D_I) (`valid`: B*N*J' flags). Per window,
-    /// as the causal GNSS transformer's features depend on the window start.
+    /// A stream's GNSS step over a window: the GNSS encoder on gnss (B, N, 4) (the encoder
+    /// rows: [`DapPose::gnss_encoder_input`]) and dta_g of its features against inertial
+    /// (B, N, J', D_I) (`valid`: B*N*J' flags). Per window, as the causal GNSS
+    /// transformer's features depend on the window start.
     pub fn align_gnss(&self, inertial: &Tensor, gnss: &Tensor, valid: Option<&[bool]>) -> Result<GnssBranch> {
         if !self.has_gnss() {
             return Ok(GnssBranch { features: None, alignment: None });
@@ -563,49 +605,101 @@ impl DapPose {
     }
 
     /// The motion prior (motion_prior.rs) of every pair of a window, B*N*6 values: the
-    /// gyro rotation of each pair's selected raw IMU window and the GNSS-speed chord.
+    /// gyro rotation of each pair's selected raw IMU window and the GNSS-speed chord or the
+    /// camera-frame GNSS step (`window.gnss_cam`, else the window's own,
+    /// [`DapPose::window_gnss_cam`]).
     pub fn prior_pose(&self, window: &Window, b: usize, n: usize) -> Result<Vec<f32>> {
         let dts = self.checked_pair_dt(window.pair_dt, b, n, "decode")?;
-        let per = self.config.imu_window() * 6;
-        let rot_cam_imu = motion_prior::r_cam_imu();
-        let gnss_cam = match window.gnss_cam {
+        let rotvecs = self.selected_rotvecs(window.imu, &dts, "decode")?;
+        let own;
+        let gnss_cam: Option<&[f32]> = match window.gnss_cam {
             Some(c) if c.len() == b * n * 3 => Some(c),
             Some(c) => return Err(Error::shape("decode", format!("{} gnss_cam values for ({b}, {n}, 3)", c.len()))),
+            // without gnss_cam a window is a stream of its own (python DAPPose.window_gnss_cam)
+            None if self.config.needs_gnss_cam() => match window.gnss {
+                Some(g) => {
+                    own = Self::gnss_cam_of_rotvecs(&rotvecs, g, b, n, "decode")?;
+                    Some(own.as_slice())
+                }
+                None => None,
+            },
             None => None,
         };
-        // without gnss_cam a window is a stream of its own (python DAPPose.window_gnss_cam)
-        let mut window_frame = (gnss_cam.is_none() && self.config.needs_gnss_cam()).then(GnssFrame::default);
         let mut out = Vec::with_capacity(b * n * POSE_DIM);
         for bi in 0..b {
-            if let Some(f) = window_frame.as_mut() {
-                *f = GnssFrame::default();
-            }
             let speeds = match window.gnss {
                 Some(g) if self.config.prior.translation == TranslationPrior::GnssSpeed => {
-                    let rows: Vec<[f32; 4]> =
-                        g.data()[bi * n * 4..(bi + 1) * n * 4].chunks_exact(4).map(|r| [r[0], r[1], r[2], r[3]]).collect();
+                    let rows: Vec<[f32; 4]> = g
+                        .data()
+                        .get(bi * n * 4..(bi + 1) * n * 4)
+                        .ok_or_else(|| Error::shape("decode", format!("window gnss {:?}, expected ({b}, {n}, 4)", g.shape())))?
+                        .chunks_exact(4)
+                        .map(|r| [r[0], r[1], r[2], r[3]])
+                        .collect();
                     motion_prior::gnss_speeds(&rows)
                 }
                 _ => vec![0.0; n],
             };
             for k in 0..n {
                 let p = bi * n + k;
-                let rotvec = if self.config.prior.rotation == RotationPrior::Gyro {
-                    let w = &window.imu.data()[p * per..(p + 1) * per];
-                    motion_prior::so3_log(&motion_prior::integrate_gyro(w, dts[p], &rot_cam_imu)?)
-                } else {
-                    nalgebra::Vector3::zeros()
-                };
-                let cam = match (gnss_cam, window_frame.as_mut(), window.gnss) {
-                    (Some(c), _, _) => [c[p * 3], c[p * 3 + 1], c[p * 3 + 2]],
-                    (None, Some(f), Some(g)) => {
-                        let row = &g.data()[p * 4..p * 4 + 4];
-                        let rel = motion_prior::so3_exp(&rotvec);
-                        f.step(&rel, [row[0] as f64, row[1] as f64, row[2] as f64], row[3] > 0.0)
-                    }
-                    _ => [0.0; 3],
-                };
-                out.extend_from_slice(&self.config.prior.pose(rotvec, speeds[k], cam));
+                let cam = gnss_cam.map_or([0.0; 3], |c| [c[p * 3], c[p * 3 + 1], c[p * 3 + 2]]);
+                out.extend_from_slice(&self.config.prior.pose(rotvecs[p], speeds[k], cam));
+            }
+        }
+        Ok(out)
+    }
+
+    /// The rotation prior of each pair, B*N rotation vectors: the integrated gyro of its
+    /// selected raw IMU window (imu (B, N, L, 6), `dts` B*N seconds) with prior.rotation
+    /// "gyro", zeros otherwise.
+    fn selected_rotvecs(&self, imu: &Tensor, dts: &[f32], stage: &'static str) -> Result<Vec<nalgebra::Vector3<f64>>> {
+        if self.config.prior.rotation != RotationPrior::Gyro {
+            return Ok(vec![nalgebra::Vector3::zeros(); dts.len()]);
+        }
+        let per = self.config.imu_window() * 6;
+        if imu.numel() != dts.len() * per {
+            return Err(Error::shape(stage, format!("window imu {:?} for {} pairs of {} samples", imu.shape(), dts.len(), per / 6)));
+        }
+        let rot_cam_imu = motion_prior::r_cam_imu();
+        imu.data()
+            .chunks_exact(per)
+            .zip(dts)
+            .map(|(w, &dt)| Ok(motion_prior::so3_log(&motion_prior::integrate_gyro(w, dt, &rot_cam_imu)?)))
+            .collect()
+    }
+
+    /// B*N*3 camera-frame GNSS steps of windows that are streams of their own (python
+    /// `DAPPose.window_gnss_cam`): per batch element a [`GnssFrame`] from identity at the
+    /// window's first frame, oriented by the rotation prior of each pair's selected raw IMU
+    /// window `imu` (B, N, L, 6) over `pair_dt` (B*N seconds, None = nominal); a GNSS row
+    /// (B, N, 4) with norm 0 is an outage. The input of the "gnss_step" prior and, with
+    /// gnss.frame "camera", of the GNSS encoder when a window is run without `gnss_cam`.
+    pub fn window_gnss_cam(&self, imu: &Tensor, pair_dt: Option<&[f32]>, gnss: &Tensor) -> Result<Vec<f32>> {
+        let (b, n) = match *gnss.shape() {
+            [b, n, 4] => (b, n),
+            _ => return Err(Error::shape("window_gnss_cam", format!("gnss {:?}, expected (B, N, 4)", gnss.shape()))),
+        };
+        let dts = self.checked_pair_dt(pair_dt, b, n, "window_gnss_cam")?;
+        let rotvecs = self.selected_rotvecs(imu, &dts, "window_gnss_cam")?;
+        Self::gnss_cam_of_rotvecs(&rotvecs, gnss, b, n, "window_gnss_cam")
+    }
+
+    fn gnss_cam_of_rotvecs(
+        rotvecs: &[nalgebra::Vector3<f64>],
+        gnss: &Tensor,
+        b: usize,
+        n: usize,
+        stage: &'static str,
+    ) -> Result<Vec<f32>> {
+        if gnss.numel() != b * n * 4 || rotvecs.len() != b * n {
+            return Err(Error::shape(stage, format!("gnss {:?} and {} rotations for ({b}, {n}) pairs", gnss.shape(), rotvecs.len())));
+        }
+        let mut out = Vec::with_capacity(b * n * 3);
+        for (rows, rots) in gnss.data().chunks_exact((n * 4).max(1)).zip(rotvecs.chunks_exact(n.max(1))).take(b) {
+            let mut frame = GnssFrame::default();
+            for (row, rotvec) in rows.chunks_exact(4).zip(rots) {
+                let rel = motion_prior::so3_exp(rotvec);
+                out.extend_from_slice(&frame.step(&rel, [row[0] as f64, row[1] as f64, row[2] as f64], row[3] > 0.0));
             }
         }
         Ok(out)
@@ -658,7 +752,9 @@ impl DapPose {
     }
 
     /// [`DapPose::forward_timed`] with the camera-frame GNSS steps (B*N*3, prior
-    /// translation "gnss_step"; python's `gnss_cam`).
+    /// translation "gnss_step"; python's `gnss_cam`). Without them a "gnss_step" model
+    /// computes the window's own ([`DapPose::window_gnss_cam`]) after the alignment; with
+    /// gnss.frame "camera" the GNSS encoder reads them too ([`DapPose::gnss_encoder_input`]).
     pub fn forward_full(
         &self,
         images: &Tensor,
@@ -693,14 +789,20 @@ impl DapPose {
         let shift0 = if self.use_dta() { None } else { Some(self.shift0_imu(imu)?) };
         let imu_enc = shift0.as_ref().unwrap_or(imu);
         let f_i = self.encode_inertial(imu_enc)?;
-        let f_g = if self.has_gnss() {
+        let gnss = if self.has_gnss() {
             let g = gnss.ok_or_else(|| Error::invalid("forward", "gnss is required for modalities 'VIG'"))?;
             if g.shape() != [b, n, 4] {
                 return Err(Error::shape("forward", format!("gnss {:?}, expected ({b}, {n}, 4)", g.shape())));
             }
-            Some(self.encode_gnss(g)?)
+            Some(g)
         } else {
             None
+        };
+        let camera = self.gnss_in_camera_frame();
+        // gnss.frame "camera": the encoder runs after the alignment (below)
+        let f_g_enu = match gnss {
+            Some(g) if !camera => Some(self.encode_gnss(g)?),
+            _ => None,
         };
         let valid = if self.use_dta() { imu_valid } else { None };
         if let Some(v) = valid {
@@ -709,7 +811,7 @@ impl DapPose {
             }
         }
         let rotvecs = self.dta_rotvecs(imu, pair_dt)?;
-        let alignment = self.align(&f_v, &f_i, f_g.as_ref(), valid, rotvecs.as_deref())?;
+        let alignment = self.align(&f_v, &f_i, f_g_enu.as_ref(), valid, rotvecs.as_deref())?;
         // the raw window of each pair's V-I candidate (the one shift-0 candidate without DTA)
         let shift0_index;
         let index_v: &[usize] = match &alignment.dta_v {
@@ -720,13 +822,28 @@ impl DapPose {
             }
         };
         let imu_sel = gather_candidates(imu_enc, index_v)?;
+        // without gnss_cam a window is a stream of its own: its steps from the selected
+        // candidates' gyro, for the prior and (gnss.frame "camera") the encoder
+        let own_cam;
+        let gnss_cam = match (gnss_cam, gnss) {
+            (None, Some(g)) if self.config.needs_gnss_cam() => {
+                own_cam = self.window_gnss_cam(&imu_sel, pair_dt, g)?;
+                Some(own_cam.as_slice())
+            }
+            (c, _) => c,
+        };
+        let f_g = match gnss {
+            // no GNSS-side DTA here (config check), so the alignment did not need f_g
+            Some(g) if camera => Some(self.encode_gnss(&self.gnss_encoder_input(g, gnss_cam)?)?),
+            _ => f_g_enu,
+        };
         let window = Window {
             visual: &f_v,
             gnss_features: f_g.as_ref(),
             align_v: &alignment.align_v,
             align_g: alignment.align_g_or_v(),
             imu: &imu_sel,
-            gnss: if self.has_gnss() { gnss } else { None },
+            gnss,
             pair_dt,
             gnss_cam,
         };

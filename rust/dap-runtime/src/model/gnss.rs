@@ -6,7 +6,10 @@
 //! x = encoder(x, causal mask)          nn.TransformerEncoder, post-LN, ReLU, no final norm
 //! ```
 //!
-//! Position n is the pair index inside the window. Weight names: gnss.input_proj.*,
+//! The input rows are (dx, dy, dz, norm) of the GNSS steps in ENU metres (gnss.frame "enu"),
+//! or (cx, cy, cz, |c|) of the pairs' camera-frame steps, zeros without a fix (gnss.frame
+//! "camera"); `DapPose::gnss_encoder_input` builds them. Position n is the pair index inside
+//! the window. Weight names: gnss.input_proj.*,
 //! gnss.encoder.layers.{l}.{self_attn,linear1,linear2,norm1,norm2}.*.
 
 use crate::error::{Error, Result};

@@ -14,8 +14,10 @@
 //!    R(f-1)+R+j), their validity, the inertial features, `dta_v` (per pair: its target is
 //!    the pair's visual feature) and the pair's GNSS input; all cached for the last N pairs;
 //! 3. from frame S-1 on, per frame: the GNSS encoder and `dta_g` over the window (the causal
-//!    GNSS transformer's features depend on the window start), BCF and the decoder over the
-//!    last N pairs; the first window emits frame 0 (identity) and all N poses, every later
+//!    GNSS transformer's features depend on the window start; with gnss.frame "camera" the
+//!    encoder reads the cached pairs' camera-frame steps, zeros where a pair has no fix:
+//!    `DapPose::gnss_encoder_input`), BCF and the decoder over the last N pairs; the first
+//!    window emits frame 0 (identity) and all N poses, every later
 //!    window the newest pair's pose, composed into absolute poses from identity at frame 0.
 //!
 //! Memory is bounded: the previous frame's image, the frames waiting for look-ahead
@@ -666,9 +668,11 @@ impl<'m> Engine<'m> {
         let pair_dt: Vec<f32> = self.pairs.iter().map(|p| p.pair_dt).collect();
         let gnss_cam: Vec<f32> = self.pairs.iter().flat_map(|p| p.gnss_cam).collect();
 
-        // GNSS features and dta_g: per window
+        // GNSS features and dta_g: per window; with gnss.frame "camera" the encoder reads
+        // the pairs' camera-frame steps (zeros where a pair has no fix), not the ENU rows
         let start = Instant::now();
-        let branch = model.align_gnss(&f_i, &gnss, Some(&valid))?;
+        let camera_rows = if model.gnss_in_camera_frame() { Some(model.gnss_encoder_input(&gnss, Some(&gnss_cam))?) } else { None };
+        let branch = model.align_gnss(&f_i, camera_rows.as_ref().unwrap_or(&gnss), Some(&valid))?;
         let gnss_ms = ms(start);
         let shift_g = branch.alignment.as_ref().map(|a| a.shift.as_slice());
         if let Some(am) = shift_g {
