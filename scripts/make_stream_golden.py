@@ -1,0 +1,93 @@
+"""The stream fixture of rust/dap-runtime/tests/stream_evaluator.rs: the offline evaluator's
+outputs on a small fabricated sequence, so that a Rust test compares the stream engine with
+the evaluator (python/dap/evaluate.py) instead of with a reference built from the engine's own
+parts.
+
+    .venv/bin/python scripts/make_stream_golden.py
+
+Writes, for the committed fixture model tests/fixtures/model_tiny_rot.safetensors (VIG,
+rotation-scored DTA with the stream context, GNSS-step prior):
+
+    tests/fixtures/stream_tiny_rot/kitti/   a KITTI-layout sequence "00" (tests/conftest.py's
+                                            make_kitti_sequence: FRAMES frames at the model's
+                                            image size, GNSS outages at OUTAGES), read by both
+                                            sides (dap.data.kitti.load_sequence here, the
+                                            runtime's KittiSource there)
+    tests/fixtures/stream_tiny_rot.safetensors
+                                            dap.evaluate.predict_sequence on it (delay 0):
+                                            relative (F-1, 6), poses (F, 4, 4), shift_v/shift_g
+                                            and margin_v/margin_g (F-1,) (NaN / inf where a head
+                                            is absent), gnss_cam (F-1, 3) when the prior uses it
+
+The sequence is seeded; its .mat header carries a creation date, so the bytes differ between
+runs but not the content. Regenerate after a change to the model, the data loader or the
+evaluator, and say so in the commit.
+"""
+
+from __future__ import annotations
+
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.numpy import save_file
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "tests"))
+sys.path.insert(0, str(REPO / "python"))
+
+from conftest import make_kitti_sequence  # noqa: E402
+from dap.data.kitti import load_sequence  # noqa: E402
+from dap.evaluate import predict_sequence  # noqa: E402
+from dap.export import load_exported  # noqa: E402
+
+NAME = "tiny_rot"
+FRAMES = 24
+SEED = 7
+OUTAGES = [6, 15]
+FIXTURES = REPO / "tests" / "fixtures"
+
+
+def evaluator_outputs(root: Path) -> dict[str, np.ndarray]:
+    """predict_sequence of the fixture model on sequence 00 under `root`, as stored."""
+    model, cfg = load_exported(FIXTURES / f"model_{NAME}.safetensors")
+    model.eval()
+    seq = load_sequence(root, "00")
+    with torch.no_grad():
+        pred = predict_sequence(model, seq, cfg, delay=0, progress=False)
+    pairs = seq.num_frames - 1
+    tensors = {
+        "relative": np.ascontiguousarray(pred["relative"], dtype=np.float32),
+        "poses": np.ascontiguousarray(pred["poses"], dtype=np.float64),
+    }
+    for key in ("shift_v", "shift_g"):
+        tensors[key] = np.ascontiguousarray(pred.get(key, np.full(pairs, np.nan)), dtype=np.float64)
+    for key in ("margin_v", "margin_g"):
+        tensors[key] = np.ascontiguousarray(pred.get(key, np.full(pairs, np.inf)), dtype=np.float64)
+    if "gnss_cam" in pred:
+        tensors["gnss_cam"] = np.ascontiguousarray(pred["gnss_cam"], dtype=np.float64)
+    for key, t in tensors.items():
+        assert t.shape[0] == (pairs + 1 if key == "poses" else pairs), (key, t.shape)
+    return tensors
+
+
+def main() -> int:
+    _, cfg = load_exported(FIXTURES / f"model_{NAME}.safetensors")
+    out_dir = FIXTURES / f"stream_{NAME}"
+    shutil.rmtree(out_dir, ignore_errors=True)
+    root = make_kitti_sequence(out_dir, "00", frames=FRAMES, height=cfg["image_height"], width=cfg["image_width"],
+                               seed=SEED, gnss_outages=OUTAGES)
+    tensors = evaluator_outputs(root)
+    meta = {"model": f"model_{NAME}.safetensors", "sequence": "00", "frames": str(FRAMES), "seed": str(SEED),
+            "gnss_outages": ",".join(map(str, OUTAGES)), "delay": "0", "made_by": "scripts/make_stream_golden.py"}
+    path = FIXTURES / f"stream_{NAME}.safetensors"
+    save_file(tensors, str(path), metadata=meta)
+    size = path.stat().st_size + sum(p.stat().st_size for p in out_dir.rglob("*") if p.is_file())
+    print(f"wrote {path} and {out_dir} ({size / 1024:.0f} KB); shifts v {tensors['shift_v'].tolist()}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
