@@ -88,6 +88,33 @@ class _Segment:
     # (F-1, 3) float32 GNSS steps in each pair's first camera frame, oriented with the
     # ground-truth rotations (training input of the "gnss_step" prior; dap.geometry.GnssFrame)
     gnss_cam: np.ndarray
+    # (F, 3) float32 per frame f: the fast part of what moves the prior's track onto the
+    # truth, in camera f's frame (track_corrections): the correction a stream has carried
+    # into a window that starts at f (training input `correction_start`, "differenced")
+    track_correction: np.ndarray
+
+
+# Frames either side of the centred mean that splits the track's error into the slow part
+# (heading fit, GNSS bias: seconds to minutes, harmless over a KITTI segment, and not
+# observable from one window) and the fast part a window can see (the fixes' white noise).
+TRACK_CORRECTION_HALF_WINDOW = 50
+
+
+def track_corrections(poses: np.ndarray, gnss_cam: np.ndarray,
+                      half_window: int = TRACK_CORRECTION_HALF_WINDOW) -> np.ndarray:
+    """(F, 4, 4) ground-truth poses, (F-1, 3) camera-frame prior steps -> (F, 3) float64
+    R_f^T (d_f - mean(d over f +- half_window)), d = P_true - P_track, with the prior's
+    track P_track = P_true_0 + sum_{i<f} R_i gnss_cam_i (the mean's window is clipped at
+    the ends of the sequence)."""
+    rot, true = poses[:, :3, :3], poses[:, :3, 3]
+    world_steps = np.einsum("fij,fj->fi", rot[:-1], gnss_cam.astype(np.float64))
+    track = true[0] + np.concatenate([np.zeros((1, 3)), np.cumsum(world_steps, axis=0)])
+    d = true - track
+    total = np.concatenate([np.zeros((1, 3)), np.cumsum(d, axis=0)])
+    idx = np.arange(len(d))
+    lo, hi = np.maximum(idx - half_window, 0), np.minimum(idx + half_window + 1, len(d))
+    slow = (total[hi] - total[lo]) / (hi - lo)[:, None]
+    return np.einsum("fji,fj->fi", rot, d - slow)
 
 
 def _gnss_pairs(seq: KittiSequence) -> tuple[np.ndarray, np.ndarray]:
@@ -264,8 +291,9 @@ class WindowDataset(Dataset):
             rel_trans=rel[:, :3, 3].astype(np.float32),
             rel_rot=rel[:, :3, :3].astype(np.float32),
             pair_dt=np.diff(seq.times).astype(np.float32),
-            gnss_cam=geometry.gnss_camera_steps(rel[:, :3, :3], gnss[:, :3], gnss_valid,
-                                                seq.poses[0, :3, :3]).astype(np.float32),
+            gnss_cam=(cam := geometry.gnss_camera_steps(rel[:, :3, :3], gnss[:, :3], gnss_valid,
+                                                        seq.poses[0, :3, :3]).astype(np.float32)),
+            track_correction=track_corrections(seq.poses, cam).astype(np.float32),
         )
 
     def set_epoch(self, epoch: int) -> None:
@@ -345,6 +373,7 @@ class WindowDataset(Dataset):
             "rel_rot": torch.from_numpy(seg.rel_rot[pairs].copy()),
             "pair_dt": torch.from_numpy(seg.pair_dt[pairs].copy()),
             "gnss_cam": torch.from_numpy(seg.gnss_cam[pairs].copy()),
+            "correction_start": torch.from_numpy(seg.track_correction[f].copy()),
             "shift_index": torch.full(
                 (self.seq_len - 1,),
                 index_of_shift(int(np.clip(d + self.lag_of(seg.seq.name), self.offset_min, self.offset_max)),

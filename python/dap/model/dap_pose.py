@@ -246,10 +246,13 @@ class DAPPose(nn.Module):
     def forward(self, images: torch.Tensor, imu: torch.Tensor, gnss: torch.Tensor | None = None,
                 imu_valid: torch.Tensor | None = None, align_mode: str | None = None,
                 return_intermediates: bool = False, pair_dt: torch.Tensor | None = None,
-                gnss_cam: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+                gnss_cam: torch.Tensor | None = None,
+                correction_start: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """images (B, S, 3, H, W), imu (B, N, J, 11, 6), gnss (B, N, 4), imu_valid (B, N, J) bool,
         pair_dt (B, N) frame intervals in seconds (default imu_per_frame x 10 ms; used by the prior),
         gnss_cam (B, N, 3) the GNSS steps in the pairs' camera frames (prior translation "gnss_step").
+        correction_start (B, 3): prior.residual_form "differenced" only, the correction the
+        window's first frame already carries (training feeds the ground truth's; default 0).
 
         align_mode: None = gumbel when training, hard argmax in eval; or "gumbel" |
         "softmax" | "hard" explicitly.
@@ -288,8 +291,13 @@ class DAPPose(nn.Module):
         prior = None
         if self.prior.enabled:
             prior = self.prior_from_rotvecs(rotvecs, al.get("weights_v"), gnss, gnss_cam)
-            pose = self.prior.combine(pose, prior)
+            correction = pose[..., 3:]
+            pose = self.prior.combine(pose, prior, correction_start)
         out: dict[str, torch.Tensor] = {"pose": pose}
+        if prior is not None and self.prior.residual_form == "differenced":
+            # the decoder's position corrections: a stream carries the emitted one across
+            # windows (dap.evaluate.carry_corrections, the Rust stream engine)
+            out["correction"] = correction
         if self.use_dta and self.dta_score == "rotation":
             out["visual_rotation"] = self.dta_v.visual_rotation(f_v)
             if self.training and self.dta_v.reversed_pairs:

@@ -107,12 +107,17 @@ def gnss_speed(gnss: torch.Tensor) -> torch.Tensor:
 RESIDUAL_FORMS = ("direct", "differenced")
 
 
-def differenced_translation(pose: torch.Tensor, correction: torch.Tensor) -> torch.Tensor:
+def differenced_translation(pose: torch.Tensor, correction: torch.Tensor,
+                            start: torch.Tensor | None = None) -> torch.Tensor:
     """pose (B, N, 6) = residual + prior, correction (B, N, 3) the decoder's translation ->
-    the pose with c_{k-1} taken back: t_k -= Rrel_{k-1}^T c_{k-1}, Rrel from pose's Euler angles."""
+    the pose with c_{k-1} taken back: t_k -= Rrel_{k-1}^T c_{k-1}, Rrel from pose's Euler
+    angles; pair 0 takes back `start` (B, 3), the correction already applied to the window's
+    first frame in its camera frame (training: the ground truth's, windows.track_corrections;
+    a stream: the one it emitted, dap.evaluate.carry_corrections; default 0)."""
     rot = geometry.euler_to_matrix(pose[..., :-1, :3])  # pairs 0 .. N-2
     carried = (rot.transpose(-1, -2) @ correction[..., :-1, :, None])[..., 0]
-    carried = torch.cat([torch.zeros_like(carried[..., :1, :]), carried], dim=-2)
+    first = torch.zeros_like(carried[..., :1, :]) if start is None else start[..., None, :].to(carried.dtype)
+    carried = torch.cat([first, carried], dim=-2)
     return torch.cat([pose[..., :3], pose[..., 3:] - carried], dim=-1)
 
 
@@ -143,11 +148,13 @@ class MotionPrior(nn.Module):
     def enabled(self) -> bool:
         return self.rotation != "none" or self.translation != "none"
 
-    def combine(self, residual: torch.Tensor, prior: torch.Tensor) -> torch.Tensor:
-        """The pose (B, N, 6) from the decoder's (scaled) residual and this prior."""
+    def combine(self, residual: torch.Tensor, prior: torch.Tensor,
+                correction_start: torch.Tensor | None = None) -> torch.Tensor:
+        """The pose (B, N, 6) from the decoder's (scaled) residual and this prior
+        (correction_start: see differenced_translation)."""
         pose = residual + prior
         if self.residual_form == "differenced":
-            pose = differenced_translation(pose, residual[..., 3:])
+            pose = differenced_translation(pose, residual[..., 3:], correction_start)
         return pose
 
     def forward(self, rotvecs: torch.Tensor | None, weights: torch.Tensor | None,
