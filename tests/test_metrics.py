@@ -21,6 +21,7 @@ from dap.metrics import (
     read_kitti_poses,
     read_tum_poses,
     rpe,
+    rpe_errors,
     sequence_errors,
     shift_accuracy,
     trajectory_distances,
@@ -227,6 +228,33 @@ def test_rpe_hand_case():
     out = rpe(gt, est)
     assert out["rpe_trans_rmse"] == pytest.approx(0.1, rel=1e-12)
     assert out["rpe_rot_rmse_deg"] == 0.0
+
+
+def test_rpe_hand_computation_at_gaps_1_and_2():
+    """Four frames along z (1 m apart); the estimate puts frame 2 0.3 m to the right and
+    turns frame 3 by 2 degrees about y (at frame 2's lateral offset).
+
+    Gap 1 by hand: pair 0 exact; pair 1 steps (0.3, 0, 1) instead of (0, 0, 1): 0.3 m;
+    pair 2 dT_est = [Ry(2 deg) | (0, 0, 1)]: no translation error, 2 degrees. RMSE:
+    sqrt(0.3^2 / 3) = 0.1732 m and sqrt(2^2 / 3) = 1.1547 deg.
+    Gap 2: pair 0 steps (0.3, 0, 2) for (0, 0, 2): 0.3 m; pair 1 dT_est =
+    [Ry | (0.3, 0, 2)]: |Ry^T ((0, 0, 2) - (0.3, 0, 2))| = 0.3 m, 2 degrees. RMSE: 0.3 m
+    and sqrt(2^2 / 2) = 1.4142 deg."""
+    gt = straight_line(4)
+    est = gt.copy()
+    est[2, 0, 3] = 0.3
+    est[3, :3, :3] = Rotation.from_euler("y", 2.0, degrees=True).as_matrix()
+    est[3, 0, 3] = 0.3
+    one, two = rpe(gt, est, 1), rpe(gt, est, 2)
+    assert one["rpe_trans_rmse"] == pytest.approx(math.sqrt(0.09 / 3), rel=1e-9)
+    assert one["rpe_rot_rmse_deg"] == pytest.approx(math.sqrt(4.0 / 3), rel=1e-6)
+    assert two["rpe_trans_rmse"] == pytest.approx(0.3, rel=1e-9)
+    assert two["rpe_rot_rmse_deg"] == pytest.approx(math.sqrt(2.0), rel=1e-6)
+    assert math.isnan(rpe(gt, est, 4)["rpe_trans_rmse"])  # no pair 4 frames apart
+    cols = rpe_errors(gt, est, gaps=(1, 2))
+    assert cols == {"rpe1_t": one["rpe_trans_rmse"], "rpe1_r": one["rpe_rot_rmse_deg"],
+                    "rpe2_t": two["rpe_trans_rmse"], "rpe2_r": two["rpe_rot_rmse_deg"]}
+    assert set(rpe_errors(gt, est)) == {"rpe1_t", "rpe1_r", "rpe10_t", "rpe10_r"}
 
 
 def test_shift_accuracy():

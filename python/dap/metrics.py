@@ -254,8 +254,10 @@ def ate_rmse(gt: Any, est: Any, align: str = "none") -> float:
 
 
 def rpe(gt: Any, est: Any, delta: int = 1) -> dict[str, float]:
-    """Relative pose error over a gap of `delta` frames: E_k = inv(dT_est) @ dT_gt for every
-    k; RMSE of |t_E| (metres) and of angle(R_E) (degrees)."""
+    """Relative pose error over a gap of `delta` frames (Sturm et al. 2012): with
+    dT = inv(T_k) @ T_(k+delta) for every k = 0 .. F-1-delta, E_k = inv(dT_est) @ dT_gt;
+    RMSE over k of |t_E| (metres; = |t_gt - t_est| of the two relative translations) and of
+    angle(R_E) (degrees, the devkit's acos formula). nan with F <= delta."""
     gt, est = _check_pair(gt, est)
     if gt.shape[0] <= delta:
         return {"rpe_trans_rmse": math.nan, "rpe_rot_rmse_deg": math.nan}
@@ -265,6 +267,20 @@ def rpe(gt: Any, est: Any, delta: int = 1) -> dict[str, float]:
     t = np.linalg.norm(err[:, :3, 3], axis=1)
     r = np.degrees(geometry.rotation_angle(err[:, :3, :3]))
     return {"rpe_trans_rmse": float(np.sqrt((t ** 2).mean())), "rpe_rot_rmse_deg": float(np.sqrt((r ** 2).mean()))}
+
+
+RPE_GAPS: tuple[int, ...] = (1, 10)  # frames: one frame interval and one second at 10 Hz
+
+
+def rpe_errors(gt: Any, est: Any, gaps: Sequence[int] = RPE_GAPS) -> dict[str, float]:
+    """Per-frame RPE columns of the evaluator: for every gap d, `rpe{d}_t` (translation
+    RMSE, metres) and `rpe{d}_r` (rotation RMSE, degrees) of `rpe(gt, est, d)`."""
+    out: dict[str, float] = {}
+    for gap in gaps:
+        r = rpe(gt, est, gap)
+        out[f"rpe{gap}_t"] = r["rpe_trans_rmse"]
+        out[f"rpe{gap}_r"] = r["rpe_rot_rmse_deg"]
+    return out
 
 
 def trajectory_errors(gt: Any, est: Any) -> dict[str, float]:
