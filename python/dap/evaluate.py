@@ -28,7 +28,27 @@ from dap.data.windows import WindowDataset
 from dap.model.dta import _guard_valid, stream_context
 from dap.timing import IMU_RATE_HZ  # delays are counted in 10 ms IMU samples (docs/DESIGN.md section 2)
 
-from dap.metrics import kitti_errors, plot_trajectory, shift_accuracy, write_kitti_poses, write_tum_poses
+from dap.metrics import kitti_errors, plot_trajectory, rpe_errors, shift_accuracy, write_kitti_poses, write_tum_poses
+
+# Per-frame columns beside the KITTI segment metrics (dap.metrics.rpe_errors): RPE over 1
+# and 10 frames, translation RMSE (m) and rotation RMSE (deg).
+RPE_KEYS = ("rpe1_t", "rpe1_r", "rpe10_t", "rpe10_r")
+
+
+def pose_errors(gt: np.ndarray, est: np.ndarray) -> dict[str, float]:
+    """t_rel (%), r_rel (deg/100 m) and the RPE columns of one sequence."""
+    err = kitti_errors(gt, est, extras=False)
+    return {"t_rel": float(err["t_rel"]), "r_rel": float(err["r_rel"]), **rpe_errors(gt, est)}
+
+
+def mean_errors(per_seq: dict[str, dict[str, float]]) -> dict[str, float]:
+    """mean_t_rel, mean_r_rel and mean_<rpe key>: means of the per-sequence values (NaN ones,
+    e.g. sequences under 100 m for t_rel, left out)."""
+    out = {}
+    for key in ("t_rel", "r_rel", *RPE_KEYS):
+        values = [r[key] for r in per_seq.values() if key in r and not math.isnan(r[key])]
+        out[f"mean_{key}"] = float(np.mean(values)) if values else math.nan
+    return out
 
 
 def _shifts_in_samples(parts: list[np.ndarray], cfg: dict[str, Any], pairs: int) -> np.ndarray:
@@ -289,8 +309,7 @@ def evaluate_sequences(
         else:
             pred = predict_sequence(model, seq, cfg, delay=delay, device=device, progress=progress,
                                     visual_cache=visual_cache)
-        errors = kitti_errors(seq.poses, pred["poses"])
-        row = {"t_rel": float(errors["t_rel"]), "r_rel": float(errors["r_rel"]), "frames": len(seq.poses)}
+        row: dict[str, Any] = {**pose_errors(seq.poses, pred["poses"]), "frames": len(seq.poses)}
         lag = measure_imu_lag(seq) if model_uses_dta(model) else 0
         row["imu_lag"] = lag
         for key in ("shift_v", "shift_g"):
@@ -315,22 +334,23 @@ def evaluate_sequences(
         "sequences": per_seq,
         # Mean of per-sequence values (as VIO papers report); sequences under 100 m have no
         # KITTI segment (NaN) and are left out.
-        "mean_t_rel": float(np.nanmean([r["t_rel"] for r in per_seq.values()])),
-        "mean_r_rel": float(np.nanmean([r["r_rel"] for r in per_seq.values()])),
+        **mean_errors(per_seq),
     }
     return summary
 
 
 def constant_velocity_errors(sequences: list[KittiSequence], train_mean_motion: np.ndarray) -> dict[str, float]:
     """Baseline with no sensors: every relative pose is the mean training-set motion."""
-    t_rel, r_rel = [], []
+    per_seq = {}
     for seq in sequences:
         rel = np.repeat(train_mean_motion[None], len(seq.poses) - 1, axis=0)
         poses = geometry.compose_poses(geometry.euler_trans_to_pose(rel[:, :3], rel[:, 3:]), start=seq.poses[0])
-        err = kitti_errors(seq.poses, poses)
-        t_rel.append(err["t_rel"])
-        r_rel.append(err["r_rel"])
-    return {"mean_t_rel": float(np.mean(t_rel)), "mean_r_rel": float(np.mean(r_rel))}
+        per_seq[seq.name] = pose_errors(seq.poses, poses)
+    out = mean_errors(per_seq)
+    # as before: a plain mean (NaN when a sequence has no segment)
+    out["mean_t_rel"] = float(np.mean([r["t_rel"] for r in per_seq.values()]))
+    out["mean_r_rel"] = float(np.mean([r["r_rel"] for r in per_seq.values()]))
+    return out
 
 
 def mean_motion(sequences: list[KittiSequence]) -> np.ndarray:
@@ -367,17 +387,35 @@ def learning_free_errors(sequences: list[KittiSequence], cfg: dict[str, Any], de
     rows: dict[str, dict[str, dict[str, float]]] = {}
     for seq in sequences:
         for name, rel in baseline_relative_poses(seq, cfg, delay).items():
-            err = kitti_errors(seq.poses, geometry.compose_poses(rel, start=seq.poses[0]))
-            rows.setdefault(name, {})[seq.name] = {"t_rel": float(err["t_rel"]), "r_rel": float(err["r_rel"])}
+            rows.setdefault(name, {})[seq.name] = pose_errors(seq.poses, geometry.compose_poses(rel, start=seq.poses[0]))
     return {
-        name: {
-            "label": BASELINE_LABELS[name],
-            "sequences": per_seq,
-            "mean_t_rel": float(np.nanmean([r["t_rel"] for r in per_seq.values()])),
-            "mean_r_rel": float(np.nanmean([r["r_rel"] for r in per_seq.values()])),
-        }
+        name: {"label": BASELINE_LABELS[name], "sequences": per_seq, **mean_errors(per_seq)}
         for name, per_seq in rows.items()
     }
+
+
+def _rpe_text(row: dict[str, Any], prefix: str = "") -> str:
+    """'  RPE(1) 0.045 m 0.050 deg  RPE(10) ...' from a row's (mean_) RPE keys; '' without them."""
+    parts = []
+    for gap in (1, 10):
+        t, r = row.get(f"{prefix}rpe{gap}_t"), row.get(f"{prefix}rpe{gap}_r")
+        if t is not None and r is not None:
+            parts.append(f"RPE({gap}) {t:.3f} m {r:.3f} deg")
+    return "".join(f"  {p}" for p in parts)
+
+
+def format_baselines(summary: dict[str, Any]) -> str:
+    """The learning-free rows of a summary (or of learning_free_errors' dict): label, then
+    the means and the per-sequence t_rel / r_rel."""
+    lines = []
+    for key in BASELINE_LABELS:
+        if key in summary:
+            b = summary[key]
+            per = "  ".join(f"{name} {r['t_rel']:.2f}/{r['r_rel']:.2f}" for name, r in b["sequences"].items())
+            lines.append(f"  {b['label']}:")
+            lines.append(f"  {'':28s} t_rel {b['mean_t_rel']:7.3f} %  r_rel {b['mean_r_rel']:7.3f} deg/100m"
+                         f"{_rpe_text(b, 'mean_')}  ({per})")
+    return "\n".join(lines)
 
 
 def format_summary(summary: dict[str, Any]) -> str:
@@ -390,18 +428,18 @@ def format_summary(summary: dict[str, Any]) -> str:
             f"  {b} offset@30s {row[f'{b}_stream_30s']:+.1f}" for b in ("shift_v", "shift_g")
             if f"{b}_stream_30s" in row and not math.isnan(row[f"{b}_stream_30s"])
         )
-        lines.append(f"  seq {name}: t_rel {row['t_rel']:7.3f} %  r_rel {row['r_rel']:7.3f} deg/100m{extra}")
-    lines.append(f"  mean:   t_rel {summary['mean_t_rel']:7.3f} %  r_rel {summary['mean_r_rel']:7.3f} deg/100m")
+        lines.append(f"  seq {name}: t_rel {row['t_rel']:7.3f} %  r_rel {row['r_rel']:7.3f} deg/100m"
+                     f"{_rpe_text(row)}{extra}")
+    lines.append(f"  mean:   t_rel {summary['mean_t_rel']:7.3f} %  r_rel {summary['mean_r_rel']:7.3f} deg/100m"
+                 f"{_rpe_text(summary, 'mean_')}")
     for key, label in (("untrained", "untrained model"), ("constant_velocity", "constant-velocity baseline")):
         if key in summary:
             b = summary[key]
-            lines.append(f"  {label + ':':28s} t_rel {b['mean_t_rel']:7.3f} %  r_rel {b['mean_r_rel']:7.3f} deg/100m")
-    for key in BASELINE_LABELS:
-        if key in summary:
-            b = summary[key]
-            per = "  ".join(f"{name} {r['t_rel']:.2f}/{r['r_rel']:.2f}" for name, r in b["sequences"].items())
-            lines.append(f"  {b['label']}:")
-            lines.append(f"  {'':28s} t_rel {b['mean_t_rel']:7.3f} %  r_rel {b['mean_r_rel']:7.3f} deg/100m  ({per})")
+            lines.append(f"  {label + ':':28s} t_rel {b['mean_t_rel']:7.3f} %  r_rel {b['mean_r_rel']:7.3f} deg/100m"
+                         f"{_rpe_text(b, 'mean_')}")
+    baselines = format_baselines(summary)
+    if baselines:
+        lines.append(baselines)
     return "\n".join(lines)
 
 
@@ -418,7 +456,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=None, help="output folder (default: next to the checkpoint)")
     parser.add_argument("--baselines", action="store_true",
                         help="also score an untrained model, the constant-velocity baseline (mean training motion) "
-                             "and the learning-free gyro / gyro + GNSS fusion at every delay")
+                             "and the learning-free gyro / gyro + GNSS fusion / GNSS/INS ESKF (streamed, and given "
+                             "the true offset) at every delay")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
