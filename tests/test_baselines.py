@@ -130,3 +130,23 @@ def test_gnss_frame_follows_the_orientation_through_a_turn() -> None:
     enu = pos @ geometry.WORLD_TO_ENU_LEVEL.T @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]).T
     cam = geometry.gnss_camera_steps(rel, enu[1:] - enu[:-1], np.ones(30, bool))
     np.testing.assert_allclose(cam, np.tile([0.0, 0.0, 1.0], (30, 1)), atol=1e-9)
+
+
+# --- the ESKF rows and the per-frame RPE columns of the evaluator ---------------------------
+
+def test_learning_free_rows_carry_the_eskf_and_rpe_columns() -> None:
+    """Straight at 10 m/s, 0.3 m fixes: every learning-free row has t_rel, r_rel and the RPE
+    columns; the ESKF's RPE(1) is far below the raw GNSS steps' (gyro_gnss) and both ESKF
+    rows agree without a delay (the exact IMU here has no lag of its own)."""
+    from dap.evaluate import RPE_KEYS, format_baselines, learning_free_errors
+
+    seq = _sequence(frames=300, frame_dt=0.1, speed=10.0, yaw_rate=0.0, gnss_sigma=0.3, seed=2)
+    rows = learning_free_errors([seq], CFG, delay=0)
+    assert set(rows) == {"gyro", "gyro_gnss", "eskf", "eskf_true_offset"}
+    for row in rows.values():
+        assert {"t_rel", "r_rel", *RPE_KEYS} <= set(row["sequences"]["00"])
+        assert {f"mean_{k}" for k in ("t_rel", "r_rel", *RPE_KEYS)} <= set(row)
+    assert rows["eskf"]["mean_rpe1_t"] < 0.1 * rows["gyro_gnss"]["mean_rpe1_t"]
+    assert rows["eskf"]["mean_rpe1_t"] == pytest.approx(rows["eskf_true_offset"]["mean_rpe1_t"], rel=1e-9)
+    text = format_baselines(rows)
+    assert "GNSS/INS ESKF" in text and "RPE(1)" in text and "RPE(10)" in text

@@ -16,6 +16,13 @@ pair's frame interval, edge-clamped like the windows), the frame times and the G
   squares so that the GNSS steps point along the camera's forward axis (a vehicle moves
   along its heading). Pairs without a fix hold the last camera-frame step (zero before
   the first fix).
+- `eskf`: the causal loosely coupled GNSS/INS error-state Kalman filter of dap.eskf (15
+  states, IMU propagation at 100 Hz, GNSS position fixes, the non-holonomic constraint;
+  start state and frame alignment from the ground truth, noise tuned on the training
+  sequences) on the IMU as streamed, with no offset estimation.
+- `eskf_true_offset` (labelled): the same filter given the IMU's true offset (the injected
+  delay plus the data set's own lag, measured on the ground truth): not something a
+  user has; it shows what the timing costs the filter.
 """
 
 from __future__ import annotations
@@ -24,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from dap import geometry
+from dap import eskf, geometry
 from dap.data.import_kitti import gyro_pose_lag
 from dap.data.kitti import KittiSequence, gnss_enu
 from dap.data.windows import pair_candidate_imu
@@ -86,19 +93,27 @@ def gyro_gnss_translations(seq: KittiSequence, rotations: np.ndarray) -> np.ndar
 
 
 def baseline_relative_poses(seq: KittiSequence, cfg: dict[str, Any], delay: int) -> dict[str, np.ndarray]:
-    """{'gyro': (F-1, 4, 4), 'gyro_gnss': (F-1, 4, 4) when the sequence has GNSS}."""
+    """{'gyro': (F-1, 4, 4)} and, when the sequence has GNSS, 'gyro_gnss', 'eskf' and
+    'eskf_true_offset' (F-1, 4, 4) relative poses (the ESKF's per-frame camera poses made
+    relative: the evaluator composes them again from the ground-truth start)."""
     rel_gt = geometry.relative_poses(seq.poses)
     rot = gyro_rotations(seq, cfg, delay)
     out = {"gyro": geometry.make_pose(rot, rel_gt[:, :3, 3])}
     trans = gyro_gnss_translations(seq, rot)
     if trans is not None:
         out["gyro_gnss"] = geometry.make_pose(rot, trans)
+        for name, true_offset in (("eskf", False), ("eskf_true_offset", True)):
+            poses = eskf.eskf_poses(seq, delay, true_offset=true_offset, imu_per_frame=cfg["imu_per_frame"],
+                                    lag=measure_imu_lag(seq) if true_offset else None)
+            out[name] = geometry.relative_poses(poses)
     return out
 
 
 BASELINE_LABELS = {
     "gyro": "gyro integration (rotation only; translation = ground truth)",
     "gyro_gnss": "gyro + GNSS steps (learning-free fusion)",
+    "eskf": "GNSS/INS ESKF, IMU as streamed (learning-free; start state from ground truth)",
+    "eskf_true_offset": "GNSS/INS ESKF given the true IMU offset (labelled: delay + lag known)",
 }
 
 
