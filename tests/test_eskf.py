@@ -206,3 +206,22 @@ def test_real_kitti_imu_vehicle_geometry() -> None:
     est = eskf.eskf_poses(seq, delay=0, true_offset=True)
     assert rpe(seq.poses, est, 1)["rpe_trans_rmse"] < 0.08
     assert kitti_errors(seq.poses, est)["t_rel"] < 3.0
+
+
+def test_stated_accuracy_weights_the_fixes_and_a_1_hz_receiver_works() -> None:
+    """A 6-column file's stated 1-sigma (kitti.gnss_sigma) sets each fix's weight, times the
+    tuned factor; a 3-column file (no stated accuracy) gets the tuned sigmas. A receiver at
+    1 Hz (the other frames report nothing: NaN rows) still gives a steady track."""
+    seq = drive(frames=300, speed=10.0, yaw_rate=0.05, gnss_sigma=0.3, seed=6)
+    cov = eskf.fix_covariance_enu(seq, PARAMS)
+    np.testing.assert_allclose(cov[0], np.diag([PARAMS.gnss_sigma_h ** 2] * 2 + [PARAMS.gnss_sigma_v ** 2]))
+    seq.gnss_sigma = np.tile([0.4, 0.9], (seq.num_frames, 1))
+    cov = eskf.fix_covariance_enu(seq, PARAMS)
+    np.testing.assert_allclose(np.sqrt(np.diagonal(cov[5])), [0.4 * PARAMS.gnss_stated_scale_h] * 2
+                               + [0.9 * PARAMS.gnss_stated_scale_v])
+    slow = seq.gnss_lla.copy()
+    slow[np.arange(seq.num_frames) % 10 != 0] = np.nan
+    seq.gnss_lla = slow
+    est = eskf.eskf_poses(seq, delay=0, params=PARAMS)
+    assert rpe(seq.poses, est, 1)["rpe_trans_rmse"] < 0.05
+    assert np.abs(est[:, :3, 3] - seq.poses[:, :3, 3]).max() < 1.0

@@ -16,9 +16,11 @@ error-state Kalman filter"; Groves 2013, ch. 14) run causally over a sequence:
   constraint (the velocity in the vehicle frame has no lateral and no vertical part, a
   pseudo-measurement of sigma `nhc_sigma`; the vehicle's forward axis is the camera's z
   axis pitched up by `vehicle_pitch_deg`, measured on the training ground truth), then
-  the GNSS position fix when the frame has one (`gnss/XX.txt`, an outage is a NaN row;
-  sigma `gnss_sigma_h` / `gnss_sigma_v`, white: the simulated Gauss-Markov bias is not a
-  state, so the tuned sigmas cover it).
+  the GNSS position fix when the frame has one (`gnss/XX.txt` through dap.data.kitti: an
+  outage or a frame a slower receiver does not report is a NaN row), white, with the fix's
+  stated 1-sigma accuracy times `gnss_stated_scale_h` / `_v` (a 3-column file states
+  none: then `gnss_sigma_h` / `_v`): the Gauss-Markov bias of the fixes is not a state, so
+  the tuned factors inflate the stated accuracy to cover it.
 - Output: every frame's camera pose T_W_cam = [R C^T | p] (C = the camera-from-IMU
   rotation, `KittiSequence.cam_imu_rotation` or dap.geometry.R_CAM_IMU), after that
   frame's updates: causal, one pose per image.
@@ -73,6 +75,11 @@ class EskfParams:
     gyro_bias_walk: float = 2e-5  # rad/s/sqrt(s)
     gnss_sigma_h: float = 0.6  # m per horizontal axis (white 0.3 + the unmodelled bias)
     gnss_sigma_v: float = 1.2  # m vertical
+    # A fix that states its 1-sigma accuracy (6-column gnss/XX.txt) is weighted with that
+    # accuracy times these factors instead; tune() sets them to the tuned sigmas over the
+    # tuning data's stated ones, so the two agree there.
+    gnss_stated_scale_h: float = 1.029  # = gnss_sigma_h / 0.5831, the open-sky stated sigma
+    gnss_stated_scale_v: float = 1.029  # = gnss_sigma_v / 1.1662
     nhc_sigma: float = 0.1  # m/s: lateral / vertical vehicle-frame velocity
     init_accel_bias: float = 0.1  # m/s^2
     init_gyro_bias: float = 1e-3  # rad/s
@@ -94,7 +101,8 @@ class EskfParams:
 # dap.data.generate --from-kitti /work/shared/kitti --out data/semireal-64x128 --seed 0`
 # (the filter reads only its poses, times, imus and gnss; docs/RESULTS.md).
 TUNED = EskfParams(accel_noise=0.005, gyro_noise=0.0008, accel_bias_walk=0.00025, gyro_bias_walk=6.25e-07,
-                   gnss_sigma_h=0.849, gnss_sigma_v=2.4, nhc_sigma=0.2, init_accel_bias=0.0125,
+                   gnss_sigma_h=0.849, gnss_sigma_v=2.4, gnss_stated_scale_h=1.456, gnss_stated_scale_v=2.058,
+                   nhc_sigma=0.2, init_accel_bias=0.0125,
                    init_gyro_bias=3.92e-06, init_attitude_deg=0.2, init_velocity=0.1, init_position=0.212,
                    vehicle_pitch_deg=1.12, nhc_lever_m=0.835)
 TUNE_COMMAND = "PYTHONPATH=python .venv/bin/python -m dap.eskf --tune --data data/semireal-64x128"
@@ -209,13 +217,14 @@ def run_eskf(
 
     imu (M, 6) ax ay az wx wy wz on the frame grid (sample imu_per_frame k = frame k), dt
     (M-1,) interval lengths; fixes (F, 3) GNSS positions in the world frame, NaN rows
-    without a fix; gnss_cov (3, 3) their covariance; start_pose (4, 4) T_W_cam of frame 0;
+    without a fix; gnss_cov (F, 3, 3) (or one (3, 3) for all) their covariance; start_pose (4, 4) T_W_cam of frame 0;
     start_velocity (3,) m/s; gravity (3,) m/s^2 in W; rot_cam_imu (3, 3) p_cam = C p_imu.
 
     Returns `poses` (F, 4, 4) camera poses after each frame's updates, `bias_gyro`,
     `bias_accel` (F, 3), `velocity` (F, 3).
     """
     frames = fixes.shape[0]
+    gnss_cov = np.broadcast_to(np.asarray(gnss_cov, dtype=np.float64), (frames, 3, 3))
     if imu.shape[0] != (frames - 1) * imu_per_frame + 1:
         raise ValueError(f"{imu.shape[0]} IMU samples for {frames} frames")
     c = np.asarray(rot_cam_imu, dtype=np.float64)
@@ -293,9 +302,24 @@ def run_eskf(
             expected = np.array([yaw_rate * params.nhc_lever_m, 0.0])
             update(h_nhc, expected - nhc_rows @ v_body, nhc_cov)
         if np.isfinite(fixes[k]).all():
-            update(h_gnss, fixes[k] - pos, gnss_cov)
+            update(h_gnss, fixes[k] - pos, gnss_cov[k])
         record(k)
     return {"poses": poses, "bias_gyro": out_bg, "bias_accel": out_ba, "velocity": out_v}
+
+
+def fix_covariance_enu(seq: KittiSequence, params: EskfParams) -> np.ndarray:
+    """(F, 3, 3) ENU covariance the filter gives each fix: the stated accuracy times the
+    tuned factors where the file states one, else the tuned sigmas."""
+    frames = seq.num_frames
+    stated = getattr(seq, "gnss_sigma", None)
+    stated = np.full((frames, 2), math.nan) if stated is None else np.asarray(stated, dtype=np.float64)
+    known = np.isfinite(stated).all(axis=1)
+    sigma_h = np.where(known, stated[:, 0] * params.gnss_stated_scale_h, params.gnss_sigma_h)
+    sigma_v = np.where(known, stated[:, 1] * params.gnss_stated_scale_v, params.gnss_sigma_v)
+    cov = np.zeros((frames, 3, 3))
+    cov[:, 0, 0] = cov[:, 1, 1] = sigma_h ** 2
+    cov[:, 2, 2] = sigma_v ** 2
+    return cov
 
 
 def eskf_inputs(seq: KittiSequence, delay: int, true_offset: bool = False, params: EskfParams = TUNED,
@@ -318,8 +342,7 @@ def eskf_inputs(seq: KittiSequence, delay: int, true_offset: bool = False, param
     rot_cam_imu = geometry.R_CAM_IMU if rot_cam_imu is None else rot_cam_imu
     enu_from_world, offset = gnss_alignment_from_truth(seq, enu)
     fixes = (enu - offset) @ enu_from_world  # rows: world = A^T (enu - c); NaN rows stay NaN
-    gnss_cov = enu_from_world.T @ np.diag([params.gnss_sigma_h ** 2, params.gnss_sigma_h ** 2,
-                                           params.gnss_sigma_v ** 2]) @ enu_from_world
+    gnss_cov = enu_from_world.T @ fix_covariance_enu(seq, params) @ enu_from_world  # (F, 3, 3)
     p = seq.poses[:, :3, 3]
     return {"imu": imu, "dt": dt, "fixes": fixes, "gnss_cov": gnss_cov, "start_pose": seq.poses[0],
             "start_velocity": (p[1] - p[0]) / (seq.times[1] - seq.times[0]),
@@ -384,6 +407,19 @@ TUNED_NOISE = ("accel_noise", "gyro_noise", "accel_bias_walk", "gyro_bias_walk",
                "nhc_sigma", "init_accel_bias", "init_gyro_bias", "init_position")
 
 
+def stated_accuracy(sequences: list[KittiSequence]) -> tuple[float, float] | None:
+    """Median stated (horizontal, vertical) 1-sigma of the sequences' fixes; None when a
+    sequence states none (3-column files)."""
+    rows = []
+    for seq in sequences:
+        sigma = getattr(seq, "gnss_sigma", None)
+        if sigma is None or not np.isfinite(sigma).all(axis=1).any():
+            return None
+        rows.append(sigma[np.isfinite(sigma).all(axis=1)])
+    both = np.concatenate(rows)
+    return float(np.median(both[:, 0])), float(np.median(both[:, 1]))
+
+
 def tune(sequences: list[KittiSequence], start: EskfParams | None = None, rounds: int = 3,
          log=print) -> EskfParams:
     """Coordinate search: the vehicle geometry from the ground truth, then each noise
@@ -392,12 +428,19 @@ def tune(sequences: list[KittiSequence], start: EskfParams | None = None, rounds
     pitch, lever = vehicle_geometry_from_truth(sequences)
     best = replace(start or EskfParams(), vehicle_pitch_deg=round(pitch, 3), nhc_lever_m=round(lever, 3))
     log(f"vehicle geometry from the ground truth: pitch {pitch:.3f} deg, lever {lever:.3f} m")
+    stated = stated_accuracy(sequences)
+    # Fixes that state their accuracy are weighted by it (times a factor): search the factors
+    # then, and keep the absolute sigmas (used for files that state none) equal to them.
+    names = TUNED_NOISE if stated is None else tuple(
+        {"gnss_sigma_h": "gnss_stated_scale_h", "gnss_sigma_v": "gnss_stated_scale_v"}.get(n, n) for n in TUNED_NOISE)
+    if stated is not None:
+        log(f"the fixes state {stated[0]:.4f} m / {stated[1]:.4f} m (median): tuning the factors on them")
     best_score = score(sequences, best)
     log(f"start: {best_score}")
     for r in range(rounds):
         factor = 2.0 if r == 0 else 2.0 ** 0.5
         improved = False
-        for name in TUNED_NOISE:
+        for name in names:
             for direction in (factor, 1.0 / factor):
                 while True:
                     trial = replace(best, **{name: float(f"{getattr(best, name) * direction:.3g}")})
@@ -409,6 +452,9 @@ def tune(sequences: list[KittiSequence], start: EskfParams | None = None, rounds
                         break
         if not improved:
             break
+    if stated is not None:
+        best = replace(best, gnss_sigma_h=float(f"{best.gnss_stated_scale_h * stated[0]:.3g}"),
+                       gnss_sigma_v=float(f"{best.gnss_stated_scale_v * stated[1]:.3g}"))
     return best
 
 
