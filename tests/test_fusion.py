@@ -178,3 +178,99 @@ def test_differenced_corrections_cancel_along_the_track() -> None:
     d = direct.double().numpy()[0]
     drift = geometry.compose_poses(geometry.euler_trans_to_pose(d[:, :3], d[:, 3:]))[-1][:3, 3] - want[-1][:3, 3]
     assert np.linalg.norm(drift) > 2.0
+
+
+def test_track_corrections_make_the_prior_the_truth(kitti_root) -> None:
+    """With the decoder giving exactly the carried fast correction c*_k = Rrel_k E_(k+1) and
+    the window starting from E_s, every pair's step is the ground truth's up to the slow
+    part's step (a few cm per pair at most here)."""
+    from dap.data.kitti import load_sequence
+    from dap.data.windows import WindowDataset, track_corrections
+    from dap.model.motion_prior import MotionPrior
+
+    cfg = load_config(FUSION)
+    seq = load_sequence(kitti_root, "00")
+    ds = WindowDataset.from_config([seq], cfg, stride=7, delay=0)
+    seg = ds.segments[0]
+    prior_module = MotionPrior(cfg)
+    n = cfg["seq_len"] - 1
+    for i in range(len(ds)):
+        item = ds[i]
+        f = int(item["frame_index"])
+        corr = torch.from_numpy(seg.track_correction[f + 1:f + n + 1])
+        c = (item["rel_rot"] @ corr[..., None])[..., 0]
+        prior = torch.cat([item["rel_euler"], item["gnss_cam"]], -1)[None]
+        pose = prior_module.combine(torch.cat([torch.zeros(n, 3), c], -1)[None], prior, item["correction_start"][None])
+        assert float((pose[0, :, 3:] - item["rel_trans"]).abs().max()) < 0.05
+    # the fast part has no mean left over a stretch of the slow window's length
+    fast = track_corrections(seq.poses, seg.gnss_cam)
+    assert np.abs(fast).max() > 1e-3 and np.abs(fast.mean(axis=0)).max() < np.abs(fast).max() / 5
+
+
+def test_a_stream_carries_the_emitted_correction() -> None:
+    """carry_corrections: the emitted corrections cancel along the whole stream, however
+    much the windows disagree about a pair's correction."""
+    from dap import geometry
+    from dap.evaluate import carry_corrections
+
+    g = np.random.default_rng(0)
+    w, n = 30, 10
+    pairs = w + n - 1
+    prior = np.concatenate([g.normal(0, 0.02, (pairs, 3)), g.normal(0, 1.0, (pairs, 3))], 1)
+    corr_windows = g.normal(0, 1.0, (w, n, 3))  # every window its own corrections
+    pose_windows = np.stack([prior[k:k + n] for k in range(w)])
+    pose_windows = torch.from_numpy(pose_windows)
+    from dap.model.motion_prior import differenced_translation
+    residual = torch.from_numpy(corr_windows)
+    pose_windows = differenced_translation(pose_windows + torch.cat([torch.zeros_like(residual), residual], -1),
+                                           residual).numpy()
+    relative = carry_corrections(pose_windows, corr_windows)
+    emitted = np.concatenate([corr_windows[0], corr_windows[1:, -1]])
+    want = geometry.compose_poses(geometry.euler_trans_to_pose(prior[:, :3], prior[:, 3:]))
+    got = geometry.compose_poses(geometry.euler_trans_to_pose(relative[:, :3], relative[:, 3:]))
+    for k in range(pairs):
+        np.testing.assert_allclose(got[k + 1][:3, 3], want[k + 1][:3, 3] + want[k][:3, :3] @ emitted[k], atol=1e-9)
+
+
+def test_gnss_noise_augmentation_moves_the_fixes_not_the_truth(kitti_root) -> None:
+    """Extra noise on the fixes changes the steps and the carried correction so that the
+    ground truth is still prior + c* - Rrel^T c*_(k-1), with c* the correction of the noisy
+    track: the targets stay consistent, only the prior gets worse."""
+    from torch.utils.data import DataLoader
+    from dap.data.kitti import load_sequence
+    from dap.data.windows import WindowDataset, add_gnss_noise
+    from dap.model.motion_prior import MotionPrior
+
+    cfg = load_config(FUSION)
+    seq = load_sequence(kitti_root, "00")
+    ds = WindowDataset.from_config([seq], cfg, stride=5, delay=0)
+    seg = ds.segments[0]
+    batch = next(iter(DataLoader(ds, batch_size=len(ds))))
+    noisy = add_gnss_noise(batch, 1.0, [1.0, 2.0], torch.Generator().manual_seed(0))
+    assert not torch.equal(noisy["gnss_cam"], batch["gnss_cam"])
+    # the first fix is noisy too: the carried correction takes it back (absolute noise, the
+    # same for every window that holds the frame, not relative to each window's start)
+    assert (noisy["correction_start"] - batch["correction_start"]).abs().max() > 0.05
+    n = cfg["seq_len"] - 1
+    prior_module = MotionPrior(cfg)
+    # recover the per-frame noise from the first frame's carried correction and the steps
+    m0 = batch["correction_start"] - noisy["correction_start"]
+    for w in range(len(ds)):
+        f = int(batch["frame_index"][w])
+        rot = batch["rel_rot"][w].double()
+        frame = torch.eye(3, dtype=torch.float64)
+        m = m0[w].double()
+        corr = []
+        for k in range(n):
+            # noise of frame k+1 in camera k's frame: previous noise carried, plus the step change
+            step = (noisy["gnss_cam"][w, k] - batch["gnss_cam"][w, k]).double()
+            m_next = m + step  # camera k's frame
+            e = torch.from_numpy(seg.track_correction[f + k + 1]).double()
+            corr.append(rot[k] @ e - m_next)
+            m = rot[k].T @ m_next  # into camera k+1's frame
+            frame = frame @ rot[k]
+        c = torch.stack(corr).float()
+        prior = torch.cat([batch["rel_euler"][w], noisy["gnss_cam"][w]], -1)[None]
+        pose = prior_module.combine(torch.cat([torch.zeros(n, 3), c], -1)[None], prior,
+                                    noisy["correction_start"][w][None])
+        assert float((pose[0, :, 3:] - batch["rel_trans"][w]).abs().max()) < 0.05

@@ -36,7 +36,7 @@ from dap.checkpoint import (TRAINING_KEYS, CheckpointError, git_commit, load_che
 from dap.baselines import measure_imu_lag
 from dap.config import load_config
 from dap.data.kitti import KittiSequence, load_sequence
-from dap.data.windows import WindowDataset, drop_gnss, imu_channel_statistics, split_frame_range
+from dap.data.windows import WindowDataset, add_gnss_noise, drop_gnss, imu_channel_statistics, split_frame_range
 from dap.losses import total_loss
 from dap.model import DAPPose, count_parameters
 from dap.weights import is_dropped_key, read_weights
@@ -427,10 +427,14 @@ def train_epoch(run: Run, t: Training, data: Data, ddp: Dist, device: str, args:
     bar = tqdm(loader, desc=f"epoch {p.epoch + 1}/{cfg['train']['epochs']}", disable=args.quiet or not ddp.main,
                initial=p.batches_done, total=t.steps_per_epoch)
     dropout = float(cfg["train"].get("gnss_dropout", 0.0))
+    noise_prob = float(cfg["train"].get("gnss_noise_prob", 0.0))
     for batch in bar:
+        # seeded by the step, so a resumed run draws the same augmentation
+        g = torch.Generator().manual_seed(run.info["seed"] * 1_000_003 + p.global_step)
+        if noise_prob > 0:
+            batch = add_gnss_noise(batch, noise_prob, cfg["train"].get("gnss_noise_sigma", [1.0, 2.0]), g)
         if dropout > 0:
-            # seeded by the step, so a resumed run draws the same outages
-            batch = drop_gnss(batch, dropout, torch.Generator().manual_seed(run.info["seed"] * 1_000_003 + p.global_step))
+            batch = drop_gnss(batch, dropout, g)
         loss, parts = forward_loss(t.net, to_device(batch, device), cfg)
         t.optimizer.zero_grad(set_to_none=True)
         loss.backward()

@@ -523,3 +523,38 @@ def drop_gnss(batch: dict[str, Any], prob: float, generator: torch.Generator) ->
     if "gnss_valid" in out:
         out["gnss_valid"] = out["gnss_valid"] & (gnss[..., 3] > 0)
     return out
+
+
+def add_gnss_noise(batch: dict[str, Any], prob: float, sigma_max: Sequence[float],
+                   generator: torch.Generator) -> dict[str, Any]:
+    """GNSS noise augmentation of a training batch (train.gnss_noise_prob, gnss_noise_sigma).
+
+    Each window, with probability `prob`, gets extra white noise on its fixes, as a worse
+    receiver or a city gives it: frame f's fix moves by m_f (camera frame of the window's
+    first frame; sigma_h, sigma_v drawn uniform in [0, sigma_max] per window, vertical on
+    the camera's y axis), so each step with a fix becomes gnss_cam_k + W_k^T (m_(k+1) - m_k)
+    (W_k: camera k's orientation in the window, from the ground-truth rel_rot) and the
+    carried correction of the first frame `correction_start` takes m_0 back, as the fast
+    track error of a real noisy fix would (windows.track_corrections). Outage rows (norm 0)
+    keep their steps. Apply before drop_gnss, which then holds the noisy steps."""
+    if prob <= 0 or "gnss_cam" not in batch:
+        return batch
+    cam = batch["gnss_cam"].clone()
+    b, n = cam.shape[:2]
+    pick = torch.rand(b, generator=generator) < prob
+    sigma = torch.rand(b, 2, generator=generator) * torch.tensor([float(sigma_max[0]), float(sigma_max[1])])
+    noise = torch.randn(b, n + 1, 3, generator=generator)
+    scale = torch.stack([sigma[:, 0], sigma[:, 1], sigma[:, 0]], -1) * pick[:, None].to(sigma.dtype)
+    m = noise * scale[:, None, :]  # (B, N+1, 3) per frame, window-start camera frame
+    rot = batch["rel_rot"].to(torch.float64)
+    frame = torch.eye(3, dtype=torch.float64).expand(b, 3, 3)
+    valid = batch["gnss"][..., 3] > 0
+    for k in range(n):
+        step = (frame.transpose(-1, -2) @ (m[:, k + 1] - m[:, k]).to(torch.float64)[..., None])[..., 0]
+        cam[:, k] = cam[:, k] + (step * valid[:, k, None]).to(cam.dtype)
+        frame = frame @ rot[:, k]
+    out = dict(batch)
+    out["gnss_cam"] = cam
+    if "correction_start" in out:
+        out["correction_start"] = out["correction_start"] - m[:, 0].to(out["correction_start"].dtype)
+    return out
