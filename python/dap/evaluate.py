@@ -10,6 +10,7 @@ sample of the injected delay.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import math
 import time
@@ -59,11 +60,44 @@ def _shifts_in_samples(parts: list[np.ndarray], cfg: dict[str, Any], pairs: int)
     return np.concatenate([windows[0], windows[1:, -1]]).astype(np.float64) + cfg["offset_min"]
 
 
+def carry_corrections(pose_windows: np.ndarray, correction_windows: np.ndarray,
+                      gnss_valid: np.ndarray | None = None) -> np.ndarray:
+    """The emitted relative poses (P, 6) of a stream whose model has the "differenced"
+    residual (motion_prior.RESIDUAL_FORMS), from per-window poses (W, N, 6) and the
+    decoder's corrections (W, N, 3).
+
+    Inside a window pair k's step takes back c_(k-1) of the same window; a stream takes
+    back the correction it emitted for pair k-1 instead (in the previous window), so the
+    emitted corrections cancel exactly along the whole stream, not only inside a window:
+    t_k += Rrel_(k-1)^T (c_(k-1)^(this window) - c_(k-1)^(emitted)). The Rust stream
+    engine carries the same correction from window to window.
+
+    Only for pairs with a GNSS fix (gnss_valid (P,), default all): in an outage the window's
+    own step stands (there is no GNSS track to stay on, the network's step bridges it), and
+    what it adds up to becomes part of the track the corrections refer to afterwards, so
+    nothing snaps back when the fixes return."""
+    n = pose_windows.shape[1]
+    relative = np.concatenate([pose_windows[0], pose_windows[1:, -1]]).astype(np.float64)
+    emitted = np.concatenate([correction_windows[0], correction_windows[1:, -1]]).astype(np.float64)
+    if len(pose_windows) > 1 and n >= 2:
+        later = np.arange(n, len(relative))  # pairs emitted by windows 1..W-1 (their newest)
+        rot = geometry.euler_to_matrix(relative[later - 1, :3])
+        delta = correction_windows[1:, -2].astype(np.float64) - emitted[later - 1]
+        if gnss_valid is not None:
+            delta = delta * np.asarray(gnss_valid, dtype=bool)[later, None]
+        relative[later, 3:] += np.einsum("pji,pj->pi", rot, delta)
+    return relative.astype(pose_windows.dtype)
+
+
 def _finish(seq: KittiSequence, pose_windows: np.ndarray, shift_parts: dict[str, list[np.ndarray]],
-            cfg: dict[str, Any], delay: int) -> dict[str, np.ndarray]:
+            cfg: dict[str, Any], delay: int, correction_windows: np.ndarray | None = None,
+            gnss_valid: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Per-window (W, N, 6) poses and (W, N) shifts -> the protocol's per-pair outputs."""
     # First window: all N pairs; every later window: only its newest pair.
-    relative = np.concatenate([pose_windows[0], pose_windows[1:, -1]])
+    if correction_windows is not None:
+        relative = carry_corrections(pose_windows, correction_windows, gnss_valid)
+    else:
+        relative = np.concatenate([pose_windows[0], pose_windows[1:, -1]])
     shifts = {key: _shifts_in_samples(parts, cfg, len(relative)) for key, parts in shift_parts.items()}
     result: dict[str, np.ndarray] = {"relative": relative, **shifts}
     result["true_shift"] = np.full(len(relative), float(delay))
@@ -150,6 +184,8 @@ def predict_sequence(
         gnss_cam_all = torch.from_numpy(sequence_gnss_cam(seq, segment, rotvecs_all[0], choice)).to(device)
 
     outputs: list[np.ndarray] = []
+    differenced = model.prior.enabled and model.prior.residual_form == "differenced"
+    corrections: list[np.ndarray] = []
     shift_parts: dict[str, list[np.ndarray]] = {"shift_v": [], "shift_g": []}
     margin_parts: dict[str, list[np.ndarray]] = {"margin_v": [], "margin_g": []}
     for first in range(0, windows, batch_size):
@@ -157,15 +193,17 @@ def predict_sequence(
         idx = starts[:, None] + torch.arange(n, device=device)[None]  # (B, N) pair indices
         f_v_w, f_i_w = f_v_all[idx], f_i_all[idx]
         gnss_w = gnss_all[idx]
-        f_g = model.encode_gnss(gnss_w) if model.has_gnss else None
+        gnss_cam_w = None if gnss_cam_all is None else gnss_cam_all[idx]
+        f_g = model.encode_gnss(model.gnss_encoder_input(gnss_w, gnss_cam_w)) if model.has_gnss else None
         al = model.align(f_v_w, f_i_w, f_g, valid_all[idx] if model.use_dta else None,
                          pair_sim_v=None if sim_v_all is None else sim_v_all[idx],
                          context_sim_v=None if context_v_all is None else context_v_all[idx])
         pose = model.decode(model.fuse(f_v_w, al["align_v"], al["align_g"], f_g))
+        if differenced:
+            corrections.append(pose[..., 3:].float().cpu().numpy())
         if model.prior.enabled:
             rotvecs = None if rotvecs_all is None else rotvecs_all[0][idx]
-            pose = pose + model.prior_from_rotvecs(rotvecs, al.get("weights_v"), gnss_w,
-                                                   None if gnss_cam_all is None else gnss_cam_all[idx])
+            pose = model.prior.combine(pose, model.prior_from_rotvecs(rotvecs, al.get("weights_v"), gnss_w, gnss_cam_w))
         outputs.append(pose.float().cpu().numpy())
         for key in shift_parts:
             if key in al:
@@ -175,7 +213,8 @@ def predict_sequence(
                 margin_parts[f"margin_{branch}"].append(selection_margins(al[f"sim_{branch}"], valid_all[idx]))
         bar.update(len(starts))
     bar.close()
-    result = _finish(seq, np.concatenate(outputs), shift_parts, cfg, delay)
+    result = _finish(seq, np.concatenate(outputs), shift_parts, cfg, delay,
+                     np.concatenate(corrections) if differenced else None, segment.gnss[:, 3] > 0)
     for key, parts in margin_parts.items():
         if parts:
             # how far each emitted pair's choice led the runner-up (near ties may flip between runtimes)
@@ -243,6 +282,7 @@ def predict_sequence_windowed(
     dataset = WindowDataset.from_config([seq], cfg, stride=1, delay=delay)
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=0)
     outputs: list[np.ndarray] = []
+    corrections: list[np.ndarray] = []
     shift_parts: dict[str, list[np.ndarray]] = {"shift_v": [], "shift_g": []}
     n = cfg["seq_len"] - 1
     for batch in loader:
@@ -253,10 +293,13 @@ def predict_sequence_windowed(
         out = model(batch["images"].to(device), batch["imu"].to(device), batch["gnss"].to(device),
                     imu_valid=batch["imu_valid"].to(device), pair_dt=batch["pair_dt"].to(device), gnss_cam=cam.to(device))
         outputs.append(out["pose"].float().cpu().numpy())
+        if "correction" in out:
+            corrections.append(out["correction"].float().cpu().numpy())
         for key in shift_parts:
             if key in out:
                 shift_parts[key].append(out[key].cpu().numpy())
-    return _finish(seq, np.concatenate(outputs), shift_parts, cfg, delay)
+    return _finish(seq, np.concatenate(outputs), shift_parts, cfg, delay,
+                   np.concatenate(corrections) if corrections else None, dataset.segments[0].gnss[:, 3] > 0)
 
 
 def model_uses_dta(model: torch.nn.Module) -> bool:
@@ -443,6 +486,18 @@ def format_summary(summary: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def has_learned_output(model: torch.nn.Module) -> bool:
+    """The decoder's output counts (a motion prior with a non-zero residual scale)."""
+    return bool(model.prior.enabled and any(v != 0 for v in model.prior.residual_scale))
+
+
+def prior_only_model(model: torch.nn.Module) -> torch.nn.Module:
+    """A copy of `model` whose pose is its motion prior alone (residual scale 0)."""
+    off = copy.deepcopy(model)
+    off.prior.residual_scale = (0.0,) * 6
+    return off
+
+
 def main(argv: list[str] | None = None) -> int:
     from dap.checkpoint import load_checkpoint_model_or_exit as load_checkpoint_model
 
@@ -494,7 +549,19 @@ def main(argv: list[str] | None = None) -> int:
             train_seqs = [load_sequence(args.data, n) for n in train_names] or sequences
             add_baselines(summary, cfg, sequences, train_seqs, run_info.get("seed", 0), args.device,
                           visual_cache=untrained_cache)
+            if has_learned_output(model):
+                # the same model with its learned output switched off: what the network adds
+                prior_only = evaluate_sequences(prior_only_model(model), sequences, cfg, delay=delay,
+                                                device=args.device, progress=False, visual_cache=visual_cache)
+                summary["prior_only"] = {"label": "the same model, learned output off (prior alone)",
+                                         **{k: v for k, v in prior_only.items() if k != "delay_samples"}}
         print(format_summary(summary), flush=True)
+        if "prior_only" in summary:
+            p = summary["prior_only"]
+            print(f"  {p['label']}:\n  {'':28s} t_rel {p['mean_t_rel']:7.3f} %  r_rel {p['mean_r_rel']:7.3f} deg/100m"
+                  f"{_rpe_text(p, 'mean_')}  ("
+                  + "  ".join(f"{n} {r['t_rel']:.2f}/{r['r_rel']:.2f}" for n, r in p["sequences"].items()) + ")",
+                  flush=True)
         results.append(summary)
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "metrics.json").write_text(json.dumps(results, indent=2))
