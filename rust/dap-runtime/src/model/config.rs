@@ -19,7 +19,7 @@
 use serde_json::{Map, Value};
 
 use crate::error::{Error, Result};
-use crate::model::motion_prior::{MotionPrior, RotationPrior, TranslationPrior};
+use crate::model::motion_prior::{MotionPrior, ResidualForm, RotationPrior, TranslationPrior};
 
 /// The IMU rate the model is trained at (docs/DESIGN.md section 2): one shift step is one
 /// sample.
@@ -194,6 +194,8 @@ pub struct ModelConfig {
     pub prior: MotionPrior,
     /// prior.residual_scale: what the decoder's residual counts per output channel.
     pub residual_scale: [f32; 6],
+    /// prior.residual_form: how the decoder's translation enters the pose.
+    pub residual_form: ResidualForm,
     json: String,
 }
 
@@ -377,7 +379,7 @@ impl ModelConfig {
         let decoder = DecoderConfig { channels: dc.positive_list("channels")?, kernel_size: dc.positive("kernel_size")? };
         // python checks prior.translation as written (before the VI variant turns it off)
         let mut gnss_step_written = false;
-        let (prior, residual_scale) = if top.has("prior") {
+        let (prior, residual_scale, residual_form) = if top.has("prior") {
             let p = top.section("prior", "prior.")?;
             let rotation = RotationPrior::parse(if p.has("rotation") { p.string("rotation")? } else { "none" })?;
             let translation = TranslationPrior::parse(if p.has("translation") { p.string("translation")? } else { "none" })?;
@@ -396,9 +398,10 @@ impl ModelConfig {
             if translation == TranslationPrior::GnssStep && rotation != RotationPrior::Gyro {
                 return Err(err("prior.translation 'gnss_step' needs prior.rotation 'gyro'"));
             }
-            (MotionPrior { rotation, translation }, scale)
+            let form = ResidualForm::parse(if p.has("residual_form") { p.string("residual_form")? } else { "direct" })?;
+            (MotionPrior { rotation, translation }, scale, form)
         } else {
-            (MotionPrior::NONE, [1.0; 6])
+            (MotionPrior::NONE, [1.0; 6], ResidualForm::Direct)
         };
 
         let cfg = ModelConfig {
@@ -419,6 +422,7 @@ impl ModelConfig {
             decoder,
             prior,
             residual_scale,
+            residual_form,
             json,
         };
         cfg.check_values()?;

@@ -38,7 +38,7 @@ use crate::model::dta::{gather_candidates, Alignment, DeepTemporalAlignment};
 use crate::model::gnss::GnssEncoder;
 use crate::model::gnss_frame::GnssFrame;
 use crate::model::inertial::InertialEncoder;
-use crate::model::motion_prior::{self, RotationPrior, TranslationPrior};
+use crate::model::motion_prior::{self, ResidualForm, RotationPrior, TranslationPrior};
 use crate::model::visual::VisualEncoder;
 use crate::pose;
 use crate::tensor::Tensor;
@@ -75,6 +75,16 @@ impl WindowAlignment {
     pub fn align_g_or_v(&self) -> &Tensor {
         self.align_g.as_ref().unwrap_or(&self.align_v)
     }
+}
+
+/// What [`DapPose::decode_parts`] computed for a window.
+pub struct Decoded {
+    /// (B, N, 6) relative poses.
+    pub pose: Tensor,
+    /// (B, N, 6) motion prior (None without one).
+    pub prior: Option<Tensor>,
+    /// B*N scaled translation residuals (empty without a prior).
+    pub correction: Vec<[f32; 3]>,
 }
 
 /// What [`DapPose::align_gnss`] produced for a window: the GNSS features and dta_g's
@@ -572,6 +582,13 @@ impl DapPose {
 
     /// [`DapPose::decode`] that also returns the motion prior (B, N, 6) it added.
     pub fn decode_with_prior(&self, window: &Window, fused: &Tensor) -> Result<(Tensor, Option<Tensor>)> {
+        self.decode_parts(window, fused).map(|d| (d.pose, d.prior))
+    }
+
+    /// [`DapPose::decode`] with everything it computed: the pose, the prior and the
+    /// decoder's scaled translation per pair (B*N corrections of prior.residual_form
+    /// "differenced", which a stream carries across windows: stream::Engine).
+    pub fn decode_parts(&self, window: &Window, fused: &Tensor) -> Result<Decoded> {
         let (b, n) = match *fused.shape() {
             [b, n, _] => (b, n),
             _ => return Err(Error::shape("decode", format!("fused {:?}, expected (B, N, F)", fused.shape()))),
@@ -589,19 +606,35 @@ impl DapPose {
         }
         let residual = self.decoder.forward(fused)?;
         if !self.config.prior.enabled() {
-            return Ok((residual, None));
+            return Ok(Decoded { pose: residual, prior: None, correction: Vec::new() });
         }
         let prior = self.prior_pose(window, b, n)?;
         let scale = self.config.residual_scale;
         let mut pose = residual.into_data();
+        // the scaled translation residual of every pair (the corrections of the differenced form)
+        let mut correction: Vec<[f32; 3]> = Vec::with_capacity(b * n);
         for (row, p) in pose.chunks_exact_mut(POSE_DIM).zip(prior.chunks_exact(POSE_DIM)) {
+            let mut t = [0.0f32; 3];
             for c in 0..POSE_DIM {
                 // python: decoder(fused) * residual_scale, then + prior, both in f32
                 let r = if scale == [1.0; POSE_DIM] { row[c] } else { row[c] * scale[c] };
+                if c >= 3 {
+                    t[c - 3] = r;
+                }
                 row[c] = r + p[c];
             }
+            correction.push(t);
         }
-        Ok((Tensor::new(pose, &[b, n, POSE_DIM])?, Some(Tensor::new(prior, &[b, n, POSE_DIM])?)))
+        if self.config.residual_form == ResidualForm::Differenced {
+            for (window, c) in pose.chunks_exact_mut(n * POSE_DIM).zip(correction.chunks_exact(n.max(1))) {
+                motion_prior::differenced_translation(window, c);
+            }
+        }
+        Ok(Decoded {
+            pose: Tensor::new(pose, &[b, n, POSE_DIM])?,
+            prior: Some(Tensor::new(prior, &[b, n, POSE_DIM])?),
+            correction,
+        })
     }
 
     /// The motion prior (motion_prior.rs) of every pair of a window, B*N*6 values: the

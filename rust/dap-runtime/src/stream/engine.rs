@@ -39,6 +39,7 @@ use super::types::{
 use crate::error::Error;
 use crate::input::image::{self, ImageError};
 use crate::input::{Event, GnssCovariance};
+use crate::model::motion_prior::ResidualForm;
 use crate::model::{CandidateShifts, DapPose, Window};
 use crate::model::config::DtaContext;
 use crate::model::dta::{guard_valid, StreamContext};
@@ -127,6 +128,9 @@ pub struct Engine<'m> {
     robust_now: (Option<f64>, Option<f64>),
     pose: Isometry3<f64>,
     emitted_window: bool,
+    /// prior.residual_form "differenced": the correction emitted with the newest pair and
+    /// that pair's Euler angles.
+    carried_correction: Option<([f32; 3], [f32; 3])>,
     warnings: VecDeque<Warning>,
     counts: BTreeMap<WarningKind, u64>,
     stats: EngineStats,
@@ -165,6 +169,7 @@ impl<'m> Engine<'m> {
             robust_now: (None, None),
             pose: Isometry3::identity(),
             emitted_window: false,
+            carried_correction: None,
             warnings: VecDeque::new(),
             counts: BTreeMap::new(),
             stats: EngineStats::default(),
@@ -730,11 +735,14 @@ impl<'m> Engine<'m> {
         let bcf = model.fuse(&window)?;
         let bcf_ms = ms(start);
         let start = Instant::now();
-        let pose_out = model.decode(&window, &bcf.fused)?;
+        let decoded = model.decode_parts(&window, &bcf.fused)?;
         let decoder_ms = ms(start);
-        let rel = pose_out.data();
+        let mut rel = decoded.pose.data().to_vec();
         if rel.len() != n * 6 {
-            return Err(StreamError::Model(Error::shape("stream", format!("decoder output {:?}", pose_out.shape()))));
+            return Err(StreamError::Model(Error::shape("stream", format!("decoder output {:?}", decoded.pose.shape()))));
+        }
+        if model.config.residual_form == ResidualForm::Differenced && decoded.correction.len() == n {
+            self.carry_correction(&mut rel, &decoded.correction, first_window);
         }
 
         let mut out = Vec::new();
@@ -796,5 +804,35 @@ impl<'m> Engine<'m> {
         self.stats.windows += 1;
         self.stats.poses_out += out.len() as u64;
         Ok(out)
+    }
+
+    /// prior.residual_form "differenced": the newest pair of a later window takes back the
+    /// correction emitted for the pair before it (in the previous window), not this
+    /// window's own, when it has a GNSS fix, so the emitted corrections cancel along the
+    /// whole stream; in an outage the window's own step stands (python
+    /// dap.evaluate.carry_corrections). Keeps the newest emitted correction.
+    fn carry_correction(&mut self, rel: &mut [f32], correction: &[[f32; 3]], first_window: bool) {
+        let n = correction.len();
+        if !first_window && n >= 2 {
+            let has_fix = self.pairs.get(n - 1).is_some_and(|p| p.gnss[3] > 0.0);
+            if let (true, Some((carried, prev))) = (has_fix, self.carried_correction) {
+                // the previous pair's rotation as it was emitted
+                let rot = pose::euler_to_rotation(prev[0] as f64, prev[1] as f64, prev[2] as f64);
+                let own = correction[n - 2];
+                let delta = nalgebra::Vector3::new(
+                    own[0] as f64 - carried[0] as f64,
+                    own[1] as f64 - carried[1] as f64,
+                    own[2] as f64 - carried[2] as f64,
+                );
+                let step = rot.transpose() * delta;
+                for (i, v) in step.iter().enumerate() {
+                    rel[(n - 1) * 6 + 3 + i] = (rel[(n - 1) * 6 + 3 + i] as f64 + v) as f32;
+                }
+            }
+        }
+        if let Some(&c) = correction.last() {
+            let last = (n - 1) * 6;
+            self.carried_correction = Some((c, [rel[last], rel[last + 1], rel[last + 2]]));
+        }
     }
 }
