@@ -288,7 +288,9 @@ def test_committed_fixtures_exist_and_are_small() -> None:
     files = [p for name in FIXTURE_NAMES for p in G.fixture_paths(name)]
     for path in files:
         assert path.is_file(), f"{path} missing: run python -m dap.export --write-test-fixtures"
-    assert sum(p.stat().st_size for p in files) < 800 * 1024
+    # 840 KiB: the tiny_fuse fixture (gnss.frame "camera", ~68 KB at its smallest sizes)
+    # took the total from 744 KiB to ~812 KiB
+    assert sum(p.stat().st_size for p in files) < 840 * 1024
 
 
 # Golden metadata computed from float outputs (machine-dependent in the last bits).

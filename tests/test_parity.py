@@ -145,6 +145,21 @@ def test_gnss_step_prior(rt: Any, tmp_path: Path) -> None:
     compare(torch_reference(model, inputs), rust_forward(m, inputs), "tiny-gnss_step-window")
 
 
+def test_gnss_camera_frame(rt: Any, tmp_path: Path) -> None:
+    """gnss.frame "camera" (models/tiny-fusion.json): the GNSS encoder reads the camera-frame
+    steps, zeroed on the outage pair, and the decoder's translation residual is on; with
+    gnss_cam given and, without it, the window's own steps in both runtimes."""
+    model = random_model(load_config("tiny-fusion"), 6)
+    assert model.gnss_in_camera_frame
+    worst = check_model(rt, model, tmp_path, batch=2, seed=175, label="tiny-fusion")
+    assert "gnss" in worst and "prior" in worst
+    inputs = draw_inputs(model, 2, 176).inputs
+    assert float(inputs["gnss"][0, 2, 3]) == 0.0  # the outage pair of element 0
+    inputs.pop("gnss_cam")
+    m = rt.Model(str(export(model, tmp_path)))
+    compare(torch_reference(model, inputs), rust_forward(m, inputs), "tiny-fusion-window")
+
+
 @pytest.mark.parametrize("seed", [0, 1])
 def test_cosine_tiny_random_weights(rt: Any, tmp_path: Path, seed: int) -> None:
     check_model(rt, random_model(cosine_tiny(), seed), tmp_path, batch=2, seed=150 + seed, label=f"cosine-seed{seed}")

@@ -391,9 +391,21 @@ FIXTURES: dict[str, dict[str, Any]] = {
     "tiny_rot": {**_FIXTURE_COMMON, "name": "tiny-fixture-rot", "image_height": 16, "image_width": 28,
                  "seq_len": 8, "offset_min": -6, "offset_max": 9, "dta.layers": 1, "dta.score": "rotation",
                  "dta.context": "stream", "dta.memory_pairs": 3, "prior.translation": "gnss_step"},
+    # gnss.frame "camera" (models/tiny-fusion.json): the GNSS encoder reads the camera-frame
+    # steps gnss_cam, zeroed on the outage pair 2; the translation residual is on (common
+    # residual_scale) with a non-zero decoder head (random_model). Smaller than the others
+    # (8x16 images, 4-wide convs, d_model 4, one GNSS layer) to keep the fixtures' total small.
+    "tiny_fuse": {**_FIXTURE_COMMON, "name": "tiny-fixture-fuse", "image_height": 8, "image_width": 16,
+                  "seq_len": 5, "offset_min": -2, "offset_max": 3, "visual.channels": [4] * 9,
+                  "inertial.channels": [4, 4, 4], "gnss.layers": 1, "dta.layers": 1, "dta.score": "rotation",
+                  "dta.context": "stream", "dta.memory_pairs": 3, "prior.translation": "gnss_step",
+                  "gnss.frame": "camera", "prior.residual_form": "differenced",
+                  "bcf.d_model": 4, "bcf.ff_dim": 8, "bcf.fused_dim": 8,
+                  "decoder.channels": [4, 4]},
 }
-FIXTURE_SEEDS = {"tiny_vig": 101, "tiny_vi": 202, "tiny_nodta": 303, "tiny_rot": 404}  # weights seed; inputs use seed + 1
-FIXTURE_BATCH = {"tiny_vig": 2, "tiny_vi": 1, "tiny_nodta": 1, "tiny_rot": 1}
+FIXTURE_SEEDS = {"tiny_vig": 101, "tiny_vi": 202, "tiny_nodta": 303, "tiny_rot": 404,
+                 "tiny_fuse": 505}  # weights seed; inputs use seed + 1
+FIXTURE_BATCH = {"tiny_vig": 2, "tiny_vi": 1, "tiny_nodta": 1, "tiny_rot": 1, "tiny_fuse": 1}
 
 
 def fixture_config(name: str) -> dict[str, Any]:

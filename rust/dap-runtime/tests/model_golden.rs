@@ -19,7 +19,7 @@ use dap_runtime::{Tensor, Weights};
 /// AMD EPYC Zen 4. Was 1e-4 * max(1, |want|), 100x the measured error and on the poses
 /// (|want| ~5e-3) an absolute bound: 2 % of a typical value.
 const TOL: f64 = 2e-5;
-const FIXTURES: [&str; 4] = ["tiny_vig", "tiny_vi", "tiny_nodta", "tiny_rot"];
+const FIXTURES: [&str; 5] = ["tiny_vig", "tiny_vi", "tiny_nodta", "tiny_rot", "tiny_fuse"];
 
 fn fixture_path(file: &str) -> PathBuf {
     let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures").join(file);
@@ -308,4 +308,58 @@ fn forward_shape_errors_are_results() {
     // imu with the wrong window length
     let short = imu.narrow(3, 0, 5).unwrap();
     assert!(err(model.forward(&images, &short, Some(&gnss), Some(&valid))).contains("imu"));
+}
+
+#[test]
+fn camera_frame_gnss_input() {
+    // tiny_fuse (gnss.frame "camera"): the GNSS encoder reads (gnss_cam, |gnss_cam|), zeroed
+    // on pairs whose GNSS row has norm 0 (pair 2 of the golden), not the ENU rows.
+    let model = DapPose::load(fixture_path("model_tiny_fuse.safetensors")).unwrap();
+    assert!(model.gnss_in_camera_frame() && model.dta_g.is_none() && model.config.needs_gnss_cam());
+    let g = Golden::open("tiny_fuse");
+    let (gnss, cam) = (g.f32("input.gnss"), g.f32("input.gnss_cam").into_data());
+    let want = g.f32("gnss");
+    let n = gnss.shape()[1];
+    let rows = model.gnss_encoder_input(&gnss, Some(&cam)).unwrap();
+    assert_eq!(rows.shape(), gnss.shape());
+    let mut outages = 0;
+    for k in 0..n {
+        let (r, c) = (&rows.data()[k * 4..k * 4 + 4], &cam[k * 3..k * 3 + 3]);
+        if gnss.data()[k * 4 + 3] > 0.0 {
+            assert_eq!(&r[..3], c, "pair {k}");
+            assert!((r[3] - (c[0] * c[0] + c[1] * c[1] + c[2] * c[2]).sqrt()).abs() <= 1e-6, "pair {k}");
+        } else {
+            assert_eq!(r, &[0.0; 4], "pair {k} has no fix");
+            outages += 1;
+        }
+    }
+    assert_eq!(outages, 1, "the golden's outage pair lies inside the window");
+    let d = model.encode_gnss(&rows).unwrap().max_abs_diff(&want).unwrap();
+    assert!(d <= 1e-5, "camera rows: {d}");
+    // the ENU rows, or camera steps not zeroed on the outage, give other features
+    assert!(model.encode_gnss(&gnss).unwrap().max_abs_diff(&want).unwrap() > 1e-2);
+    let unmasked: Vec<f32> = cam.chunks_exact(3).flat_map(|c| [c[0], c[1], c[2], (c[0] * c[0] + c[1] * c[1] + c[2] * c[2]).sqrt()]).collect();
+    let unmasked = Tensor::new(unmasked, gnss.shape()).unwrap();
+    assert!(model.encode_gnss(&unmasked).unwrap().max_abs_diff(&want).unwrap() > 1e-2);
+    assert!(model.gnss_encoder_input(&gnss, None).unwrap_err().to_string().contains("camera-frame"));
+    assert!(model.gnss_encoder_input(&gnss, Some(&cam[3..])).is_err());
+    // an ENU model's encoder reads the rows as given
+    let enu = DapPose::load(fixture_path("model_tiny_rot.safetensors")).unwrap();
+    assert!(!enu.gnss_in_camera_frame());
+    assert_eq!(enu.gnss_encoder_input(&gnss, None).unwrap(), gnss);
+
+    // without gnss_cam the window's own steps (from the selected candidates' gyro) feed the
+    // encoder and the prior
+    let (images, imu) = (g.f32("input.images"), g.f32("input.imu"));
+    let (valid, _) = g.weights.get_bool("input.imu_valid").unwrap();
+    let pair_dt = g.f32("input.pair_dt").into_data();
+    let out = model.forward_full(&images, &imu, Some(&gnss), Some(&valid), Some(&pair_dt), None).unwrap();
+    let sel = model.select(&out.inertial, &imu, out.shift_v().unwrap(), None).unwrap();
+    let own = model.window_gnss_cam(&sel.imu, Some(&pair_dt), &gnss).unwrap();
+    assert_eq!(own.len(), n * 3);
+    let own_rows = model.gnss_encoder_input(&gnss, Some(&own)).unwrap();
+    assert_eq!(out.gnss.as_ref().unwrap().max_abs_diff(&model.encode_gnss(&own_rows).unwrap()).unwrap(), 0.0);
+    let given = model.forward_full(&images, &imu, Some(&gnss), Some(&valid), Some(&pair_dt), Some(&own)).unwrap();
+    assert_eq!(given.pose.max_abs_diff(&out.pose).unwrap(), 0.0, "the window's own steps are what the forward used");
+    assert!(given.gnss.as_ref().unwrap().max_abs_diff(&want).unwrap() > 1e-3, "the golden's gnss_cam differs from the window's own");
 }

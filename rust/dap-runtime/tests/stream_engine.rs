@@ -51,6 +51,35 @@ fn rotation_dta_with_the_stream_context() {
 }
 
 #[test]
+fn camera_frame_gnss_encoder() {
+    // tiny_fuse: gnss.frame "camera" with the translation residual on. The engine's GNSS
+    // encoder reads each cached pair's camera-frame step (zeros on pairs without a fix,
+    // where the prior holds the last step) and equals the evaluator's protocol.
+    // The fixture's weights with prior.residual_form "direct": the differenced corrections
+    // a stream carries from window to window are not what this test is about (the window
+    // reference decodes each window alone).
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/model_tiny_fuse.safetensors");
+    let weights = dap_runtime::Weights::open(&path).expect("weights");
+    let text = weights.metadata().and_then(|m| m.get("config")).expect("config");
+    let mut cfg: serde_json::Value = serde_json::from_str(text).expect("config json");
+    cfg["prior"]["residual_form"] = serde_json::json!("direct");
+    let cfg = dap_runtime::model::config::ModelConfig::from_json(&cfg.to_string()).expect("config");
+    let model = dap_runtime::DapPose::from_weights_with_config(&weights, cfg).expect("model"); // 8x16, S = 5, shifts -2..3
+    assert!(model.gnss_in_camera_frame() && model.rotation_dta() && model.dta_g.is_none());
+    let mut s = Synth::new(24, 8, 16, 5, false, Signal::Smooth);
+    s.outage(&[6, 7, 15]);
+    for delay in [0, 2, -2] {
+        let (out, warns) = run_engine(&model, &s.events(delay, true), EngineOptions::default());
+        let r = reference(&model, &s, &RefOptions { delay, ..Default::default() });
+        assert_matches(&out, &r, TOL, &format!("tiny_fuse delay {delay}"));
+        assert!(warns.values().all(|&n| n == 0), "delay {delay}: {warns:?}");
+        // outages at frames 6, 7, 15 -> pairs without a fix end at frames 6, 7, 8, 15, 16
+        let no_gnss: Vec<usize> = out.iter().filter(|f| f.frame > 0 && !f.gnss_valid).map(|f| f.frame).collect();
+        assert_eq!(no_gnss, vec![6, 7, 8, 15, 16]);
+    }
+}
+
+#[test]
 fn jittered_frames_exact_lookahead() {
     // KITTI's camera is not exactly 10 Hz: the grid follows the frame stamps, and the exact
     // look-ahead waits for the frames that fix it, so the stream equals the windows.

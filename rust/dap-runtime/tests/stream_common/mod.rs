@@ -282,9 +282,14 @@ pub fn reference(model: &DapPose, s: &Synth, opts: &RefOptions) -> Reference {
                 gnss_cam.push(gnss_frame.step(&rel, [row[0] as f64, row[1] as f64, row[2] as f64], fixes[k]));
             }
             let cam: Vec<f32> = (0..n).flat_map(|k| gnss_cam[start + k]).collect();
+            // gnss.frame "camera": the GNSS encoder reads the stream's steps (the forward
+            // above read zeros), zeroed on pairs without a fix (DapPose::gnss_encoder_input)
+            let cam_features = model.gnss_in_camera_frame().then(|| {
+                model.encode_gnss(&model.gnss_encoder_input(&gnss, Some(&cam)).expect("encoder rows")).expect("gnss")
+            });
             let window = Window {
                 visual: &o.visual,
-                gnss_features: o.gnss.as_ref(),
+                gnss_features: cam_features.as_ref().or(o.gnss.as_ref()),
                 align_v: &sel.align_v,
                 align_g: &sel.align_v,
                 imu: &sel.imu,
