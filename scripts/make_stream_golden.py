@@ -3,7 +3,7 @@ outputs on a small fabricated sequence, so that a Rust test compares the stream 
 the evaluator (python/dap/evaluate.py) instead of with a reference built from the engine's own
 parts.
 
-    .venv/bin/python scripts/make_stream_golden.py
+    .venv/bin/python scripts/make_stream_golden.py [NAME ...]     # default: every name in NAMES
 
 Writes, for the committed fixture model tests/fixtures/model_tiny_rot.safetensors (VIG,
 rotation-scored DTA with the stream context, GNSS-step prior):
@@ -43,16 +43,18 @@ from dap.data.kitti import load_sequence  # noqa: E402
 from dap.evaluate import predict_sequence  # noqa: E402
 from dap.export import load_exported  # noqa: E402
 
-NAME = "tiny_rot"
+# tiny_fuse: the camera-frame GNSS input and the differenced corrections carried across windows
+NAMES = ("tiny_rot", "tiny_fuse")
+NAME = NAMES[0]
 FRAMES = 24
 SEED = 7
 OUTAGES = [6, 15]
 FIXTURES = REPO / "tests" / "fixtures"
 
 
-def evaluator_outputs(root: Path) -> dict[str, np.ndarray]:
-    """predict_sequence of the fixture model on sequence 00 under `root`, as stored."""
-    model, cfg = load_exported(FIXTURES / f"model_{NAME}.safetensors")
+def evaluator_outputs(root: Path, name: str = NAME) -> dict[str, np.ndarray]:
+    """predict_sequence of the fixture model `name` on sequence 00 under `root`, as stored."""
+    model, cfg = load_exported(FIXTURES / f"model_{name}.safetensors")
     model.eval()
     seq = load_sequence(root, "00")
     with torch.no_grad():
@@ -73,19 +75,24 @@ def evaluator_outputs(root: Path) -> dict[str, np.ndarray]:
     return tensors
 
 
-def main() -> int:
-    _, cfg = load_exported(FIXTURES / f"model_{NAME}.safetensors")
-    out_dir = FIXTURES / f"stream_{NAME}"
+def write(name: str) -> None:
+    _, cfg = load_exported(FIXTURES / f"model_{name}.safetensors")
+    out_dir = FIXTURES / f"stream_{name}"
     shutil.rmtree(out_dir, ignore_errors=True)
     root = make_kitti_sequence(out_dir, "00", frames=FRAMES, height=cfg["image_height"], width=cfg["image_width"],
                                seed=SEED, gnss_outages=OUTAGES)
-    tensors = evaluator_outputs(root)
-    meta = {"model": f"model_{NAME}.safetensors", "sequence": "00", "frames": str(FRAMES), "seed": str(SEED),
+    tensors = evaluator_outputs(root, name)
+    meta = {"model": f"model_{name}.safetensors", "sequence": "00", "frames": str(FRAMES), "seed": str(SEED),
             "gnss_outages": ",".join(map(str, OUTAGES)), "delay": "0", "made_by": "scripts/make_stream_golden.py"}
-    path = FIXTURES / f"stream_{NAME}.safetensors"
+    path = FIXTURES / f"stream_{name}.safetensors"
     save_file(tensors, str(path), metadata=meta)
     size = path.stat().st_size + sum(p.stat().st_size for p in out_dir.rglob("*") if p.is_file())
     print(f"wrote {path} and {out_dir} ({size / 1024:.0f} KB); shifts v {tensors['shift_v'].tolist()}")
+
+
+def main() -> int:
+    for name in (sys.argv[1:] or NAMES):
+        write(name)
     return 0
 
 

@@ -8,18 +8,21 @@ import importlib.util
 from pathlib import Path
 
 import numpy as np
+import pytest
 from safetensors.numpy import load_file
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_stream_fixture_is_the_evaluators_output() -> None:
+@pytest.mark.parametrize("name", ["tiny_rot", "tiny_fuse"])
+def test_stream_fixture_is_the_evaluators_output(name: str) -> None:
     spec = importlib.util.spec_from_file_location("make_stream_golden", ROOT / "scripts" / "make_stream_golden.py")
     assert spec is not None and spec.loader is not None
     script = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(script)
-    committed = load_file(str(script.FIXTURES / f"stream_{script.NAME}.safetensors"))
-    now = script.evaluator_outputs(script.FIXTURES / f"stream_{script.NAME}" / "kitti")
+    assert name in script.NAMES
+    committed = load_file(str(script.FIXTURES / f"stream_{name}.safetensors"))
+    now = script.evaluator_outputs(script.FIXTURES / f"stream_{name}" / "kitti", name)
     assert set(now) == set(committed)
     for key, want in committed.items():
         # float round-off of another CPU's kernels only; shifts and margins' inf/NaN exactly

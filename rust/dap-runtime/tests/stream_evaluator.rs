@@ -29,10 +29,15 @@ fn fixtures() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures")
 }
 
-/// The engine's outputs on the fixture sequence, the model loaded on `backend`.
-fn run_engine(backend: Backend) -> Vec<FrameOutput> {
-    let model = gemm::with_backend(backend, || DapPose::load(fixtures().join("model_tiny_rot.safetensors"))).unwrap_or_else(|e| panic!("{e}"));
-    let src = KittiSource::open(&fixtures().join("stream_tiny_rot/kitti"), "00", &KittiOptions::default()).unwrap_or_else(|e| panic!("{e}"));
+/// The fixture models with an evaluator stream fixture (scripts/make_stream_golden.py NAMES):
+/// tiny_fuse adds the camera-frame GNSS input and the differenced corrections the engine
+/// carries from window to window.
+const NAMES: [&str; 2] = ["tiny_rot", "tiny_fuse"];
+
+/// The engine's outputs on the fixture sequence of `name`, the model loaded on `backend`.
+fn run_engine(name: &str, backend: Backend) -> Vec<FrameOutput> {
+    let model = gemm::with_backend(backend, || DapPose::load(fixtures().join(format!("model_{name}.safetensors")))).unwrap_or_else(|e| panic!("{e}"));
+    let src = KittiSource::open(&fixtures().join(format!("stream_{name}/kitti")), "00", &KittiOptions::default()).unwrap_or_else(|e| panic!("{e}"));
     let mut engine = Engine::new(&model, EngineOptions::default());
     let mut out = Vec::new();
     for event in src.events() {
@@ -45,9 +50,12 @@ fn run_engine(backend: Backend) -> Vec<FrameOutput> {
 
 #[test]
 fn engine_matches_the_python_evaluator() {
-    let g = Weights::open_any(fixtures().join("stream_tiny_rot.safetensors")).unwrap_or_else(|e| panic!("{e}"));
-    for backend in gemm::available_backends() {
-        compare(backend, &run_engine(backend), &g);
+    for name in NAMES {
+        let g = Weights::open_any(fixtures().join(format!("stream_{name}.safetensors"))).unwrap_or_else(|e| panic!("{e}"));
+        for backend in gemm::available_backends() {
+            println!("{name}:");
+            compare(backend, &run_engine(name, backend), &g);
+        }
     }
 }
 
