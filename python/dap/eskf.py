@@ -15,7 +15,8 @@ error-state Kalman filter"; Groves 2013, ch. 14) run causally over a sequence:
 - Updates at every frame (10 Hz), in this order: the land-vehicle non-holonomic
   constraint (the velocity in the vehicle frame has no lateral and no vertical part, a
   pseudo-measurement of sigma `nhc_sigma`; the vehicle's forward axis is the camera's z
-  axis pitched up by `vehicle_pitch_deg`, measured on the training ground truth), then
+  axis pitched up by `vehicle_pitch_deg`, and the camera, `nhc_lever_m` ahead of the rear
+  axle, moves sideways at yaw rate x lever: both measured on the training ground truth), then
   the GNSS position fix when the frame has one (`gnss/XX.txt` through dap.data.kitti: an
   outage or a frame a slower receiver does not report is a NaN row), white, with the fix's
   stated 1-sigma accuracy times `gnss_stated_scale_h` / `_v` (a 3-column file states
@@ -27,9 +28,9 @@ error-state Kalman filter"; Groves 2013, ch. 14) run causally over a sequence:
 
 Given from the ground truth (an oracle, the same for every variant; say so when quoting):
 the start state (pose of frame 0, velocity from the first two ground-truth positions) and
-the two constants that tie the world frame to the sensors' frames, which a real GNSS/INS
-gets from its own alignment: the heading of the world-to-ENU rotation (least squares of
-the ground-truth track onto the fixes, camera 0 taken as level as the generator does) and
+the constants that tie the world frame to the sensors' frames, which a real GNSS/INS gets
+from its own alignment: the world-to-ENU map, heading and offset (least squares of the
+ground-truth track onto the fixes, camera 0 taken as level as the generator does), and
 the gravity vector in W (the mean world-frame specific force over the sequence, from the
 ground-truth attitude and the IMU: KITTI's camera 0 is 1-3.5 degrees off level, which a
 level assumption would turn into attitude errors of that size).
@@ -94,17 +95,17 @@ class EskfParams:
 
 
 # Tuned once on the semi-real training sequences 00 01 02 04 06 08 09 (never 05/07/10) by
-# `tune` (coordinate search from the EskfParams defaults, objective t_rel + r_rel +
-# 20 RPE(1), true offset, no delay; 1351 s on the 2-core VM). Start: 0.967 % / 0.374 deg /
-# 0.0397 m; tuned: 0.740 % / 0.281 deg / 0.0342 m (means of the 7). The gyro-bias terms
-# went to ~0: the OXTS output is already bias-compensated. The data: `python -m
-# dap.data.generate --from-kitti /work/shared/kitti --out data/semireal-64x128 --seed 0`
-# (the filter reads only its poses, times, imus and gnss; docs/RESULTS.md).
+# `tune` (TUNE_COMMAND: coordinate search from the EskfParams defaults, objective t_rel +
+# r_rel + 20 RPE(1), true offset, no delay; 1800 s on the shared 2-core VM). Means of the
+# 7 from 0.967 % / 0.374 deg/100m / 0.0397 m at the start to 0.740 / 0.281 / 0.0342.
+# The gyro-bias terms went to ~0: the OXTS output is already bias-compensated. Data:
+# `python -m dap.data.generate --from-kitti /work/shared/kitti --out data/semireal-64x128
+# --seed 0` (open-sky GNSS stating 0.5831 / 1.1662 m; the filter reads only its poses,
+# times, imus and gnss files; docs/RESULTS.md).
 TUNED = EskfParams(accel_noise=0.005, gyro_noise=0.0008, accel_bias_walk=0.00025, gyro_bias_walk=6.25e-07,
-                   gnss_sigma_h=0.849, gnss_sigma_v=2.4, gnss_stated_scale_h=1.456, gnss_stated_scale_v=2.058,
-                   nhc_sigma=0.2, init_accel_bias=0.0125,
-                   init_gyro_bias=3.92e-06, init_attitude_deg=0.2, init_velocity=0.1, init_position=0.212,
-                   vehicle_pitch_deg=1.12, nhc_lever_m=0.835)
+                   gnss_sigma_h=0.851, gnss_sigma_v=2.4, gnss_stated_scale_h=1.46, gnss_stated_scale_v=2.06,
+                   nhc_sigma=0.2, init_accel_bias=0.0125, init_gyro_bias=3.92e-06, init_attitude_deg=0.2,
+                   init_velocity=0.1, init_position=0.212, vehicle_pitch_deg=1.12, nhc_lever_m=0.835)
 TUNE_COMMAND = "PYTHONPATH=python .venv/bin/python -m dap.eskf --tune --data data/semireal-64x128"
 
 
