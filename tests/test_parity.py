@@ -348,9 +348,12 @@ def test_shipped_trained_model(rt: Any) -> None:
 
     path = Path(__file__).resolve().parents[1] / "models" / "tiny-semireal.safetensors"
     model, cfg = load_exported(path)
-    assert cfg["name"] == "tiny" and cfg["modalities"] == "VIG" and cfg["use_dta"]
+    assert cfg["name"] == "tiny-fusion" and cfg["modalities"] == "VIG" and cfg["use_dta"]
     assert (cfg["dta"]["score"], cfg["dta"]["context"]) == ("rotation", "stream")
     assert cfg["prior"]["rotation"] == "gyro" and cfg["prior"]["translation"] == "gnss_step" and cfg["inertial"]["normalize"]
+    # the learned fusion is on: camera-frame GNSS input, differenced translation corrections
+    assert cfg["gnss"]["frame"] == "camera" and cfg["prior"]["residual_form"] == "differenced"
+    assert cfg["prior"]["residual_scale"] == [0.0, 0.0, 0.0, 1.0, 1.0, 1.0]
     inputs = draw_inputs(model, 2, 0, MARGIN, require_mask_effect=False).inputs
     m = rt.Model(str(path))
     assert json.loads(m.config) == cfg

@@ -55,8 +55,10 @@ def test_report_compares_the_two_precisions(binary: Path, kitti_factory, tmp_pat
     assert proc.returncode == 0, proc.stderr
     (row,) = json.loads(out.read_text())["rows"]
     assert row["sequence"] == "00" and row["frames"] == frames
-    # Measured on Zen 4 (AVX512-BF16) over this generator's seeds 0 / 1 / 2: 0 / 3 / 3 of 149
-    # choices flipped, relative poses within 0 / 4.8e-4 / 1.3e-3, t_rel change 0 / 1.7 / 0.07 %.
+    # Measured on Zen 4 (AVX512-BF16), shipped tiny-fusion model, this generator's seeds
+    # 0 (this test) / 1 / 2: 0 / 14 / 3 of 149 choices flipped, relative poses within
+    # 2.2e-4 / 5.6e-3 / 2.1e-4, t_rel change -0.02 / -2.8 / -0.04 % (the gyro + GNSS-prior
+    # model before it: 0 / 3 / 3 flips, 0 / 4.8e-4 / 1.3e-3, 0 / 1.7 / 0.07 %).
     assert row["dta_pairs"] == frames - 1 and row["dta_pairs"] - 5 <= row["dta_agree"] <= row["dta_pairs"]
     for key in ("t_rel_fp32", "t_rel_bf16", "r_rel_fp32", "r_rel_bf16"):
         assert math.isfinite(row[key]) and row[key] > 0, (key, row)
@@ -64,8 +66,7 @@ def test_report_compares_the_two_precisions(binary: Path, kitti_factory, tmp_pat
     # the binary's own summary says what ran
     assert row["kernels"]["fp32"].startswith("fp32")
     assert row["kernels"]["bf16"] in ("bf16 (amx)", "bf16 (avx512_bf16)")
-    # this model's poses are its gyro + GNSS prior: bf16 can move them only through a
-    # flipped DTA choice, and then by little
+    # bf16 moves the poses through the learned correction and through flipped DTA choices
     assert 0 <= row["relative_pose_max_abs_diff"] < 0.01
     assert abs(row["t_rel_change_rel"]) < 0.02  # the bf16 accuracy target (docs/RUNTIME.md)
     assert "| 00 | 150 |" in proc.stdout
