@@ -90,8 +90,17 @@ def test_imu_at_rest_reads_gravity():
     traj = trajectory_from_route(route, zeros, zeros, zeros, cfg)
     imu = ideal_imu(traj, np.arange(201) * 0.01)
     np.testing.assert_allclose(imu, np.tile([0, 0, GRAVITY, 0, 0, 0], (201, 1)), atol=1e-9)
-    noisy = add_imu_noise(imu, 100.0, ImuNoiseConfig(), np.random.default_rng(1))
-    np.testing.assert_allclose(noisy.mean(0), [0, 0, GRAVITY, 0, 0, 0], atol=0.2)
+    noise = ImuNoiseConfig()
+    noisy = add_imu_noise(imu, 100.0, noise, np.random.default_rng(1))
+    # per channel, 4 sigma of the 2 s mean: turn-on bias + white noise over 201 samples +
+    # the bias walk (accel 0.05 + 0.0028 + 0.0003 m/s^2, gyro 5e-4 + 1.4e-4 + 2.8e-5 rad/s)
+    white = np.array([noise.accel_noise_density] * 3 + [noise.gyro_noise_density] * 3) * 10.0
+    bias = np.array([noise.accel_bias_std] * 3 + [noise.gyro_bias_std] * 3)
+    walk = np.array([noise.accel_bias_walk] * 3 + [noise.gyro_bias_walk] * 3) * np.sqrt(2.0)
+    bound = 4 * (bias + white / np.sqrt(201) + walk)
+    err = np.abs(noisy.mean(0) - [0, 0, GRAVITY, 0, 0, 0])
+    assert (err <= bound).all(), (err, bound)
+    assert (noisy.std(0) > 0.5 * white).all()  # the noise is there
 
 
 def test_imu_reads_gravity_during_a_stop(drive):
