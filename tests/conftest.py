@@ -10,6 +10,8 @@ or use the `kitti_factory` / `kitti_root` fixtures.
 from __future__ import annotations
 
 import os
+import shutil
+import subprocess
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -28,6 +30,22 @@ GRAVITY = 9.81
 GNSS_ORIGIN = (49.011, 8.416, 112.0)  # lat, lon (degrees), alt (m): Karlsruhe
 # The real KITTI ground truth + IMU, when present (tests that need it skip and say so).
 SHARED_KITTI = Path(os.environ.get("DAP_KITTI_ROOT", Path(__file__).resolve().parents[1].parent / "shared" / "kitti"))
+DAP_POSE_BIN = Path(__file__).resolve().parents[1] / "target" / "release" / "dap-pose"
+
+
+@pytest.fixture(scope="session")
+def dap_pose_binary() -> Path:
+    """target/release/dap-pose, built now (a missing cargo fails under CI, skips elsewhere
+    when no binary was built before)."""
+    cargo = shutil.which("cargo")
+    if cargo is None:
+        if os.environ.get("CI") == "true":
+            pytest.fail("cargo not found")
+        if not DAP_POSE_BIN.exists():
+            pytest.skip("no cargo and no built dap-pose")
+        return DAP_POSE_BIN
+    subprocess.run([cargo, "build", "--release", "-p", "dap-pose", "--quiet"], cwd=DAP_POSE_BIN.parents[2], check=True)
+    return DAP_POSE_BIN
 
 
 def _trajectory(t: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -11,8 +11,6 @@ delay plus the data's own lag (measured from the ground truth), in the evaluator
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -28,7 +26,6 @@ from dap.export import load_exported
 
 ROOT = Path(__file__).resolve().parents[1]
 WEIGHTS = ROOT / "models" / "tiny-semireal.safetensors"
-BIN = ROOT / "target" / "release" / "dap-pose"
 FRAMES = 360  # 35 s: the 30 s estimate plus margin
 DELAYS_S = (-0.1, 0.1)
 TOLERANCE = 2  # samples (10 ms each)
@@ -56,16 +53,8 @@ def test_the_shipped_model_recovers_the_delay_in_the_evaluator(semireal_07: Path
 
 
 @pytest.fixture(scope="module")
-def binary() -> Path:
-    cargo = shutil.which("cargo")
-    if cargo is None:
-        if os.environ.get("CI") == "true":
-            pytest.fail("cargo not found")
-        if not BIN.exists():
-            pytest.skip("no cargo and no built dap-pose")
-        return BIN
-    subprocess.run([cargo, "build", "--release", "-p", "dap-pose", "--quiet"], cwd=ROOT, check=True)
-    return BIN
+def binary(dap_pose_binary: Path) -> Path:
+    return dap_pose_binary
 
 
 @pytest.mark.parametrize("delay_s", DELAYS_S)

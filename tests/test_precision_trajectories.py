@@ -7,8 +7,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -17,7 +15,6 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "scripts" / "precision_trajectories.py"
-BIN = ROOT / "target" / "release" / "dap-pose"
 WEIGHTS = ROOT / "models" / "tiny-semireal.safetensors"
 
 
@@ -29,16 +26,8 @@ def cpu_has_bf16() -> bool:
 
 
 @pytest.fixture(scope="module")
-def binary() -> Path:
-    cargo = shutil.which("cargo")
-    if cargo is None:
-        if os.environ.get("CI") == "true":
-            pytest.fail("cargo not found")
-        if not BIN.exists():
-            pytest.skip("no cargo, no binary")
-        return BIN
-    subprocess.run([cargo, "build", "--release", "-p", "dap-pose", "--quiet"], cwd=ROOT, check=True)
-    return BIN
+def binary(dap_pose_binary: Path) -> Path:
+    return dap_pose_binary
 
 
 def test_report_compares_the_two_precisions(binary: Path, kitti_factory, tmp_path: Path) -> None:

@@ -58,6 +58,7 @@ from typing import Any
 import numpy as np
 
 from dap import geometry
+from dap.data.imu_lag import measure_imu_lag
 from dap.data.kitti import KittiSequence, gnss_enu
 from dap.data.windows import pair_candidate_imu
 from dap.timing import IMU_PER_FRAME
@@ -334,8 +335,6 @@ def eskf_inputs(seq: KittiSequence, delay: int, true_offset: bool = False, param
     if enu is None:
         return None
     if true_offset and lag is None:
-        from dap.baselines import measure_imu_lag  # dap.baselines imports this module
-
         lag = measure_imu_lag(seq)
     shift = delay + (lag or 0) if true_offset else 0
     imu, dt = imu_stream(seq, delay, shift, imu_per_frame)
@@ -480,24 +479,28 @@ def main(argv: list[str] | None = None) -> int:
         print(f"tuned in {time.time() - start:.0f} s on {' '.join(names)}:")
         print("TUNED = EskfParams(" + ", ".join(f"{k}={v!r}" for k, v in best.to_dict().items()) + ")")
         return 0
-    from dap.config import load_config
-    from dap.evaluate import format_baselines, learning_free_errors
+    from dap.metrics import kitti_errors, rpe_errors
     from dap.timing import shift_of_seconds
 
-    cfg = load_config("tiny")  # only imu_per_frame is read by the learning-free baselines
     cols = ("t_rel", "r_rel", "rpe1_t", "rpe1_r", "rpe10_t", "rpe10_r")
+    print("| row | delay (s) | seq | t_rel % | r_rel deg/100m | RPE(1) m | RPE(1) deg | RPE(10) m | RPE(10) deg |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for delay_s in args.imu_delay:
         delay = shift_of_seconds(delay_s)
-        rows = learning_free_errors(sequences, cfg, delay)
-        print(f"IMU delay {delay_s:g} s = {delay} samples", flush=True)
-        print(format_baselines(rows))
-        print("| row | delay (s) | seq | t_rel % | r_rel deg/100m | RPE(1) m | RPE(1) deg | RPE(10) m | RPE(10) deg |")
-        print("|---|---|---|---|---|---|---|---|---|")
-        for name, row in rows.items():
-            for seq_name, r in [*row["sequences"].items(), ("mean", {k: row[f"mean_{k}"] for k in cols})]:
+        for name, true_offset in (("eskf", False), ("eskf_true_offset", True)):
+            rows = {}
+            for seq in sequences:
+                poses = eskf_poses(seq, delay, true_offset=true_offset)
+                if poses is None:
+                    continue
+                err = kitti_errors(seq.poses, poses, extras=False)
+                rows[seq.name] = {"t_rel": float(err["t_rel"]), "r_rel": float(err["r_rel"]),
+                                  **rpe_errors(seq.poses, poses)}
+            if rows:
+                rows["mean"] = {k: float(np.nanmean([r[k] for r in rows.values()])) for k in cols}
+            for seq_name, r in rows.items():
                 print(f"| {name} | {delay_s:g} | {seq_name} | " + " | ".join(
-                    f"{r[k]:.3f}" if k != "rpe1_t" else f"{r[k]:.4f}" for k in cols) + " |")
-        print(flush=True)
+                    f"{r[k]:.3f}" if k != "rpe1_t" else f"{r[k]:.4f}" for k in cols) + " |", flush=True)
     return 0
 
 

@@ -105,6 +105,12 @@ fn read_text(path: &Path, what: &str) -> InputResult<String> {
 /// except whole-NaN rows when `allow_nan_rows`.
 fn read_table<const N: usize>(path: &Path, what: &str, allow_nan_rows: bool) -> InputResult<Vec<[f64; N]>> {
     let text = read_text(path, what)?;
+    parse_rows(path, &text, what, |row| row.iter().all(|v| v.is_finite()) || (allow_nan_rows && row.iter().all(|v| v.is_nan())))
+}
+
+/// The rows of `text` (read from `path`): `N` numbers per line, trailing blank lines
+/// tolerated, each row passing `accept` (else "non-finite value" naming the line).
+fn parse_rows<const N: usize>(path: &Path, text: &str, what: &str, accept: impl Fn(&[f64; N]) -> bool) -> InputResult<Vec<[f64; N]>> {
     let mut lines: Vec<&str> = text.lines().collect();
     while lines.last().is_some_and(|l| l.trim().is_empty()) {
         lines.pop();
@@ -124,9 +130,7 @@ fn read_table<const N: usize>(path: &Path, what: &str, allow_nan_rows: bool) -> 
                 .parse::<f64>()
                 .map_err(|_| InputError::kitti(path, Some(i + 1), format!("not a number in {:?}", line.trim())))?;
         }
-        let finite = row.iter().all(|v| v.is_finite());
-        let outage = allow_nan_rows && row.iter().all(|v| v.is_nan());
-        if !(finite || outage) {
+        if !accept(&row) {
             return Err(InputError::kitti(path, Some(i + 1), format!("non-finite value in {:?}", line.trim())));
         }
         out.push(row);
@@ -175,31 +179,7 @@ fn read_gnss(path: &Path) -> InputResult<(Vec<[f64; 3]>, Vec<GnssLine>)> {
 /// `N` numbers per line of `text` (already read from `path`), NaN allowed anywhere (the caller
 /// checks where), infinities refused; trailing blank lines tolerated as in [`read_table`].
 fn read_table_with_nan<const N: usize>(path: &Path, text: &str, what: &str) -> InputResult<Vec<[f64; N]>> {
-    let mut lines: Vec<&str> = text.lines().collect();
-    while lines.last().is_some_and(|l| l.trim().is_empty()) {
-        lines.pop();
-    }
-    if lines.is_empty() {
-        return Err(InputError::kitti(path, None, format!("empty {what} file")));
-    }
-    let mut out = Vec::with_capacity(lines.len());
-    for (i, line) in lines.iter().enumerate() {
-        let fields: Vec<&str> = line.split_whitespace().collect();
-        if fields.len() != N {
-            return Err(InputError::kitti(path, Some(i + 1), format!("expected {N} numbers, found {}", fields.len())));
-        }
-        let mut row = [0.0; N];
-        for (v, f) in row.iter_mut().zip(&fields) {
-            *v = f
-                .parse::<f64>()
-                .map_err(|_| InputError::kitti(path, Some(i + 1), format!("not a number in {:?}", line.trim())))?;
-        }
-        if row.iter().any(|v| v.is_infinite()) {
-            return Err(InputError::kitti(path, Some(i + 1), format!("non-finite value in {:?}", line.trim())));
-        }
-        out.push(row);
-    }
-    Ok(out)
+    parse_rows(path, text, what, |row| !row.iter().any(|v| v.is_infinite()))
 }
 
 fn read_times(path: &Path) -> InputResult<Vec<f64>> {
