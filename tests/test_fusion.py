@@ -274,3 +274,22 @@ def test_gnss_noise_augmentation_moves_the_fixes_not_the_truth(kitti_root) -> No
         pose = prior_module.combine(torch.cat([torch.zeros(n, 3), c], -1)[None], prior,
                                     noisy["correction_start"][w][None])
         assert float((pose[0, :, 3:] - batch["rel_trans"][w]).abs().max()) < 0.05
+
+
+def test_init_from_weights_loads_an_export_of_the_same_architecture(tmp_path) -> None:
+    """dap.train --init: the export's tensors, exactly; another architecture is one error line."""
+    from dap.train import init_from_weights
+    from dap.weights import save_weights
+
+    src = DAPPose(load_config(FUSION))
+    with torch.no_grad():
+        for p in src.decoder.parameters():
+            p.normal_()
+    path = save_weights(src, tmp_path / "src.safetensors", "test")
+    dst = DAPPose(load_config(FUSION))
+    init_from_weights(dst, path)
+    for (name, a), (_, b) in zip(src.state_dict().items(), dst.state_dict().items()):
+        if not name.endswith("num_batches_tracked"):
+            assert torch.equal(a, b), name
+    with pytest.raises(SystemExit, match="not this architecture"):
+        init_from_weights(DAPPose(load_config("paper")), path)

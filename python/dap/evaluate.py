@@ -447,11 +447,11 @@ def _rpe_text(row: dict[str, Any], prefix: str = "") -> str:
     return "".join(f"  {p}" for p in parts)
 
 
-def format_baselines(summary: dict[str, Any]) -> str:
-    """The learning-free rows of a summary (or of learning_free_errors' dict): label, then
-    the means and the per-sequence t_rel / r_rel."""
+def format_baselines(summary: dict[str, Any], keys: tuple[str, ...] = tuple(BASELINE_LABELS)) -> str:
+    """The labelled rows `keys` of a summary (default: the learning-free ones; or of
+    learning_free_errors' dict): label, then the means and the per-sequence t_rel / r_rel."""
     lines = []
-    for key in BASELINE_LABELS:
+    for key in keys:
         if key in summary:
             b = summary[key]
             per = "  ".join(f"{name} {r['t_rel']:.2f}/{r['r_rel']:.2f}" for name, r in b["sequences"].items())
@@ -480,7 +480,7 @@ def format_summary(summary: dict[str, Any]) -> str:
             b = summary[key]
             lines.append(f"  {label + ':':28s} t_rel {b['mean_t_rel']:7.3f} %  r_rel {b['mean_r_rel']:7.3f} deg/100m"
                          f"{_rpe_text(b, 'mean_')}")
-    baselines = format_baselines(summary)
+    baselines = format_baselines(summary, (*BASELINE_LABELS, "prior_only"))
     if baselines:
         lines.append(baselines)
     return "\n".join(lines)
@@ -556,12 +556,6 @@ def main(argv: list[str] | None = None) -> int:
                 summary["prior_only"] = {"label": "the same model, learned output off (prior alone)",
                                          **{k: v for k, v in prior_only.items() if k != "delay_samples"}}
         print(format_summary(summary), flush=True)
-        if "prior_only" in summary:
-            p = summary["prior_only"]
-            print(f"  {p['label']}:\n  {'':28s} t_rel {p['mean_t_rel']:7.3f} %  r_rel {p['mean_r_rel']:7.3f} deg/100m"
-                  f"{_rpe_text(p, 'mean_')}  ("
-                  + "  ".join(f"{n} {r['t_rel']:.2f}/{r['r_rel']:.2f}" for n, r in p["sequences"].items()) + ")",
-                  flush=True)
         results.append(summary)
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "metrics.json").write_text(json.dumps(results, indent=2))

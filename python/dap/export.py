@@ -35,7 +35,7 @@ from .config import ConfigError, load_config, n_pairs
 from .golden import (FIXTURES_DIR, GoldenError, draw_inputs, forward_reference, random_inputs, random_model,
                      reference_mode, write_fixtures, write_golden)
 from .model import DAPPose, needs_gnss_cam, needs_pair_dt
-from .weights import WeightsError, is_dropped_key, read_weights, save_weights, weights_metadata
+from .weights import WeightsError, load_weights_into, read_weights, save_weights, weights_metadata
 
 ONNX_OPSET = 17
 DEFAULT_ONNX_TOLERANCE = 1e-4
@@ -69,12 +69,8 @@ def load_exported(path: str | Path) -> tuple[DAPPose, dict[str, Any]]:
     except WeightsError as exc:
         raise ExportError(str(exc)) from exc
     model = DAPPose(cfg)
-    state = dict(tensors)
-    for name, value in model.state_dict().items():
-        if is_dropped_key(name) and name not in state:
-            state[name] = torch.zeros_like(value)
     try:
-        model.load_state_dict(state, strict=True)
+        load_weights_into(model, tensors)
     except RuntimeError as exc:
         raise ExportError(f"{path}: weights do not match the stored config: {exc}") from exc
     return model.eval(), cfg

@@ -39,7 +39,7 @@ from dap.data.kitti import KittiSequence, load_sequence
 from dap.data.windows import WindowDataset, add_gnss_noise, drop_gnss, imu_channel_statistics, split_frame_range
 from dap.losses import total_loss
 from dap.model import DAPPose, count_parameters
-from dap.weights import is_dropped_key, read_weights
+from dap.weights import load_weights_into, read_weights
 
 # Where runs and generated data go: the working directory's runs/ and data/ (never the
 # install location), or the folders named by these environment variables.
@@ -348,14 +348,13 @@ def init_from_weights(model: DAPPose, path: Path) -> None:
     """Load an export's tensors into a fresh model (fine-tuning); every tensor must match."""
     try:
         tensors, _, _ = read_weights(path)
-        device = next(model.parameters()).device
-        result = model.load_state_dict({k: v.to(device) for k, v in tensors.items()}, strict=False)
-    except (OSError, ValueError, RuntimeError, KeyError) as exc:
+    except (OSError, ValueError) as exc:
         raise SystemExit(f"error: --init {path}: {' '.join(str(exc).split())[:300]}") from None
-    missing = [k for k in result.missing_keys if not is_dropped_key(k)]
-    if missing or result.unexpected_keys:
-        raise SystemExit(f"error: --init {path}: not this architecture (missing {missing[:3]}, "
-                         f"unexpected {result.unexpected_keys[:3]})")
+    device = next(model.parameters()).device
+    try:
+        load_weights_into(model, {k: v.to(device) for k, v in tensors.items()})
+    except RuntimeError as exc:
+        raise SystemExit(f"error: --init {path}: not this architecture ({' '.join(str(exc).split())[:300]})") from None
 
 
 def build_training(run: Run, data: Data, device: str, ddp: Dist, workers: int) -> Training:

@@ -93,6 +93,16 @@ def is_dropped_key(name: str) -> bool:
     return name.endswith("num_batches_tracked")
 
 
+def load_weights_into(model: nn.Module, tensors: dict[str, torch.Tensor]) -> None:
+    """A weights file's tensors into `model`, strictly (every name and shape must match;
+    RuntimeError otherwise); the dropped counters come back as 0, which eval mode never reads."""
+    state = dict(tensors)
+    for name, value in model.state_dict().items():
+        if is_dropped_key(name) and name not in state:
+            state[name] = torch.zeros_like(value)
+    model.load_state_dict(state, strict=True)
+
+
 def export_state_dict(model: nn.Module) -> dict[str, torch.Tensor]:
     """The eval-mode state_dict as the weights file holds it: F32, contiguous, own storage."""
     out: dict[str, torch.Tensor] = {}

@@ -493,8 +493,8 @@ def drop_gnss(batch: dict[str, Any], prob: float, generator: torch.Generator) ->
     become zeros, as an outage's are, and their camera-frame steps `gnss_cam` hold the
     last step before the run, as a stream's GnssFrame does (the first step after the run
     when the run opens the window; for a whole window its first step or, half of the time,
-    zeros: a stream that never had a fix). The model then has to carry the translation from the camera and the
-    IMU exactly where the prior stops measuring it."""
+    zeros: a stream that never had a fix). The model then has to carry the translation from
+    the camera and the IMU exactly where the prior stops measuring it."""
     if prob <= 0 or "gnss" not in batch:
         return batch
     gnss = batch["gnss"].clone()
