@@ -159,13 +159,15 @@ def test_differenced_corrections_cancel_along_the_track() -> None:
     from dap.model.motion_prior import MotionPrior
 
     cfg = load_config(FUSION)
-    assert cfg["prior"]["residual_form"] == "differenced"
-    prior_module = MotionPrior(cfg)
+    assert cfg["prior"]["residual_form"] == "differenced_fixes"
     g = torch.Generator().manual_seed(5)
     n = 10
     prior = torch.cat([torch.randn(1, n, 3, generator=g) * 0.05, torch.randn(1, n, 3, generator=g)], -1)
     residual = torch.cat([torch.zeros(1, n, 3), torch.randn(1, n, 3, generator=g) * 2.0], -1)
-    pose = prior_module.combine(residual, prior).double().numpy()[0]
+    fixes = torch.ones(1, n, 4)  # every pair with a fix: "differenced_fixes" is "differenced"
+    pose = MotionPrior(cfg).combine(residual, prior, gnss=fixes).double().numpy()[0]
+    plain = MotionPrior(copy_config(cfg, **{"prior.residual_form": "differenced"})).combine(residual, prior)
+    np.testing.assert_array_equal(pose, plain.double().numpy()[0])
     want = geometry.compose_poses(geometry.euler_trans_to_pose(prior.double().numpy()[0, :, :3],
                                                                prior.double().numpy()[0, :, 3:]))
     got = geometry.compose_poses(geometry.euler_trans_to_pose(pose[:, :3], pose[:, 3:]))
@@ -178,6 +180,38 @@ def test_differenced_corrections_cancel_along_the_track() -> None:
     d = direct.double().numpy()[0]
     drift = geometry.compose_poses(geometry.euler_trans_to_pose(d[:, :3], d[:, 3:]))[-1][:3, 3] - want[-1][:3, 3]
     assert np.linalg.norm(drift) > 2.0
+
+
+def test_differenced_fixes_bridge_an_outage_and_restart_the_track() -> None:
+    """"differenced_fixes": inside an outage each step is the held prior plus the decoder's
+    translation as it is (what the network says the car did), and after it the corrections
+    refer to the track from where the bridged steps ended: no snap back, nothing taken back
+    across the outage. Without the GNSS rows the form refuses to guess."""
+    from dap import geometry
+    from dap.model.motion_prior import MotionPrior
+
+    prior_module = MotionPrior(load_config(FUSION))
+    g = torch.Generator().manual_seed(6)
+    n, outage = 10, range(3, 6)
+    prior = torch.cat([torch.randn(1, n, 3, generator=g) * 0.05, torch.randn(1, n, 3, generator=g)], -1)
+    residual = torch.cat([torch.zeros(1, n, 3), torch.randn(1, n, 3, generator=g)], -1)
+    gnss = torch.ones(1, n, 4)
+    gnss[0, list(outage)] = 0.0
+    pose = prior_module.combine(residual, prior, gnss=gnss).double()[0]
+    c = residual[0, :, 3:].double()
+    for k in outage:
+        np.testing.assert_allclose(pose[k, 3:], (prior[0, k, 3:] + residual[0, k, 3:]).double(), atol=1e-6)
+    np.testing.assert_allclose(pose[6, 3:], (prior[0, 6, 3:] + residual[0, 6, 3:]).double(), atol=1e-6)
+    # from pair 6 on, frame k+1 sits at frame 6's position + the prior's steps + R_k c_k
+    got = geometry.compose_poses(geometry.euler_trans_to_pose(pose[:, :3].numpy(), pose[:, 3:].numpy()))
+    p = prior[0].double().numpy()
+    track = geometry.compose_poses(geometry.euler_trans_to_pose(p[:, :3], p[:, 3:]))
+    for k in range(6, n):
+        from_six = np.linalg.inv(track[6]) @ track[k + 1]
+        want = got[6][:3, 3] + got[6][:3, :3] @ from_six[:3, 3] + got[k][:3, :3] @ c[k].numpy()
+        np.testing.assert_allclose(got[k + 1][:3, 3], want, atol=1e-5)
+    with pytest.raises(ValueError, match="GNSS rows"):
+        prior_module.combine(residual, prior)
 
 
 def test_track_corrections_make_the_prior_the_truth(kitti_root) -> None:
@@ -200,7 +234,8 @@ def test_track_corrections_make_the_prior_the_truth(kitti_root) -> None:
         corr = torch.from_numpy(seg.track_correction[f + 1:f + n + 1])
         c = (item["rel_rot"] @ corr[..., None])[..., 0]
         prior = torch.cat([item["rel_euler"], item["gnss_cam"]], -1)[None]
-        pose = prior_module.combine(torch.cat([torch.zeros(n, 3), c], -1)[None], prior, item["correction_start"][None])
+        pose = prior_module.combine(torch.cat([torch.zeros(n, 3), c], -1)[None], prior, item["correction_start"][None],
+                                    item["gnss"][None])
         assert float((pose[0, :, 3:] - item["rel_trans"]).abs().max()) < 0.05
     # the fast part has no mean left over a stretch of the slow window's length
     fast = track_corrections(seq.poses, seg.gnss_cam)
@@ -272,7 +307,7 @@ def test_gnss_noise_augmentation_moves_the_fixes_not_the_truth(kitti_root) -> No
         c = torch.stack(corr).float()
         prior = torch.cat([batch["rel_euler"][w], noisy["gnss_cam"][w]], -1)[None]
         pose = prior_module.combine(torch.cat([torch.zeros(n, 3), c], -1)[None], prior,
-                                    noisy["correction_start"][w][None])
+                                    noisy["correction_start"][w][None], batch["gnss"][w][None])
         assert float((pose[0, :, 3:] - batch["rel_trans"][w]).abs().max()) < 0.05
 
 

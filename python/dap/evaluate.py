@@ -61,7 +61,7 @@ def _shifts_in_samples(parts: list[np.ndarray], cfg: dict[str, Any], pairs: int)
 
 
 def carry_corrections(pose_windows: np.ndarray, correction_windows: np.ndarray,
-                      gnss_valid: np.ndarray | None = None) -> np.ndarray:
+                      gnss_valid: np.ndarray | None = None, both_fixes: bool = False) -> np.ndarray:
     """The emitted relative poses (P, 6) of a stream whose model has the "differenced"
     residual (motion_prior.RESIDUAL_FORMS), from per-window poses (W, N, 6) and the
     decoder's corrections (W, N, 3).
@@ -75,7 +75,9 @@ def carry_corrections(pose_windows: np.ndarray, correction_windows: np.ndarray,
     Only for pairs with a GNSS fix (gnss_valid (P,), default all): in an outage the window's
     own step stands (there is no GNSS track to stay on, the network's step bridges it), and
     what it adds up to becomes part of the track the corrections refer to afterwards, so
-    nothing snaps back when the fixes return."""
+    nothing snaps back when the fixes return. both_fixes ("differenced_fixes"): only for
+    pairs whose previous pair has a fix too, as inside the window
+    (motion_prior.differenced_translation)."""
     n = pose_windows.shape[1]
     relative = np.concatenate([pose_windows[0], pose_windows[1:, -1]]).astype(np.float64)
     emitted = np.concatenate([correction_windows[0], correction_windows[1:, -1]]).astype(np.float64)
@@ -84,18 +86,20 @@ def carry_corrections(pose_windows: np.ndarray, correction_windows: np.ndarray,
         rot = geometry.euler_to_matrix(relative[later - 1, :3])
         delta = correction_windows[1:, -2].astype(np.float64) - emitted[later - 1]
         if gnss_valid is not None:
-            delta = delta * np.asarray(gnss_valid, dtype=bool)[later, None]
+            valid = np.asarray(gnss_valid, dtype=bool)
+            carry = valid[later] & valid[later - 1] if both_fixes else valid[later]
+            delta = delta * carry[:, None]
         relative[later, 3:] += np.einsum("pji,pj->pi", rot, delta)
     return relative.astype(pose_windows.dtype)
 
 
 def _finish(seq: KittiSequence, pose_windows: np.ndarray, shift_parts: dict[str, list[np.ndarray]],
             cfg: dict[str, Any], delay: int, correction_windows: np.ndarray | None = None,
-            gnss_valid: np.ndarray | None = None) -> dict[str, np.ndarray]:
+            gnss_valid: np.ndarray | None = None, both_fixes: bool = False) -> dict[str, np.ndarray]:
     """Per-window (W, N, 6) poses and (W, N) shifts -> the protocol's per-pair outputs."""
     # First window: all N pairs; every later window: only its newest pair.
     if correction_windows is not None:
-        relative = carry_corrections(pose_windows, correction_windows, gnss_valid)
+        relative = carry_corrections(pose_windows, correction_windows, gnss_valid, both_fixes)
     else:
         relative = np.concatenate([pose_windows[0], pose_windows[1:, -1]])
     shifts = {key: _shifts_in_samples(parts, cfg, len(relative)) for key, parts in shift_parts.items()}
@@ -184,7 +188,7 @@ def predict_sequence(
         gnss_cam_all = torch.from_numpy(sequence_gnss_cam(seq, segment, rotvecs_all[0], choice)).to(device)
 
     outputs: list[np.ndarray] = []
-    differenced = model.prior.enabled and model.prior.residual_form == "differenced"
+    differenced = model.prior.enabled and model.prior.differenced
     corrections: list[np.ndarray] = []
     shift_parts: dict[str, list[np.ndarray]] = {"shift_v": [], "shift_g": []}
     margin_parts: dict[str, list[np.ndarray]] = {"margin_v": [], "margin_g": []}
@@ -203,7 +207,8 @@ def predict_sequence(
             corrections.append(pose[..., 3:].float().cpu().numpy())
         if model.prior.enabled:
             rotvecs = None if rotvecs_all is None else rotvecs_all[0][idx]
-            pose = model.prior.combine(pose, model.prior_from_rotvecs(rotvecs, al.get("weights_v"), gnss_w, gnss_cam_w))
+            pose = model.prior.combine(pose, model.prior_from_rotvecs(rotvecs, al.get("weights_v"), gnss_w, gnss_cam_w),
+                                       gnss=gnss_w)
         outputs.append(pose.float().cpu().numpy())
         for key in shift_parts:
             if key in al:
@@ -214,7 +219,8 @@ def predict_sequence(
         bar.update(len(starts))
     bar.close()
     result = _finish(seq, np.concatenate(outputs), shift_parts, cfg, delay,
-                     np.concatenate(corrections) if differenced else None, segment.gnss[:, 3] > 0)
+                     np.concatenate(corrections) if differenced else None, segment.gnss[:, 3] > 0,
+                     model.prior.residual_form == "differenced_fixes")
     for key, parts in margin_parts.items():
         if parts:
             # how far each emitted pair's choice led the runner-up (near ties may flip between runtimes)
@@ -299,7 +305,8 @@ def predict_sequence_windowed(
             if key in out:
                 shift_parts[key].append(out[key].cpu().numpy())
     return _finish(seq, np.concatenate(outputs), shift_parts, cfg, delay,
-                   np.concatenate(corrections) if corrections else None, dataset.segments[0].gnss[:, 3] > 0)
+                   np.concatenate(corrections) if corrections else None, dataset.segments[0].gnss[:, 3] > 0,
+                   bool(corrections) and model.prior.residual_form == "differenced_fixes")
 
 
 def model_uses_dta(model: torch.nn.Module) -> bool:

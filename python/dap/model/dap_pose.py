@@ -251,7 +251,7 @@ class DAPPose(nn.Module):
         """images (B, S, 3, H, W), imu (B, N, J, 11, 6), gnss (B, N, 4), imu_valid (B, N, J) bool,
         pair_dt (B, N) frame intervals in seconds (default imu_per_frame x 10 ms; used by the prior),
         gnss_cam (B, N, 3) the GNSS steps in the pairs' camera frames (prior translation "gnss_step").
-        correction_start (B, 3): prior.residual_form "differenced" only, the correction the
+        correction_start (B, 3): the differenced prior.residual_forms only, the correction the
         window's first frame already carries (training feeds the ground truth's; default 0).
 
         align_mode: None = gumbel when training, hard argmax in eval; or "gumbel" |
@@ -292,9 +292,9 @@ class DAPPose(nn.Module):
         if self.prior.enabled:
             prior = self.prior_from_rotvecs(rotvecs, al.get("weights_v"), gnss, gnss_cam)
             correction = pose[..., 3:]
-            pose = self.prior.combine(pose, prior, correction_start)
+            pose = self.prior.combine(pose, prior, correction_start, gnss)
         out: dict[str, torch.Tensor] = {"pose": pose}
-        if prior is not None and self.prior.residual_form == "differenced":
+        if prior is not None and self.prior.differenced:
             # the decoder's position corrections: a stream carries the emitted one across
             # windows (dap.evaluate.carry_corrections, the Rust stream engine)
             out["correction"] = correction

@@ -104,20 +104,34 @@ def gnss_speed(gnss: torch.Tensor) -> torch.Tensor:
 # rotation of pair k-1). The corrections then cancel along the trajectory: the world
 # position after pair k is the prior's (the GNSS track) plus R_k c_k, so a learned
 # correction smooths each step without adding up over a segment (MotionPrior.combine).
-RESIDUAL_FORMS = ("direct", "differenced")
+# "differenced_fixes": differenced only between consecutive pairs that both have a GNSS fix;
+# a pair without a fix takes the decoder's translation as a direct step residual on the
+# prior's held step (no GNSS track to stay on: the network's own step bridges the outage),
+# and the first pair with a fix after it takes nothing back (the track restarts where the
+# bridged steps ended, so nothing snaps back when the fixes return).
+RESIDUAL_FORMS = ("direct", "differenced", "differenced_fixes")
+DIFFERENCED_FORMS = ("differenced", "differenced_fixes")
 
 
 def differenced_translation(pose: torch.Tensor, correction: torch.Tensor,
-                            start: torch.Tensor | None = None) -> torch.Tensor:
+                            start: torch.Tensor | None = None,
+                            fixes: torch.Tensor | None = None) -> torch.Tensor:
     """pose (B, N, 6) = residual + prior, correction (B, N, 3) the decoder's translation ->
     the pose with c_{k-1} taken back: t_k -= Rrel_{k-1}^T c_{k-1}, Rrel from pose's Euler
     angles; pair 0 takes back `start` (B, 3), the correction already applied to the window's
     first frame in its camera frame (training: the ground truth's, windows.track_corrections;
-    a stream: the one it emitted, dap.evaluate.carry_corrections; default 0)."""
+    a stream: the one it emitted, dap.evaluate.carry_corrections; default 0).
+
+    fixes (B, N) bool ("differenced_fixes"): pair k takes back c_{k-1} only when pairs k-1
+    and k both have a fix (pair 0: `start` only when it has one); default all."""
     rot = geometry.euler_to_matrix(pose[..., :-1, :3])  # pairs 0 .. N-2
     carried = (rot.transpose(-1, -2) @ correction[..., :-1, :, None])[..., 0]
     first = torch.zeros_like(carried[..., :1, :]) if start is None else start[..., None, :].to(carried.dtype)
     carried = torch.cat([first, carried], dim=-2)
+    if fixes is not None:
+        fixes = fixes.to(torch.bool)
+        both = torch.cat([fixes[..., :1], fixes[..., 1:] & fixes[..., :-1]], dim=-1)
+        carried = carried * both[..., None].to(carried.dtype)
     return torch.cat([pose[..., :3], pose[..., 3:] - carried], dim=-1)
 
 
@@ -148,13 +162,24 @@ class MotionPrior(nn.Module):
     def enabled(self) -> bool:
         return self.rotation != "none" or self.translation != "none"
 
+    @property
+    def differenced(self) -> bool:
+        """The decoder's translation is a position correction (RESIDUAL_FORMS)."""
+        return self.residual_form in DIFFERENCED_FORMS
+
     def combine(self, residual: torch.Tensor, prior: torch.Tensor,
-                correction_start: torch.Tensor | None = None) -> torch.Tensor:
+                correction_start: torch.Tensor | None = None,
+                gnss: torch.Tensor | None = None) -> torch.Tensor:
         """The pose (B, N, 6) from the decoder's (scaled) residual and this prior
-        (correction_start: see differenced_translation)."""
+        (correction_start: see differenced_translation; gnss (B, N, 4) the pairs' GNSS rows,
+        a row of norm 0 is an outage: read by "differenced_fixes" only, which needs it)."""
         pose = residual + prior
         if self.residual_form == "differenced":
             pose = differenced_translation(pose, residual[..., 3:], correction_start)
+        elif self.residual_form == "differenced_fixes":
+            if gnss is None:
+                raise ValueError('prior.residual_form "differenced_fixes" needs the GNSS rows')
+            pose = differenced_translation(pose, residual[..., 3:], correction_start, gnss[..., 3] > 0)
         return pose
 
     def forward(self, rotvecs: torch.Tensor | None, weights: torch.Tensor | None,
