@@ -392,14 +392,15 @@ FIXTURES: dict[str, dict[str, Any]] = {
                  "seq_len": 8, "offset_min": -6, "offset_max": 9, "dta.layers": 1, "dta.score": "rotation",
                  "dta.context": "stream", "dta.memory_pairs": 3, "prior.translation": "gnss_step"},
     # gnss.frame "camera" (models/tiny-fusion.json): the GNSS encoder reads the camera-frame
-    # steps gnss_cam, zeroed on the outage pair 2; the translation residual is on (common
-    # residual_scale) with a non-zero decoder head (random_model). Smaller than the others
+    # steps gnss_cam, zeroed on the outage pair 2 (which "differenced_fixes" bridges directly);
+    # the translation residual is on (common residual_scale) with a non-zero decoder head
+    # (random_model). Smaller than the others
     # (8x16 images, 4-wide convs, d_model 4, one GNSS layer) to keep the fixtures' total small.
     "tiny_fuse": {**_FIXTURE_COMMON, "name": "tiny-fixture-fuse", "image_height": 8, "image_width": 16,
                   "seq_len": 5, "offset_min": -2, "offset_max": 3, "visual.channels": [4] * 9,
                   "inertial.channels": [4, 4, 4], "gnss.layers": 1, "dta.layers": 1, "dta.score": "rotation",
                   "dta.context": "stream", "dta.memory_pairs": 3, "prior.translation": "gnss_step",
-                  "gnss.frame": "camera", "prior.residual_form": "differenced",
+                  "gnss.frame": "camera", "prior.residual_form": "differenced_fixes",
                   "bcf.d_model": 4, "bcf.ff_dim": 8, "bcf.fused_dim": 8,
                   "decoder.channels": [4, 4]},
 }

@@ -625,9 +625,18 @@ impl DapPose {
             }
             correction.push(t);
         }
-        if self.config.residual_form == ResidualForm::Differenced {
-            for (window, c) in pose.chunks_exact_mut(n * POSE_DIM).zip(correction.chunks_exact(n.max(1))) {
-                motion_prior::differenced_translation(window, c);
+        if self.config.residual_form.is_differenced() {
+            // "differenced_fixes": a GNSS row of norm 0 is an outage (checked shape above)
+            let fixes: Option<Vec<bool>> = match (self.config.residual_form, window.gnss) {
+                (ResidualForm::DifferencedFixes, Some(g)) => Some(g.data().chunks_exact(4).map(|r| r[3] > 0.0).collect()),
+                (ResidualForm::DifferencedFixes, None) => {
+                    return Err(Error::invalid("decode", "prior.residual_form 'differenced_fixes' needs the gnss rows"))
+                }
+                _ => None,
+            };
+            for (w, (window, c)) in pose.chunks_exact_mut(n * POSE_DIM).zip(correction.chunks_exact(n.max(1))).enumerate() {
+                let f = fixes.as_ref().map(|f| &f[w * n..(w + 1) * n]);
+                motion_prior::differenced_translation(window, c, f);
             }
         }
         Ok(Decoded {

@@ -40,11 +40,15 @@ pub enum TranslationPrior {
 /// prior.residual_form: how the decoder's translation enters the pose (python
 /// motion_prior.RESIDUAL_FORMS). `Differenced`: it is a position correction c_k of frame
 /// k+1 in camera k's frame, and t_k = prior_k + c_k - Rrel_(k-1)^T c_(k-1), so corrections
-/// cancel along the track ([`differenced_translation`]).
+/// cancel along the track ([`differenced_translation`]). `DifferencedFixes`: the same only
+/// across consecutive pairs that both have a GNSS fix; a pair without one adds the
+/// decoder's translation to the held prior step directly and the pair after it takes
+/// nothing back.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum ResidualForm {
     Direct,
     Differenced,
+    DifferencedFixes,
 }
 
 impl ResidualForm {
@@ -52,8 +56,16 @@ impl ResidualForm {
         match name {
             "direct" => Ok(Self::Direct),
             "differenced" => Ok(Self::Differenced),
-            other => Err(Error::Config(format!("prior.residual_form must be 'direct' or 'differenced', got '{other}'"))),
+            "differenced_fixes" => Ok(Self::DifferencedFixes),
+            other => Err(Error::Config(format!(
+                "prior.residual_form must be 'direct', 'differenced' or 'differenced_fixes', got '{other}'"
+            ))),
         }
+    }
+
+    /// The decoder's translation is a position correction a stream carries across windows.
+    pub fn is_differenced(self) -> bool {
+        matches!(self, Self::Differenced | Self::DifferencedFixes)
     }
 }
 
@@ -61,10 +73,16 @@ impl ResidualForm {
 /// with `correction` the decoder's (scaled) translation per pair: t_k -= Rrel_(k-1)^T
 /// c_(k-1), Rrel from row k-1's own Euler angles (python `differenced_translation`, f32
 /// there; the rotation here is formed in f64 and the product rounded to f32 once).
-pub fn differenced_translation(pose: &mut [f32], correction: &[[f32; 3]]) {
+/// `fixes` (one per row, "differenced_fixes"): only where rows k-1 and k both have a fix.
+pub fn differenced_translation(pose: &mut [f32], correction: &[[f32; 3]], fixes: Option<&[bool]>) {
     let rows = pose.len() / 6;
     // back to front: row k needs row k-1's rotation, which this loop never changes
     for k in (1..rows.min(correction.len())).rev() {
+        if let Some(f) = fixes {
+            if !(f.get(k).copied().unwrap_or(false) && f.get(k - 1).copied().unwrap_or(false)) {
+                continue;
+            }
+        }
         let prev = &pose[(k - 1) * 6..(k - 1) * 6 + 3];
         let rot = crate::pose::euler_to_rotation(prev[0] as f64, prev[1] as f64, prev[2] as f64);
         let c = Vector3::new(correction[k - 1][0] as f64, correction[k - 1][1] as f64, correction[k - 1][2] as f64);

@@ -741,8 +741,9 @@ impl<'m> Engine<'m> {
         if rel.len() != n * 6 {
             return Err(StreamError::Model(Error::shape("stream", format!("decoder output {:?}", decoded.pose.shape()))));
         }
-        if model.config.residual_form == ResidualForm::Differenced && decoded.correction.len() == n {
-            self.carry_correction(&mut rel, &decoded.correction, first_window);
+        if model.config.residual_form.is_differenced() && decoded.correction.len() == n {
+            let both_fixes = model.config.residual_form == ResidualForm::DifferencedFixes;
+            self.carry_correction(&mut rel, &decoded.correction, first_window, both_fixes);
         }
 
         let mut out = Vec::new();
@@ -810,11 +811,13 @@ impl<'m> Engine<'m> {
     /// correction emitted for the pair before it (in the previous window), not this
     /// window's own, when it has a GNSS fix, so the emitted corrections cancel along the
     /// whole stream; in an outage the window's own step stands (python
-    /// dap.evaluate.carry_corrections). Keeps the newest emitted correction.
-    fn carry_correction(&mut self, rel: &mut [f32], correction: &[[f32; 3]], first_window: bool) {
+    /// dap.evaluate.carry_corrections). `both_fixes` ("differenced_fixes"): only when the
+    /// pair before it has a fix too. Keeps the newest emitted correction.
+    fn carry_correction(&mut self, rel: &mut [f32], correction: &[[f32; 3]], first_window: bool, both_fixes: bool) {
         let n = correction.len();
         if !first_window && n >= 2 {
-            let has_fix = self.pairs.get(n - 1).is_some_and(|p| p.gnss[3] > 0.0);
+            let fix = |i: usize| self.pairs.get(i).is_some_and(|p| p.gnss[3] > 0.0);
+            let has_fix = fix(n - 1) && (!both_fixes || fix(n - 2));
             if let (true, Some((carried, prev))) = (has_fix, self.carried_correction) {
                 // the previous pair's rotation as it was emitted
                 let rot = pose::euler_to_rotation(prev[0] as f64, prev[1] as f64, prev[2] as f64);
