@@ -142,9 +142,10 @@ def test_every_entry_point_reports_bad_checkpoints_in_one_line(tmp_path: Path, c
         with pytest.raises(SystemExit) as info:
             train_main(["--resume", str(run)])
         assert str(run / "last.pt") in str(info.value) and "\n" not in str(info.value)
-        with pytest.raises(SystemExit) as info:
-            evaluate_main(["--checkpoint", str(path), "--data", str(tmp_path), "--sequences", "00"])
-        assert str(info.value).startswith(f"error: {path}") and "\n" not in str(info.value)
+        capsys.readouterr()
+        assert evaluate_main(["--checkpoint", str(path), "--data", str(tmp_path), "--sequences", "00"]) == 1
+        err = capsys.readouterr().err.strip()
+        assert err.startswith(f"error: {path}") and len(err.splitlines()) == 1, err
         assert export_main(["--checkpoint", str(path), "--out", str(tmp_path / "o")]) == 1
         err = capsys.readouterr().err.strip()
         assert err.startswith(f"error: {path}") and len(err.splitlines()) == 1, err

@@ -426,10 +426,10 @@ def test_cli_exit_codes_and_skip_missing(tmp_path, capsys):
     d = write_downloads(tmp_path, image_size=None)
     out = tmp_path / "out"
     # 04 maps to drive 0016 frames 0-270: the fabricated 30-frame drive is too short
-    assert ik.main(["--odometry", str(d.odometry), "--raw", str(d.raw), "--out", str(out), "--images", "none"]) == 2
+    assert ik.main(["--odometry", str(d.odometry), "--raw", str(d.raw), "--out", str(out), "--images", "none"]) == 1
     assert "30 poses but the raw mapping gives 271 frames" in capsys.readouterr().err
     assert ik.main(["--odometry", str(d.odometry), "--raw", str(d.raw), "--out", str(out),
-                    "--sequences", "05", "--skip-missing"]) == 2
+                    "--sequences", "05", "--skip-missing"]) == 1
     assert "skipped 05: " in capsys.readouterr().err
     with pytest.raises(SystemExit):
         ik.main(["--odometry", str(d.odometry), "--raw", str(d.raw), "--out", str(d.odometry)])
@@ -468,8 +468,8 @@ def test_raw_drive_with_poses_from_oxts(tmp_path, capsys):
     assert kitti.load_sequence(out, d.drive, require_images=False).num_frames == 30
     for bad in (["--frames", "5"], ["--frames", "9-4"]):
         with pytest.raises((SystemExit, KittiImportError)):
-            if ik.main(["--drive", d.drive, "--raw", str(d.raw), "--out", str(out), *bad]) == 2:
-                raise KittiImportError("exit 2")
+            if ik.main(["--drive", d.drive, "--raw", str(d.raw), "--out", str(out), *bad]) != 0:
+                raise KittiImportError("exit 1")
     with pytest.raises(SystemExit):
         ik.main(["--drive", d.drive, "--raw", str(d.raw), "--out", str(out), "--sequences", "04"])
 
@@ -576,7 +576,7 @@ def test_imported_drive_trains_evaluates_converts_and_streams(tmp_path, capsys):
     d = write_downloads(tmp_path, raw_frames=24, image_size=(64, 128))
     data = tmp_path / "data"
     assert ik.main(["--odometry", str(d.odometry), "--raw", str(d.raw), "--out", str(data),
-                    "--sequences", "04", "--images", "copy"]) == 2  # the devkit range 0-270 does not fit
+                    "--sequences", "04", "--images", "copy"]) == 1  # the devkit range 0-270 does not fit
     run_import(d, data, images="copy")
     from dap.evaluate import main as evaluate_main
     from dap.data.to_mcap import main as to_mcap_main

@@ -241,6 +241,6 @@ def test_cli(seq_root: Path, tmp_path: Path, capsys) -> None:
     assert "3 frames" in capsys.readouterr().out
     assert len(_read(out)[TOPIC_IMU]) == 21
     rc = to_mcap.main(["--sequence", str(seq_root), "nope", "--out", str(tmp_path / "x.mcap")])
-    assert rc == 2
+    assert rc == 1  # an error of the input (dap.cli.EXIT_ERROR)
     assert "times" in capsys.readouterr().err
     assert not (tmp_path / "x.mcap").exists()

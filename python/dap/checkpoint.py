@@ -304,13 +304,3 @@ def load_checkpoint_model(path: str | Path, device: str | torch.device = "cpu"
     state = load_checkpoint(path)
     run = state.get("run", {})
     return model_from_state(path, state, device), state["config"], run if isinstance(run, dict) else {}
-
-
-def load_checkpoint_model_or_exit(path: str | Path, device: str | torch.device = "cpu"
-                                  ) -> tuple[DAPPose, dict[str, Any], dict[str, Any]]:
-    """`load_checkpoint_model` for command-line entry points: a bad file ends the program with
-    its one-line message (exit status 1) instead of a traceback."""
-    try:
-        return load_checkpoint_model(path, device)
-    except CheckpointError as exc:
-        raise SystemExit(f"error: {exc}") from None

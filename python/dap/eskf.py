@@ -58,6 +58,7 @@ from typing import Any
 import numpy as np
 
 from dap import geometry
+from dap.cli import add_debug_flag, command
 from dap.data.imu_lag import measure_imu_lag
 from dap.data.kitti import KittiSequence, gnss_enu
 from dap.data.windows import pair_candidate_imu
@@ -458,6 +459,7 @@ def tune(sequences: list[KittiSequence], start: EskfParams | None = None, rounds
     return best
 
 
+@command
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m dap.eskf", description=__doc__.split("\n")[0])
     parser.add_argument("--data", required=True, type=Path, help="KITTI-layout data root with gnss/ (images not needed)")
@@ -465,6 +467,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="sequences (default: 05 07 10; with --tune the training ones 00 01 02 04 06 08 09)")
     parser.add_argument("--imu-delay", nargs="+", type=float, default=[0.0], help="IMU delays in seconds")
     parser.add_argument("--tune", action="store_true", help="tune the noise constants on --sequences and print them")
+    add_debug_flag(parser)
     args = parser.parse_args(argv)
 
     from dap.data.kitti import load_sequence

@@ -24,6 +24,7 @@ from tqdm import tqdm
 
 from dap import geometry
 from dap.baselines import BASELINE_LABELS, baseline_relative_poses, measure_imu_lag
+from dap.cli import UserError, add_debug_flag, command
 from dap.data.kitti import KittiSequence, load_sequence
 from dap.data.windows import WindowDataset
 from dap.model.dta import _guard_valid, stream_context
@@ -505,8 +506,9 @@ def prior_only_model(model: torch.nn.Module) -> torch.nn.Module:
     return off
 
 
+@command
 def main(argv: list[str] | None = None) -> int:
-    from dap.checkpoint import load_checkpoint_model_or_exit as load_checkpoint_model
+    from dap.checkpoint import load_checkpoint_model
 
     parser = argparse.ArgumentParser(prog="python -m dap.evaluate", description=__doc__.split("\n")[0])
     source = parser.add_mutually_exclusive_group(required=True)
@@ -522,8 +524,12 @@ def main(argv: list[str] | None = None) -> int:
                              "the true offset) at every delay")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--quiet", action="store_true")
+    add_debug_flag(parser)
     args = parser.parse_args(argv)
 
+    # a bad checkpoint, weights file or data set ends in one line `error: ...` (dap.cli)
+    if not args.data.is_dir():
+        raise UserError(f"--data {args.data}: {'not a directory' if args.data.exists() else 'no such directory'}")
     if args.checkpoint is not None:
         model, cfg, run_info = load_checkpoint_model(args.checkpoint, device=args.device)
     else:

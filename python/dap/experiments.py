@@ -49,6 +49,7 @@ import torch
 from tqdm import tqdm
 
 from dap.checkpoint import git_commit, load_checkpoint_model
+from dap.cli import UserError, add_debug_flag, command
 from dap.config import config_to_json, copy_config, load_config
 from dap.data.kitti import KittiSequence, gnss_path, image_dir, imu_path, load_sequence, poses_path, times_path
 from dap.evaluate import evaluate_sequences, learning_free_errors
@@ -227,7 +228,7 @@ def run_training(job: TrainingJob, threads: int, device: str, quiet: bool) -> No
         # Time spent in killed attempts still counts towards the training's wall time.
         attempts_file.write_text(json.dumps({"seconds": previous + time.time() - start}))
     if code != 0 or not (job.dir / "best.pt").is_file():
-        raise SystemExit(f"error: training {job.name} failed (dap.train exit {code}); see {job.dir}")
+        raise UserError(f"training {job.name} failed (dap.train exit {code}); see {job.dir}")
     job.wall_s = previous + time.time() - start
     job.status = "resumed" if state == "partial" else "trained"
     marker = {"model": job.spec.key, "seed": job.seed, "hash": job.hash, "wall_s": job.wall_s,
@@ -274,7 +275,7 @@ def evaluate_job(job: TrainingJob, sequences: list[KittiSequence], delays: list[
     for delay_s in missing:
         d = delay_samples(delay_s)
         if not cfg["offset_min"] <= d <= cfg["offset_max"]:
-            raise SystemExit(f"error: delay {delay_s} s = {d} samples is outside {job.name}'s shift range")
+            raise UserError(f"delay {delay_s} s = {d} samples is outside {job.name}'s shift range")
         start = time.time()
         summary = evaluate_sequences(model, sequences, cfg, delay=d, device=device, progress=False,
                                      out_dir=job.dir / "eval" if write_poses else None, tag=f"_delay{d}",
@@ -560,7 +561,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--export-models", type=Path, default=None,
                    help="write each trained best checkpoint as DIR/<model>-seed<k>.safetensors")
     p.add_argument("--quiet", action="store_true", help="no training progress bars")
-    return p
+    return add_debug_flag(p)
 
 
 def ensure_quick_data(out: Path, cfg: dict[str, Any]) -> Path:
@@ -593,6 +594,7 @@ def export_models(jobs: list[TrainingJob], folder: Path) -> dict[str, str]:
     return written
 
 
+@command
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -624,8 +626,8 @@ def main(argv: list[str] | None = None) -> int:
         epochs, stride = args.epochs, args.stride or 1
     missing = [n for n in dict.fromkeys([*train_seqs, *test_seqs]) if not times_path(data, n).is_file()]
     if missing:
-        raise SystemExit(f"error: --data {data}: no sequence {', '.join(missing)} ({times_path(data, missing[0])} "
-                         "not found)")
+        raise UserError(f"--data {data}: no sequence {', '.join(missing)} ({times_path(data, missing[0])} "
+                        "not found)")
     fingerprint = data_fingerprint(data, train_seqs + test_seqs)
     data_hash = short_hash(fingerprint)
     train_args = {"epochs": epochs, "stride": stride, "train_sequences": list(train_seqs),

@@ -30,9 +30,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from .checkpoint import CheckpointError, git_commit, load_checkpoint_model
+from .checkpoint import git_commit, load_checkpoint_model
+from .cli import UserError, add_debug_flag, command
 from .config import ConfigError, load_config, n_pairs
-from .golden import (FIXTURES_DIR, GoldenError, draw_inputs, forward_reference, random_inputs, random_model,
+from .golden import (FIXTURES_DIR, draw_inputs, forward_reference, random_inputs, random_model,
                      reference_mode, write_fixtures, write_golden)
 from .model import DAPPose, needs_gnss_cam, needs_pair_dt
 from .weights import WeightsError, load_weights_into, read_weights, save_weights, weights_metadata
@@ -44,16 +45,13 @@ ONNX_CHECK_BATCH = 2   # ... checked at 2, which proves the batch axis really is
 ONNX_CHECK_SEED = 12345
 
 
-class ExportError(RuntimeError):
+class ExportError(UserError, RuntimeError):
     """Export failed for a reason the user can act on (bad weights file, ONNX mismatch, ...)."""
 
 
 class OnnxMismatchError(ExportError):
     """onnxruntime disagrees with PyTorch beyond the tolerance."""
 
-
-# Errors of the steps export drives that the user can act on; main prints them as `error: ...`.
-USER_ERRORS = (ExportError, CheckpointError, GoldenError, WeightsError)
 
 
 # ----------------------------------------------------------------------------- weights
@@ -247,13 +245,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-onnx", action="store_true", help="skip model.onnx")
     p.add_argument("--onnx-tolerance", type=float, default=DEFAULT_ONNX_TOLERANCE,
                    help=f"max abs pose difference onnxruntime vs PyTorch (default {DEFAULT_ONNX_TOLERANCE:g})")
-    return p
+    return add_debug_flag(p)
 
 
 def _size(path: Path) -> str:
     return f"{path.stat().st_size / 1024:.1f} KiB"
 
 
+@command
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -261,29 +260,26 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--onnx-tolerance must be >= 0")
     if args.golden_batch < 1:
         parser.error("--golden-batch must be >= 1")
-    try:
-        if args.write_test_fixtures:
-            for path in write_fixtures(args.out or FIXTURES_DIR):
-                print(f"wrote {path} ({_size(path)})")
-            return 0
-        if args.out is None:
-            parser.error("--out is required")
-        if args.checkpoint is not None:
-            model, _, _ = load_checkpoint_model(args.checkpoint)
-            source = str(args.checkpoint)
-        else:
-            try:
-                cfg = load_config(args.config)
-            except (ConfigError, OSError, ValueError) as exc:
-                raise ExportError(f"config {args.config!r}: {exc}") from exc
-            model = random_model(cfg, args.seed)
-            source = f"random-seed-{args.seed}"
-        report = export_model(model, args.out, source, onnx=not args.no_onnx, golden=args.golden,
-                              onnx_tolerance=args.onnx_tolerance, golden_batch=args.golden_batch,
-                              golden_seed=args.golden_seed, commit=git_commit())
-    except USER_ERRORS as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
+    if args.write_test_fixtures:
+        for path in write_fixtures(args.out or FIXTURES_DIR):
+            print(f"wrote {path} ({_size(path)})")
+        return 0
+    if args.out is None:
+        parser.error("--out is required")
+    if args.checkpoint is not None:
+        model, _, _ = load_checkpoint_model(args.checkpoint)
+        source = str(args.checkpoint)
+    else:
+        try:
+            cfg = load_config(args.config)
+        except (ConfigError, OSError, ValueError) as exc:
+            raise ExportError(f"config {args.config!r}: {exc}") from exc
+        model = random_model(cfg, args.seed)
+        source = f"random-seed-{args.seed}"
+    # errors of the input (checkpoint, weights, golden, ONNX check) end in one line (dap.cli)
+    report = export_model(model, args.out, source, onnx=not args.no_onnx, golden=args.golden,
+                          onnx_tolerance=args.onnx_tolerance, golden_batch=args.golden_batch,
+                          golden_seed=args.golden_seed, commit=git_commit())
     for path in report.files:
         print(f"wrote {path} ({_size(path)})")
     if report.onnx_check is not None:

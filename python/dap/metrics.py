@@ -37,7 +37,6 @@ Sim(3) alignment, RPE over a fixed frame gap, DTA shift accuracy.
 from __future__ import annotations
 
 import math
-import sys
 import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -47,6 +46,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from dap import geometry
+from dap.cli import add_debug_flag, command
 
 SEGMENT_LENGTHS: tuple[float, ...] = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)
 STEP_SIZE = 10  # devkit: a segment starts every 10 frames (every second at 10 Hz)
@@ -332,6 +332,11 @@ def _read_numbers(path: str | Path, columns: int) -> np.ndarray:
     Lines starting with '#' and trailing blank lines are skipped; anything else that is not
     exactly `columns` finite numbers raises ValueError naming the file and 1-based line (a
     ragged or blank line inside would silently shift every later pose)."""
+    return _read_numbered_rows(path, columns)[0]
+
+
+def _read_numbered_rows(path: str | Path, columns: int) -> tuple[np.ndarray, list[int]]:
+    """_read_numbers and the 1-based line number of every row."""
     path = Path(path)
     try:
         text = path.read_bytes().decode("utf-8")
@@ -343,6 +348,7 @@ def _read_numbers(path: str | Path, columns: int) -> np.ndarray:
     while lines and not lines[-1].strip():
         lines.pop()
     rows: list[list[float]] = []
+    numbers: list[int] = []
     for i, line in enumerate(lines):
         if line.lstrip().startswith("#"):
             continue
@@ -356,14 +362,35 @@ def _read_numbers(path: str | Path, columns: int) -> np.ndarray:
         if not all(math.isfinite(v) for v in row):
             raise ValueError(f"{path}:{i + 1}: non-finite value in {line.strip()[:80]!r}")
         rows.append(row)
+        numbers.append(i + 1)
     if not rows:
         raise ValueError(f"{path}: no poses (empty file)")
-    return np.asarray(rows, dtype=np.float64)
+    return np.asarray(rows, dtype=np.float64), numbers
+
+
+# Largest |R R^T - I| of a pose file's rotation block: the files carry 6-10 significant
+# digits, and a product of thousands of float32 relative rotations drifts by ~1e-5.
+ROTATION_TOLERANCE = 1e-3
 
 
 def read_kitti_poses(path: str | Path) -> np.ndarray:
-    """KITTI poses file -> (F, 4, 4); ValueError naming the file and line when malformed."""
-    return geometry.poses_from_kitti_rows(_read_numbers(path, 12))
+    """KITTI poses file -> (F, 4, 4); ValueError naming the file and line when malformed.
+
+    Every rotation block must be a rotation: orthonormal to ROTATION_TOLERANCE with
+    determinant +1 (the KITTI errors of zero or scaled blocks would be meaningless: an
+    all-zero estimate scores t_rel 0 %)."""
+    rows, lines = _read_numbered_rows(path, 12)
+    poses = geometry.poses_from_kitti_rows(rows)
+    rot = poses[:, :3, :3]
+    error = np.abs(rot @ rot.transpose(0, 2, 1) - np.eye(3)).max(axis=(1, 2))
+    det = np.linalg.det(rot)
+    bad = np.flatnonzero((error > ROTATION_TOLERANCE) | (det <= 0))
+    if bad.size:
+        i = int(bad[0])
+        raise ValueError(f"{path}:{lines[i]}: the rotation block (numbers 1-3, 5-7, 9-11) is not a rotation: "
+                         f"max |R R^T - I| = {error[i]:.3g} (tolerance {ROTATION_TOLERANCE:g}), det = {det[i]:.6g}; "
+                         f"{bad.size} of {len(poses)} poses fail")
+    return poses
 
 
 def write_tum_poses(path: str | Path, times: Any, poses: Any) -> Path:
@@ -428,6 +455,7 @@ def plot_trajectory(path_png: str | Path, gt: Any, est: Any, title: str = "") ->
     return path
 
 
+@command
 def main(argv: list[str] | None = None) -> int:
     """`python -m dap.metrics --gt GT.txt --est EST.txt`: KITTI devkit errors of a pose file."""
     import argparse
@@ -436,23 +464,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--gt", required=True, type=Path, help="ground-truth poses, KITTI format (poses/XX.txt)")
     parser.add_argument("--est", required=True, type=Path, help="estimated poses, KITTI format (e.g. dap-pose run --output)")
     parser.add_argument("--plot", type=Path, default=None, help="also write a top-view trajectory PNG")
+    add_debug_flag(parser)
     args = parser.parse_args(argv)
-    try:
-        gt, est = read_kitti_poses(args.gt), read_kitti_poses(args.est)
-        if len(gt) != len(est):
-            raise ValueError(f"{args.gt} has {len(gt)} poses, {args.est} has {len(est)}")
-        if len(gt) < 2:
-            raise ValueError(f"{args.gt}: {len(gt)} pose; the KITTI errors need a trajectory of several frames")
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # said below, in one line
-            errors = kitti_errors(gt, est)
-        if errors["segments"] == 0:
-            raise ValueError(
-                f"{args.gt}: the ground-truth path ({errors['path_length']:.1f} m, {len(gt)} frames) has no "
-                f"{SEGMENT_LENGTHS[0]:g} m segment, so t_rel and r_rel are undefined")
-    except ValueError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
+    # a malformed file is a ValueError naming it: one line `error: ...` (dap.cli)
+    gt, est = read_kitti_poses(args.gt), read_kitti_poses(args.est)
+    if len(gt) != len(est):
+        raise ValueError(f"{args.gt} has {len(gt)} poses, {args.est} has {len(est)}")
+    if len(gt) < 2:
+        raise ValueError(f"{args.gt}: {len(gt)} pose; the KITTI errors need a trajectory of several frames")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # said below, in one line
+        errors = kitti_errors(gt, est)
+    if errors["segments"] == 0:
+        raise ValueError(
+            f"{args.gt}: the ground-truth path ({errors['path_length']:.1f} m, {len(gt)} frames) has no "
+            f"{SEGMENT_LENGTHS[0]:g} m segment, so t_rel and r_rel are undefined")
     print(f"{args.est}: t_rel {errors['t_rel']:.3f} %  r_rel {errors['r_rel']:.3f} deg/100m  "
           f"({errors['segments']} segments, {len(gt)} frames)")
     if args.plot is not None:

@@ -34,8 +34,9 @@ from tqdm import tqdm
 from dap.checkpoint import (TRAINING_KEYS, CheckpointError, git_commit, load_checkpoint,
                             load_checkpoint_model, rng_state, save_checkpoint, set_rng_state)
 from dap.baselines import measure_imu_lag
+from dap.cli import UserError, add_debug_flag, command
 from dap.config import load_config
-from dap.data.kitti import KittiSequence, load_sequence
+from dap.data.kitti import KittiSequence, list_sequences, load_sequence
 from dap.data.windows import WindowDataset, add_gnss_noise, drop_gnss, imu_channel_statistics, split_frame_range
 from dap.losses import total_loss
 from dap.model import DAPPose, count_parameters
@@ -214,7 +215,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-eval", action="store_true", help="skip the test-set evaluation at the end")
     p.add_argument("--dry-run", action="store_true", help="print the parameter count, run one forward+backward, exit")
     p.add_argument("--quiet", action="store_true")
-    return p
+    return add_debug_flag(p)
 
 
 def dry_run(cfg: dict[str, Any], batch_size: int, device: str) -> int:
@@ -510,10 +511,45 @@ def evaluate_best(run: Run, data: Data, device: str, quiet: bool) -> None:
 # ----------------------------------------------------------------------------- main
 
 
+def choose_split(args: argparse.Namespace) -> None:
+    """--data without --train-sequences / --test-sequences: the KITTI protocol's sequences
+    that the data set holds (a note says which it lacks); a UserError naming what is
+    missing and how to pass the split when a side has none, or a named sequence is absent."""
+    if args.data is None or args.resume is not None:
+        return
+    if not args.data.is_dir():
+        raise UserError(f"--data {args.data}: {'not a directory' if args.data.exists() else 'no such directory'}")
+    have = list_sequences(args.data)
+    if not have:
+        raise UserError(f"--data {args.data}: no sequence (no sequences/XX/times.txt)")
+    for flag, names in (("--train-sequences", args.train_sequences), ("--test-sequences", args.test_sequences)):
+        missing = [n for n in names or () if n not in have]
+        if missing:
+            raise UserError(f"{flag}: --data {args.data} has no sequence {' '.join(missing)} "
+                            f"(it has {' '.join(have)})")
+    example = (f"--train-sequences {' '.join(have[:-1]) or have[0]} --test-sequences {have[-1]}")
+    lacking = []
+    for side, protocol, other in (("train", KITTI_TRAIN, args.test_sequences), ("test", KITTI_TEST, args.train_sequences)):
+        if getattr(args, f"{side}_sequences"):
+            continue
+        chosen = [n for n in protocol if n in have and n not in (other or ())]
+        if not chosen:
+            raise UserError(f"--data {args.data} has none of the KITTI {side} sequences {' '.join(protocol)} "
+                            f"(it has {' '.join(have)}); pass the split, e.g. {example}")
+        lacking += [n for n in protocol if n not in have]
+        setattr(args, f"{side}_sequences", chosen)
+    if lacking:
+        print(f"note: --data {args.data} lacks KITTI sequence(s) {' '.join(lacking)}: training on "
+              f"{' '.join(args.train_sequences)}, testing on {' '.join(args.test_sequences)} "
+              "(--train-sequences / --test-sequences choose)", file=sys.stderr)
+
+
+@command
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
+    choose_split(args)  # errors of the input end in one line `error: ...` (dap.cli)
     run = prepare_run(args, argv)
     if args.dry_run:
         return dry_run(run.cfg, args.batch_size or 1, args.device)

@@ -44,6 +44,7 @@ import numpy as np
 import scipy.io
 from tqdm import tqdm
 
+from dap.cli import add_debug_flag, command
 from dap.data.gnss_sim import (
     FIX_RATES_HZ,
     PROFILES,
@@ -313,6 +314,9 @@ def generate_dataset(
                 reason = "no IMU file" if (kitti_root / "poses" / f"{name}.txt").exists() else "not found"
                 skipped[name] = reason
                 print(f"skipping sequence {name}: {reason} in {kitti_root}", file=sys.stderr)
+        if not names:
+            raise ValueError(f"--from-kitti {kitti_root}: no sequence to render (none has both poses/XX.txt and "
+                             f"imus/XX.mat{'' if kitti_root.is_dir() else '; no such directory'})")
     else:
         names = list(sequences) if sequences else list(DEFAULT_PROCEDURAL_SEQUENCES)
 
@@ -458,9 +462,10 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--imu-accel-walk", type=float, default=idef.accel_bias_walk, help="accelerometer bias random walk (m/s^2/sqrt(s))")
     i.add_argument("--imu-gyro-walk", type=float, default=idef.gyro_bias_walk, help="gyroscope bias random walk (rad/s/sqrt(s))")
     p.add_argument("--quiet", action="store_true", help="no progress bars, no summary table")
-    return p
+    return add_debug_flag(p)
 
 
+@command
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     flag = lambda name: getattr(args, name, None)  # noqa: E731 - absent when not given (SUPPRESS)

@@ -49,6 +49,11 @@ error naming the OXTS lines; with `--allow-long-gaps` it is interpolated (clampe
 ends), flagged in import_kitti.json, and the GNSS fixes of the frames inside are written as
 outages (`nan nan nan`). A packet with the same stamp as the previous one is dropped and
 counted; a stamp earlier than the previous one is an error (a clock jump).
+
+Values no recording holds are errors naming the file and line or packet: a stamp outside
+STAMP_YEARS, a file that is not UTF-8 text, an OXTS field outside OXTS_LIMITS. Each sequence
+is written into a temporary folder beside the output, loaded and checked there, and moved
+into place only when that succeeded: a failed import leaves the output as it was.
 """
 
 from __future__ import annotations
@@ -63,12 +68,14 @@ import os
 import re
 import shutil
 import sys
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from dap import geometry
+from dap.cli import EXIT_ERROR, UserError, add_debug_flag, command
 from dap.data import kitti
 from dap.data.gnss_sim import format_gnss
 from dap.data.to_mcap import imu_times
@@ -138,6 +145,18 @@ UNPUBLISHED_DRIVES = {"2011_09_26_drive_0067"}  # odometry 03: its raw recording
 _DRIVE_RE = re.compile(r"\d{4}_\d{2}_\d{2}_drive_\d{4}")
 
 _STAMP_RE = re.compile(r"(\d{4})-(\d{2})-(\d{2}) (\d{2}):(\d{2}):(\d{2})(?:\.(\d{1,9}))?")
+# Years a recording's wall-clock stamp may carry (int64 nanoseconds since 1970 end in 2262).
+STAMP_YEARS = (1970, 2199)
+
+# The physical range of every OXTS field the import uses: a packet outside it is corrupt and
+# stops the import (written into the layout it would poison training silently). Position in
+# degrees / metres, attitude in radians, and the IMU bounds the loader checks too.
+OXTS_LIMITS: dict[str, tuple[float, float]] = {
+    "lat": (-90.0, 90.0), "lon": (-180.0, 180.0), "alt": (-kitti.MAX_ABS_ALTITUDE, kitti.MAX_ABS_ALTITUDE),
+    **{f: (-2 * math.pi, 2 * math.pi) for f in ("roll", "pitch", "yaw")},
+    **{f: (-kitti.MAX_ABS_ACCEL, kitti.MAX_ABS_ACCEL) for f in ("ax", "ay", "az")},
+    **{f: (-kitti.MAX_ABS_GYRO, kitti.MAX_ABS_GYRO) for f in ("wx", "wy", "wz")},
+}
 
 
 # ---------------------------------------------------------------------------------------
@@ -154,16 +173,35 @@ def parse_timestamp(text: str) -> int:
     if m is None:
         raise ValueError(f"not a KITTI timestamp (YYYY-MM-DD hh:mm:ss.fffffffff): {text.strip()!r}")
     year, month, day, hour, minute, second = (int(g) for g in m.groups()[:6])
+    if not STAMP_YEARS[0] <= year <= STAMP_YEARS[1]:
+        raise ValueError(f"year {year} is outside {STAMP_YEARS[0]}-{STAMP_YEARS[1]} (not a recording's time): "
+                         f"{text.strip()!r}")
     moment = dt.datetime(year, month, day, hour, minute, second)  # validates the calendar
     frac = (m.group(7) or "").ljust(9, "0")
     return calendar.timegm(moment.timetuple()) * 1_000_000_000 + int(frac)
+
+
+def read_text(path: Path, what: str) -> str:
+    """A downloaded text file's contents; KittiImportError naming it when it is not UTF-8
+    text or cannot be read (MissingInputError when absent)."""
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise MissingInputError(f"{path}: missing {what}") from None
+    except OSError as exc:
+        raise KittiImportError(f"{path}: cannot read {what} ({exc.strerror or exc})") from None
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data.count(b"\n", 0, exc.start) + 1
+        raise KittiImportError(f"{path}:{line}: {what} is not text (byte {exc.start} is not UTF-8)") from None
 
 
 def read_timestamps(path: Path) -> np.ndarray:
     """A KITTI timestamps.txt -> (N,) int64 ns. Trailing blank lines are tolerated."""
     if not path.is_file():
         raise MissingInputError(f"{path}: missing timestamps file")
-    lines = path.read_text().splitlines()
+    lines = read_text(path, "timestamps file").splitlines()
     while lines and not lines[-1].strip():
         lines.pop()
     if not lines:
@@ -197,12 +235,10 @@ def read_oxts(oxts_dir: Path) -> OxtsLog:
     values = np.empty((len(times), len(OXTS_FIELDS)), dtype=np.float64)
     for i in range(len(times)):
         path = data_dir / f"{i:010d}.txt"
-        try:
-            text = path.read_text()
-        except FileNotFoundError:
+        if not path.is_file():
             raise MissingInputError(
-                f"{path}: missing OXTS packet ({oxts_dir / 'timestamps.txt'} has {len(times)} lines)"
-            ) from None
+                f"{path}: missing OXTS packet ({oxts_dir / 'timestamps.txt'} has {len(times)} lines)")
+        text = read_text(path, "OXTS packet")
         fields = text.split()
         if len(fields) != len(OXTS_FIELDS):
             raise KittiImportError(f"{path}: expected {len(OXTS_FIELDS)} OXTS fields, found {len(fields)}")
@@ -217,6 +253,15 @@ def read_oxts(oxts_dir: Path) -> OxtsLog:
         raise KittiImportError(
             f"{data_dir / f'{row:010d}.txt'}: non-finite {OXTS_FIELDS[used[col]]} ({values[row, used[col]]})"
         )
+    for name, (low, high) in OXTS_LIMITS.items():
+        column = values[:, OXTS_FIELDS.index(name)]
+        out = np.flatnonzero((column < low) | (column > high))
+        if out.size:
+            row = int(out[0])
+            raise KittiImportError(
+                f"{data_dir / f'{row:010d}.txt'}: {name} = {column[row]:g} is outside [{low:g}, {high:g}] "
+                f"(packet {row}, line {row + 1} of {oxts_dir / 'timestamps.txt'}; {out.size} packet(s) in all): "
+                "a corrupt OXTS packet")
     extra = sum(1 for _ in data_dir.glob("*.txt")) - len(times)
     if extra > 0:
         raise KittiImportError(f"{data_dir}: {extra} more packet files than lines in timestamps.txt")
@@ -357,7 +402,7 @@ def read_calib_file(path: Path) -> dict[str, np.ndarray]:
     if not path.is_file():
         raise MissingInputError(f"{path}: missing calibration file")
     out: dict[str, np.ndarray] = {}
-    for i, line in enumerate(path.read_text().splitlines()):
+    for i, line in enumerate(read_text(path, "calibration file").splitlines()):
         if not line.strip():
             continue
         key, sep, rest = line.partition(":")
@@ -516,11 +561,7 @@ def _image_sources(src: Path, names: list[str], what: str) -> list[Path]:
 
 
 def _place_images(paths: list[Path], dst: Path, mode: str) -> None:
-    if dst.is_symlink():
-        dst.unlink()  # a link to someone's folder: never delete through it
-    dst.mkdir(parents=True, exist_ok=True)
-    for old in dst.glob("*.png"):
-        old.unlink()
+    dst.mkdir(parents=True, exist_ok=True)  # a fresh folder of the staging root
     for i, path in enumerate(paths):
         target = dst / f"{i:06d}.png"
         try:
@@ -535,7 +576,7 @@ def _place_images(paths: list[Path], dst: Path, mode: str) -> None:
 
 
 def _check_text_rows(path: Path, frames: int, what: str) -> None:
-    rows = len([ln for ln in path.read_text().splitlines() if ln.strip()])
+    rows = len([ln for ln in read_text(path, what + " file").splitlines() if ln.strip()])
     if rows != frames:
         raise KittiImportError(f"{path}: {rows} {what} but the raw mapping gives {frames} frames")
 
@@ -585,11 +626,63 @@ def _read_raw(raw: Path, raw_range: RawRange, where: str, max_interp_gap: float,
                     cam_imu_transform(date_dir), drive_gaps)
 
 
+def _staged_files(stage: Path, name: str) -> list[tuple[Path, Path]]:
+    """(staged file, its place in the output) of one sequence, relative paths; times.txt
+    last, so that the loader sees a sequence only once its other files are in place."""
+    seq = Path("sequences") / name
+    files = [seq / "image_2" / p.name for p in sorted((stage / seq / "image_2").glob("*.png"))]
+    files += [seq / f for f in ("calib.txt", kitti.CAM_IMU_CALIB_FILE) if (stage / seq / f).is_file()]
+    files += [Path("poses") / f"{name}.txt", Path("imus") / f"{name}.mat", Path("gnss") / f"{name}.txt",
+              seq / "times.txt"]
+    return [(stage / f, f) for f in files]
+
+
+def _move_into_place(stage: Path, out: Path, name: str, images: str) -> None:
+    """Move one staged sequence into OUT, replacing that sequence's files there."""
+    if images != "none":
+        dst = kitti.image_dir(out, name)
+        if dst.is_symlink():
+            dst.unlink()  # a link to someone's folder: never delete through it
+        dst.mkdir(parents=True, exist_ok=True)
+        for old in dst.glob("*.png"):
+            old.unlink()
+    for src, rel in _staged_files(stage, name):
+        (out / rel).parent.mkdir(parents=True, exist_ok=True)
+        os.replace(src, out / rel)
+
+
 def _write_sequence(
     name: str, out: Path, data: _RawData, *, images: str, image_paths: list[Path], poses_text: bytes,
     times_text: bytes | None, extra: dict[str, bytes], report: dict,
 ) -> dict:
-    """Write one sequence, load it back with dap.data.kitti, add the checks to the report."""
+    """Write one sequence, load it back with dap.data.kitti, add the checks to the report.
+
+    The files are written into a temporary folder next to OUT (same file system), loaded
+    and checked there, and moved into OUT only when all of that succeeded; on any error the
+    folder is removed and OUT is as it was.
+    """
+    real_out = out.resolve()
+    real_out.parent.mkdir(parents=True, exist_ok=True)
+    stage = Path(tempfile.mkdtemp(prefix=f".{real_out.name}.import-{name}-", dir=real_out.parent))
+    try:
+        try:
+            report = _stage_sequence(name, stage, data, images=images, image_paths=image_paths,
+                                     poses_text=poses_text, times_text=times_text, extra=extra, report=report)
+        except kitti.KittiFormatError as exc:  # a value no input check caught
+            raise KittiImportError(f"sequence {name}: the imported files fail the loader's checks, nothing was "
+                                   f"written: {str(exc).replace(str(stage), str(out))}") from exc
+        _move_into_place(stage, out, name, images)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+    _merge_report(out, name, report)
+    return report
+
+
+def _stage_sequence(
+    name: str, out: Path, data: _RawData, *, images: str, image_paths: list[Path], poses_text: bytes,
+    times_text: bytes | None, extra: dict[str, bytes], report: dict,
+) -> dict:
+    """_write_sequence's files into the staging root OUT, loaded back and checked."""
     res = data.res
     seq_dir = kitti.sequence_dir(out, name)
     seq_dir.mkdir(parents=True, exist_ok=True)
@@ -599,13 +692,13 @@ def _write_sequence(
         _place_images(image_paths, kitti.image_dir(out, name), images)
     if times_text is None:
         times_text = "".join(f"{t:.6e}\n" for t in data.camera_s).encode()
-    _write_atomic(kitti.times_path(out, name), times_text)
+    kitti.times_path(out, name).write_bytes(times_text)
     for file_name, content in extra.items():
-        _write_atomic(seq_dir / file_name, content)
-    _write_atomic(kitti.poses_path(out, name), poses_text)
-    _write_atomic(kitti.imu_path(out, name), _mat_bytes(res.imu))
-    _write_atomic(kitti.gnss_path(out, name), format_gnss(res.gnss))
-    _write_atomic(seq_dir / kitti.CAM_IMU_CALIB_FILE, format_calib_imu(data.t_cam_imu))
+        (seq_dir / file_name).write_bytes(content)
+    kitti.poses_path(out, name).write_bytes(poses_text)
+    kitti.imu_path(out, name).write_bytes(_mat_bytes(res.imu))
+    kitti.gnss_path(out, name).write_text(format_gnss(res.gnss))
+    (seq_dir / kitti.CAM_IMU_CALIB_FILE).write_text(format_calib_imu(data.t_cam_imu))
 
     # the result must be what the loader accepts; then the checks
     seq = kitti.load_sequence(out, name, require_images=images != "none", require_imu=True)
@@ -630,7 +723,6 @@ def _write_sequence(
         "gyro_pose_lag": gyro_pose_lag(seq.poses, seq.times, seq.imu, r_cam_imu),
         "gnss_pose_step_rms_m": gnss_pose_step_rms(seq.poses, res.gnss),
     }
-    _merge_report(out, name, report)
     return report
 
 
@@ -805,7 +897,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="largest allowed difference (s) between odometry times.txt and the raw camera stamps")
     p.add_argument("--skip-missing", action="store_true",
                    help="skip (with a message) sequences whose downloads are incomplete")
-    return p
+    return add_debug_flag(p)
 
 
 def _frame_range(text: str | None) -> tuple[int, int | None]:
@@ -817,6 +909,7 @@ def _frame_range(text: str | None) -> tuple[int, int | None]:
     return int(m.group(1)), int(m.group(2))
 
 
+@command
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -843,25 +936,23 @@ def main(argv: list[str] | None = None) -> int:
         if names is None:
             names = [n for n in ODOMETRY_TO_RAW if n != "03" and kitti.poses_path(args.odometry, n).is_file()]
             if not names:
-                print(f"error: no poses/XX.txt for sequences 00-10 under {args.odometry}", file=sys.stderr)
-                return 2
+                raise UserError(f"no poses/XX.txt for sequences 00-10 under {args.odometry}")
         jobs = [(n, lambda n=n: import_sequence(n, args.odometry, args.raw, args.out,
                                                 max_time_mismatch=args.max_time_mismatch, **common)) for n in names]
     done, skipped = 0, []
     for name, job in jobs:
         try:
-            report = job()
-        except (KittiImportError, kitti.KittiFormatError, OSError) as exc:
-            if args.skip_missing and isinstance(exc, MissingInputError):
-                print(f"skipped {name}: {exc}", file=sys.stderr)
-                skipped.append(name)
-                continue
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
+            report = job()  # any other error of the input ends the command in one line (dap.cli)
+        except MissingInputError as exc:
+            if not args.skip_missing:
+                raise
+            print(f"skipped {name}: {exc}", file=sys.stderr)
+            skipped.append(name)
+            continue
         print(format_report(name, report))
         done += 1
     print(f"imported {done} sequence(s) into {args.out}" + (f"; skipped {' '.join(skipped)}" if skipped else ""))
-    return 0 if done else 2
+    return 0 if done else EXIT_ERROR
 
 
 if __name__ == "__main__":

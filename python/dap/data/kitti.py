@@ -40,6 +40,12 @@ CAM_IMU_CALIB_FILE = "calib_imu.txt"  # written by dap.data.import_kitti (docs/C
 ROTATION_TOLERANCE = 1e-3  # max |R R^T - I| of a calibrated rotation
 # Status column of a 6-column gnss/XX.txt (the generator's dap.data.gnss_sim.STATUS_*).
 GNSS_OUTAGE, GNSS_FIX, GNSS_NO_REPORT = 0, 1, 2
+# Physical bounds of the values a data set holds: far beyond what a vehicle's IMU or GNSS
+# reports (a few g, a few rad/s), so a value past them is a corrupt file, refused at load
+# time instead of overflowing the maths downstream (a 1e300 rad/s gyro sample).
+MAX_ABS_ACCEL = 1000.0  # m/s^2, about 100 g
+MAX_ABS_GYRO = 100.0  # rad/s, about 16 turns a second
+MAX_ABS_ALTITUDE = 100_000.0  # m
 
 
 class KittiFormatError(ValueError):
@@ -218,7 +224,7 @@ def read_gnss_file(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     if columns not in (3, 6):
         raise KittiFormatError(f"{path}:1: expected 3 or 6 numbers, found {columns}")
     if columns == 3:
-        lla = _read_table(path, 3, "gnss", allow_nan_rows=True)
+        lla = _check_lla(path, _read_table(path, 3, "gnss", allow_nan_rows=True))
         status = np.where(np.isfinite(lla).all(axis=1), GNSS_FIX, GNSS_OUTAGE).astype(np.int8)
         return lla, status, np.full((len(lla), 2), math.nan)
     table = _read_table_nan(path, lines, 6)
@@ -237,7 +243,21 @@ def read_gnss_file(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             raise KittiFormatError(
                 f"{where}: status {code[i]:g} is not {GNSS_FIX} (fix), {GNSS_OUTAGE} (outage) or {GNSS_NO_REPORT} (no report)"
             )
-    return np.ascontiguousarray(lla), code.astype(np.int8), np.ascontiguousarray(sigma)
+    return np.ascontiguousarray(_check_lla(path, lla)), code.astype(np.int8), np.ascontiguousarray(sigma)
+
+
+def _check_lla(path: Path, lla: np.ndarray) -> np.ndarray:
+    """lla, or a KittiFormatError naming the first line outside lat [-90, 90], lon [-180, 180],
+    |alt| <= MAX_ABS_ALTITUDE (NaN rows, the outages, pass)."""
+    limit = np.array([90.0, 180.0, MAX_ABS_ALTITUDE])
+    with np.errstate(invalid="ignore"):
+        bad = np.argwhere(np.abs(lla) > limit)
+    if bad.size:
+        row, col = (int(v) for v in bad[0])
+        name = ("latitude", "longitude", "altitude")[col]
+        raise KittiFormatError(f"{path}:{row + 1}: {name} {lla[row, col]:g} is outside [-{limit[col]:g}, "
+                               f"{limit[col]:g}]")
+    return lla
 
 
 def _read_table_nan(path: Path, lines: list[str], columns: int) -> np.ndarray:
@@ -280,6 +300,15 @@ def read_imu(path: Path) -> np.ndarray:
         raise KittiFormatError(
             f"{path}: non-finite IMU value {float(imu[row, col])} at row {row + 1} "
             f"(channel {IMU_CHANNELS[col]}), {len(bad)} bad value(s) in total"
+        )
+    limit = np.array([MAX_ABS_ACCEL] * 3 + [MAX_ABS_GYRO] * 3)
+    bad = np.argwhere(np.abs(imu) > limit)
+    if bad.size:
+        row, col = (int(v) for v in bad[0])
+        unit = "m/s^2" if col < 3 else "rad/s"
+        raise KittiFormatError(
+            f"{path}: IMU value {float(imu[row, col]):g} {unit} at row {row + 1} (channel {IMU_CHANNELS[col]}) is "
+            f"beyond +-{limit[col]:g} {unit}, no vehicle IMU measures that; {len(bad)} such value(s) in total"
         )
     return imu
 

@@ -41,6 +41,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from dap.cli import add_debug_flag, command
 from dap.data import kitti
 
 BASE_EPOCH_NS = 1_600_000_000 * 1_000_000_000  # 2020-09-13T12:26:40Z
@@ -330,19 +331,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jpeg-quality", type=int, default=95, help="JPEG quality for --image-format jpeg")
     p.add_argument("--max-frames", type=int, default=None, help="convert only the first N frames")
     p.add_argument("--chunk-size", type=int, default=1024 * 1024, help="MCAP chunk size in bytes")
-    return p
+    return add_debug_flag(p)
 
 
+@command
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     root, name = args.sequence
-    try:
-        info = convert_sequence(root, name, args.out, imu_delay=args.imu_delay, compression=args.compression,
-                                image_format=args.image_format, max_frames=args.max_frames,
-                                jpeg_quality=args.jpeg_quality, chunk_size=args.chunk_size)
-    except (kitti.KittiFormatError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    # a malformed sequence (KittiFormatError) or a refused value (ValueError): one line (dap.cli)
+    info = convert_sequence(root, name, args.out, imu_delay=args.imu_delay, compression=args.compression,
+                            image_format=args.image_format, max_frames=args.max_frames,
+                            jpeg_quality=args.jpeg_quality, chunk_size=args.chunk_size)
     counts = ", ".join(f"{t}: {n}" for t, n in info["counts"].items())
     print(f"wrote {args.out}: {info['frames']} frames ({counts})")
     return 0
