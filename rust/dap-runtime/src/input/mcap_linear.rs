@@ -10,9 +10,16 @@
 //! decoders stop at the size the chunk declares (decompression bombs), the chunk CRC is
 //! checked, and only the record kinds the runtime needs (schema, channel, message, chunk) are
 //! parsed; the others are skipped by their (checked) length, as the spec asks of readers.
+//!
+//! Bounded resident memory: the recording is memory-mapped ([`Mapped`]), and the pages of a
+//! file mapping stay resident (counted in the process's RSS, and in a memory cgroup) once
+//! read. The readers hand the pages behind their read position back to the kernel
+//! ([`Mapped::release`]), so a 2 h recording keeps as few pages resident as a 10 min one.
 
 use std::collections::HashMap;
+use std::fs::File;
 use std::io::Read;
+use std::ops::Deref;
 use std::sync::Arc;
 
 use mcap::records::{op, Record};
@@ -23,6 +30,70 @@ pub const CHUNK_LIMIT: usize = 128 << 20;
 
 /// Bytes of opcode + record length before every record body.
 const RECORD_PREFIX: usize = 9;
+
+/// The linear reader releases the mapped pages behind its read position each time it has
+/// moved this far past the last release (one `madvise` call per 4 MiB of file).
+pub(crate) const RELEASE_STEP: usize = 4 << 20;
+
+/// A read-only recording in memory: a regular file mapped with `MAP_SHARED` (what
+/// `memmap2::Mmap::map` does), or a copy of bytes in anonymous memory.
+pub(crate) struct Mapped {
+    map: memmap2::Mmap,
+    /// A shared file mapping: only these are released (see [`Mapped::release`]).
+    file: bool,
+}
+
+impl Mapped {
+    /// Map a regular file read-only.
+    pub fn file(file: &File) -> std::io::Result<Self> {
+        // SAFETY: the map is read-only; a file truncated by another process while mapped would
+        // fault, as any mmap reader would (recordings are not written while being read).
+        let map = unsafe { memmap2::Mmap::map(file) }?;
+        Ok(Mapped { map, file: true })
+    }
+
+    /// A copy of `bytes` in anonymous read-only memory (at least one byte long: a map cannot
+    /// be empty; the caller refuses empty input).
+    pub fn copy_of(bytes: &[u8]) -> std::io::Result<Self> {
+        let mut m = memmap2::MmapMut::map_anon(bytes.len().max(1))?;
+        m[..bytes.len()].copy_from_slice(bytes);
+        Ok(Mapped { map: m.make_read_only()?, file: false })
+    }
+
+    /// Hand the resident pages of bytes `start..end` back to the kernel (`MADV_DONTNEED`):
+    /// they leave this process's RSS at once, stay in the page cache, and a later read of
+    /// the range faults the same bytes back in from the file, so this is only ever a cost,
+    /// never a change of what is read. Pages are released whole: the first and last may
+    /// hold bytes just outside the range, which fault back in when read. A no-op for anonymous copies (there the advice would zero the bytes) and off
+    /// Unix; errors are ignored (it is advice).
+    pub fn release(&self, start: usize, end: usize) {
+        let end = end.min(self.map.len());
+        if !self.file || start >= end {
+            return;
+        }
+        #[cfg(unix)]
+        {
+            // SAFETY: memmap2 marks MADV_DONTNEED unchecked because on private or anonymous
+            // mappings it replaces the contents with zero pages under any live borrow. Here it
+            // is applied only to a read-only MAP_SHARED mapping of a regular file (`file` is set
+            // by `Mapped::file` alone): the advice drops this process's page-table entries and
+            // the next access faults the page back in from the file, with the bytes it had, so
+            // every `&[u8]` into the map (borrowed ones included) keeps reading the same values.
+            // This rests on the file not being modified while mapped, the assumption
+            // `Mapped::file` already makes. The range lies inside the map (`end` clamped to its
+            // length, `start < end`).
+            let _ = unsafe { self.map.unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, start, end - start) };
+        }
+    }
+}
+
+impl Deref for Mapped {
+    type Target = [u8];
+
+    fn deref(&self) -> &[u8] {
+        &self.map
+    }
+}
 
 /// One record: opcode, body, and the body's offset (in the file or in the chunk).
 #[derive(Debug)]
@@ -126,7 +197,10 @@ pub(crate) struct LinearMessage<'b> {
 /// Walks a whole file's data section (top-level records and the records of each chunk) and
 /// yields its messages; schemas and channels are collected on the way.
 pub(crate) struct LinearReader<'a> {
+    map: &'a Mapped,
     bytes: &'a [u8],
+    /// The file's pages before this offset have been released.
+    released: usize,
     /// End of the records: the file without its end magic.
     end: usize,
     pos: usize,
@@ -138,12 +212,16 @@ pub(crate) struct LinearReader<'a> {
 }
 
 impl<'a> LinearReader<'a> {
-    /// `bytes` must start and end with the MCAP magic (checked by the caller).
-    pub fn new(bytes: &'a [u8]) -> Self {
+    /// `map` must start and end with the MCAP magic (checked by the caller). The pages
+    /// behind the read position are released as it moves on ([`RELEASE_STEP`]).
+    pub fn new(map: &'a Mapped) -> Self {
+        let bytes: &'a [u8] = map;
         let magic = mcap::MAGIC.len();
         let end = bytes.len().saturating_sub(magic).max(magic.min(bytes.len()));
         LinearReader {
+            map,
             bytes,
+            released: 0,
             end,
             pos: magic.min(bytes.len()),
             chunk: None,
@@ -259,9 +337,16 @@ impl<'a> LinearReader<'a> {
                 }
                 continue;
             }
+            // everything before `pos` has been read (a message yielded from the file's bytes
+            // was borrowed from `self`, so its borrow has ended; a chunk's records are a copy)
+            if self.pos - self.released >= RELEASE_STEP {
+                self.map.release(self.released, self.pos);
+                self.released = self.pos;
+            }
             let bytes = self.bytes;
             let Some((rec, next)) = record_at(&bytes[..self.end], self.pos, "file")? else {
                 self.done = true;
+                self.map.release(self.released, self.pos);
                 return Ok(None); // the records end at the end magic without a footer: tolerated
             };
             self.pos = next;
@@ -269,6 +354,7 @@ impl<'a> LinearReader<'a> {
                 op::DATA_END | op::FOOTER => {
                     // the summary section after it only repeats schemas and channels
                     self.done = true;
+                    self.map.release(self.released, self.pos);
                     return Ok(None);
                 }
                 op::CHUNK => {

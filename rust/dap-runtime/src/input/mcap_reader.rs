@@ -6,6 +6,12 @@
 //! and no message list is built. A file with a summary but no chunk index (unchunked
 //! messages) is read linearly, and then its messages must already be in log-time order.
 //!
+//! Resident memory does not grow with the recording: the mapped pages of the summary are
+//! released once it is parsed, and those of each chunk once the indexed reader has its
+//! decompressed copy (the linear reader releases what lies behind its read position), so a
+//! long recording keeps about one chunk of the file resident instead of every page read
+//! (docs/RELIABILITY.md, "Memory on long streams").
+//!
 //! Topics: one per kind, auto-detected by schema name when the user gives none and exactly
 //! one channel has a matching type (image: sensor_msgs/msg/Image or CompressedImage; imu:
 //! sensor_msgs/msg/Imu; gnss: sensor_msgs/msg/NavSatFix; the ROS 1 style names without
@@ -19,7 +25,7 @@ use std::path::{Path, PathBuf};
 use mcap::sans_io::indexed_reader::{IndexedReadEvent, IndexedReader, IndexedReaderOptions};
 
 use super::cdr::{self, CdrError};
-use super::mcap_linear::{chunk_records, peak_overlap, record_at, LinearReader, CHUNK_LIMIT};
+use super::mcap_linear::{chunk_records, peak_overlap, record_at, LinearReader, Mapped, CHUNK_LIMIT};
 use super::{Event, GnssCovariance, ImageEncoding, InputError, InputResult};
 
 /// The longest record (compressed or decompressed chunk, message) accepted.
@@ -85,7 +91,7 @@ pub struct SelectedTopics {
 /// An opened MCAP recording.
 pub struct McapSource {
     path: PathBuf,
-    mmap: memmap2::Mmap,
+    mmap: Mapped,
     summary: mcap::Summary,
     channels: Vec<ChannelInfo>,
     topics: SelectedTopics,
@@ -108,29 +114,25 @@ fn describe_mcap_error(e: &mcap::McapError) -> String {
 }
 
 /// Map `path` and read its summary, with clear errors for non-MCAP and truncated files.
-fn map_and_summarize(path: &Path) -> InputResult<(memmap2::Mmap, mcap::Summary)> {
+fn map_and_summarize(path: &Path) -> InputResult<(Mapped, mcap::Summary)> {
     super::require_regular_file(path).map_err(|e| InputError::io(path, e))?;
     let file = File::open(path).map_err(|e| InputError::io(path, e))?;
-    // SAFETY: the map is read-only; a file truncated by another process while mapped would
-    // fault, as any mmap reader would (recordings are not written while being read).
-    let mmap = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| InputError::io(path, e))?;
+    let mmap = Mapped::file(&file).map_err(|e| InputError::io(path, e))?;
     summarize(path, mmap)
 }
 
 /// Anonymous read-only memory holding `bytes` (a recording received or built in memory).
-fn map_bytes(path: &Path, bytes: &[u8]) -> InputResult<memmap2::Mmap> {
-    let mut m = memmap2::MmapMut::map_anon(bytes.len().max(1)).map_err(|e| InputError::io(path, e))?;
-    m[..bytes.len()].copy_from_slice(bytes);
-    let m = m.make_read_only().map_err(|e| InputError::io(path, e))?;
+fn map_bytes(path: &Path, bytes: &[u8]) -> InputResult<Mapped> {
     // an empty recording must stay empty (the map itself cannot be)
     if bytes.is_empty() {
         return Err(mcap_err(path, "not an MCAP file (no MCAP magic at the start; 0 bytes)"));
     }
-    Ok(m)
+    Mapped::copy_of(bytes).map_err(|e| InputError::io(path, e))
 }
 
-/// Check the framing of a mapped file and read its summary (or collect its channels).
-fn summarize(path: &Path, mmap: memmap2::Mmap) -> InputResult<(memmap2::Mmap, mcap::Summary)> {
+/// Check the framing of a mapped file and read its summary (or collect its channels). The
+/// summary is parsed into owned values, so the pages read for it are released at the end.
+fn summarize(path: &Path, mmap: Mapped) -> InputResult<(Mapped, mcap::Summary)> {
     let bytes: &[u8] = &mmap;
     if !bytes.starts_with(mcap::MAGIC) {
         return Err(mcap_err(path, format!("not an MCAP file (no MCAP magic at the start; {} bytes)", bytes.len())));
@@ -150,12 +152,13 @@ fn summarize(path: &Path, mmap: memmap2::Mmap) -> InputResult<(memmap2::Mmap, mc
     if summary.channels.is_empty() {
         // no summary section, or one without channel records: collect the channels with one
         // bounded linear pass (chunk by chunk; nothing is kept but the channels)
-        let mut reader = LinearReader::new(bytes);
+        let mut reader = LinearReader::new(&mmap);
         while let Some(m) = reader.next_message() {
             m.map_err(|e| mcap_err(path, e))?;
         }
         summary.channels.extend(reader.channels().iter().map(|(id, c)| (*id, c.clone())));
     }
+    mmap.release(0, mmap.len());
     Ok((mmap, summary))
 }
 
@@ -283,7 +286,7 @@ impl McapSource {
         Self::from_summary(name, mmap, summary, topics)
     }
 
-    fn from_summary(path: &Path, mmap: memmap2::Mmap, summary: mcap::Summary, topics: &TopicOptions) -> InputResult<Self> {
+    fn from_summary(path: &Path, mmap: Mapped, summary: mcap::Summary, topics: &TopicOptions) -> InputResult<Self> {
         let channels = channel_infos(&summary);
         let image_kinds = [MessageType::Image, MessageType::CompressedImage];
         let (image, image_type) = select(path, &channels, topics.image.as_deref(), &image_kinds, "camera", "--image-topic", true)?
@@ -365,7 +368,7 @@ impl McapSource {
         } else {
             let options = IndexedReaderOptions::new().include_topics(topics).with_record_length_limit(RECORD_LIMIT);
             match IndexedReader::new_with_options(&self.summary, options) {
-                Ok(reader) => Mode::Indexed(Box::new(reader)),
+                Ok(reader) => Mode::Indexed { reader: Box::new(reader), released: 0 },
                 Err(e) => Mode::Failed(Some(mcap_err(&self.path, format!("chunk index: {}", describe_mcap_error(&e))))),
             }
         };
@@ -374,8 +377,8 @@ impl McapSource {
 
     /// Checks the chunk whose data the indexed reader asks for (its record length, declared
     /// and actual decompressed size, CRC) before the crate decodes it; this costs one extra
-    /// decompression per chunk.
-    fn check_chunk(&self, data_offset: u64) -> Result<(), String> {
+    /// decompression per chunk. Returns the chunk record's file offset.
+    fn check_chunk(&self, data_offset: u64) -> Result<usize, String> {
         let start = self
             .chunk_starts
             .get(&data_offset)
@@ -383,7 +386,7 @@ impl McapSource {
             .ok_or_else(|| format!("corrupt chunk index: no chunk record for the chunk data at offset {data_offset}"))?;
         let records = &self.mmap[..self.mmap.len() - mcap::MAGIC.len()];
         match record_at(records, start, "file")? {
-            Some((rec, _)) if rec.opcode == mcap::records::op::CHUNK => chunk_records(rec.body, rec.offset).map(drop),
+            Some((rec, _)) if rec.opcode == mcap::records::op::CHUNK => chunk_records(rec.body, rec.offset).map(|_| start),
             _ => Err(format!("corrupt chunk index: no chunk record at offset {start}")),
         }
     }
@@ -442,7 +445,8 @@ impl McapSource {
 }
 
 enum Mode<'a> {
-    Indexed(Box<IndexedReader>),
+    /// `released`: the file's pages before this offset have been released (see `next`).
+    Indexed { reader: Box<IndexedReader>, released: usize },
     Linear { reader: Box<LinearReader<'a>>, last_log_time: u64 },
     Failed(Option<InputError>),
 }
@@ -476,7 +480,7 @@ impl Iterator for McapEvents<'_> {
                     self.done = true;
                     return e.take().map(Err);
                 }
-                Mode::Indexed(reader) => {
+                Mode::Indexed { reader, released } => {
                     let event = match reader.next_event() {
                         None => {
                             self.done = true;
@@ -487,19 +491,28 @@ impl Iterator for McapEvents<'_> {
                             let chunk = usize::try_from(offset)
                                 .ok()
                                 .and_then(|o| o.checked_add(length).map(|end| (o, end)))
-                                .and_then(|(o, end)| bytes.get(o..end));
+                                .and_then(|(o, end)| bytes.get(o..end).map(|c| (c, end)));
                             match chunk {
                                 None => Err(format!(
                                     "corrupt chunk index: chunk data at offset {offset} ({length} bytes) lies outside the \
                                      {}-byte file",
                                     bytes.len()
                                 )),
-                                Some(chunk) => match src.check_chunk(offset).and_then(|()| {
+                                Some((chunk, end)) => match src.check_chunk(offset).and_then(|record_start| {
                                     reader
                                         .insert_chunk_record_data(offset, chunk)
+                                        .map(|()| record_start)
                                         .map_err(|e| format!("chunk at offset {offset}: {}", describe_mcap_error(&e)))
                                 }) {
-                                    Ok(()) => continue,
+                                    Ok(record_start) => {
+                                        // the reader holds its own decompressed copy now: release
+                                        // the chunk's pages and those between it and the last
+                                        // released offset (message indexes; a chunk there not yet
+                                        // read, when chunks are out of file order, faults back in)
+                                        src.mmap.release((*released).min(record_start), end);
+                                        *released = (*released).max(end);
+                                        continue;
+                                    }
                                     Err(e) => Err(e),
                                 },
                             }
