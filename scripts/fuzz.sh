@@ -4,7 +4,7 @@
 #   scripts/fuzz.sh [TARGET|all] [SECONDS]     default: all, 60 s per target
 #
 # TARGET: weights config mcap cdr mat image (rust/dap-runtime/fuzz/fuzz_targets; the same
-# entry points as dap_runtime::input::fuzz_entry, which CI replays over the saved corpus).
+# entry points as dap_runtime::fuzz_entry, which CI replays over the saved corpus).
 # Installs cargo-fuzz from crates.io if it is missing. Runs on the stable toolchain with
 # `-s none` (no sanitizer, so no nightly: libFuzzer's coverage and limits only). Limits per input: -rss_limit_mb=1024 (also the
 # largest single allocation), -timeout=10 s. Seeds come from tests/fixtures and the saved

@@ -2,10 +2,13 @@
 //! test (tests/input_fuzz_corpus.rs), so CI runs the saved inputs through exactly the code
 //! the fuzzer ran. Each feeds arbitrary bytes to one reader the way the runtime uses it;
 //! errors are the expected outcome, a panic or an unbounded allocation is a bug.
+//!
+//! At the top of the crate (it builds models from bytes as well as reading streams), so
+//! nothing else uses it (docs/ARCHITECTURE.md, "Rust layers").
 
 use std::path::Path;
 
-use super::{cdr, image, mat, Event, ImageEncoding, McapSource, TopicOptions};
+use crate::input::{cdr, image, kitti_dir, mat, Event, ImageEncoding, McapSource, TopicOptions};
 use crate::{DapPose, ModelConfig, Weights};
 
 /// The fuzz targets, by name (the file names under fuzz/fuzz_targets and the corpus folders).
@@ -63,7 +66,7 @@ pub fn cdr(data: &[u8]) {
 /// A MATLAB v5 file (KITTI imus/XX.mat).
 pub fn mat(data: &[u8]) {
     let _ = mat::list_variables(data);
-    let _ = mat::read_matrix(data, super::kitti_dir::IMU_KEY);
+    let _ = mat::read_matrix(data, kitti_dir::IMU_KEY);
 }
 
 /// An image: byte 0 picks the encoding (PNG, JPEG or a raw one, whose width, height and

@@ -5,6 +5,9 @@
 //! python/dap/model file) is assembled from them.
 
 pub mod error;
+pub mod file;
+#[doc(hidden)]
+pub mod fuzz_entry;
 pub mod input;
 pub mod model;
 pub mod ops;
@@ -15,7 +18,7 @@ pub mod tensor;
 pub mod test_support;
 pub mod weights;
 
-pub use error::{Error, Result};
+pub use error::{Error, Result, WeightError, WeightProblem};
 pub use model::{DapPose, ModelConfig};
 pub use tensor::Tensor;
-pub use weights::{Scope, WeightError, WeightProblem, Weights, WeightsReport};
+pub use weights::{Scope, Weights, WeightsReport};

@@ -1,4 +1,4 @@
-//! Fuzz target `cdr`: see dap_runtime::input::fuzz_entry::cdr.
+//! Fuzz target `cdr`: see dap_runtime::fuzz_entry::cdr.
 #![no_main]
 
-libfuzzer_sys::fuzz_target!(|data: &[u8]| dap_runtime::input::fuzz_entry::cdr(data));
+libfuzzer_sys::fuzz_target!(|data: &[u8]| dap_runtime::fuzz_entry::cdr(data));

@@ -1,4 +1,4 @@
-//! Fuzz target `config`: see dap_runtime::input::fuzz_entry::config.
+//! Fuzz target `config`: see dap_runtime::fuzz_entry::config.
 #![no_main]
 
-libfuzzer_sys::fuzz_target!(|data: &[u8]| dap_runtime::input::fuzz_entry::config(data));
+libfuzzer_sys::fuzz_target!(|data: &[u8]| dap_runtime::fuzz_entry::config(data));

@@ -1,4 +1,4 @@
-//! Fuzz target `mat`: see dap_runtime::input::fuzz_entry::mat.
+//! Fuzz target `mat`: see dap_runtime::fuzz_entry::mat.
 #![no_main]
 
-libfuzzer_sys::fuzz_target!(|data: &[u8]| dap_runtime::input::fuzz_entry::mat(data));
+libfuzzer_sys::fuzz_target!(|data: &[u8]| dap_runtime::fuzz_entry::mat(data));

@@ -1,4 +1,4 @@
-//! Fuzz target `mcap`: see dap_runtime::input::fuzz_entry::mcap.
+//! Fuzz target `mcap`: see dap_runtime::fuzz_entry::mcap.
 #![no_main]
 
-libfuzzer_sys::fuzz_target!(|data: &[u8]| dap_runtime::input::fuzz_entry::mcap(data));
+libfuzzer_sys::fuzz_target!(|data: &[u8]| dap_runtime::fuzz_entry::mcap(data));

@@ -1,4 +1,4 @@
-//! Fuzz target `weights`: see dap_runtime::input::fuzz_entry::weights.
+//! Fuzz target `weights`: see dap_runtime::fuzz_entry::weights.
 #![no_main]
 
-libfuzzer_sys::fuzz_target!(|data: &[u8]| dap_runtime::input::fuzz_entry::weights(data));
+libfuzzer_sys::fuzz_target!(|data: &[u8]| dap_runtime::fuzz_entry::weights(data));

@@ -21,8 +21,9 @@
 //! - Upscaling on either axis (OpenCV then falls back to a bilinear variant) is rejected with
 //!   [`ImageError::Upscale`]: the runtime never needs it for KITTI-sized input.
 
-use std::fmt;
-
+/// The decoders' error is defined in input/mod.rs (inside [`super::InputError`], which
+/// this file's readers share); re-exported here, its old home.
+pub use super::ImageError;
 use super::{Event, ImageEncoding};
 
 /// An 8-bit RGB image, row-major (height, width, 3).
@@ -51,35 +52,6 @@ impl RgbImage {
         Some([self.data[i], self.data[i + 1], self.data[i + 2]])
     }
 }
-
-/// Why an image could not be decoded or resized.
-#[derive(Debug)]
-pub enum ImageError {
-    /// Sizes, step or buffer lengths that do not fit together.
-    Invalid(String),
-    Png(String),
-    Jpeg(String),
-    /// A target larger than the source on some axis.
-    Upscale { src: (usize, usize), dst: (usize, usize) },
-}
-
-impl fmt::Display for ImageError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            ImageError::Invalid(s) => write!(f, "invalid image: {s}"),
-            ImageError::Png(s) => write!(f, "PNG decoding failed: {s}"),
-            ImageError::Jpeg(s) => write!(f, "JPEG decoding failed: {s}"),
-            ImageError::Upscale { src, dst } => write!(
-                f,
-                "cannot resize {}x{} (HxW) to {}x{}: INTER_AREA upscaling is not implemented (the model input \
-                 must not be larger than the camera image on either axis)",
-                src.0, src.1, dst.0, dst.1
-            ),
-        }
-    }
-}
-
-impl std::error::Error for ImageError {}
 
 /// Largest decoded image accepted (pixels), against corrupt headers claiming huge sizes.
 pub const MAX_PIXELS: usize = 1 << 26;

@@ -7,25 +7,32 @@
 //! - [`kitti_dir::KittiSource`]: `ROOT/sequences/XX` with times, PNGs, `imus/XX.mat`
 //!   ([`mat`] reads it) and the optional `gnss/XX.txt`.
 //! - [`image`]: raw / PNG / JPEG frames to RGB, OpenCV-exact `INTER_AREA` resize, model input.
+//! - [`source::Source`]: either source behind one type (`dap-pose run` opens its input so).
+//!
+//! This file holds the vocabulary the readers share ([`Event`], [`InputError`], the GNSS
+//! constants) and uses none of them: they use it (docs/ARCHITECTURE.md, "Rust layers").
 //!
 //! Both sources yield the same [`Event`]s in the same order; nothing here panics on bad input:
 //! every problem is an [`InputError`] naming the file (and topic, line or field).
 
 pub mod cdr;
-#[doc(hidden)]
-pub mod fuzz_entry;
 pub mod image;
 pub mod kitti_dir;
 pub mod mat;
 mod mcap_linear;
 pub mod mcap_reader;
+pub mod source;
 
 use std::fmt;
 use std::path::{Path, PathBuf};
 
-pub use image::{ImageError, RgbImage};
+pub use image::RgbImage;
 pub use kitti_dir::{KittiOptions, KittiSource};
 pub use mcap_reader::{ChannelInfo, McapSource, SelectedTopics, TopicOptions};
+pub use source::Source;
+
+/// The readers' regular-file check (defined in `crate::file`, below `weights` too).
+pub use crate::file::require_regular_file;
 
 /// Nanoseconds from the recording's epoch (ROS time for MCAP, the sequence clock of
 /// times.txt for a KITTI folder).
@@ -325,53 +332,31 @@ impl std::error::Error for InputError {
 
 pub type InputResult<T> = std::result::Result<T, InputError>;
 
-/// Refuses a path that is not a regular file (a FIFO, socket or device) before it is
-/// opened: opening a FIFO blocks until a writer appears, and a stream has no length to map.
-/// Pipe a recording into a file first.
-pub fn require_regular_file(path: &Path) -> std::io::Result<()> {
-    let meta = std::fs::metadata(path)?;
-    if meta.is_file() {
-        return Ok(());
-    }
-    let kind = if meta.is_dir() { "a directory" } else { "not a regular file (a FIFO, socket or device)" };
-    Err(std::io::Error::new(
-        std::io::ErrorKind::InvalidInput,
-        format!("{kind}; the runtime reads (memory-maps) regular files only: write the stream to a file first"),
-    ))
+/// Why an image could not be decoded or resized.
+#[derive(Debug)]
+pub enum ImageError {
+    /// Sizes, step or buffer lengths that do not fit together.
+    Invalid(String),
+    Png(String),
+    Jpeg(String),
+    /// A target larger than the source on some axis.
+    Upscale { src: (usize, usize), dst: (usize, usize) },
 }
 
-/// Either input kind behind one type: `open` picks MCAP for a file, a KITTI sequence for a
-/// directory (`ROOT/sequences/XX`).
-#[allow(clippy::large_enum_variant)] // one value per run
-pub enum Source {
-    Mcap(McapSource),
-    Kitti(KittiSource),
-}
-
-impl Source {
-    /// Open `path`: a file is read as MCAP with `topics`; a directory as a KITTI sequence
-    /// folder with `kitti` options.
-    pub fn open(path: &Path, topics: &TopicOptions, kitti: &KittiOptions) -> InputResult<Self> {
-        if path.is_dir() {
-            Ok(Source::Kitti(KittiSource::open_sequence_dir(path, kitti)?))
-        } else {
-            Ok(Source::Mcap(McapSource::open(path, topics)?))
-        }
-    }
-
-    /// The events in order. The iterator stops after the first error it yields.
-    pub fn events(&self) -> Box<dyn Iterator<Item = InputResult<Event>> + '_> {
+impl fmt::Display for ImageError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
-            Source::Mcap(s) => Box::new(s.events()),
-            Source::Kitti(s) => Box::new(s.events()),
-        }
-    }
-
-    /// A one-line description (file, topics or sequence).
-    pub fn describe(&self) -> String {
-        match self {
-            Source::Mcap(s) => s.describe(),
-            Source::Kitti(s) => s.describe(),
+            ImageError::Invalid(s) => write!(f, "invalid image: {s}"),
+            ImageError::Png(s) => write!(f, "PNG decoding failed: {s}"),
+            ImageError::Jpeg(s) => write!(f, "JPEG decoding failed: {s}"),
+            ImageError::Upscale { src, dst } => write!(
+                f,
+                "cannot resize {}x{} (HxW) to {}x{}: INTER_AREA upscaling is not implemented (the model input \
+                 must not be larger than the camera image on either axis)",
+                src.0, src.1, dst.0, dst.1
+            ),
         }
     }
 }
+
+impl std::error::Error for ImageError {}

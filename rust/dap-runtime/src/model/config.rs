@@ -1,15 +1,20 @@
 //! The model config (models/*.json; the same JSON sits in a weights file's
 //! `__metadata__["config"]`), parsed with serde_json and validated like
 //! `python/dap/config.py`'s `validate_config`, so a config Python rejects fails here or
-//! (for a module's layer table, below) when `DapPose` is built, with a message naming the key.
+//! (the count of `visual.channels`, below) when `DapPose` is built, with a message naming
+//! the key.
 //!
 //! Only what the forward pass needs is read: the top-level sizes and the `visual`,
-//! `inertial`, `gnss`, `dta`, `bcf` and `decoder` sections. The trainer-only `loss` and
-//! `train` sections, comment keys (`_doc*`) and unknown extra keys are ignored. The
-//! original JSON text is kept ([`ModelConfig::json`]) so tools can show it verbatim. A
-//! module's own layer table is checked by that module when the model is built
-//! (`visual::check_config`: the count of `visual.channels` against the FlowNetS table), so
-//! the table lives in visual.rs only and this file depends on no model module.
+//! `inertial`, `gnss`, `dta`, `bcf`, `decoder` and (optional) `prior` sections. The
+//! trainer-only `loss` and `train` sections, comment keys (`_doc*`) and unknown extra keys
+//! are ignored. The original JSON text is kept ([`ModelConfig::json`]) so tools can show it
+//! verbatim.
+//!
+//! The FlowNetS layer table ([`VISUAL_LAYOUT`], the twin of `dap.config`'s) is here, not in
+//! visual.rs: the activation-size limits below walk it. The count of `visual.channels`
+//! against it is checked by `visual::check_config` when the model is built. Of the model
+//! modules this file uses only `motion_prior` (the prior kinds it parses), and below
+//! `model` only `error` and `ops::ConvGeom` (docs/ARCHITECTURE.md, "Rust layers").
 //!
 //! The shift vocabulary (one place for every conversion, the twin of python's `dap.timing`):
 //! candidate index `i` <-> shift `offset_min + i` IMU samples ([`CandidateShifts`],
@@ -20,12 +25,49 @@ use serde_json::{Map, Value};
 
 use crate::error::{Error, Result};
 use crate::model::motion_prior::{MotionPrior, ResidualForm, RotationPrior, TranslationPrior};
+use crate::ops::ConvGeom;
 
 /// The IMU rate the model is trained at (docs/DESIGN.md section 2): one shift step is one
 /// sample.
 pub const IMU_RATE_HZ: f64 = 100.0;
 /// One IMU sample period in ns (the stream engine's nominal rate).
 pub const IMU_PERIOD_NS: i64 = (1e9 / IMU_RATE_HZ) as i64;
+
+/// One FlowNetS layer: weight name, kernel, stride (padding (kernel - 1) / 2).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Layer {
+    pub name: &'static str,
+    pub kernel: usize,
+    pub stride: usize,
+}
+
+impl Layer {
+    const fn new(name: &'static str, kernel: usize, stride: usize) -> Self {
+        Self { name, kernel, stride }
+    }
+
+    pub fn padding(self) -> usize {
+        (self.kernel - 1) / 2
+    }
+
+    pub fn geom(self) -> ConvGeom {
+        let (k, s, p) = (self.kernel, self.stride, self.padding());
+        ConvGeom { kernel: [k, k], stride: [s, s], padding: [p, p] }
+    }
+}
+
+/// The FlowNetS layers in order (`visual.channels` gives their output widths).
+pub const VISUAL_LAYOUT: [Layer; 9] = [
+    Layer::new("conv1", 7, 2),
+    Layer::new("conv2", 5, 2),
+    Layer::new("conv3", 5, 2),
+    Layer::new("conv3_1", 3, 1),
+    Layer::new("conv4", 3, 2),
+    Layer::new("conv4_1", 3, 1),
+    Layer::new("conv5", 3, 2),
+    Layer::new("conv5_1", 3, 1),
+    Layer::new("conv6", 3, 2),
+];
 
 /// A contiguous range of candidate shifts (IMU samples): candidate index `i` is shift
 /// `min + i` (python's `dap.config` vocabulary: index 0 is `offset_min`).
@@ -518,7 +560,7 @@ impl ModelConfig {
         over("dta.layers", self.dta.layers, MAX_LAYERS)?;
         over("decoder.kernel_size", self.decoder.kernel_size, 31)?;
         let (mut h, mut w) = (self.image_height, self.image_width);
-        for (i, (layer, &c)) in crate::model::visual::VISUAL_LAYOUT.iter().zip(&self.visual.channels).enumerate() {
+        for (i, (layer, &c)) in VISUAL_LAYOUT.iter().zip(&self.visual.channels).enumerate() {
             // a size the convs cannot take is the visual module's error (check_config)
             let Ok(hw) = layer.geom().output_hw(h, w) else { break };
             (h, w) = hw;

@@ -11,45 +11,12 @@ use std::sync::Mutex;
 
 use crate::error::{Error, Result};
 use crate::model::config::ModelConfig;
-use crate::ops::{Activation, BatchNorm, Conv2d, ConvGeom, ConvInput, Linear, LEAKY_SLOPE, NORM_EPS};
+/// The FlowNetS layer table lives with the config (which checks activation sizes against
+/// it); re-exported here, its old home.
+pub use crate::model::config::{Layer, VISUAL_LAYOUT};
+use crate::ops::{Activation, BatchNorm, Conv2d, ConvInput, Linear, LEAKY_SLOPE, NORM_EPS};
 use crate::tensor::Tensor;
 use crate::weights::Scope;
-
-/// One FlowNetS layer: weight name, kernel, stride (padding (kernel - 1) / 2).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct Layer {
-    pub name: &'static str,
-    pub kernel: usize,
-    pub stride: usize,
-}
-
-impl Layer {
-    const fn new(name: &'static str, kernel: usize, stride: usize) -> Self {
-        Self { name, kernel, stride }
-    }
-
-    pub fn padding(self) -> usize {
-        (self.kernel - 1) / 2
-    }
-
-    pub fn geom(self) -> ConvGeom {
-        let (k, s, p) = (self.kernel, self.stride, self.padding());
-        ConvGeom { kernel: [k, k], stride: [s, s], padding: [p, p] }
-    }
-}
-
-/// The FlowNetS layers in order (`visual.channels` gives their output widths).
-pub const VISUAL_LAYOUT: [Layer; 9] = [
-    Layer::new("conv1", 7, 2),
-    Layer::new("conv2", 5, 2),
-    Layer::new("conv3", 5, 2),
-    Layer::new("conv3_1", 3, 1),
-    Layer::new("conv4", 3, 2),
-    Layer::new("conv4_1", 3, 1),
-    Layer::new("conv5", 3, 2),
-    Layer::new("conv5_1", 3, 1),
-    Layer::new("conv6", 3, 2),
-];
 
 /// Spatial size of conv6's output for an (H, W) input (paper 256x512 -> 4x8), with the
 /// conv op's own output-size rule.

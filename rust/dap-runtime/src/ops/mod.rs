@@ -4,6 +4,7 @@
 pub mod activation;
 pub mod attention;
 pub mod conv;
+pub mod conv_input;
 pub mod linear;
 pub mod matmul;
 pub mod norm;
@@ -15,8 +16,9 @@ pub mod winograd;
 
 pub use activation::{leaky_relu, relu, softmax_in_place, softmax_last, Activation, LEAKY_SLOPE};
 pub use attention::{AttnMask, MultiheadAttention};
-pub use conv::{Conv1d, Conv2d, ConvGeom};
-pub(crate) use conv::ConvInput;
+pub use conv::{Conv1d, Conv2d};
+pub use conv_input::ConvGeom;
+pub(crate) use conv_input::ConvInput;
 pub use linear::Linear;
 pub use matmul::{matmul, matmul_into, RhsLayout};
 pub use norm::{BatchNorm, LayerNorm, NORM_EPS};

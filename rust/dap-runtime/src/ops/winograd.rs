@@ -33,7 +33,7 @@ use std::sync::OnceLock;
 use rayon::prelude::*;
 
 use crate::ops::activation::Activation;
-use crate::ops::conv::ConvInput;
+use crate::ops::conv_input::ConvInput;
 use crate::ops::gemm::{self, Epilogue, Lhs, Out, PackedLhs, PackedRhs, Rhs, SendMut, NR};
 
 /// The output tile of a Winograd conv.

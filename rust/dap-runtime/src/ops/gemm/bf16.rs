@@ -1,4 +1,5 @@
-//! bf16 products with fp32 accumulation ([`super::Precision::Bf16`]).
+//! bf16 products with fp32 accumulation ([`Precision::Bf16`]), and [`Precision`] itself:
+//! the fp32 / bf16 choice made when a model is loaded (it asks this file's CPU check).
 //!
 //! Layouts (shared by both kernels):
 //! - A (weights, packed once at load, [`PackedLhsBf16`]): strips of 16 rows (one AMX tile
@@ -21,15 +22,14 @@
 //! Rounding: fp32 -> bf16 round-to-nearest-even (`vcvtneps2bf16` for activations, the same
 //! rule in scalar code for weights), NaN stays NaN.
 
-use std::cell::RefCell;
+use std::cell::{Cell, RefCell};
 use std::sync::OnceLock;
 
 use rayon::prelude::*;
 
-use super::blocking::{kc_target, pack_b_block};
-use super::kernel::NR;
-use super::pack::with_pack;
-use super::{Epilogue, Out, Rhs, SendMut};
+use super::pack::{pack_b_block, with_pack};
+use super::{kc_target, Epilogue, Out, Rhs, SendMut, NR};
+use crate::error::{Error, Result};
 use crate::ops::activation::Activation;
 
 /// Rows of a task row unit: two 16-row AMX tiles.
@@ -38,6 +38,86 @@ pub const ROWS: usize = 32;
 const TILE_M: usize = 16;
 /// k per A chunk / AMX tile row (32 bf16 = 64 bytes).
 const TILE_K: usize = 32;
+
+/// Numeric precision of the heavy products (convolutions and Linear layers with at least
+/// [`BF16_LINEAR_MIN_WEIGHTS`] weights), chosen when a model is loaded.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Precision {
+    /// fp32 everywhere (the default; bit-for-bit the parity-tested path).
+    #[default]
+    Fp32,
+    /// bf16 weights (rounded once, at load) and bf16 activations (rounded when packed)
+    /// with fp32 accumulation; everything else (norms, attention scores, softmax, biases,
+    /// activations functions, the pose maths) stays fp32. Needs AVX512-BF16; uses AMX
+    /// tiles where the CPU and the OS allow them.
+    Bf16,
+}
+
+/// Linear layers from this many weights go bf16 under [`Precision::Bf16`] (visual.fc:
+/// memory-bound, the bf16 copy halves its traffic); smaller ones stay fp32.
+pub const BF16_LINEAR_MIN_WEIGHTS: usize = 1 << 20;
+
+impl Precision {
+    /// Parses `fp32` / `bf16` and checks that this CPU can run it: bf16 without
+    /// AVX512-BF16 is refused with an error that says so (no silent fallback).
+    pub fn parse(s: &str) -> Result<Self> {
+        match s.to_ascii_lowercase().as_str() {
+            "fp32" | "f32" => Ok(Precision::Fp32),
+            "bf16" => {
+                let p = Precision::Bf16;
+                p.check()?;
+                Ok(p)
+            }
+            other => Err(Error::invalid("precision", format!("{other:?}: expected fp32 or bf16"))),
+        }
+    }
+
+    /// Ok when this CPU runs this precision.
+    pub fn check(self) -> Result<()> {
+        match self {
+            Precision::Fp32 => Ok(()),
+            Precision::Bf16 => match kernel() {
+                Some(_) => Ok(()),
+                None => Err(Error::invalid(
+                    "precision",
+                    format!("bf16 needs a CPU with AVX512-BF16 (Cooper Lake, Sapphire Rapids or later, Zen 4 or later); this one has none ({}): use fp32", cpu_summary()),
+                )),
+            },
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Precision::Fp32 => "fp32",
+            Precision::Bf16 => "bf16",
+        }
+    }
+}
+
+thread_local! {
+    static LOAD_PRECISION: Cell<Precision> = const { Cell::new(Precision::Fp32) };
+}
+
+/// Runs `f` (a model load) with `precision` for every conv / Linear it builds: weights are
+/// packed for that precision once, at construction. Errors when the CPU cannot run it
+/// ([`Precision::check`]). The setting is this thread's and ends with `f`.
+pub fn with_precision<R>(precision: Precision, f: impl FnOnce() -> Result<R>) -> Result<R> {
+    precision.check()?;
+    let prev = LOAD_PRECISION.with(|c| c.replace(precision));
+    struct Restore(Precision);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            LOAD_PRECISION.with(|c| c.set(self.0));
+        }
+    }
+    let _restore = Restore(prev);
+    f()
+}
+
+/// The precision ops built now should use (see [`with_precision`]).
+pub fn load_precision() -> Precision {
+    LOAD_PRECISION.with(|c| c.get())
+}
 
 /// The bf16 kernel this process uses.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -482,7 +562,7 @@ mod amx {
     use std::arch::asm;
 
     use super::{ROWS, TILE_K, TILE_M};
-    use crate::ops::gemm::kernel::NR;
+    use crate::ops::gemm::NR;
 
     /// Palette 1; tmm0-3 C (16 rows x 16 fp32), tmm4-5 A (16 x 32 bf16), tmm6-7 B (16
     /// k-pairs x 16 columns): all 16 rows of 64 bytes.
@@ -557,7 +637,7 @@ mod avx512 {
 
     use super::{EpiArgs, ROWS, TILE_K, TILE_M};
     use crate::ops::activation::Activation;
-    use crate::ops::gemm::kernel::NR;
+    use crate::ops::gemm::NR;
 
     #[inline(always)]
     unsafe fn bh(v: __m512i) -> __m512bh {

@@ -1,61 +1,29 @@
 //! The blocked driver of [`gemm`]: task split, k-blocks, operand packing per block, the
-//! micro-kernel sweep and the epilogue on the last k-block.
+//! micro-kernel sweep and the epilogue on the last k-block; its left operand [`Lhs`] (the
+//! fp32 or bf16 packed weights, or a plain matrix), and [`linear_into`], the dispatch of
+//! every `x @ W^T` between the backends. The top of `ops::gemm`: it uses the other parts.
 
 use rayon::prelude::*;
 
-use super::kernel::{kernel, KernelArgs, MR, NR};
-use super::pack::{pack_lhs_rows, pack_rhs_rowmajor, pack_rhs_shared, pack_rhs_transposed, with_pack};
-use super::{bf16, Epilogue, Lhs, Out, Rhs};
-/// Depth of one k-block: a B micro-panel is KC x NR floats (32 KiB), L1-resident.
-pub const KC: usize = 256;
+use super::kernel::{gemm_nt_small, kernel, KernelArgs, SMALL_M};
+use super::pack::{pack_b_block, pack_lhs_rows, pack_rhs_shared, with_pack, LazyPacked, PackedLhs, Rhs};
+use super::{bf16, cpu_avx512, kc_target, nc_target, strip_rows, Backend, Epilogue, Out, MR, NR};
+use crate::error::{Error, Result};
+use crate::ops::activation::Activation;
 
-
-/// Blocking in use: (k-block depth, column strips per B block). Defaults KC and 16
-/// (a 512 KiB B block); `DAP_SGEMM_KC` / `DAP_SGEMM_NC` override them (tuning on other
-/// machines), read once.
-static BLOCKING: [std::sync::atomic::AtomicUsize; 2] = [std::sync::atomic::AtomicUsize::new(0), std::sync::atomic::AtomicUsize::new(0)];
-
-fn tuned(i: usize, var: &str, default: usize) -> usize {
-    use std::sync::atomic::Ordering::Relaxed;
-    let v = BLOCKING[i].load(Relaxed);
-    if v != 0 {
-        return v;
-    }
-    let v = std::env::var(var).ok().and_then(|s| s.parse().ok()).filter(|&v: &usize| v > 0).unwrap_or(default);
-    BLOCKING[i].store(v, Relaxed);
-    v
-}
-
-pub(super) fn kc_target() -> usize {
-    tuned(0, "DAP_SGEMM_KC", KC)
-}
-
-fn nc_target() -> usize {
-    tuned(1, "DAP_SGEMM_NC", 16)
-}
-
-/// Overrides the blocking (kc, nc) for A/B timing in one process (`benches/ops.rs`);
-/// 0 restores the defaults (read again from the environment).
-#[doc(hidden)]
-pub fn set_blocking(kc: usize, nc: usize) {
-    BLOCKING[0].store(kc, std::sync::atomic::Ordering::Relaxed);
-    BLOCKING[1].store(nc, std::sync::atomic::Ordering::Relaxed);
+/// The left operand of [`gemm`].
+#[derive(Clone, Copy)]
+pub enum Lhs<'a> {
+    Packed(&'a PackedLhs),
+    /// bf16 weights ([`bf16::PackedLhsBf16`]): the product runs on the bf16 kernels, B is
+    /// rounded to bf16 as it is packed.
+    PackedBf16(&'a bf16::PackedLhsBf16),
+    /// Row-major (m, k) with row stride `lda`.
+    RowMajor { data: &'a [f32], lda: usize },
 }
 
 /// Below this many multiply-adds a product runs on the calling thread.
 pub(super) const PARALLEL_MIN_MACS: usize = 1 << 20;
-
-
-/// Strip `s` of an m-row operand: (first row, rows). m is split into `ceil(m / MR)` strips
-/// of balanced height (64 = 11+11+11+11+10+10, not 5 x 12 + 4: a short strip streams B at
-/// the same cost for a fraction of the FMAs).
-#[inline]
-pub(crate) fn strip_rows(m: usize, s: usize) -> (usize, usize) {
-    let q = m.div_ceil(MR);
-    let (base, rem) = (m / q, m % q);
-    (s * base + s.min(rem), base + usize::from(s < rem))
-}
-
 
 /// Task blocking: (row strips per task, column strips per task).
 fn blocking(ms: usize, ns: usize, parallel: bool) -> (usize, usize) {
@@ -151,39 +119,6 @@ pub unsafe fn gemm(m: usize, n: usize, k: usize, lhs: Lhs, rhs: Rhs, out: Out, e
 }
 
 
-/// Packs the B block of column strips q0..q1 at depth k0..k0+kc (fp32, [`NR`]-strips)
-/// unless `rhs` is already packed: (pointer to strip q0, strip stride).
-///
-/// # Safety
-/// As [`gemm`]; `bbuf` holds `(q1 - q0) * kc * NR` floats unless `rhs` is packed.
-#[allow(clippy::too_many_arguments)]
-pub(super) unsafe fn pack_b_block(rhs: Rhs, n: usize, k: usize, k0: usize, kc: usize, q0: usize, q1: usize, bbuf: &mut [f32]) -> (*const f32, usize) {
-    let (c0, c1) = (q0 * NR, (q1 * NR).min(n));
-    match rhs {
-        Rhs::Packed(p) => (p.buf.as_slice().as_ptr().add((q0 * k + k0) * NR), k * NR),
-        Rhs::RowMajor { data, ldb } => {
-            for q in q0..q1 {
-                let n0 = q * NR;
-                let d = &mut bbuf[(q - q0) * kc * NR..(q - q0 + 1) * kc * NR];
-                pack_rhs_rowmajor(data, ldb, k0, kc, n0, NR.min(n - n0), d);
-            }
-            (bbuf.as_ptr(), kc * NR)
-        }
-        Rhs::Transposed { data, ldb } => {
-            for q in q0..q1 {
-                let n0 = q * NR;
-                let d = &mut bbuf[(q - q0) * kc * NR..(q - q0 + 1) * kc * NR];
-                pack_rhs_transposed(data, ldb, n, k0, kc, n0, NR.min(n - n0), d);
-            }
-            (bbuf.as_ptr(), kc * NR)
-        }
-        Rhs::Packer(f) => {
-            f(k0, kc, c0, c1 - c0, &mut bbuf[..(q1 - q0) * kc * NR]);
-            (bbuf.as_ptr(), kc * NR)
-        }
-    }
-}
-
 /// Row strips s0..s1, column strips q0..q1, all of k.
 #[allow(clippy::too_many_arguments)]
 unsafe fn run_block(m: usize, n: usize, k: usize, lhs: Lhs, rhs: Rhs, out: Out, epi: &Epilogue, s0: usize, s1: usize, q0: usize, q1: usize) {
@@ -232,4 +167,52 @@ unsafe fn run_block(m: usize, n: usize, k: usize, lhs: Lhs, rhs: Rhs, out: Out, 
             k0 += kc;
         }
     });
+}
+
+/// `y (rows, out) = act(x (rows, inp) @ w^T + bias)` for torch's (out, inp) weight: the one
+/// dispatch of every `x @ W^T` product (Linear, attention projections), on `backend` (the
+/// op's, chosen when it was built). AVX-512: few rows
+/// read `w` in place ([`gemm_nt_small`]), more rows use `w` packed (once, in `packed`, or
+/// per call without it) with bias and activation in the kernel's epilogue; portable: the
+/// `gemm` crate, bias seeded into `y`.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn linear_into(backend: Backend, x: &[f32], w: &[f32], bias: Option<&[f32]>, act: Activation, rows: usize, inp: usize, out: usize, y: &mut [f32], packed: Option<&LazyPacked>) -> Result<()> {
+    if x.len() != rows * inp || w.len() != out * inp || y.len() != rows * out || bias.is_some_and(|b| b.len() != out) {
+        return Err(Error::shape("linear", format!("x {} ({rows}x{inp}), w {} ({out}x{inp}), y {}, bias {:?}", x.len(), w.len(), y.len(), bias.map(|b| b.len()))));
+    }
+    // An Avx512 backend was checked against the CPU when the op was built (with_backend
+    // and process_backend only hand it out with AVX-512F); checked again, the unsafe
+    // kernels below stay sound even for a caller that made one up.
+    match if backend == Backend::Avx512 && cpu_avx512() { Backend::Avx512 } else { Backend::Portable } {
+        Backend::Avx512 => {
+            let epi = Epilogue { bias_cols: bias, activation: act, ..Default::default() };
+            // SAFETY: the AVX-512 backend holds; the slices have the extents checked above.
+            unsafe {
+                if rows <= SMALL_M {
+                    gemm_nt_small(rows, out, inp, x, w, bias, act, y, out);
+                } else {
+                    let rhs = match packed {
+                        Some(p) => Rhs::Packed(p.get(w, out, inp)),
+                        None => Rhs::Transposed { data: w, ldb: inp },
+                    };
+                    gemm(rows, out, inp, Lhs::RowMajor { data: x, lda: inp }, rhs, Out::matrix(y.as_mut_ptr(), out), &epi, true);
+                }
+            }
+        }
+        Backend::Portable => {
+            // Seeding the output with the bias and accumulating saves a separate pass.
+            let accumulate = match bias {
+                Some(b) => {
+                    y.chunks_exact_mut(out.max(1)).for_each(|r| r.copy_from_slice(b));
+                    true
+                }
+                None => false,
+            };
+            crate::ops::matmul::matmul_into(x, w, y, rows, inp, out, crate::ops::RhsLayout::Transposed, accumulate)?;
+            if act != Activation::Identity {
+                act.apply_slice(y);
+            }
+        }
+    }
+    Ok(())
 }

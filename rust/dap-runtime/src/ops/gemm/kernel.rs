@@ -5,11 +5,6 @@ use rayon::prelude::*;
 
 use crate::ops::activation::Activation;
 
-/// Rows of the C tile (broadcast operand A).
-pub const MR: usize = 12;
-/// Columns of the C tile (two 16-lane vectors of B).
-pub const NR: usize = 32;
-
 pub(super) struct KernelArgs {
     pub(super) kc: usize,
     pub(super) a: *const f32,
@@ -56,8 +51,8 @@ pub(super) unsafe fn kernel(mr: usize, a: &KernelArgs) {
 mod avx512 {
     use std::arch::x86_64::*;
 
-    use super::{KernelArgs, MR, NR};
-    use crate::ops::gemm::pack::avx512::lanes;
+    use super::KernelArgs;
+    use crate::ops::gemm::{lanes, MR, NR};
 
     /// Prefetch distance for the streamed B panel, in floats.
     const PF_B: usize = 32 * NR;

@@ -1,19 +1,27 @@
-//! Matrix products of the runtime: one dispatch point, three parts (the layout of tract's
-//! `linalg`: kernels, packing and the blocked driver apart).
+//! Matrix products of the runtime: one dispatch point, four parts (the layout of tract's
+//! `linalg`: kernels, packing and the blocked driver apart). This file is the bottom of the
+//! folder: what every part uses, the tile constants ([`MR`], [`NR`], [`KC`] and its tuning),
+//! the backend choice, the output and epilogue types ([`Out`], [`Epilogue`]) and the
+//! AVX-512 lane masks. It re-exports the parts' public names and uses none of them
+//! (docs/ARCHITECTURE.md, "Rust layers": `kernel` and `pack` above it, `bf16` above those,
+//! `blocking` on top).
 //!
 //! - [`kernel`]: the fp32 AVX-512 micro-kernel (MR x NR = 12 x 32 tile of C in 24 zmm
 //!   registers, 2 B loads + 12 A broadcasts = 24 FMAs per k) and the few-row `x @ W^T`
 //!   dot-product kernel; `std::arch` AVX-512 is stable since Rust 1.89, while the `gemm`
 //!   crate only enables its AVX-512 kernels with its `nightly` feature.
-//! - [`bf16`]: the reduced-precision kernels (bf16 operands, fp32 accumulation): AMX tiles
-//!   (`tdpbf16ps`, inline asm: the AMX intrinsics are unstable) or AVX512-BF16
-//!   (`vdpbf16ps`), chosen at run time from the CPU (see [`Precision`]).
 //! - [`pack`]: operand layouts (GotoBLAS): A in strips of MR rows `[strip][k][MR]`, B in
 //!   strips of NR columns `[strip][k][NR]`; conv weights are packed once at load, a conv's
-//!   im2col columns are packed straight into the B layout, `Linear` weights on first use.
-//! - [`blocking`]: the driver: tasks of (row block, column block) on rayon, each packing its
-//!   B block (KC x NC, in L2) and sweeping its rows over every NR strip (in L1); the last
-//!   k-block applies the epilogue (bias per row or column, activation) before the one store.
+//!   im2col columns are packed straight into the B layout, `Linear` weights on first use;
+//!   the right operand [`Rhs`] and the packing of one B block.
+//! - [`bf16`]: the reduced-precision kernels (bf16 operands, fp32 accumulation): AMX tiles
+//!   (`tdpbf16ps`, inline asm: the AMX intrinsics are unstable) or AVX512-BF16
+//!   (`vdpbf16ps`), chosen at run time from the CPU, and [`Precision`], the fp32 / bf16
+//!   choice made when a model is loaded.
+//! - [`blocking`]: the driver [`gemm`] (its left operand [`Lhs`]): tasks of (row block,
+//!   column block) on rayon, each packing its B block (KC x NC, in L2) and sweeping its rows
+//!   over every NR strip (in L1); the last k-block applies the epilogue (bias per row or
+//!   column, activation) before the one store. Also [`linear_into`] (below).
 //!
 //! Dispatch: [`process_backend`] is decided once per process: [`Backend::Avx512`] on x86-64
 //! with AVX-512F unless `DAP_SGEMM=gemm` (A/B comparisons), else [`Backend::Portable`], the
@@ -36,10 +44,76 @@ pub mod pack;
 #[cfg(test)]
 mod tests;
 
-pub use blocking::{gemm, set_blocking, KC};
-pub use kernel::{gemm_nt_small, MR, NR, SMALL_M};
-pub use pack::{LazyPacked, PackedLhs, PackedRhs};
+// The parts' public names, re-exported (a folder's face: this file uses none of them).
+pub use bf16::{load_precision, with_precision, Precision, BF16_LINEAR_MIN_WEIGHTS};
+pub use blocking::{gemm, Lhs};
+pub(crate) use blocking::linear_into;
+pub use kernel::{gemm_nt_small, SMALL_M};
+pub use pack::{LazyPacked, PackedLhs, PackedRhs, Rhs};
 pub(crate) use pack::{im2col_segment, pack_run, Im2colSegment};
+
+/// Rows of the C tile (broadcast operand A).
+pub const MR: usize = 12;
+/// Columns of the C tile (two 16-lane vectors of B).
+pub const NR: usize = 32;
+/// Depth of one k-block: a B micro-panel is KC x NR floats (32 KiB), L1-resident.
+pub const KC: usize = 256;
+
+/// Blocking in use: (k-block depth, column strips per B block). Defaults KC and 16
+/// (a 512 KiB B block); `DAP_SGEMM_KC` / `DAP_SGEMM_NC` override them (tuning on other
+/// machines), read once.
+static BLOCKING: [std::sync::atomic::AtomicUsize; 2] = [std::sync::atomic::AtomicUsize::new(0), std::sync::atomic::AtomicUsize::new(0)];
+
+fn tuned(i: usize, var: &str, default: usize) -> usize {
+    use std::sync::atomic::Ordering::Relaxed;
+    let v = BLOCKING[i].load(Relaxed);
+    if v != 0 {
+        return v;
+    }
+    let v = std::env::var(var).ok().and_then(|s| s.parse().ok()).filter(|&v: &usize| v > 0).unwrap_or(default);
+    BLOCKING[i].store(v, Relaxed);
+    v
+}
+
+fn kc_target() -> usize {
+    tuned(0, "DAP_SGEMM_KC", KC)
+}
+
+fn nc_target() -> usize {
+    tuned(1, "DAP_SGEMM_NC", 16)
+}
+
+/// Overrides the blocking (kc, nc) for A/B timing in one process (`benches/ops.rs`);
+/// 0 restores the defaults (read again from the environment).
+#[doc(hidden)]
+pub fn set_blocking(kc: usize, nc: usize) {
+    BLOCKING[0].store(kc, std::sync::atomic::Ordering::Relaxed);
+    BLOCKING[1].store(nc, std::sync::atomic::Ordering::Relaxed);
+}
+
+/// Strip `s` of an m-row operand: (first row, rows). m is split into `ceil(m / MR)` strips
+/// of balanced height (64 = 11+11+11+11+10+10, not 5 x 12 + 4: a short strip streams B at
+/// the same cost for a fraction of the FMAs).
+#[inline]
+pub(crate) fn strip_rows(m: usize, s: usize) -> (usize, usize) {
+    let q = m.div_ceil(MR);
+    let (base, rem) = (m / q, m % q);
+    (s * base + s.min(rem), base + usize::from(s < rem))
+}
+
+/// Lanes `[a, b)` of a 16-lane mask (clamped to 0..16): the tail masks of the AVX-512
+/// kernels and packers.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+pub(crate) fn lanes(a: isize, b: isize) -> std::arch::x86_64::__mmask16 {
+    let a = a.clamp(0, 16) as u32;
+    let b = b.clamp(0, 16) as u32;
+    if b <= a {
+        0
+    } else {
+        (((1u32 << b) - 1) & !((1u32 << a) - 1)) as std::arch::x86_64::__mmask16
+    }
+}
 
 /// Which implementation runs the fp32 products.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -135,112 +209,9 @@ fn detect() -> bool {
     false
 }
 
-/// Numeric precision of the heavy products (convolutions and Linear layers with at least
-/// [`BF16_LINEAR_MIN_WEIGHTS`] weights), chosen when a model is loaded.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
-pub enum Precision {
-    /// fp32 everywhere (the default; bit-for-bit the parity-tested path).
-    #[default]
-    Fp32,
-    /// bf16 weights (rounded once, at load) and bf16 activations (rounded when packed)
-    /// with fp32 accumulation; everything else (norms, attention scores, softmax, biases,
-    /// activations functions, the pose maths) stays fp32. Needs AVX512-BF16; uses AMX
-    /// tiles where the CPU and the OS allow them.
-    Bf16,
-}
-
-/// Linear layers from this many weights go bf16 under [`Precision::Bf16`] (visual.fc:
-/// memory-bound, the bf16 copy halves its traffic); smaller ones stay fp32.
-pub const BF16_LINEAR_MIN_WEIGHTS: usize = 1 << 20;
-
-impl Precision {
-    /// Parses `fp32` / `bf16` and checks that this CPU can run it: bf16 without
-    /// AVX512-BF16 is refused with an error that says so (no silent fallback).
-    pub fn parse(s: &str) -> Result<Self> {
-        match s.to_ascii_lowercase().as_str() {
-            "fp32" | "f32" => Ok(Precision::Fp32),
-            "bf16" => {
-                let p = Precision::Bf16;
-                p.check()?;
-                Ok(p)
-            }
-            other => Err(Error::invalid("precision", format!("{other:?}: expected fp32 or bf16"))),
-        }
-    }
-
-    /// Ok when this CPU runs this precision.
-    pub fn check(self) -> Result<()> {
-        match self {
-            Precision::Fp32 => Ok(()),
-            Precision::Bf16 => match bf16::kernel() {
-                Some(_) => Ok(()),
-                None => Err(Error::invalid(
-                    "precision",
-                    format!("bf16 needs a CPU with AVX512-BF16 (Cooper Lake, Sapphire Rapids or later, Zen 4 or later); this one has none ({}): use fp32", bf16::cpu_summary()),
-                )),
-            },
-        }
-    }
-
-    pub fn name(self) -> &'static str {
-        match self {
-            Precision::Fp32 => "fp32",
-            Precision::Bf16 => "bf16",
-        }
-    }
-}
-
-thread_local! {
-    static LOAD_PRECISION: Cell<Precision> = const { Cell::new(Precision::Fp32) };
-}
-
-/// Runs `f` (a model load) with `precision` for every conv / Linear it builds: weights are
-/// packed for that precision once, at construction. Errors when the CPU cannot run it
-/// ([`Precision::check`]). The setting is this thread's and ends with `f`.
-pub fn with_precision<R>(precision: Precision, f: impl FnOnce() -> Result<R>) -> Result<R> {
-    precision.check()?;
-    let prev = LOAD_PRECISION.with(|c| c.replace(precision));
-    struct Restore(Precision);
-    impl Drop for Restore {
-        fn drop(&mut self) {
-            LOAD_PRECISION.with(|c| c.set(self.0));
-        }
-    }
-    let _restore = Restore(prev);
-    f()
-}
-
-/// The precision ops built now should use (see [`with_precision`]).
-pub fn load_precision() -> Precision {
-    LOAD_PRECISION.with(|c| c.get())
-}
-
 /// A B packer: `(k0, kc, n0, nc, dst)` fills `ceil(nc / NR)` strips `dst[(s*kc + kk)*NR + j]`
 /// = B(k0 + kk, n0 + s*NR + j), zero for columns >= n0 + nc.
 pub type RhsPacker<'a> = dyn Fn(usize, usize, usize, usize, &mut [f32]) + Sync + 'a;
-
-/// The left operand of [`gemm`].
-#[derive(Clone, Copy)]
-pub enum Lhs<'a> {
-    Packed(&'a PackedLhs),
-    /// bf16 weights ([`bf16::PackedLhsBf16`]): the product runs on the bf16 kernels, B is
-    /// rounded to bf16 as it is packed.
-    PackedBf16(&'a bf16::PackedLhsBf16),
-    /// Row-major (m, k) with row stride `lda`.
-    RowMajor { data: &'a [f32], lda: usize },
-}
-
-/// The right operand of [`gemm`].
-#[derive(Clone, Copy)]
-pub enum Rhs<'a> {
-    Packed(&'a PackedRhs),
-    /// Row-major (k, n) with row stride `ldb`.
-    RowMajor { data: &'a [f32], ldb: usize },
-    /// (n, k) row-major with row stride `ldb`, used transposed.
-    Transposed { data: &'a [f32], ldb: usize },
-    /// Columns produced on demand (a conv's im2col), see [`RhsPacker`].
-    Packer(&'a RhsPacker<'a>),
-}
 
 /// Where C lives: element (i, j) at `ptr + (j / plane) * batch_stride + i * ldc + j % plane`.
 /// `plane = usize::MAX` is a plain (m, n) matrix with row stride `ldc`; a conv over a batch
@@ -303,52 +274,4 @@ impl SendMut {
     pub(crate) fn ptr(self) -> *mut f32 {
         self.0
     }
-}
-
-/// `y (rows, out) = act(x (rows, inp) @ w^T + bias)` for torch's (out, inp) weight: the one
-/// dispatch of every `x @ W^T` product (Linear, attention projections), on `backend` (the
-/// op's, chosen when it was built). AVX-512: few rows
-/// read `w` in place ([`gemm_nt_small`]), more rows use `w` packed (once, in `packed`, or
-/// per call without it) with bias and activation in the kernel's epilogue; portable: the
-/// `gemm` crate, bias seeded into `y`.
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn linear_into(backend: Backend, x: &[f32], w: &[f32], bias: Option<&[f32]>, act: Activation, rows: usize, inp: usize, out: usize, y: &mut [f32], packed: Option<&LazyPacked>) -> Result<()> {
-    if x.len() != rows * inp || w.len() != out * inp || y.len() != rows * out || bias.is_some_and(|b| b.len() != out) {
-        return Err(Error::shape("linear", format!("x {} ({rows}x{inp}), w {} ({out}x{inp}), y {}, bias {:?}", x.len(), w.len(), y.len(), bias.map(|b| b.len()))));
-    }
-    // An Avx512 backend was checked against the CPU when the op was built (with_backend
-    // and process_backend only hand it out with AVX-512F); checked again, the unsafe
-    // kernels below stay sound even for a caller that made one up.
-    match if backend == Backend::Avx512 && cpu_avx512() { Backend::Avx512 } else { Backend::Portable } {
-        Backend::Avx512 => {
-            let epi = Epilogue { bias_cols: bias, activation: act, ..Default::default() };
-            // SAFETY: the AVX-512 backend holds; the slices have the extents checked above.
-            unsafe {
-                if rows <= SMALL_M {
-                    gemm_nt_small(rows, out, inp, x, w, bias, act, y, out);
-                } else {
-                    let rhs = match packed {
-                        Some(p) => Rhs::Packed(p.get(w, out, inp)),
-                        None => Rhs::Transposed { data: w, ldb: inp },
-                    };
-                    gemm(rows, out, inp, Lhs::RowMajor { data: x, lda: inp }, rhs, Out::matrix(y.as_mut_ptr(), out), &epi, true);
-                }
-            }
-        }
-        Backend::Portable => {
-            // Seeding the output with the bias and accumulating saves a separate pass.
-            let accumulate = match bias {
-                Some(b) => {
-                    y.chunks_exact_mut(out.max(1)).for_each(|r| r.copy_from_slice(b));
-                    true
-                }
-                None => false,
-            };
-            crate::ops::matmul::matmul_into(x, w, y, rows, inp, out, crate::ops::RhsLayout::Transposed, accumulate)?;
-            if act != Activation::Identity {
-                act.apply_slice(y);
-            }
-        }
-    }
-    Ok(())
 }

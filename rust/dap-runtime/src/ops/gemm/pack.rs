@@ -1,14 +1,26 @@
-//! Operand packing: aligned buffers, the packed A / B layouts of the fp32 kernel, the
-//! per-thread packing buffers, and the AVX-512 im2col runs a conv packs B with.
+//! Operand packing: aligned buffers, the packed A / B layouts of the fp32 kernel, the right
+//! operand [`Rhs`] and the packing of one B block, the per-thread packing buffers, and the
+//! AVX-512 im2col runs a conv packs B with.
 
 use std::cell::RefCell;
 use std::sync::OnceLock;
 
 use rayon::prelude::*;
 
-use super::blocking::{strip_rows, KC};
-use super::kernel::{MR, NR};
-use super::{cpu_avx512, Rhs, SendMut};
+use super::{cpu_avx512, strip_rows, RhsPacker, SendMut, KC, MR, NR};
+
+/// The right operand of [`gemm`](super::gemm).
+#[derive(Clone, Copy)]
+pub enum Rhs<'a> {
+    Packed(&'a PackedRhs),
+    /// Row-major (k, n) with row stride `ldb`.
+    RowMajor { data: &'a [f32], ldb: usize },
+    /// (n, k) row-major with row stride `ldb`, used transposed.
+    Transposed { data: &'a [f32], ldb: usize },
+    /// Columns produced on demand (a conv's im2col), see [`RhsPacker`].
+    Packer(&'a RhsPacker<'a>),
+}
+
 /// A 64-byte aligned f32 buffer (vector loads never split cache lines).
 #[derive(Clone, Default)]
 pub(crate) struct AlignedBuf {
@@ -237,6 +249,40 @@ pub(super) fn pack_rhs_shared(k: usize, n: usize, rhs: Rhs) -> PackedRhs {
 }
 
 
+/// Packs the B block of column strips q0..q1 at depth k0..k0+kc (fp32, [`NR`]-strips)
+/// unless `rhs` is already packed: (pointer to strip q0, strip stride).
+///
+/// # Safety
+/// As [`gemm`](super::gemm); `bbuf` holds `(q1 - q0) * kc * NR` floats unless `rhs` is packed.
+#[allow(clippy::too_many_arguments)]
+pub(super) unsafe fn pack_b_block(rhs: Rhs, n: usize, k: usize, k0: usize, kc: usize, q0: usize, q1: usize, bbuf: &mut [f32]) -> (*const f32, usize) {
+    let (c0, c1) = (q0 * NR, (q1 * NR).min(n));
+    match rhs {
+        Rhs::Packed(p) => (p.buf.as_slice().as_ptr().add((q0 * k + k0) * NR), k * NR),
+        Rhs::RowMajor { data, ldb } => {
+            for q in q0..q1 {
+                let n0 = q * NR;
+                let d = &mut bbuf[(q - q0) * kc * NR..(q - q0 + 1) * kc * NR];
+                pack_rhs_rowmajor(data, ldb, k0, kc, n0, NR.min(n - n0), d);
+            }
+            (bbuf.as_ptr(), kc * NR)
+        }
+        Rhs::Transposed { data, ldb } => {
+            for q in q0..q1 {
+                let n0 = q * NR;
+                let d = &mut bbuf[(q - q0) * kc * NR..(q - q0 + 1) * kc * NR];
+                pack_rhs_transposed(data, ldb, n, k0, kc, n0, NR.min(n - n0), d);
+            }
+            (bbuf.as_ptr(), kc * NR)
+        }
+        Rhs::Packer(f) => {
+            f(k0, kc, c0, c1 - c0, &mut bbuf[..(q1 - q0) * kc * NR]);
+            (bbuf.as_ptr(), kc * NR)
+        }
+    }
+}
+
+
 /// A (n, k) weight packed on first use ([`PackedRhs::from_transposed`]): `Linear` and the
 /// attention projections pack only if a large-M product needs it.
 #[derive(Default)]
@@ -322,18 +368,7 @@ pub(crate) mod avx512 {
     use std::arch::x86_64::*;
 
     use super::NR;
-    /// Lanes `[a, b)` of a 16-lane mask (clamped to 0..16).
-    #[inline(always)]
-    pub(crate) fn lanes(a: isize, b: isize) -> __mmask16 {
-        let a = a.clamp(0, 16) as u32;
-        let b = b.clamp(0, 16) as u32;
-        if b <= a {
-            0
-        } else {
-            (((1u32 << b) - 1) & !((1u32 << a) - 1)) as __mmask16
-        }
-    }
-
+    use crate::ops::gemm::lanes;
     /// `dst[t] = row[ix0 + t * stride]` for t < len (<= 32), 0 where the index is outside
     /// `[0, w)` (zero padding); stride 1 or 2. Only in-row addresses are dereferenced
     /// (masked lanes are never read).
