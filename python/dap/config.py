@@ -15,7 +15,7 @@ Top-level keys (see models/paper.json for values and docs/CONVENTIONS.md for mea
     gnss     {feature_dim, layers, heads, ff_dim, dropout}
     dta      {latent_dim, layers, heads, ff_dim, dropout, tau}
     bcf      {d_model, heads, ff_dim, fused_dim, dropout}
-    decoder  {channels[], kernel_size}
+    decoder  {channels[], kernel_size, covariance: none|diagonal (optional)}
     loss     {lambda1, lambda2, alpha, margin, rpmg_tau, rpmg_lambda}
     train    {lr, epochs, batch_size, weight_decay, restart_period, ...}
 
@@ -150,6 +150,8 @@ def validate_config(cfg: dict[str, Any]) -> dict[str, Any]:
         raise ConfigError("decoder.channels must be a list of positive ints")
     if cfg["decoder"]["kernel_size"] < 1:
         raise ConfigError("decoder.kernel_size must be >= 1")
+    if cfg["decoder"].get("covariance", "none") not in ("none", "diagonal"):
+        raise ConfigError(f"decoder.covariance must be 'none' or 'diagonal', got {cfg['decoder'].get('covariance')!r}")
     for section, dim_key in (("gnss", "feature_dim"), ("dta", "latent_dim"), ("bcf", "d_model")):
         dim, heads = cfg[section][dim_key], cfg[section]["heads"]
         if heads < 1 or dim % heads != 0:

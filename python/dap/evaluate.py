@@ -22,7 +22,7 @@ import torch
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
-from dap import geometry
+from dap import geometry, uncertainty
 from dap.baselines import BASELINE_LABELS, baseline_relative_poses, measure_imu_lag
 from dap.cli import UserError, add_debug_flag, command
 from dap.data.kitti import KittiSequence, load_sequence
@@ -43,11 +43,18 @@ def pose_errors(gt: np.ndarray, est: np.ndarray) -> dict[str, float]:
     return {"t_rel": float(err["t_rel"]), "r_rel": float(err["r_rel"]), **rpe_errors(gt, est)}
 
 
+# The predicted covariance's calibration per sequence (dap.uncertainty.calibration), for
+# models with decoder.covariance.
+COVARIANCE_KEYS = ("cov_coverage_1sigma", "cov_coverage_2sigma", "cov_spearman_t", "cov_spearman_r", "cov_nll")
+
+
 def mean_errors(per_seq: dict[str, dict[str, float]]) -> dict[str, float]:
     """mean_t_rel, mean_r_rel and mean_<rpe key>: means of the per-sequence values (NaN ones,
     e.g. sequences under 100 m for t_rel, left out)."""
     out = {}
-    for key in ("t_rel", "r_rel", *RPE_KEYS):
+    for key in ("t_rel", "r_rel", *RPE_KEYS, *COVARIANCE_KEYS):
+        if key in COVARIANCE_KEYS and not any(key in r for r in per_seq.values()):
+            continue
         values = [r[key] for r in per_seq.values() if key in r and not math.isnan(r[key])]
         out[f"mean_{key}"] = float(np.mean(values)) if values else math.nan
     return out
@@ -191,6 +198,7 @@ def predict_sequence(
     outputs: list[np.ndarray] = []
     differenced = model.prior.enabled and model.prior.differenced
     corrections: list[np.ndarray] = []
+    log_vars: list[np.ndarray] = []
     shift_parts: dict[str, list[np.ndarray]] = {"shift_v": [], "shift_g": []}
     margin_parts: dict[str, list[np.ndarray]] = {"margin_v": [], "margin_g": []}
     for first in range(0, windows, batch_size):
@@ -203,7 +211,9 @@ def predict_sequence(
         al = model.align(f_v_w, f_i_w, f_g, valid_all[idx] if model.use_dta else None,
                          pair_sim_v=None if sim_v_all is None else sim_v_all[idx],
                          context_sim_v=None if context_v_all is None else context_v_all[idx])
-        pose = model.decode(model.fuse(f_v_w, al["align_v"], al["align_g"], f_g))
+        pose, log_var = model.decode_parts(model.fuse(f_v_w, al["align_v"], al["align_g"], f_g))
+        if log_var is not None:
+            log_vars.append(log_var.float().cpu().numpy())
         if differenced:
             corrections.append(pose[..., 3:].float().cpu().numpy())
         if model.prior.enabled:
@@ -222,6 +232,10 @@ def predict_sequence(
     result = _finish(seq, np.concatenate(outputs), shift_parts, cfg, delay,
                      np.concatenate(corrections) if differenced else None, segment.gnss[:, 3] > 0,
                      model.prior.residual_form == "differenced_fixes")
+    if log_vars:
+        # each emitted pair's predicted log-variances (decoder.covariance), as its pose
+        windows_lv = np.concatenate(log_vars)
+        result["log_var"] = np.concatenate([windows_lv[0], windows_lv[1:, -1]]).astype(np.float64)
     for key, parts in margin_parts.items():
         if parts:
             # how far each emitted pair's choice led the runner-up (near ties may flip between runtimes)
@@ -361,6 +375,9 @@ def evaluate_sequences(
             pred = predict_sequence(model, seq, cfg, delay=delay, device=device, progress=progress,
                                     visual_cache=visual_cache)
         row: dict[str, Any] = {**pose_errors(seq.poses, pred["poses"]), "frames": len(seq.poses)}
+        if "log_var" in pred:
+            errors = uncertainty.pair_errors(geometry.relative_poses(pred["poses"]), geometry.relative_poses(seq.poses))
+            row.update({f"cov_{k}": v for k, v in uncertainty.calibration(errors, pred["log_var"]).items()})
         lag = measure_imu_lag(seq) if model_uses_dta(model) else 0
         row["imu_lag"] = lag
         for key in ("shift_v", "shift_g"):
@@ -481,6 +498,10 @@ def format_summary(summary: dict[str, Any]) -> str:
         )
         lines.append(f"  seq {name}: t_rel {row['t_rel']:7.3f} %  r_rel {row['r_rel']:7.3f} deg/100m"
                      f"{_rpe_text(row)}{extra}")
+        if "cov_coverage_1sigma" in row:
+            lines.append(f"    covariance: {row['cov_coverage_1sigma'] * 100:.1f} % / {row['cov_coverage_2sigma'] * 100:.1f} %"
+                         f" of pairs inside 1 / 2 sigma (68.3 / 95.4 when calibrated), Spearman(sigma, error)"
+                         f" t {row['cov_spearman_t']:.2f} r {row['cov_spearman_r']:.2f}")
     lines.append(f"  mean:   t_rel {summary['mean_t_rel']:7.3f} %  r_rel {summary['mean_r_rel']:7.3f} deg/100m"
                  f"{_rpe_text(summary, 'mean_')}")
     for key, label in (("untrained", "untrained model"), ("constant_velocity", "constant-velocity baseline")):

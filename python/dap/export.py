@@ -85,6 +85,7 @@ def onnx_io_names(cfg: dict[str, Any]) -> tuple[list[str], list[str]]:
     inputs += ["pair_dt"] if needs_pair_dt(cfg) else []
     inputs += ["gnss_cam"] if needs_gnss_cam(cfg) else []
     outputs = ["pose"] + (["shift_v"] if use_dta else []) + (["shift_g"] if use_dta and vig and not rotation_dta else [])
+    outputs += ["log_var"] if cfg["decoder"].get("covariance", "none") == "diagonal" else []
     return inputs, outputs
 
 

@@ -288,6 +288,8 @@ def golden_tensors(model: DAPPose, inputs: dict[str, torch.Tensor]) -> dict[str,
     if "prior" in out:
         g["prior"] = out["prior"]
     g["decoder.pose"] = out["pose"]
+    if "log_var" in out:
+        g["decoder.log_var"] = out["log_var"]
     g["poses"] = torch.from_numpy(compose_batch_poses(out["pose"]))
     for name, value in captured.items():
         # The DTA decoder runs on (B*N, 1, D_l) query tokens; store it per pair.
@@ -400,7 +402,7 @@ FIXTURES: dict[str, dict[str, Any]] = {
                   "seq_len": 5, "offset_min": -2, "offset_max": 3, "visual.channels": [4] * 9,
                   "inertial.channels": [4, 4, 4], "gnss.layers": 1, "dta.layers": 1, "dta.score": "rotation",
                   "dta.context": "stream", "dta.memory_pairs": 3, "prior.translation": "gnss_step",
-                  "gnss.frame": "camera", "prior.residual_form": "differenced_fixes",
+                  "gnss.frame": "camera", "prior.residual_form": "differenced_fixes", "decoder.covariance": "diagonal",
                   "bcf.d_model": 4, "bcf.ff_dim": 8, "bcf.fused_dim": 8,
                   "decoder.channels": [4, 4]},
 }

@@ -56,6 +56,8 @@ DEFAULT_LOSS_CFG: dict[str, float] = {
     "lambda_visual_rotation": 1.0,
     # weight of the composed-displacement term (window_displacement_loss); 0 = the paper's losses
     "lambda_displacement": 0.0,
+    # weight of the pose uncertainty's Gaussian NLL (pose_nll_loss; decoder.covariance)
+    "lambda_nll": 0.0,
 }
 
 
@@ -351,6 +353,24 @@ def visual_rotation_loss(visual_rotation: torch.Tensor, gt_rot: torch.Tensor) ->
     return (ROTATION_HEAD_SCALE * (visual_rotation - target)).abs().mean()
 
 
+def pose_error(pred_rot: torch.Tensor, pred_trans: torch.Tensor, gt_rot: torch.Tensor,
+               gt_trans: torch.Tensor) -> torch.Tensor:
+    """(..., 6) error of a relative pose, the vector its predicted covariance describes
+    (dap.uncertainty: T_gt = T_pred Exp(xi)): (rx, ry, rz) = the rotation vector of
+    R_pred^T R_gt (small-angle vee of its skew part, accurate to O(theta^3): per-pair errors
+    are milliradians), (tx, ty, tz) = R_pred^T (t_gt - t_pred)."""
+    d = pred_rot.transpose(-1, -2) @ gt_rot.to(pred_rot.dtype)
+    rho = (pred_rot.transpose(-1, -2) @ (gt_trans.to(pred_trans.dtype) - pred_trans)[..., None])[..., 0]
+    return torch.cat([so3_vee(0.5 * (d - d.transpose(-1, -2))), rho], -1)
+
+
+def pose_nll_loss(error: torch.Tensor, log_var: torch.Tensor) -> torch.Tensor:
+    """Gaussian negative log-likelihood of pose errors (..., 6) under a diagonal covariance
+    exp(log_var), per channel: 0.5 * (e^2 exp(-s) + s), averaged (the constant
+    0.5 log(2 pi) left out)."""
+    return (0.5 * (error.square() * torch.exp(-log_var) + log_var)).mean()
+
+
 def _cfg(cfg_loss: dict[str, Any] | None) -> dict[str, float]:
     merged = dict(DEFAULT_LOSS_CFG)
     if cfg_loss:
@@ -361,7 +381,7 @@ def _cfg(cfg_loss: dict[str, Any] | None) -> dict[str, float]:
 def total_loss(outputs: dict[str, torch.Tensor], batch: dict[str, torch.Tensor],
                cfg_loss: dict[str, Any] | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """L_total = L_trans + lambda1 * L_rot + lambda2 * L_align (+ lambda_displacement * L_disp,
-    + lambda_visual_rotation * L_vrot).
+    + lambda_visual_rotation * L_vrot, + lambda_nll * L_nll with a `log_var` output).
 
     outputs: `pose` (B, N, 6) = (rx, ry, rz, tx, ty, tz); optional `sim_v`, `sim_g` (B, N, J).
     batch: `rel_trans` (B, N, 3), `rel_rot` (B, N, 3, 3), `shift_index` (B, N),
@@ -412,6 +432,13 @@ def total_loss(outputs: dict[str, torch.Tensor], batch: dict[str, torch.Tensor],
             l_vrot = 0.5 * (l_vrot + visual_rotation_loss(-reversed_rot, gt_rot))
         parts["visual_rotation"] = l_vrot.detach()
         loss = loss + cfg["lambda_visual_rotation"] * l_vrot
+    log_var = outputs.get("log_var")
+    if log_var is not None and cfg["lambda_nll"] > 0:
+        # the pose's error as it is: the NLL teaches the uncertainty, never the pose
+        error = pose_error(pred_rot.detach(), pose[..., 3:].detach(), gt_rot, gt_trans)
+        l_nll = pose_nll_loss(error.to(log_var.dtype), log_var)
+        parts["nll"] = l_nll.detach()
+        loss = loss + cfg["lambda_nll"] * l_nll
     with torch.no_grad():
         err = rotation_angle(pred_rot @ gt_rot.to(pred_rot.dtype).transpose(-1, -2)).mean() * (180.0 / math.pi)
     parts.update(total=loss.detach(), trans=l_trans.detach(), rot=l_rot.detach(), rpmg=l_rpmg.detach(),

@@ -23,6 +23,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -143,13 +144,35 @@ def forward_loss(model: torch.nn.Module, batch: dict[str, Any], cfg: dict[str, A
     return loss, {k: float(v) for k, v in parts.items()}
 
 
+def augment_gnss(batch: dict[str, Any], cfg: dict[str, Any], generator: torch.Generator) -> dict[str, Any]:
+    """The config's GNSS augmentation of a batch: extra noise on the fixes
+    (train.gnss_noise_prob / gnss_noise_sigma), then simulated outages (train.gnss_dropout)."""
+    train = cfg["train"]
+    noise_prob = float(train.get("gnss_noise_prob", 0.0))
+    if noise_prob > 0:
+        batch = add_gnss_noise(batch, noise_prob, train.get("gnss_noise_sigma", [1.0, 2.0]), generator)
+    dropout = float(train.get("gnss_dropout", 0.0))
+    if dropout > 0:
+        batch = drop_gnss(batch, dropout, generator)
+    return batch
+
+
+# Validation windows get the training's GNSS augmentation, drawn the same way every epoch
+# (a generator seeded by this and the batch's index): the loss that selects a checkpoint
+# then also scores what the model is trained for (noisy fixes, outages it must bridge),
+# not only clean open-sky windows, where bridging an outage changes nothing.
+VALIDATION_AUGMENT_SEED = 7_000_003
+
+
 @torch.no_grad()
 def validation_loss(model: torch.nn.Module, loader: DataLoader, cfg: dict[str, Any], device: str) -> dict[str, float]:
-    """Mean loss over the validation windows, in eval mode (hard-argmax DTA)."""
+    """Mean loss over the validation windows (augmented: VALIDATION_AUGMENT_SEED), in eval
+    mode (hard-argmax DTA)."""
     model.eval()
     sums: dict[str, float] = {}
     count = 0
-    for batch in loader:
+    for index, batch in enumerate(loader):
+        batch = augment_gnss(batch, cfg, torch.Generator().manual_seed(VALIDATION_AUGMENT_SEED + index))
         batch = to_device(batch, device)
         loss, parts = forward_loss(model, batch, cfg)
         n = batch["images"].shape[0]
@@ -207,6 +230,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", type=Path, default=None, help="run folder to continue from its last checkpoint")
     p.add_argument("--init", type=Path, default=None,
                    help="start from these exported weights (a .safetensors of the same architecture) instead of a random init")
+    p.add_argument("--train-only", nargs="+", default=None, metavar="PREFIX",
+                   help="train only the parameters under these name prefixes (e.g. decoder.uncertainty: the "
+                        "covariance head of an --init model); the rest is frozen and runs in eval mode")
     p.add_argument("--checkpoint-every", type=int, default=0, help="also checkpoint every N steps (0: per epoch only)")
     p.add_argument("--max-steps", type=int, default=0, help="stop after N optimizer steps in total (0: no limit)")
     p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
@@ -296,6 +322,8 @@ def prepare_run(args: argparse.Namespace, argv: list[str] | None) -> Run:
     for key, value in (("epochs", args.epochs), ("batch_size", args.batch_size), ("lr", args.lr)):
         if value is not None:
             cfg["train"][key] = value
+    if args.train_only:
+        cfg["train"]["train_only"] = list(args.train_only)
     embedded = args.data is None
     info = {
         "seed": args.seed,
@@ -345,17 +373,39 @@ def write_run_files(run: Run) -> None:
     (run.dir / "run.json").write_text(json.dumps(run.info, indent=2))
 
 
-def init_from_weights(model: DAPPose, path: Path) -> None:
-    """Load an export's tensors into a fresh model (fine-tuning); every tensor must match."""
+def init_from_weights(model: DAPPose, path: Path, fresh: Sequence[str] = ()) -> None:
+    """Load an export's tensors into a fresh model (fine-tuning); every tensor must match,
+    except that tensors under a `fresh` prefix the file does not have keep their new
+    initialisation (train.train_only: a head added to a trained model)."""
     try:
         tensors, _, _ = read_weights(path)
     except (OSError, ValueError) as exc:
         raise SystemExit(f"error: --init {path}: {' '.join(str(exc).split())[:300]}") from None
     device = next(model.parameters()).device
+    tensors = {k: v.to(device) for k, v in tensors.items()}
+    for name, value in model.state_dict().items():
+        if name not in tensors and any(name.startswith(prefix) for prefix in fresh):
+            tensors[name] = value
     try:
-        load_weights_into(model, {k: v.to(device) for k, v in tensors.items()})
+        load_weights_into(model, tensors)
     except RuntimeError as exc:
         raise SystemExit(f"error: --init {path}: not this architecture ({' '.join(str(exc).split())[:300]})") from None
+
+
+def trainable_prefixes(cfg: dict[str, Any]) -> tuple[str, ...]:
+    """train.train_only: parameter-name prefixes (e.g. "decoder.uncertainty") that alone are
+    trained; the rest of the model is frozen and runs in eval mode (no dropout, hard DTA),
+    as it will at inference. Empty = everything trains."""
+    value = cfg["train"].get("train_only", [])
+    if not (isinstance(value, list) and all(isinstance(v, str) and v for v in value)):
+        raise ValueError(f"train.train_only must be a list of parameter-name prefixes, got {value!r}")
+    return tuple(value)
+
+
+def set_train_mode(model: torch.nn.Module, cfg: dict[str, Any]) -> None:
+    """Train mode, or with train.train_only eval mode throughout (the frozen modules run as
+    at inference; the trained heads have no dropout or noise)."""
+    model.train(not trainable_prefixes(cfg))
 
 
 def build_training(run: Run, data: Data, device: str, ddp: Dist, workers: int) -> Training:
@@ -367,9 +417,14 @@ def build_training(run: Run, data: Data, device: str, ddp: Dist, workers: int) -
         mean, std = imu_channel_statistics(data.train_seqs, data.train_ranges)
         model.inertial.set_statistics(torch.from_numpy(mean), torch.from_numpy(std))
         run.info["imu_statistics"] = {"mean": mean.tolist(), "std": std.tolist()}
+    train_only = trainable_prefixes(run.cfg)
     if run.info.get("init") and run.resume is None:
-        init_from_weights(model, Path(run.info["init"]))
-    optimizer = torch.optim.AdamW(model.parameters(), lr=tcfg["lr"], weight_decay=tcfg.get("weight_decay", 0.01))
+        init_from_weights(model, Path(run.info["init"]), train_only)
+    if train_only:
+        for name, param in model.named_parameters():
+            param.requires_grad_(any(name.startswith(prefix) for prefix in train_only))
+    params = [param for param in model.parameters() if param.requires_grad]
+    optimizer = torch.optim.AdamW(params, lr=tcfg["lr"], weight_decay=tcfg.get("weight_decay", 0.01))
     scheduler = torch.optim.lr_scheduler.CosineAnnealingWarmRestarts(optimizer, T_0=tcfg["restart_period"])
     progress = Progress()
     if run.resume is not None:
@@ -423,18 +478,12 @@ def train_epoch(run: Run, t: Training, data: Data, ddp: Dist, device: str, args:
     # RNG otherwise, which would shift dropout / Gumbel noise after a mid-epoch resume.
     loader = DataLoader(data.train_set, batch_sampler=batches, num_workers=args.workers,
                         generator=torch.Generator().manual_seed(run.info["seed"] + p.epoch))
-    t.net.train()
+    set_train_mode(t.net, run.cfg)
     bar = tqdm(loader, desc=f"epoch {p.epoch + 1}/{cfg['train']['epochs']}", disable=args.quiet or not ddp.main,
                initial=p.batches_done, total=t.steps_per_epoch)
-    dropout = float(cfg["train"].get("gnss_dropout", 0.0))
-    noise_prob = float(cfg["train"].get("gnss_noise_prob", 0.0))
     for batch in bar:
         # seeded by the step, so a resumed run draws the same augmentation
-        g = torch.Generator().manual_seed(run.info["seed"] * 1_000_003 + p.global_step)
-        if noise_prob > 0:
-            batch = add_gnss_noise(batch, noise_prob, cfg["train"].get("gnss_noise_sigma", [1.0, 2.0]), g)
-        if dropout > 0:
-            batch = drop_gnss(batch, dropout, g)
+        batch = augment_gnss(batch, cfg, torch.Generator().manual_seed(run.info["seed"] * 1_000_003 + p.global_step))
         loss, parts = forward_loss(t.net, to_device(batch, device), cfg)
         t.optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -459,7 +508,7 @@ def finish_epoch(run: Run, t: Training, ddp: Dist, device: str, seconds: float) 
     """Validation loss, best / last checkpoints, a metrics.csv row and the curves."""
     p = t.progress
     val = validation_loss(t.model, t.val_loader, run.cfg, device)
-    t.net.train()
+    set_train_mode(t.net, run.cfg)
     epoch = p.epoch
     row = {"epoch": epoch + 1, "lr": t.optimizer.param_groups[0]["lr"], "seconds": round(seconds, 2)}
     row.update({f"train_{k}": v / max(p.count, 1) for k, v in p.sums.items()})
@@ -573,7 +622,8 @@ def main(argv: list[str] | None = None) -> int:
         t.progress.best_val = val["loss"]
         save_training(run, t, ddp, "best.pt")
         if ddp.main:
-            print(f"epoch 0 (the prior alone): val {val['loss']:.4f}")
+            start_model = "the --init weights" if run.info.get("init") else "the prior alone"
+            print(f"epoch 0 ({start_model}): val {val['loss']:.4f}")
     stopped = False
     while not stopped and t.progress.epoch < run.cfg["train"]["epochs"]:
         start = time.time()

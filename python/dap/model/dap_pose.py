@@ -192,10 +192,15 @@ class DAPPose(nn.Module):
     def decode(self, fused: torch.Tensor) -> torch.Tensor:
         """(B, N, fused_dim) -> (B, N, 6); with the prior on, the residual (scaled per
         channel by prior.residual_scale)."""
-        out = self.decoder(fused)
+        return self.decode_parts(fused)[0]
+
+    def decode_parts(self, fused: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """decode's output and the decoder's log-variances (B, N, 6) of the final pose's
+        error (decoder.covariance "diagonal"; else None)."""
+        out, log_var = self.decoder.forward_parts(fused)
         if self.prior.enabled and self.prior.residual_scale != (1.0,) * 6:
             out = out * torch.tensor(self.prior.residual_scale, dtype=out.dtype, device=out.device)
-        return out
+        return out, log_var
 
     def default_pair_dt(self, b: int, n: int, device: torch.device | str = "cpu") -> torch.Tensor:
         """Nominal frame intervals (B, N): imu_per_frame samples of 10 ms."""
@@ -287,13 +292,15 @@ class DAPPose(nn.Module):
             # no GNSS-side DTA here (config check), so the alignment did not need f_g
             f_g = self.encode_gnss(self.gnss_encoder_input(gnss, gnss_cam))
         fused = self.fuse(f_v, al["align_v"], al["align_g"], f_g)
-        pose = self.decode(fused)
+        pose, log_var = self.decode_parts(fused)
         prior = None
         if self.prior.enabled:
             prior = self.prior_from_rotvecs(rotvecs, al.get("weights_v"), gnss, gnss_cam)
             correction = pose[..., 3:]
             pose = self.prior.combine(pose, prior, correction_start, gnss)
         out: dict[str, torch.Tensor] = {"pose": pose}
+        if log_var is not None:
+            out["log_var"] = log_var
         if prior is not None and self.prior.differenced:
             # the decoder's position corrections: a stream carries the emitted one across
             # windows (dap.evaluate.carry_corrections, the Rust stream engine)

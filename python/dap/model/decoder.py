@@ -5,9 +5,15 @@ radians, R = Rz Ry Rx; translation in metres, camera frame).
 
     conv{i}: left-pad by kernel_size - 1 (zeros), Conv1d(kernel_size, no padding), LeakyReLU(0.1)
     head:    Conv1d(kernel 1) -> 6
+    uncertainty (decoder.covariance "diagonal"): Conv1d(kernel 1) on the same features,
+             detached -> 6 log-variances of the pose's error per channel, clamped to
+             [LOG_VAR_MIN, LOG_VAR_MAX]
 
 Left padding only, so the output of pair k depends on pairs <= k (a stream runtime and
-an offline run agree). Weight names: decoder.conv1.*, decoder.conv2.*, ..., decoder.head.*.
+an offline run agree). Weight names: decoder.conv1.*, decoder.conv2.*, ..., decoder.head.*,
+decoder.uncertainty.*. The uncertainty head reads detached features, so its loss (the
+Gaussian NLL, dap.losses.pose_nll_loss) never moves the pose: adding it cannot make the
+pose worse.
 """
 
 from __future__ import annotations
@@ -21,6 +27,9 @@ from torch import nn
 from .layers import LEAKY_SLOPE
 
 POSE_DIM = 6
+COVARIANCES = ("none", "diagonal")
+# log-variance range (both runtimes clamp): sigma from 1.2e-4 (rad or m) to 55 m.
+LOG_VAR_MIN, LOG_VAR_MAX = -18.0, 8.0
 
 
 class PoseDecoder(nn.Module):
@@ -37,9 +46,21 @@ class PoseDecoder(nn.Module):
             c_in = int(c_out)
         self.act = nn.LeakyReLU(LEAKY_SLOPE)
         self.head = nn.Conv1d(c_in, POSE_DIM, 1)
+        self.covariance = str(dcfg.get("covariance", "none"))
+        if self.covariance == "diagonal":
+            self.uncertainty = nn.Conv1d(c_in, POSE_DIM, 1)
 
-    def forward(self, fused: torch.Tensor) -> torch.Tensor:
+    def forward_parts(self, fused: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(B, N, C) -> the pose (B, N, 6) and, with a covariance head, its log-variances
+        (B, N, 6) (else None)."""
         x = fused.transpose(1, 2)  # (B, C, N)
         for i in range(1, self.num_convs + 1):
             x = self.act(getattr(self, f"conv{i}")(F.pad(x, (self.kernel_size - 1, 0))))
-        return self.head(x).transpose(1, 2)
+        pose = self.head(x).transpose(1, 2)
+        if self.covariance != "diagonal":
+            return pose, None
+        log_var = self.uncertainty(x.detach()).transpose(1, 2)
+        return pose, log_var.clamp(LOG_VAR_MIN, LOG_VAR_MAX)
+
+    def forward(self, fused: torch.Tensor) -> torch.Tensor:
+        return self.forward_parts(fused)[0]

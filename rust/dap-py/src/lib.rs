@@ -178,6 +178,7 @@ impl Model {
         // python DAPPose.forward's names for the same arrays
         for (alias, golden) in [
             ("pose", "decoder.pose"),
+            ("log_var", "decoder.log_var"),
             ("fused", "bcf.fused"),
             ("sim_v", "dta_v.sim"),
             ("shift_v", "dta_v.argmax"),

@@ -212,6 +212,8 @@ pub struct BcfConfig {
 pub struct DecoderConfig {
     pub channels: Vec<usize>,
     pub kernel_size: usize,
+    /// decoder.covariance "diagonal": the uncertainty head (6 log-variances per pair).
+    pub covariance: bool,
 }
 
 /// A validated model config.
@@ -418,7 +420,13 @@ impl ModelConfig {
             dropout: b.dropout()?,
         };
         let dc = top.section("decoder", "decoder.")?;
-        let decoder = DecoderConfig { channels: dc.positive_list("channels")?, kernel_size: dc.positive("kernel_size")? };
+        let covariance = match if dc.has("covariance") { dc.string("covariance")? } else { "none" } {
+            "none" => false,
+            "diagonal" => true,
+            other => return Err(Error::Config(format!("decoder.covariance must be 'none' or 'diagonal', got '{other}'"))),
+        };
+        let decoder =
+            DecoderConfig { channels: dc.positive_list("channels")?, kernel_size: dc.positive("kernel_size")?, covariance };
         // python checks prior.translation as written (before the VI variant turns it off)
         let mut gnss_step_written = false;
         let (prior, residual_scale, residual_form) = if top.has("prior") {

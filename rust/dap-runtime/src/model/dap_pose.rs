@@ -85,6 +85,8 @@ pub struct Decoded {
     pub prior: Option<Tensor>,
     /// B*N scaled translation residuals (empty without a prior).
     pub correction: Vec<[f32; 3]>,
+    /// (B, N, 6) log-variances of each pose's error (decoder.covariance "diagonal").
+    pub log_var: Option<Tensor>,
 }
 
 /// What [`DapPose::align_gnss`] produced for a window: the GNSS features and dta_g's
@@ -164,6 +166,8 @@ pub struct Output {
     pub pose: Tensor,
     /// (B, N, 6) the motion prior inside `pose` (models with a prior; golden `prior`).
     pub prior: Option<Tensor>,
+    /// (B, N, 6) log-variances of the pose's error (decoder.covariance; golden `decoder.log_var`).
+    pub log_var: Option<Tensor>,
     /// (B, N+1, 4, 4) absolute poses from identity, row-major homogeneous matrices.
     pub poses: Vec<f64>,
     /// The DTA is scored by the visual rotation (its golden names differ).
@@ -226,6 +230,9 @@ impl Output {
             f32("prior", p);
         }
         f32("decoder.pose", &self.pose);
+        if let Some(v) = &self.log_var {
+            f32("decoder.log_var", v);
+        }
         for (branch, idx) in dta {
             // golden key of python's `shift_*` (docs/EXPORT.md)
             out.push((format!("dta_{branch}.argmax"), NamedTensor::I64(idx, vec![b, n])));
@@ -604,9 +611,9 @@ impl DapPose {
             None if self.has_gnss() => return Err(Error::invalid("decode", "gnss rows are required for modalities 'VIG'")),
             _ => {}
         }
-        let residual = self.decoder.forward(fused)?;
+        let (residual, log_var) = self.decoder.forward_parts(fused)?;
         if !self.config.prior.enabled() {
-            return Ok(Decoded { pose: residual, prior: None, correction: Vec::new() });
+            return Ok(Decoded { pose: residual, prior: None, correction: Vec::new(), log_var });
         }
         let prior = self.prior_pose(window, b, n)?;
         let scale = self.config.residual_scale;
@@ -643,6 +650,7 @@ impl DapPose {
             pose: Tensor::new(pose, &[b, n, POSE_DIM])?,
             prior: Some(Tensor::new(prior, &[b, n, POSE_DIM])?),
             correction,
+            log_var,
         })
     }
 
@@ -890,9 +898,9 @@ impl DapPose {
             gnss_cam,
         };
         let bcf = self.fuse(&window)?;
-        let (pose, prior) = self.decode_with_prior(&window, &bcf.fused)?;
+        let Decoded { pose, prior, log_var, .. } = self.decode_parts(&window, &bcf.fused)?;
         let poses = Self::compose_poses(&pose)?;
         let rotation_dta = self.rotation_dta();
-        Ok(Output { visual: f_v, inertial: f_i, gnss: f_g, alignment, bcf, pose, prior, poses, rotation_dta })
+        Ok(Output { visual: f_v, inertial: f_i, gnss: f_g, alignment, bcf, pose, prior, log_var, poses, rotation_dta })
     }
 }

@@ -3,10 +3,12 @@
 //! ```text
 //! conv{i}: left-pad by kernel_size - 1 zeros, Conv1d(kernel_size, no padding), LeakyReLU(0.1)
 //! head:    Conv1d(kernel 1) -> 6 = (rx, ry, rz, tx, ty, tz)
+//! uncertainty (decoder.covariance "diagonal"): Conv1d(kernel 1) on the same features
+//!          -> 6 log-variances of the pose's error, clamped to [LOG_VAR_MIN, LOG_VAR_MAX]
 //! ```
 //!
 //! Left padding only, so pair k's pose depends on pairs <= k. Weight names:
-//! decoder.conv{i}.{weight,bias}, decoder.head.{weight,bias}.
+//! decoder.conv{i}.{weight,bias}, decoder.head.{weight,bias}, decoder.uncertainty.{weight,bias}.
 
 use crate::error::{Error, Result};
 use crate::model::config::ModelConfig;
@@ -16,12 +18,17 @@ use crate::weights::Scope;
 
 /// Output width: (rx, ry, rz, tx, ty, tz).
 pub const POSE_DIM: usize = 6;
+/// The log-variance range both runtimes clamp to (python decoder.LOG_VAR_MIN / MAX).
+pub const LOG_VAR_MIN: f32 = -18.0;
+pub const LOG_VAR_MAX: f32 = 8.0;
 
 /// `PoseDecoder`; `convs[i]` is torch's `conv{i+1}` (LeakyReLU fused).
 #[derive(Clone, Debug)]
 pub struct PoseDecoder {
     pub convs: Vec<Conv1d>,
     pub head: Conv1d,
+    /// decoder.covariance "diagonal" only.
+    pub uncertainty: Option<Conv1d>,
     kernel_size: usize,
     in_dim: usize,
 }
@@ -56,11 +63,36 @@ impl PoseDecoder {
             cin = cout;
         }
         let head = Conv1d::load(&scope.pp("head"), cin, POSE_DIM, 1, 1, 0, true)?;
-        Ok(Self { convs, head, kernel_size: k, in_dim })
+        let uncertainty =
+            if cfg.decoder.covariance { Some(Conv1d::load(&scope.pp("uncertainty"), cin, POSE_DIM, 1, 1, 0, true)?) } else { None };
+        Ok(Self { convs, head, uncertainty, kernel_size: k, in_dim })
     }
 
     /// (B, N, C) fused features -> (B, N, 6).
     pub fn forward(&self, fused: &Tensor) -> Result<Tensor> {
+        let x = self.features(fused)?;
+        self.head.forward(&x)?.transpose(1, 2)
+    }
+
+    /// The pose (B, N, 6) and, with the uncertainty head, its log-variances (B, N, 6).
+    pub fn forward_parts(&self, fused: &Tensor) -> Result<(Tensor, Option<Tensor>)> {
+        let x = self.features(fused)?;
+        let pose = self.head.forward(&x)?.transpose(1, 2)?;
+        let log_var = match &self.uncertainty {
+            Some(head) => {
+                let t = head.forward(&x)?.transpose(1, 2)?;
+                let shape = t.shape().to_vec();
+                // clamp as python's Tensor.clamp (a NaN stays NaN)
+                let data = t.into_data().into_iter().map(|v| if v.is_nan() { v } else { v.clamp(LOG_VAR_MIN, LOG_VAR_MAX) }).collect();
+                Some(Tensor::new(data, &shape)?)
+            }
+            None => None,
+        };
+        Ok((pose, log_var))
+    }
+
+    /// The last conv's output (B, C, N), which both heads read.
+    fn features(&self, fused: &Tensor) -> Result<Tensor> {
         match *fused.shape() {
             [_, _, c] if c == self.in_dim => {}
             _ => return Err(Error::shape("decoder", format!("fused {:?}, expected (B, N, {})", fused.shape(), self.in_dim))),
@@ -69,7 +101,7 @@ impl PoseDecoder {
         for conv in &self.convs {
             x = conv.forward(&pad_left(&x, self.kernel_size - 1)?)?;
         }
-        self.head.forward(&x)?.transpose(1, 2)
+        Ok(x)
     }
 }
 

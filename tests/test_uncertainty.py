@@ -1,0 +1,144 @@
+"""Pose uncertainty (dap.uncertainty, the decoder's covariance head, the NLL loss): the
+error convention, the SE(3) propagation against a Monte Carlo of sampled pair errors, the
+calibration measures, and that the NLL cannot move the pose."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from dap import geometry, uncertainty
+from dap.config import copy_config, load_config
+from dap.losses import pose_error, pose_nll_loss, total_loss
+from dap.model import DAPPose
+from dap.model.decoder import LOG_VAR_MAX, LOG_VAR_MIN
+
+
+def _random_steps(rng: np.random.Generator, pairs: int) -> np.ndarray:
+    """(P, 4, 4) car-like relative poses: ~0.7 m forward, small turns."""
+    phi = rng.normal(0, [0.002, 0.03, 0.002], (pairs, 3))
+    t = np.stack([rng.normal(0, 0.02, pairs), rng.normal(0, 0.01, pairs), 0.7 + rng.normal(0, 0.1, pairs)], 1)
+    return geometry.make_pose(geometry.so3_exp(phi), t)
+
+
+def test_nll_on_hand_made_residuals() -> None:
+    """0.5 (e^2 e^-s + s) per channel, averaged; smallest where s = log e^2."""
+    e = torch.tensor([[0.5, -2.0, 0.0, 1.0, 0.1, 3.0]])
+    s = torch.tensor([[0.0, math.log(4.0), -1.0, 2.0, -3.0, 0.5]])
+    want = np.mean([0.5 * (ei ** 2 * math.exp(-si) + si) for ei, si in zip(e[0].tolist(), s[0].tolist())])
+    assert float(pose_nll_loss(e, s)) == pytest.approx(want, rel=1e-6)
+    grid = torch.linspace(-6, 4, 2001)
+    values = [float(pose_nll_loss(torch.tensor([0.7]), g.reshape(1))) for g in grid]
+    assert float(grid[int(np.argmin(values))]) == pytest.approx(math.log(0.49), abs=0.01)
+
+
+def test_error_convention_is_the_right_perturbation() -> None:
+    """T_true = T Exp(xi) to first order, numpy (evaluation) and torch (loss) alike."""
+    rng = np.random.default_rng(1)
+    est = _random_steps(rng, 50)
+    xi = rng.normal(0, 1e-3, (50, 6))
+    perturb = geometry.make_pose(geometry.so3_exp(xi[:, :3]), xi[:, 3:])
+    true = est @ perturb
+    errors = uncertainty.pair_errors(est, true)
+    np.testing.assert_allclose(errors, xi, atol=2e-6)  # second-order terms of 1e-3 errors
+    torch_err = pose_error(torch.from_numpy(est[:, :3, :3]), torch.from_numpy(est[:, :3, 3]),
+                           torch.from_numpy(true[:, :3, :3]), torch.from_numpy(true[:, :3, 3])).numpy()
+    # the loss's small-angle vee differs from the exact log by O(theta^3 / 6): ~5e-9 here
+    np.testing.assert_allclose(torch_err, errors, atol=1e-8)
+
+
+def test_propagation_matches_a_monte_carlo_of_pair_errors() -> None:
+    """The first-order covariance of the composed pose after 60 pairs within 5 % of the
+    sample covariance of 20,000 trajectories with errors drawn from the pair covariances."""
+    rng = np.random.default_rng(2)
+    pairs, draws = 60, 20000
+    steps = _random_steps(rng, pairs)
+    sigma = np.array([2e-3, 3e-3, 2e-3, 0.02, 0.01, 0.05])
+    log_var = np.log(np.tile(sigma ** 2, (pairs, 1)) * rng.uniform(0.5, 2.0, (pairs, 6)))
+    cov = uncertainty.diagonal_covariance(log_var)
+    predicted = uncertainty.propagate(steps, cov)[-1]
+    final = np.tile(np.eye(4), (draws, 1, 1))
+    for k in range(pairs):
+        xi = rng.normal(0, 1, (draws, 6)) * np.sqrt(np.exp(log_var[k]))
+        final = final @ steps[k] @ geometry.make_pose(geometry.so3_exp(xi[:, :3]), xi[:, 3:])
+    nominal = geometry.compose_poses(steps)[-1]
+    errors = uncertainty.pair_errors(np.repeat(nominal[None], draws, 0), final)
+    sample = np.cov(errors.T)
+    scale = np.sqrt(np.outer(np.diag(predicted), np.diag(predicted)))
+    assert np.abs(np.diag(sample) / np.diag(predicted) - 1).max() < 0.05
+    assert np.abs((sample - predicted) / scale).max() < 0.05
+    # breaks the test: the pair covariances simply added up (no adjoint)
+    naive = cov.sum(0)
+    assert np.abs(np.diag(sample) / np.diag(naive) - 1).max() > 0.5
+
+
+def test_calibration_of_the_true_covariance_and_of_a_wrong_one() -> None:
+    rng = np.random.default_rng(3)
+    log_var = rng.uniform(-12, 0, (20000, 6))
+    errors = rng.normal(0, 1, log_var.shape) * np.exp(0.5 * log_var)
+    good = uncertainty.calibration(errors, log_var)
+    assert good["coverage_1sigma"] == pytest.approx(0.6827, abs=0.01)
+    assert good["coverage_2sigma"] == pytest.approx(0.9545, abs=0.005)
+    assert good["spearman_t"] > 0.5 and good["spearman_r"] > 0.5
+    over = uncertainty.calibration(errors, log_var + math.log(4.0))  # sigma twice too large
+    assert over["coverage_1sigma"] > 0.95
+    flat = uncertainty.calibration(errors, np.zeros_like(log_var))
+    assert math.isnan(flat["spearman_t"])
+    from scipy.stats import chi2
+
+    assert uncertainty.chi2_6(uncertainty.SIGMA_PROBABILITY[1]) == pytest.approx(7.04, abs=0.01)
+    assert uncertainty.chi2_6(0.5) == pytest.approx(chi2.median(6))
+    with pytest.raises(ValueError, match="must both be"):
+        uncertainty.calibration(errors[:, :3], log_var[:, :3])
+
+
+def test_the_nll_never_moves_the_pose() -> None:
+    """The covariance head reads detached features: the NLL's gradient reaches only
+    decoder.uncertainty, and the pose of a model with the head equals one without it."""
+    cfg = load_config("tiny-fusion")
+    assert cfg["decoder"]["covariance"] == "diagonal" and cfg["loss"]["lambda_nll"] > 0
+    torch.manual_seed(0)
+    model = DAPPose(cfg).eval()
+    b, n = 2, cfg["seq_len"] - 1
+    fused = torch.randn(b, n, cfg["bcf"]["fused_dim"], requires_grad=True)
+    pose, log_var = model.decoder.forward_parts(fused)
+    assert log_var.shape == (b, n, 6)
+    assert float(log_var.detach().min()) >= LOG_VAR_MIN and float(log_var.detach().max()) <= LOG_VAR_MAX
+    gt_rot = geometry.so3_exp(torch.randn(b, n, 3, dtype=torch.float64) * 0.01).float()
+    batch = {"rel_trans": torch.randn(b, n, 3), "rel_rot": gt_rot}
+    only_nll = {"lambda1": 0.0, "lambda2": 0.0, "lambda_nll": 1.0, "alpha": 0.0}
+    loss, parts = total_loss({"pose": pose.detach(), "log_var": log_var}, batch, only_nll)
+    assert "nll" in parts
+    loss.backward()
+    assert fused.grad is None or float(fused.grad.abs().max()) == 0.0
+    for name, param in model.decoder.named_parameters():
+        touched = param.grad is not None and float(param.grad.abs().max()) > 0
+        assert touched == name.startswith("uncertainty"), name
+    plain = DAPPose(copy_config(cfg, **{"decoder.covariance": "none"})).eval()
+    state = {k: v for k, v in model.state_dict().items() if "uncertainty" not in k}
+    plain.load_state_dict(state)
+    with torch.no_grad():
+        np.testing.assert_array_equal(plain.decoder(fused).numpy(), pose.detach().numpy())
+
+
+def test_train_only_freezes_all_but_the_named_heads(tmp_path) -> None:
+    """--init of a model without the head + --train-only decoder.uncertainty: the head is
+    new, everything else the file's and frozen."""
+    from dap.train import init_from_weights, trainable_prefixes
+    from dap.weights import save_weights
+
+    cfg = load_config("tiny-fusion")
+    old = DAPPose(copy_config(cfg, **{"decoder.covariance": "none"})).eval()
+    path = save_weights(old, tmp_path / "old.safetensors", "test")
+    new = DAPPose(cfg)
+    with pytest.raises(SystemExit, match="not this architecture"):
+        init_from_weights(new, path)
+    init_from_weights(new, path, ("decoder.uncertainty",))
+    for name, value in old.state_dict().items():
+        torch.testing.assert_close(new.state_dict()[name], value, rtol=0, atol=0)
+    assert trainable_prefixes(copy_config(cfg, **{"train.train_only": ["decoder.uncertainty"]})) == ("decoder.uncertainty",)
+    with pytest.raises(ValueError, match="train_only"):
+        trainable_prefixes(copy_config(cfg, **{"train.train_only": "decoder"}))
