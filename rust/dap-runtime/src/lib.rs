@@ -3,6 +3,9 @@
 //! Numeric core: [`tensor::Tensor`], the ops in [`ops`], weight loading in [`weights`];
 //! docs/RUNTIME.md describes them. The model ([`model::DapPose`], one module per
 //! python/dap/model file) is assembled from them.
+//!
+//! The modules use each other one way, in the layer order of docs/ARCHITECTURE.md ("Rust
+//! layers"; tests/test_rust_layers.py checks it). This file only declares and re-exports.
 
 pub mod error;
 pub mod file;

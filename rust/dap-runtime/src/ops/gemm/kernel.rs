@@ -176,7 +176,7 @@ pub const SMALL_M: usize = 16;
 /// `ldy` apart.
 ///
 /// # Safety
-/// Requires [`enabled`]; slices hold (m, k), (n, k), (m, ldy >= n) and bias n elements.
+/// Requires [`super::enabled`]; slices hold (m, k), (n, k), (m, ldy >= n) and bias n elements.
 #[allow(clippy::too_many_arguments)]
 pub unsafe fn gemm_nt_small(m: usize, n: usize, k: usize, x: &[f32], w: &[f32], bias: Option<&[f32]>, act: Activation, y: &mut [f32], ldy: usize) {
     debug_assert!(x.len() >= m * k && w.len() >= n * k && y.len() >= (m.max(1) - 1) * ldy + n);
