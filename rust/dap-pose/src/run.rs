@@ -8,12 +8,13 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Instant;
 
+use clap::builder::TypedValueParser as _;
 use clap::{Args, ValueEnum};
 use dap_runtime::input::{Event, KittiOptions, KittiSource, McapSource, Source, TopicOptions};
 use dap_runtime::stream::output::{frame_record, stamp_seconds};
+use dap_runtime::stream::plausibility::{self, Guarded, Limits};
 use dap_runtime::stream::{
-    Engine, EngineOptions, FrameOutput, LatencyStats, Lookahead, OffsetMode, PoseFormat, PoseMcapWriter, PoseWriter, Warning,
-    WarningKind,
+    EngineOptions, FrameOutput, LatencyStats, Lookahead, OffsetMode, PoseFormat, PoseMcapWriter, PoseWriter, Warning, WarningKind,
 };
 use dap_runtime::DapPose;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
@@ -110,12 +111,76 @@ pub struct RunArgs {
     pub offset_window: usize,
     #[arg(long, value_enum, default_value_t = LookaheadArg::Exact)]
     pub lookahead: LookaheadArg,
+    /// Gyro full scale per axis (rad/s): a sample beyond it is rejected (a missing sample).
+    /// Default just above 2000 deg/s, the largest common MEMS setting (docs/STREAMS.md,
+    /// "Plausibility").
+    #[arg(long, value_name = "RAD_S", default_value_t = plausibility::DEFAULT_GYRO_RANGE, value_parser = sensor_range)]
+    pub gyro_range: f64,
+    /// Accelerometer full scale per axis (m/s^2): beyond it a sample is rejected. Default
+    /// 16.3 g, just above the common +-16 g setting.
+    #[arg(long, value_name = "M_S2", default_value_t = plausibility::DEFAULT_ACCEL_RANGE, value_parser = sensor_range)]
+    pub accel_range: f64,
+    /// An IMU channel repeating exactly one value for more than N consecutive samples is stuck
+    /// or saturated: its repeats are rejected. 0 switches the rule off (a channel that is
+    /// constant on this hardware).
+    #[arg(long, value_name = "N", default_value_t = plausibility::DEFAULT_STUCK_SAMPLES,
+          value_parser = clap::value_parser!(u64).range(0..=100_000).map(|v| v as usize))]
+    pub stuck_samples: usize,
+    /// Largest speed (m/s) a GNSS fix may imply from the previous accepted fix (plus a noise
+    /// margin); a faster fix is an outlier and rejected.
+    #[arg(long, value_name = "M_S", default_value_t = plausibility::DEFAULT_GNSS_MAX_SPEED, value_parser = speed_limit)]
+    pub gnss_max_speed: f64,
+    /// Altitude range of a plausible GNSS fix (m), MIN MAX.
+    #[arg(long, value_name = "M", num_args = 2, allow_negative_numbers = true,
+          default_values_t = [plausibility::DEFAULT_ALTITUDE_RANGE.0, plausibility::DEFAULT_ALTITUDE_RANGE.1])]
+    pub gnss_altitude_range: Vec<f64>,
+    /// GNSS fixes within this distance (m) of the first fix of their span count as not
+    /// moving; while the IMU shows motion they are rejected as frozen. 0 switches it off.
+    #[arg(long, value_name = "M", default_value_t = plausibility::DEFAULT_GNSS_STATIC_RADIUS)]
+    pub gnss_static_radius: f64,
     /// Write the final summary as JSON.
     #[arg(long, value_name = "SUMMARY.json")]
     pub summary_json: Option<PathBuf>,
     /// No progress bar and no summary (warnings and errors still go to stderr).
     #[arg(long)]
     pub quiet: bool,
+}
+
+fn sensor_range(s: &str) -> Result<f64, String> {
+    positive(s, plausibility::MAX_SENSOR_RANGE)
+}
+
+fn speed_limit(s: &str) -> Result<f64, String> {
+    positive(s, plausibility::MAX_GNSS_SPEED)
+}
+
+fn positive(s: &str, max: f64) -> Result<f64, String> {
+    let v: f64 = s.parse().map_err(|e| format!("{e}"))?;
+    if v.is_finite() && v > 0.0 && v <= max {
+        Ok(v)
+    } else {
+        Err(format!("must be a number in (0, {max:e}]"))
+    }
+}
+
+impl RunArgs {
+    /// The plausibility limits the options set (the rest at their defaults).
+    pub fn limits(&self) -> Limits {
+        let (lo, hi) = match self.gnss_altitude_range.as_slice() {
+            [lo, hi] => (*lo, *hi),
+            _ => plausibility::DEFAULT_ALTITUDE_RANGE,
+        };
+        Limits {
+            gyro_range: self.gyro_range,
+            accel_range: self.accel_range,
+            stuck_samples: self.stuck_samples,
+            gnss_max_speed: self.gnss_max_speed,
+            altitude_min: lo,
+            altitude_max: hi,
+            gnss_static_radius: self.gnss_static_radius,
+            ..Limits::default()
+        }
+    }
 }
 
 /// Shows the first few warnings of each kind, then says that the rest are only counted.
@@ -276,7 +341,8 @@ fn run_inner(args: &RunArgs) -> Result<ExitCode, String> {
         },
         ..EngineOptions::default()
     };
-    let mut engine = Engine::new(&model, opts);
+    let limits = args.limits();
+    let mut engine = Guarded::new(&model, opts, limits.clone()).map_err(|e| format!("plausibility limits: {e}"))?;
     let format = match args.format {
         FormatArg::Kitti => PoseFormat::Kitti,
         FormatArg::Tum => PoseFormat::Tum,
@@ -299,25 +365,10 @@ fn run_inner(args: &RunArgs) -> Result<ExitCode, String> {
     let wall = Instant::now();
     let skip_gnss = !model.has_gnss();
 
-    // NaN / Inf poses (e.g. from overflowing weights) are written as they are, warned about
-    // per frame and make the run exit non-zero
-    let mut non_finite_poses = 0u64;
+    // a NaN / Inf model output is replaced by the last finite step (warning non_finite_pose,
+    // from the engine wrapper, naming the window's input); the poses written stay finite
     let mut handle = |outs: Vec<FrameOutput>, outputs: &mut Outputs| -> Result<(), String> {
         for f in outs {
-            if !pose_is_finite(&f) {
-                non_finite_poses += 1;
-                if non_finite_poses <= 5 {
-                    pb.suspend(|| {
-                        tell!(
-                            "warning: [non_finite_pose] frame {} has a NaN or infinite pose (stamp {} s)",
-                            f.frame,
-                            stamp_seconds(f.stamp_ns)
-                        )
-                    });
-                } else if non_finite_poses == 6 {
-                    pb.suspend(|| tell!("warning: [non_finite_pose] further warnings of this kind are not shown"));
-                }
-            }
             outputs.write(&f, args)?;
             if f.ran_window {
                 latency.push(f.times.total_ms());
@@ -358,7 +409,7 @@ fn run_inner(args: &RunArgs) -> Result<ExitCode, String> {
             printer.print(&w, &pb);
         }
         if is_image {
-            pb.set_position(engine.stats().frames_in);
+            pb.set_position(engine.engine().stats().frames_in);
         }
     }
     if failure.is_none() {
@@ -383,8 +434,7 @@ fn run_inner(args: &RunArgs) -> Result<ExitCode, String> {
     closed?;
 
     let wall_s = wall.elapsed().as_secs_f64();
-    let mut summary = summary_json(&engine, &latency, &latency_all, wall_s, source.describe(), args);
-    summary["non_finite_poses"] = json!(non_finite_poses);
+    let summary = summary_json(&engine, &latency, &latency_all, wall_s, source.describe(), args, &limits);
     if let Some(p) = &args.summary_json {
         let mut f = create(p, "summary")?;
         writeln!(f, "{}", serde_json::to_string_pretty(&summary).unwrap_or_default())
@@ -403,10 +453,13 @@ fn run_inner(args: &RunArgs) -> Result<ExitCode, String> {
         };
         return Err(format!("{}: no poses: {why}; {} is empty", args.input.display(), args.output.display()));
     }
-    if non_finite_poses > 0 {
+    let contained = engine.contained_poses();
+    if contained > 0 && engine.finite_poses() == 0 {
+        // not one finite output on input within the plausibility limits: the model, not the input
         return Err(format!(
-            "{non_finite_poses} of {} poses are NaN or infinite (written as such to {}): the model's output is not \
-             usable; check the weights (`dap-pose inspect`) and the input",
+            "{contained} of {} poses are NaN or infinite: every window's output was, on input within the plausibility \
+             limits (written to {} as zero motion); the model's output is not usable: check the weights \
+             (`dap-pose inspect`)",
             stats.poses_out,
             args.output.display()
         ));
@@ -414,28 +467,27 @@ fn run_inner(args: &RunArgs) -> Result<ExitCode, String> {
     Ok(ExitCode::SUCCESS)
 }
 
-fn pose_is_finite(f: &FrameOutput) -> bool {
-    f.pose.translation.vector.iter().chain(f.pose.rotation.coords.iter()).all(|v| v.is_finite())
-}
-
 fn round3(v: Option<f64>) -> serde_json::Value {
     v.filter(|x| x.is_finite()).map_or(serde_json::Value::Null, |x| json!((x * 1000.0).round() / 1000.0))
 }
 
 fn summary_json(
-    engine: &Engine<'_>,
+    engine: &Guarded<'_>,
     latency: &LatencyStats,
     latency_all: &LatencyStats,
     wall_s: f64,
     source: String,
     args: &RunArgs,
+    limits: &Limits,
 ) -> serde_json::Value {
     let s = engine.stats();
+    let counts = engine.warning_counts();
+    let count = |k: WarningKind| counts.get(&k).copied().unwrap_or(0);
     let model = engine.model();
     let c = &model.config;
     let mut warnings = BTreeMap::new();
     for k in WarningKind::ALL {
-        warnings.insert(k.name().to_string(), engine.warning_counts().get(&k).copied().unwrap_or(0));
+        warnings.insert(k.name().to_string(), count(k));
     }
     let (rv, rg) = engine.robust_offsets();
     let lookahead_s = engine.lookahead_ns() as f64 * 1e-9;
@@ -483,6 +535,23 @@ fn summary_json(
         "offset_robust_g_ms": rg.map(|v| v * 10.0),
         "offset_window": args.offset_window,
         "warnings": warnings,
+        "non_finite_poses": engine.contained_poses(),
+        // docs/STREAMS.md "Plausibility": the limits and what each rule rejected
+        "plausibility": {
+            "limits": {
+                "gyro_range_rad_s": limits.gyro_range, "accel_range_m_s2": limits.accel_range,
+                "stuck_samples": limits.stuck_samples, "gnss_max_speed_m_s": limits.gnss_max_speed,
+                "gnss_altitude_range_m": [limits.altitude_min, limits.altitude_max],
+                "gnss_static_radius_m": limits.gnss_static_radius,
+            },
+            "imu_out_of_range": count(WarningKind::ImuOutOfRange),
+            "imu_stuck": count(WarningKind::ImuStuck),
+            "gnss_out_of_range": count(WarningKind::GnssOutOfRange),
+            "gnss_speed_outlier": count(WarningKind::GnssSpeedOutlier),
+            "gnss_static": count(WarningKind::GnssStatic),
+            "gnss_track_reset": count(WarningKind::GnssTrackReset),
+            "non_finite_poses_contained": engine.contained_poses(),
+        },
         "peak_buffers": {
             "imu_samples": s.peak.imu, "gnss_fixes": s.peak.gnss, "pending_frames": s.peak.pending_frames,
             "pairs": s.peak.pairs, "grid_frames": s.peak.grid_frames,
@@ -537,13 +606,27 @@ fn summary_text(s: &serde_json::Value) -> String {
         "  IMU {} samples ({} dropped, {} pairs with a large gap); GNSS {} fixes ({} dropped), {} pairs without GNSS\n",
         s["imu_samples"], s["imu_dropped"], s["pairs_with_imu_gap"], s["gnss_fixes"], s["gnss_dropped"], s["gnss_outage_pairs"]
     ));
-    let mut warns: Vec<String> = s["warnings"]
+    let p = &s["plausibility"];
+    let pl = &p["limits"];
+    out.push_str(&format!(
+        "  plausibility: IMU {} out of range (+-{} rad/s, +-{} m/s^2), {} stuck (> {} equal samples); GNSS {} out of range, \
+         {} speed outliers (> {} m/s), {} frozen, {} track resets; {} non-finite poses held\n",
+        p["imu_out_of_range"],
+        pl["gyro_range_rad_s"],
+        pl["accel_range_m_s2"],
+        p["imu_stuck"],
+        pl["stuck_samples"],
+        p["gnss_out_of_range"],
+        p["gnss_speed_outlier"],
+        pl["gnss_max_speed_m_s"],
+        p["gnss_static"],
+        p["gnss_track_reset"],
+        p["non_finite_poses_contained"]
+    ));
+    let warns: Vec<String> = s["warnings"]
         .as_object()
         .map(|m| m.iter().filter(|(_, v)| v.as_u64().unwrap_or(0) > 0).map(|(k, v)| format!("{k} {v}")).collect())
         .unwrap_or_default();
-    if let Some(n) = s["non_finite_poses"].as_u64().filter(|&n| n > 0) {
-        warns.push(format!("non_finite_pose {n}"));
-    }
     out.push_str(&format!("  warnings: {}\n", if warns.is_empty() { "none".to_string() } else { warns.join(", ") }));
     out
 }

@@ -9,6 +9,8 @@
 //!   and its resampling.
 //! - [`gnss`]: KITTI Mercator, GNSS fixes, positions at camera stamps, the pair input.
 //! - [`offset`]: the running (median) offset estimate.
+//! - [`plausibility`]: sensor plausibility limits, the gate in front of the engine and
+//!   [`plausibility::Guarded`] (the engine behind the gate, with finite poses).
 //! - [`output`]: KITTI / TUM pose files, the JSON-lines log, the PoseStamped MCAP writer,
 //!   latency statistics.
 
@@ -17,6 +19,7 @@ pub mod engine;
 pub mod gnss;
 pub mod offset;
 pub mod output;
+pub mod plausibility;
 pub mod types;
 
 pub use engine::Engine;
@@ -25,3 +28,4 @@ pub use types::{
     WarningKind,
 };
 pub use output::{LatencyStats, PoseFormat, PoseMcapWriter, PoseWriter};
+pub use plausibility::{Gate, Guarded, Limits};

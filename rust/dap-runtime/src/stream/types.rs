@@ -97,10 +97,24 @@ pub enum WarningKind {
     GnssBadCovariance,
     PendingOverflow,
     ShortStream,
+    /// Plausibility (`super::plausibility`): an IMU value beyond the sensor range.
+    ImuOutOfRange,
+    /// A channel repeating one value for more than the stuck-samples limit.
+    ImuStuck,
+    /// Latitude, longitude or altitude out of range.
+    GnssOutOfRange,
+    /// A fix implying a speed over the limit from the previous accepted fix.
+    GnssSpeedOutlier,
+    /// A track that jumped and stayed, accepted after the reacquire span (not a rejection).
+    GnssTrackReset,
+    /// A fix that does not move while the IMU does.
+    GnssStatic,
+    /// A non-finite model output, replaced by the last finite step.
+    NonFinitePose,
 }
 
 impl WarningKind {
-    pub const ALL: [WarningKind; 15] = [
+    pub const ALL: [WarningKind; 22] = [
         WarningKind::ImuDuplicate,
         WarningKind::ImuOutOfOrder,
         WarningKind::ImuNonFinite,
@@ -116,6 +130,13 @@ impl WarningKind {
         WarningKind::GnssBadCovariance,
         WarningKind::PendingOverflow,
         WarningKind::ShortStream,
+        WarningKind::ImuOutOfRange,
+        WarningKind::ImuStuck,
+        WarningKind::GnssOutOfRange,
+        WarningKind::GnssSpeedOutlier,
+        WarningKind::GnssTrackReset,
+        WarningKind::GnssStatic,
+        WarningKind::NonFinitePose,
     ];
 
     /// Stable snake_case name (summary keys).
@@ -136,6 +157,13 @@ impl WarningKind {
             WarningKind::GnssBadCovariance => "gnss_bad_covariance",
             WarningKind::PendingOverflow => "pending_overflow",
             WarningKind::ShortStream => "short_stream",
+            WarningKind::ImuOutOfRange => "imu_out_of_range",
+            WarningKind::ImuStuck => "imu_stuck",
+            WarningKind::GnssOutOfRange => "gnss_out_of_range",
+            WarningKind::GnssSpeedOutlier => "gnss_speed_outlier",
+            WarningKind::GnssTrackReset => "gnss_track_reset",
+            WarningKind::GnssStatic => "gnss_static",
+            WarningKind::NonFinitePose => "non_finite_pose",
         }
     }
 }
