@@ -309,7 +309,8 @@ impl StuckTracker {
         self.last = Some(*values);
     }
 
-    /// Channels whose run is longer than `n` (none when n = 0: the rule is off).
+    /// The channel with the longest run over `n` (the first of equals; none when n = 0: the
+    /// rule is off).
     pub fn stuck(&self, n: usize) -> Option<usize> {
         (n > 0).then(|| (0..6).rev().filter(|&c| self.run[c] > n).max_by_key(|&c| self.run[c])).flatten()
     }
@@ -628,7 +629,7 @@ pub fn contain_step(relative: &[f32; 6], last: &mut Option<[f32; 6]>) -> ([f32; 
     }
 }
 
-/// What the [`Guarded`] engine knows about recent input, for the report of a non-finite pose.
+/// One IMU sample as the containment remembers it, for the report of a non-finite pose.
 #[derive(Clone, Copy, Debug)]
 struct ImuSeen {
     stamp: i64,
@@ -636,13 +637,14 @@ struct ImuSeen {
     accel: f64,
 }
 
-/// An [`Engine`] behind a [`Gate`], with finite poses (module docs). Same calls as the
-/// engine; warnings and counts include the gate's and `non_finite_pose`.
-pub struct Guarded<'m> {
-    engine: Engine<'m>,
-    gate: Gate,
-    warnings: VecDeque<Warning>,
-    counts: BTreeMap<WarningKind, u64>,
+/// Keeps the emitted poses finite: composes the absolute poses from the relative ones as
+/// the engine does (bit for bit while they are finite), replaces a non-finite relative pose
+/// by the last finite one and reports it with the input its window read (what it
+/// [`note`](Self::note)d of the events that reached the engine).
+#[derive(Clone, Debug)]
+pub struct Containment {
+    /// The model's candidate shifts (samples), to bound a window's IMU span.
+    offsets: (i64, i64),
     pose: Isometry3<f64>,
     last_step: Option<[f32; 6]>,
     contained: u64,
@@ -650,6 +652,123 @@ pub struct Guarded<'m> {
     frames: VecDeque<(usize, i64)>,
     recent_imu: VecDeque<ImuSeen>,
     recent_gnss: VecDeque<i64>,
+}
+
+impl Containment {
+    /// `offset_min`, `offset_max`: the model's candidate shifts in IMU samples.
+    pub fn new(offset_min: i64, offset_max: i64) -> Self {
+        Self {
+            offsets: (offset_min.min(0), offset_max.max(0)),
+            pose: Isometry3::identity(),
+            last_step: None,
+            contained: 0,
+            finite: 0,
+            frames: VecDeque::new(),
+            recent_imu: VecDeque::new(),
+            recent_gnss: VecDeque::new(),
+        }
+    }
+
+    /// Frames whose non-finite model output was replaced.
+    pub fn contained(&self) -> u64 {
+        self.contained
+    }
+
+    /// Frames after frame 0 whose model output was finite.
+    pub fn finite(&self) -> u64 {
+        self.finite
+    }
+
+    /// An event that reached the engine (the reports name the input a window read).
+    pub fn note(&mut self, e: &Event) {
+        match e {
+            Event::Imu { stamp_ns, accel, gyro } => {
+                let m = |v: &[f64; 3]| v.iter().fold(0.0f64, |a, x| a.max(x.abs()));
+                self.recent_imu.push_back(ImuSeen { stamp: *stamp_ns, gyro: m(gyro), accel: m(accel) });
+                while self.recent_imu.len() > 4096 {
+                    self.recent_imu.pop_front();
+                }
+            }
+            Event::Gnss { stamp_ns, .. } if !e.is_gnss_outage() => {
+                self.recent_gnss.push_back(*stamp_ns);
+                while self.recent_gnss.len() > 512 {
+                    self.recent_gnss.pop_front();
+                }
+            }
+            _ => {}
+        }
+    }
+
+    /// Make the poses of `out` finite (module docs); one warning per replaced pose.
+    pub fn apply(&mut self, out: &mut [FrameOutput]) -> Vec<Warning> {
+        let mut warnings = Vec::new();
+        for f in out.iter_mut() {
+            self.frames.push_back((f.frame, f.stamp_ns));
+            while self.frames.len() > 256 {
+                self.frames.pop_front();
+            }
+            let Some(rel) = f.relative else {
+                self.pose = Isometry3::identity();
+                f.pose = self.pose;
+                continue;
+            };
+            let (step, finite) = contain_step(&rel, &mut self.last_step);
+            if finite {
+                self.finite += 1;
+            } else {
+                self.contained += 1;
+                warnings.push(Warning { kind: WarningKind::NonFinitePose, stamp_ns: f.stamp_ns, message: self.report(f, &rel) });
+                f.relative = Some(step);
+            }
+            self.pose *= pose::pose_from_output(&step);
+            f.pose = self.pose;
+        }
+        warnings
+    }
+
+    /// The non-finite pose of frame `f` with the input of its window.
+    fn report(&self, f: &FrameOutput, rel: &[f32; 6]) -> String {
+        let stamp_of = |k: usize| self.frames.iter().find(|(i, _)| *i == k).map(|(_, s)| *s);
+        let t_first = stamp_of(f.window_start).unwrap_or(f.stamp_ns);
+        let lo = t_first + self.offsets.0 * IMU_PERIOD_NS;
+        let hi = f.stamp_ns + self.offsets.1 * IMU_PERIOD_NS;
+        let in_span = || self.recent_imu.iter().filter(|s| s.stamp >= lo && s.stamp <= hi);
+        let g = in_span().max_by(|a, b| a.gyro.total_cmp(&b.gyro));
+        let a = in_span().map(|s| s.accel).fold(0.0f64, f64::max);
+        let n_imu = in_span().count();
+        let n_gnss = self.recent_gnss.iter().filter(|&&t| t >= t_first && t <= f.stamp_ns).count();
+        let what: Vec<&str> =
+            ["rx", "ry", "rz", "tx", "ty", "tz"].iter().zip(rel).filter(|(_, v)| !v.is_finite()).map(|(n, _)| *n).collect();
+        let imu = match g {
+            Some(g) => {
+                format!("{n_imu} IMU samples, |gyro| up to {:.3} rad/s (at {}), |accel| up to {a:.2} m/s^2", g.gyro, secs(g.stamp))
+            }
+            None => "no IMU samples".to_string(),
+        };
+        let held = if self.last_step.is_some() { "the last finite step" } else { "zero motion (no finite step yet)" };
+        format!(
+            "frame {} at {}: the model's output is NaN or infinite ({}); the pose holds {held}. The input of its window \
+             (frames {}..{}, {} .. {}) was finite and within the plausibility limits: {imu}, {n_gnss} GNSS fixes; the \
+             model's arithmetic overflowed on it",
+            f.frame,
+            secs(f.stamp_ns),
+            what.join(" "),
+            f.window_start,
+            f.frame,
+            secs(lo),
+            secs(hi),
+        )
+    }
+}
+
+/// An [`Engine`] behind a [`Gate`], with finite poses ([`Containment`]). Same calls as the
+/// engine; warnings and counts include the gate's and `non_finite_pose`.
+pub struct Guarded<'m> {
+    engine: Engine<'m>,
+    gate: Gate,
+    containment: Containment,
+    warnings: VecDeque<Warning>,
+    counts: BTreeMap<WarningKind, u64>,
     released: Vec<Event>,
 }
 
@@ -659,18 +778,13 @@ impl<'m> Guarded<'m> {
         limits.validate()?;
         // a track that jumped is taken back only after a silence the engine does not interpolate across
         limits.gnss_reacquire_ns = limits.gnss_reacquire_ns.max(opts.gnss_max_interval_ns.saturating_mul(2));
+        let c = &model.config;
         Ok(Self {
+            containment: Containment::new(c.offset_min, c.offset_max),
             engine: Engine::new(model, opts),
             gate: Gate::new(limits),
             warnings: VecDeque::new(),
             counts: BTreeMap::new(),
-            pose: Isometry3::identity(),
-            last_step: None,
-            contained: 0,
-            finite: 0,
-            frames: VecDeque::new(),
-            recent_imu: VecDeque::new(),
-            recent_gnss: VecDeque::new(),
             released: Vec::new(),
         })
     }
@@ -689,12 +803,12 @@ impl<'m> Guarded<'m> {
 
     /// Frames whose non-finite model output was replaced by the last finite step.
     pub fn contained_poses(&self) -> u64 {
-        self.contained
+        self.containment.contained()
     }
 
     /// Frames after frame 0 whose model output was finite.
     pub fn finite_poses(&self) -> u64 {
-        self.finite
+        self.containment.finite()
     }
 
     /// The engine's counters, with the gate's rejections counted as input and as dropped.
@@ -743,32 +857,19 @@ impl<'m> Guarded<'m> {
         }
     }
 
-    fn note(&mut self, e: &Event) {
-        match e {
-            Event::Imu { stamp_ns, accel, gyro } => {
-                let m = |v: &[f64; 3]| v.iter().fold(0.0f64, |a, x| a.max(x.abs()));
-                self.recent_imu.push_back(ImuSeen { stamp: *stamp_ns, gyro: m(gyro), accel: m(accel) });
-                while self.recent_imu.len() > 4096 {
-                    self.recent_imu.pop_front();
-                }
-            }
-            Event::Gnss { stamp_ns, .. } if !e.is_gnss_outage() => {
-                self.recent_gnss.push_back(*stamp_ns);
-                while self.recent_gnss.len() > 512 {
-                    self.recent_gnss.pop_front();
-                }
-            }
-            _ => {}
-        }
-    }
-
     fn forward(&mut self, e: &Event, out: &mut Vec<FrameOutput>) -> StreamResult<()> {
-        self.note(e);
+        self.containment.note(e);
         let r = self.engine.push(e);
         let w = self.engine.take_warnings();
         self.queue(w);
         out.extend(r?);
         Ok(())
+    }
+
+    fn contain(&mut self, out: &mut [FrameOutput]) {
+        let w = self.containment.apply(out);
+        *self.counts.entry(WarningKind::NonFinitePose).or_default() += w.len() as u64;
+        self.queue(w);
     }
 
     /// Feed one event; returns the frames whose poses became available.
@@ -807,73 +908,6 @@ impl<'m> Guarded<'m> {
         out.extend(r?);
         self.contain(&mut out);
         Ok(out)
-    }
-
-    /// Poses composed from the steps (as the engine does), a non-finite step replaced.
-    fn contain(&mut self, out: &mut [FrameOutput]) {
-        for f in out.iter_mut() {
-            self.frames.push_back((f.frame, f.stamp_ns));
-            while self.frames.len() > 256 {
-                self.frames.pop_front();
-            }
-            let Some(rel) = f.relative else {
-                self.pose = Isometry3::identity();
-                f.pose = self.pose;
-                continue;
-            };
-            let (step, finite) = contain_step(&rel, &mut self.last_step);
-            if finite {
-                self.finite += 1;
-            } else {
-                self.contained += 1;
-                *self.counts.entry(WarningKind::NonFinitePose).or_default() += 1;
-                let message = self.report(f, &rel);
-                self.queue([Warning { kind: WarningKind::NonFinitePose, stamp_ns: f.stamp_ns, message }]);
-                f.relative = Some(step);
-            }
-            self.pose *= pose::pose_from_output(&step);
-            f.pose = self.pose;
-        }
-    }
-
-    /// The non-finite pose of frame `f` with the input of its window.
-    fn report(&self, f: &FrameOutput, rel: &[f32; 6]) -> String {
-        let c = &self.model().config;
-        let stamp_of = |k: usize| self.frames.iter().find(|(i, _)| *i == k).map(|(_, s)| *s);
-        let t_first = stamp_of(f.window_start).unwrap_or(f.stamp_ns);
-        let lo = t_first + c.offset_min.min(0) * IMU_PERIOD_NS;
-        let hi = f.stamp_ns + c.offset_max.max(0) * IMU_PERIOD_NS;
-        let in_span = self.recent_imu.iter().filter(|s| s.stamp >= lo && s.stamp <= hi);
-        let g = in_span.clone().max_by(|a, b| a.gyro.total_cmp(&b.gyro));
-        let a = in_span.clone().map(|s| s.accel).fold(0.0f64, f64::max);
-        let n_imu = in_span.count();
-        let n_gnss = self.recent_gnss.iter().filter(|&&t| t >= t_first && t <= f.stamp_ns).count();
-        let what: Vec<&str> = ["rx", "ry", "rz", "tx", "ty", "tz"]
-            .iter()
-            .zip(rel)
-            .filter(|(_, v)| !v.is_finite())
-            .map(|(n, _)| *n)
-            .collect();
-        let imu = match g {
-            Some(g) => format!(
-                "{n_imu} IMU samples, |gyro| up to {:.3} rad/s (at {}), |accel| up to {a:.2} m/s^2",
-                g.gyro,
-                secs(g.stamp)
-            ),
-            None => "no IMU samples".to_string(),
-        };
-        format!(
-            "frame {} at {}: the model's output is NaN or infinite ({}); the pose holds the last finite step. The input \
-             of its window (frames {}..{}, {} .. {}) was finite and within the plausibility limits: {imu}, {n_gnss} GNSS \
-             fixes; the model's arithmetic overflowed on it",
-            f.frame,
-            secs(f.stamp_ns),
-            what.join(" "),
-            f.window_start,
-            f.frame,
-            secs(lo),
-            secs(hi),
-        )
     }
 }
 
@@ -1278,6 +1312,74 @@ mod tests {
         assert_eq!(through(&mut Gate::new(Limits::default()), &ev).0.len(), 330);
         let frozen: Vec<Event> = ev.iter().map(|e| if let Event::Gnss { stamp_ns, .. } = e { fix(stamp_ns / MS, 0.0) } else { e.clone() }).collect();
         assert_eq!(through(&mut Gate::new(Limits { gnss_static_radius: 0.0, ..Default::default() }), &frozen).0.len(), 330);
+    }
+
+    fn frame(frame: usize, relative: Option<[f32; 6]>, window_start: usize) -> FrameOutput {
+        FrameOutput {
+            frame,
+            stamp_ns: frame as i64 * 100 * MS,
+            pose: Isometry3::identity(),
+            relative,
+            shift_v: None,
+            shift_g: None,
+            selected_v: None,
+            selected_g: None,
+            robust_v: None,
+            robust_g: None,
+            gnss_valid: true,
+            gnss_accuracy: [None, None],
+            valid_candidates: 0,
+            window_start,
+            times: Default::default(),
+            ran_window: true,
+        }
+    }
+
+    #[test]
+    fn containment_composes_like_the_engine_and_recovers_after_non_finite_steps() {
+        let step = |k: usize| [0.001 * k as f32, -0.002, 0.01, 1.0 + 0.01 * k as f32, 0.02, -0.01];
+        let mut engine_pose = Isometry3::identity();
+        let mut c = Containment::new(-25, 25);
+        for n in 0..3000 {
+            // a 20 rad/s burst reaches the engine around frames 10-12
+            let g = if (1000..1030).contains(&n) { 20.0 } else { 0.1 };
+            c.note(&imu(n, [0.0, 0.0, 9.81, g, 0.0, 0.0]));
+        }
+        let mut out = vec![frame(0, None, 0)];
+        out.extend((1..=10).map(|k| frame(k, Some(step(k)), 0)));
+        assert!(c.apply(&mut out).is_empty());
+        for f in &out[1..] {
+            engine_pose *= pose::pose_from_output(&step(f.frame));
+            assert_eq!(f.pose, engine_pose, "bit for bit as the engine composes");
+        }
+        // frames 11-13 come out NaN / inf, 14 on finite again
+        let mut later: Vec<FrameOutput> = (11..=20)
+            .map(|k| {
+                let mut r = step(k);
+                if (11..=13).contains(&k) {
+                    r[k % 6] = if k == 12 { f32::INFINITY } else { f32::NAN };
+                }
+                frame(k, Some(r), k - 10)
+            })
+            .collect();
+        let w = c.apply(&mut later);
+        assert_eq!((w.len(), c.contained(), c.finite()), (3, 3, 17));
+        assert!(w.iter().all(|w| w.kind == WarningKind::NonFinitePose));
+        assert!(w[0].message.contains("frame 11") && w[0].message.contains("20.000 rad/s"), "{}", w[0].message);
+        assert!(w[0].message.contains("last finite step") && !w[0].message.contains("check the weights"), "{}", w[0].message);
+        for f in &later {
+            let held = (11..=13).contains(&f.frame);
+            assert_eq!(f.relative, Some(if held { step(10) } else { step(f.frame) }));
+            engine_pose *= pose::pose_from_output(&f.relative.unwrap());
+            assert_eq!(f.pose, engine_pose);
+            assert!(f.pose.translation.vector.iter().all(|v| v.is_finite()));
+        }
+        // nothing finite before: zero motion
+        let mut c = Containment::new(0, 0);
+        let mut out = vec![frame(0, None, 0), frame(1, Some([f32::NAN; 6]), 0)];
+        let w = c.apply(&mut out);
+        assert!(w[0].message.contains("zero motion") && w[0].message.contains("no IMU samples"), "{}", w[0].message);
+        assert_eq!(out[1].pose, Isometry3::identity());
     }
 
     #[test]
