@@ -10,8 +10,9 @@ path in code (and paths through a module imported by name, e.g. `gemm::gemm` aft
 its item: re-exports (`pub use`) are followed to the defining file, so
 `crate::ops::Activation` is an edge to ops/activation.rs, not to ops/mod.rs. A `pub use` of
 a module's own descendants is its public face, not an edge (ops/mod.rs re-exporting
-ops/conv.rs's types does not make it depend on conv.rs); any other `pub use` is an edge.
-`#[cfg(test)]` modules are nodes of their own: nothing may use them (so they cannot close
+ops/conv.rs's types does not make it depend on conv.rs) unless its own code uses the name
+(`gemm(...)` in gemm/mod.rs after `pub use blocking::gemm` is a use of blocking.rs); any
+other `pub use` is an edge. `#[cfg(test)]` modules are nodes of their own: nothing may use them (so they cannot close
 a cycle), and they may use any layer (a bf16 kernel test runs the driver above it)."""
 
 from __future__ import annotations
@@ -221,7 +222,12 @@ class Crate:
                     self.modules[child] = Module(child, file, child_test)
                     opening = child
                 else:
-                    where = re.search(r'# \[ path = ', attrs) and re.search(r'#\[path\s*=\s*"([^"]+)"\]\s*(?:#\[[^\]]*\]\s*)*(?:pub(?:\([^)]*\))?\s+)?mod\s+' + name + r'\s*;', text)
+                    # #[path = "..."]: the lexer drops the string, so read it from the text
+                    where = None
+                    if "# [ path =" in attrs:
+                        where = re.search(r'#\[path\s*=\s*"([^"]+)"\]\s*(?:#\[[^\]]*\]\s*)*(?:pub(?:\([^)]*\))?\s+)?mod\s+'
+                                          + name + r'\s*;', text)
+                        assert where, f"{file}: cannot read the #[path] of mod {name}"
                     base = own_dir.joinpath(*mod.path[len(mpath):])
                     target = file.parent / where.group(1) if where else base / f"{name}.rs"
                     if not where and not target.is_file():
