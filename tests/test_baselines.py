@@ -115,6 +115,19 @@ def test_gnss_frame_straight_drive_at_a_heading_and_outage_hold() -> None:
     np.testing.assert_allclose(cam[1:], np.tile([0.0, 0.0, 1.5], (5, 1)), atol=1e-12)
 
 
+def test_gnss_frame_outage_holds_the_mean_of_the_last_steps() -> None:
+    """An outage holds the mean camera-frame step of the last GNSS_HOLD_PAIRS fixes (the
+    noise of one step averaged out), not the last step; the Rust twin has the same test."""
+    n = geometry.GNSS_HOLD_PAIRS
+    north = np.concatenate([np.full(10, 5.0), np.tile([0.5, 1.5], n // 2)])
+    steps = np.stack([np.zeros_like(north), north, np.zeros_like(north)], 1)
+    steps = np.concatenate([steps, np.zeros((3, 3))])
+    valid = np.concatenate([np.ones(len(north), bool), np.zeros(3, bool)])
+    cam = geometry.gnss_camera_steps(np.tile(np.eye(3), (len(valid), 1, 1)), steps, valid)
+    np.testing.assert_allclose(cam[:len(north), 2], north, atol=1e-12)  # a fix's own step
+    np.testing.assert_allclose(cam[len(north):], np.tile([0.0, 0.0, 1.0], (3, 1)), atol=1e-12)
+
+
 def test_gnss_frame_follows_the_orientation_through_a_turn() -> None:
     """A constant-rate left turn: the vehicle always moves along its own forward axis, so
     whatever the heading, the camera-frame steps stay (0, 0, step) as the orientation turns."""

@@ -80,8 +80,8 @@ def test_gnss_dropout_makes_outages_the_way_a_stream_has_them() -> None:
         assert torch.equal(out["gnss"][w, ~lost], batch["gnss"][w, ~lost])
         assert (out["gnss"][w, lost] == 0).all()
         assert torch.equal(out["gnss_cam"][w, ~lost], batch["gnss_cam"][w, ~lost])
-        if a > 0:
-            want = batch["gnss_cam"][w, a - 1]
+        if a > 0:  # the mean of the steps before the run, as GnssFrame holds
+            want = batch["gnss_cam"][w, :a].mean(0)
         elif e < n:
             want = batch["gnss_cam"][w, e]
         else:
@@ -182,11 +182,12 @@ def test_differenced_corrections_cancel_along_the_track() -> None:
     assert np.linalg.norm(drift) > 2.0
 
 
-def test_differenced_fixes_bridge_an_outage_and_restart_the_track() -> None:
-    """"differenced_fixes": inside an outage each step is the held prior plus the decoder's
-    translation as it is (what the network says the car did), and after it the corrections
-    refer to the track from where the bridged steps ended: no snap back, nothing taken back
-    across the outage. Without the GNSS rows the form refuses to guess."""
+def test_differenced_fixes_hold_an_outage_and_restart_the_track() -> None:
+    """"differenced_fixes": inside an outage each step is the prior's held step (the
+    decoder's translation there is not used); the pair before the outage keeps its
+    correction, and after it the corrections refer to the track from where the held steps
+    ended: no snap back, nothing taken back across the outage. Without the GNSS rows the
+    form refuses to guess."""
     from dap import geometry
     from dap.model.motion_prior import MotionPrior
 
@@ -200,12 +201,14 @@ def test_differenced_fixes_bridge_an_outage_and_restart_the_track() -> None:
     pose = prior_module.combine(residual, prior, gnss=gnss).double()[0]
     c = residual[0, :, 3:].double()
     for k in outage:
-        np.testing.assert_allclose(pose[k, 3:], (prior[0, k, 3:] + residual[0, k, 3:]).double(), atol=1e-6)
+        np.testing.assert_allclose(pose[k, 3:], prior[0, k, 3:].double(), atol=1e-6)
     np.testing.assert_allclose(pose[6, 3:], (prior[0, 6, 3:] + residual[0, 6, 3:]).double(), atol=1e-6)
-    # from pair 6 on, frame k+1 sits at frame 6's position + the prior's steps + R_k c_k
+    # frame 3 (end of pair 2, the last with a fix) carries c_2 through the outage
     got = geometry.compose_poses(geometry.euler_trans_to_pose(pose[:, :3].numpy(), pose[:, 3:].numpy()))
     p = prior[0].double().numpy()
     track = geometry.compose_poses(geometry.euler_trans_to_pose(p[:, :3], p[:, 3:]))
+    np.testing.assert_allclose(got[6][:3, 3], track[6][:3, 3] + got[2][:3, :3] @ c[2].numpy(), atol=1e-5)
+    # from pair 6 on, frame k+1 sits at frame 6's position + the prior's steps + R_k c_k
     for k in range(6, n):
         from_six = np.linalg.inv(track[6]) @ track[k + 1]
         want = got[6][:3, 3] + got[6][:3, :3] @ from_six[:3, 3] + got[k][:3, :3] @ c[k].numpy()

@@ -231,6 +231,10 @@ def integrate_gyro(imu: Any, pair_dt: Any, rot_cam_imu: Any = None) -> Any:
 WORLD_TO_ENU_LEVEL = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
 
 
+# Pairs with a fix whose mean camera-frame step a GNSS outage holds (GnssFrame; 3 s at 10 Hz).
+GNSS_HOLD_PAIRS = 30
+
+
 class GnssFrame:
     """Causal camera-frame GNSS steps of a stream (the Rust twin: model/gnss_frame.rs).
 
@@ -241,16 +245,22 @@ class GnssFrame:
     least-squares angle that turns the camera's forward axes onto the GNSS steps so far
     (running sums of the horizontal cross and dot products, each forward axis weighted by
     its step's length: a vehicle moves along its heading). A pair without a fix holds the
-    last camera-frame step (zero before the first fix). The world positions these steps
+    mean camera-frame step of the last GNSS_HOLD_PAIRS pairs with a fix (zero before the
+    first fix): a vehicle keeps its speed along its own axes, and the mean of 30 steps is
+    their end points' difference over 30, so the held step carries 1/30 of one fix's noise
+    where the last step alone carries sqrt(2) of it (an urban 10-40 s outage held on one
+    step of 1 m fixes ran away by hundreds of metres). The world positions these steps
     compose to follow the GNSS track whatever the orientation drift, as the learning-free
     gyro + GNSS baseline's do (which fits psi on the whole trajectory instead).
     """
 
-    def __init__(self, start_rotation: np.ndarray | None = None) -> None:
+    def __init__(self, start_rotation: np.ndarray | None = None, hold_pairs: int | None = None) -> None:
         self.rotation = np.eye(3) if start_rotation is None else np.array(start_rotation, dtype=np.float64)
         self.cross = 0.0
         self.dot = 0.0
         self.last = np.zeros(3)
+        self.hold_pairs = GNSS_HOLD_PAIRS if hold_pairs is None else int(hold_pairs)
+        self.recent: list[np.ndarray] = []
 
     def step(self, relative_rotation: np.ndarray, enu_step: np.ndarray, valid: bool) -> np.ndarray:
         """Pair k: its rotation (camera k -> k+1) and ENU step -> its camera-frame step (3,)."""
@@ -262,8 +272,15 @@ class GnssFrame:
             psi = math.atan2(self.cross, self.dot)
             c, s = math.cos(psi), math.sin(psi)
             enu_from_world = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ WORLD_TO_ENU_LEVEL
-            self.last = self.rotation.T @ (enu_from_world.T @ d)
-        out = self.last.copy()
+            step = self.rotation.T @ (enu_from_world.T @ d)
+            self.recent = (self.recent + [step])[-self.hold_pairs:]
+            total = np.zeros(3)
+            for v in self.recent:  # oldest first, as the Rust twin sums
+                total = total + v
+            self.last = total / len(self.recent)
+            out = step
+        else:
+            out = self.last.copy()
         self.rotation = self.rotation @ np.asarray(relative_rotation, dtype=np.float64)
         return out
 

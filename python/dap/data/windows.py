@@ -491,10 +491,10 @@ def drop_gnss(batch: dict[str, Any], prob: float, generator: torch.Generator) ->
     Each window, with probability `prob`, loses its fixes on a random run of pairs (start
     and length uniform; a quarter of the drops take the whole window): their GNSS rows
     become zeros, as an outage's are, and their camera-frame steps `gnss_cam` hold the
-    last step before the run, as a stream's GnssFrame does (the first step after the run
-    when the run opens the window; for a whole window its first step or, half of the time,
-    zeros: a stream that never had a fix). The model then has to carry the translation from
-    the camera and the IMU exactly where the prior stops measuring it."""
+    mean of the window's steps before the run, as a stream's GnssFrame holds the mean of
+    its last fixes (the first step after the run when the run opens the window; for a
+    whole window its first step or, half of the time, zeros: a stream that never had a
+    fix)."""
     if prob <= 0 or "gnss" not in batch:
         return batch
     gnss = batch["gnss"].clone()
@@ -510,7 +510,7 @@ def drop_gnss(batch: dict[str, Any], prob: float, generator: torch.Generator) ->
         gnss[w, a:e] = 0
         if cam is not None:
             if a > 0:
-                held = cam[w, a - 1]
+                held = cam[w, :a].mean(0)
             elif e < n:
                 held = cam[w, e]
             else:  # the whole window: an older step held (its first as a stand-in), or none yet

@@ -105,10 +105,12 @@ def gnss_speed(gnss: torch.Tensor) -> torch.Tensor:
 # position after pair k is the prior's (the GNSS track) plus R_k c_k, so a learned
 # correction smooths each step without adding up over a segment (MotionPrior.combine).
 # "differenced_fixes": differenced only between consecutive pairs that both have a GNSS fix;
-# a pair without a fix takes the decoder's translation as a direct step residual on the
-# prior's held step (no GNSS track to stay on: the network's own step bridges the outage),
-# and the first pair with a fix after it takes nothing back (the track restarts where the
-# bridged steps ended, so nothing snaps back when the fixes return).
+# a pair without a fix is the prior's held step (GnssFrame: the mean step of the last 30
+# fixes) and the decoder's translation there is not used, and the first pair with a fix
+# after an outage takes nothing back (the track restarts where the held steps ended, so
+# nothing snaps back when the fixes return). Measured (docs/RESULTS.md, urban profile): the
+# decoder's translation taken as a direct step on outage pairs made t_rel 21.6 % where the
+# held step alone gives 12.6 %: the network does not bridge outages yet.
 RESIDUAL_FORMS = ("direct", "differenced", "differenced_fixes")
 DIFFERENCED_FORMS = ("differenced", "differenced_fixes")
 
@@ -179,7 +181,11 @@ class MotionPrior(nn.Module):
         elif self.residual_form == "differenced_fixes":
             if gnss is None:
                 raise ValueError('prior.residual_form "differenced_fixes" needs the GNSS rows')
-            pose = differenced_translation(pose, residual[..., 3:], correction_start, gnss[..., 3] > 0)
+            fixes = gnss[..., 3] > 0
+            # an outage pair is the prior's held step alone (RESIDUAL_FORMS)
+            correction = residual[..., 3:] * fixes[..., None].to(residual.dtype)
+            pose = torch.cat([residual[..., :3], correction], -1) + prior
+            pose = differenced_translation(pose, correction, correction_start, fixes)
         return pose
 
     def forward(self, rotvecs: torch.Tensor | None, weights: torch.Tensor | None,

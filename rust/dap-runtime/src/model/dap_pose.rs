@@ -617,15 +617,28 @@ impl DapPose {
         }
         let prior = self.prior_pose(window, b, n)?;
         let scale = self.config.residual_scale;
+        // "differenced_fixes": a GNSS row of norm 0 is an outage (shape checked above), whose
+        // pair is the prior's held step alone
+        let fixes: Option<Vec<bool>> = match (self.config.residual_form, window.gnss) {
+            (ResidualForm::DifferencedFixes, Some(g)) => Some(g.data().chunks_exact(4).map(|r| r[3] > 0.0).collect()),
+            (ResidualForm::DifferencedFixes, None) => {
+                return Err(Error::invalid("decode", "prior.residual_form 'differenced_fixes' needs the gnss rows"))
+            }
+            _ => None,
+        };
         let mut pose = residual.into_data();
         // the scaled translation residual of every pair (the corrections of the differenced form)
         let mut correction: Vec<[f32; 3]> = Vec::with_capacity(b * n);
-        for (row, p) in pose.chunks_exact_mut(POSE_DIM).zip(prior.chunks_exact(POSE_DIM)) {
+        for (i, (row, p)) in pose.chunks_exact_mut(POSE_DIM).zip(prior.chunks_exact(POSE_DIM)).enumerate() {
+            let used = fixes.as_ref().map_or(true, |f| f[i]);
             let mut t = [0.0f32; 3];
             for c in 0..POSE_DIM {
-                // python: decoder(fused) * residual_scale, then + prior, both in f32
-                let r = if scale == [1.0; POSE_DIM] { row[c] } else { row[c] * scale[c] };
+                // python: decoder(fused) * residual_scale (* fix), then + prior, all in f32
+                let mut r = if scale == [1.0; POSE_DIM] { row[c] } else { row[c] * scale[c] };
                 if c >= 3 {
+                    if !used {
+                        r *= 0.0; // python multiplies by the 0/1 mask (keeps a NaN a NaN)
+                    }
                     t[c - 3] = r;
                 }
                 row[c] = r + p[c];
@@ -633,14 +646,6 @@ impl DapPose {
             correction.push(t);
         }
         if self.config.residual_form.is_differenced() {
-            // "differenced_fixes": a GNSS row of norm 0 is an outage (checked shape above)
-            let fixes: Option<Vec<bool>> = match (self.config.residual_form, window.gnss) {
-                (ResidualForm::DifferencedFixes, Some(g)) => Some(g.data().chunks_exact(4).map(|r| r[3] > 0.0).collect()),
-                (ResidualForm::DifferencedFixes, None) => {
-                    return Err(Error::invalid("decode", "prior.residual_form 'differenced_fixes' needs the gnss rows"))
-                }
-                _ => None,
-            };
             for (w, (window, c)) in pose.chunks_exact_mut(n * POSE_DIM).zip(correction.chunks_exact(n.max(1))).enumerate() {
                 let f = fixes.as_ref().map(|f| &f[w * n..(w + 1) * n]);
                 motion_prior::differenced_translation(window, c, f);

@@ -6,9 +6,16 @@
 //! stream's start (world = camera 0, taken as level), A = Rz(psi) WORLD_TO_ENU_LEVEL, and the
 //! heading psi is the causal least-squares angle turning the camera's forward axes (each
 //! weighted by its step's length) onto the GNSS steps so far. A pair without a fix holds the
-//! last step (zero before the first fix). f64 throughout, the same steps as python.
+//! mean camera-frame step of the last GNSS_HOLD_PAIRS pairs with a fix (zero before the
+//! first fix; python's docstring says why). f64 throughout, the same steps and summation
+//! order as python.
+
+use std::collections::VecDeque;
 
 use nalgebra::{Matrix3, Vector3};
+
+/// Pairs with a fix whose mean camera-frame step an outage holds (python GNSS_HOLD_PAIRS).
+pub const GNSS_HOLD_PAIRS: usize = 30;
 
 /// World (camera 0: x right, y down, z forward) -> level ENU: east = x, north = z, up = -y.
 pub fn world_to_enu_level() -> Matrix3<f64> {
@@ -21,6 +28,7 @@ pub struct GnssFrame {
     cross: f64,
     dot: f64,
     last: Vector3<f64>,
+    recent: VecDeque<Vector3<f64>>,
 }
 
 impl Default for GnssFrame {
@@ -31,7 +39,7 @@ impl Default for GnssFrame {
 
 impl GnssFrame {
     pub fn new(start_rotation: Matrix3<f64>) -> Self {
-        Self { rotation: start_rotation, cross: 0.0, dot: 0.0, last: Vector3::zeros() }
+        Self { rotation: start_rotation, cross: 0.0, dot: 0.0, last: Vector3::zeros(), recent: VecDeque::new() }
     }
 
     /// Pair k: its rotation (camera k -> k+1), ENU step and fix flag -> its camera-frame step.
@@ -44,7 +52,18 @@ impl GnssFrame {
             let psi = self.cross.atan2(self.dot);
             let (s, c) = psi.sin_cos();
             let enu_from_world = Matrix3::new(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0) * world_to_enu_level();
-            self.last = self.rotation.transpose() * (enu_from_world.transpose() * d);
+            let step = self.rotation.transpose() * (enu_from_world.transpose() * d);
+            if self.recent.len() == GNSS_HOLD_PAIRS {
+                self.recent.pop_front();
+            }
+            self.recent.push_back(step);
+            let mut total = Vector3::zeros();
+            for v in &self.recent {
+                total += v; // oldest first, as python sums
+            }
+            self.last = total / self.recent.len() as f64;
+            self.rotation *= relative_rotation;
+            return [step.x as f32, step.y as f32, step.z as f32];
         }
         let out = [self.last.x as f32, self.last.y as f32, self.last.z as f32];
         self.rotation *= relative_rotation;
@@ -64,8 +83,23 @@ mod tests {
             let c = f.step(&Matrix3::identity(), [psi.sin() * 2.0, psi.cos() * 2.0, 0.0], true);
             assert!((c[0].abs() + c[1].abs()) < 1e-6 && (c[2] - 2.0).abs() < 1e-6, "{c:?}");
         }
-        // an outage holds the last step
+        // an outage holds the mean step of the fixes before it
         assert_eq!(f.step(&Matrix3::identity(), [0.0; 3], false), [0.0, 0.0, 2.0]);
+    }
+
+    #[test]
+    fn an_outage_holds_the_mean_of_the_last_hold_pairs_steps() {
+        let mut f = GnssFrame::default();
+        // 10 old steps of 5 m, then GNSS_HOLD_PAIRS steps alternating 0.5 / 1.5 m (noise)
+        for _ in 0..10 {
+            f.step(&Matrix3::identity(), [0.0, 5.0, 0.0], true);
+        }
+        for i in 0..GNSS_HOLD_PAIRS {
+            let north = if i % 2 == 0 { 0.5 } else { 1.5 };
+            assert!((f.step(&Matrix3::identity(), [0.0, north, 0.0], true)[2] - north as f32).abs() < 1e-6);
+        }
+        let held = f.step(&Matrix3::identity(), [0.0; 3], false);
+        assert!((held[2] - 1.0).abs() < 1e-6 && held[0].abs() < 1e-6, "{held:?}");
     }
 
     #[test]
