@@ -1,7 +1,8 @@
-//! Pose maths shared with `python/dap/geometry.py`: Euler angles (R = Rz Ry Rx) and
-//! composition of relative poses into a trajectory.
+//! Pose maths shared with `python/dap/geometry.py`: Euler angles (R = Rz Ry Rx),
+//! composition of relative poses into a trajectory, and the first-order propagation of
+//! pose covariances along it (`python/dap/uncertainty.py`).
 
-use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Matrix3, Matrix6, Rotation3, Translation3, UnitQuaternion, Vector3};
 
 /// (rx, ry, rz) in radians -> R = Rz(rz) Ry(ry) Rx(rx).
 pub fn euler_to_rotation(rx: f64, ry: f64, rz: f64) -> Rotation3<f64> {
@@ -55,6 +56,31 @@ pub fn position(pose: &Isometry3<f64>) -> Vector3<f64> {
     pose.translation.vector
 }
 
+/// (6, 6) adjoint of a pose in (phi, rho) order: T Exp(xi) T^-1 = Exp(Ad(T) xi)
+/// (python `uncertainty.adjoint`).
+pub fn adjoint(pose: &Isometry3<f64>) -> Matrix6<f64> {
+    let rot = pose.rotation.to_rotation_matrix().into_inner();
+    let t = pose.translation.vector;
+    let mut out = Matrix6::zeros();
+    out.fixed_view_mut::<3, 3>(0, 0).copy_from(&rot);
+    out.fixed_view_mut::<3, 3>(3, 3).copy_from(&rot);
+    out.fixed_view_mut::<3, 3>(3, 0).copy_from(&(t.cross_matrix() * rot));
+    out
+}
+
+/// One step of the covariance propagation (python `uncertainty.propagate`): the absolute
+/// pose's error covariance `cov` (right perturbation, (phi, rho) order, in the axes of the
+/// frame it belongs to) after appending the relative pose `step` whose own error has the
+/// diagonal log-variances `log_var` (decoder order rx ry rz tx ty tz = phi, rho).
+pub fn propagate_covariance(cov: &Matrix6<f64>, step: &Isometry3<f64>, log_var: &[f32; 6]) -> Matrix6<f64> {
+    let a = adjoint(&step.inverse());
+    let mut next = a * cov * a.transpose();
+    for (i, v) in log_var.iter().enumerate() {
+        next[(i, i)] += (*v as f64).exp();
+    }
+    next
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -78,6 +104,26 @@ mod tests {
             let back = rotation_to_euler(got.matrix());
             assert!((back[0] - a).abs() < 1e-9 && (back[1] - b).abs() < 1e-9 && (back[2] - c).abs() < 1e-9);
         }
+    }
+
+    #[test]
+    fn covariance_moves_a_heading_error_into_lateral_position() {
+        // a rotation error about x before a 1 m step along z becomes a y error of the
+        // next frame: rho_y = -phi_x (python uncertainty.propagate, hand-derived)
+        let mut cov = Matrix6::zeros();
+        cov[(0, 0)] = 1e-4;
+        let step = Isometry3::translation(0.0, 0.0, 1.0);
+        let tiny = [-60.0f32; 6]; // exp(-60): no error of its own
+        let next = propagate_covariance(&cov, &step, &tiny);
+        assert!((next[(0, 0)] - 1e-4).abs() < 1e-12);
+        assert!((next[(4, 4)] - 1e-4).abs() < 1e-12, "{next}");
+        assert!((next[(4, 0)] + 1e-4).abs() < 1e-12 && (next[(0, 4)] + 1e-4).abs() < 1e-12);
+        // identity steps add the pair variances up
+        let mut c = Matrix6::zeros();
+        for _ in 0..3 {
+            c = propagate_covariance(&c, &Isometry3::identity(), &[0.0; 6]);
+        }
+        assert!((c - Matrix6::identity() * 3.0).abs().max() < 1e-12);
     }
 
     #[test]

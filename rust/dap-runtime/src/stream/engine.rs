@@ -127,6 +127,8 @@ pub struct Engine<'m> {
     /// The latest medians of history_v / history_g.
     robust_now: (Option<f64>, Option<f64>),
     pose: Isometry3<f64>,
+    /// The absolute pose's error covariance (decoder.covariance models; pose::propagate_covariance).
+    covariance: nalgebra::Matrix6<f64>,
     emitted_window: bool,
     /// prior.residual_form "differenced": the correction emitted with the newest pair and
     /// that pair's Euler angles.
@@ -168,6 +170,7 @@ impl<'m> Engine<'m> {
             gnss_frame: model.config.needs_gnss_cam().then(GnssFrame::default),
             robust_now: (None, None),
             pose: Isometry3::identity(),
+            covariance: nalgebra::Matrix6::zeros(),
             emitted_window: false,
             carried_correction: None,
             warnings: VecDeque::new(),
@@ -766,6 +769,8 @@ impl<'m> Engine<'m> {
                 window_start,
                 times: StageTimes::default(),
                 ran_window: false,
+                log_var: None,
+                covariance: decoded.log_var.as_ref().map(|_| [0.0; 36]),
             });
         }
         let from = if first_window { 0 } else { n - 1 };
@@ -773,7 +778,23 @@ impl<'m> Engine<'m> {
         for i in from..n {
             let Some(p) = self.pairs.get(i) else { continue };
             let r = [rel[i * 6], rel[i * 6 + 1], rel[i * 6 + 2], rel[i * 6 + 3], rel[i * 6 + 4], rel[i * 6 + 5]];
-            self.pose *= pose::pose_from_output(&r);
+            let step = pose::pose_from_output(&r);
+            self.pose *= step;
+            let log_var = decoded.log_var.as_ref().and_then(|lv| lv.data().get(i * 6..i * 6 + 6)).map(|v| {
+                let mut a = [0.0f32; 6];
+                a.copy_from_slice(v);
+                a
+            });
+            if let Some(lv) = &log_var {
+                self.covariance = pose::propagate_covariance(&self.covariance, &step, lv);
+            }
+            let covariance = log_var.map(|_| {
+                let mut c = [0.0f64; 36];
+                for (k, v) in c.iter_mut().enumerate() {
+                    *v = self.covariance[(k / 6, k % 6)];
+                }
+                c
+            });
             let mut times = p.times;
             let last = i == n - 1;
             if last {
@@ -799,6 +820,8 @@ impl<'m> Engine<'m> {
                 window_start,
                 times,
                 ran_window: last,
+                log_var,
+                covariance,
             });
         }
         self.emitted_window = true;
