@@ -70,8 +70,17 @@ def evaluator_outputs(root: Path, name: str = NAME) -> dict[str, np.ndarray]:
         tensors[key] = np.ascontiguousarray(pred.get(key, np.full(pairs, np.inf)), dtype=np.float64)
     if "gnss_cam" in pred:
         tensors["gnss_cam"] = np.ascontiguousarray(pred["gnss_cam"], dtype=np.float64)
+    if "log_var" in pred:
+        # decoder.covariance: each pair's log-variances and the absolute poses' covariances
+        # propagated along the emitted trajectory (dap.uncertainty.propagate), row-major
+        from dap import geometry, uncertainty
+
+        tensors["log_var"] = np.ascontiguousarray(pred["log_var"], dtype=np.float64)
+        rel = geometry.relative_poses(pred["poses"])
+        cov = uncertainty.propagate(rel, uncertainty.diagonal_covariance(pred["log_var"]))
+        tensors["covariance"] = np.ascontiguousarray(cov.reshape(len(cov), 36), dtype=np.float64)
     for key, t in tensors.items():
-        assert t.shape[0] == (pairs + 1 if key == "poses" else pairs), (key, t.shape)
+        assert t.shape[0] == (pairs + 1 if key in ("poses", "covariance") else pairs), (key, t.shape)
     return tensors
 
 

@@ -101,6 +101,32 @@ fn compare(backend: Backend, out: &[FrameOutput], g: &Weights) {
         let want = nalgebra::Matrix4::from_row_slice(&want_poses[i * 16..(i + 1) * 16]);
         d_pose = d_pose.max((got - want).abs().max());
     }
+    // decoder.covariance: each pair's log-variances, and the absolute covariances the engine
+    // propagates against dap.uncertainty.propagate on the evaluator's trajectory
+    if g.contains("log_var") {
+        let want_lv = f64s("log_var");
+        let want_cov = f64s("covariance");
+        let (mut d_lv, mut d_cov) = (0.0f64, 0.0f64);
+        for (i, f) in out.iter().enumerate() {
+            let cov = f.covariance.unwrap_or_else(|| panic!("frame {i} has no covariance"));
+            let want = &want_cov[i * 36..(i + 1) * 36];
+            let scale = want.iter().fold(1e-12f64, |m, v| m.max(v.abs()));
+            for (a, b) in cov.iter().zip(want) {
+                d_cov = d_cov.max((a - b).abs() / scale);
+            }
+            if i > 0 {
+                let lv = f.log_var.unwrap_or_else(|| panic!("pair {} has no log-variances", i - 1));
+                for c in 0..6 {
+                    d_lv = d_lv.max((lv[c] as f64 - want_lv[(i - 1) * 6 + c]).abs());
+                }
+            }
+        }
+        println!("{backend:?}: log_var max |d| {d_lv:.3e}, covariance max relative |d| {d_cov:.3e}");
+        assert!(d_lv <= TOL_RELATIVE, "{backend:?}: log-variances differ by {d_lv:e}");
+        assert!(d_cov <= 1e-5, "{backend:?}: covariances differ by {d_cov:e} of their largest entry");
+    } else {
+        assert!(out.iter().all(|f| f.log_var.is_none() && f.covariance.is_none()), "no covariance head, no covariance");
+    }
     println!("{backend:?}: engine vs evaluator over {pairs} pairs: relative max |d| {d_rel:.3e} (bound {TOL_RELATIVE:e}), poses max |d| {d_pose:.3e} (bound {TOL_POSE:e}), {flips} tie flips");
     assert!(d_rel <= TOL_RELATIVE, "{backend:?}: relative poses differ by {d_rel:e}");
     assert!(d_pose <= TOL_POSE, "{backend:?}: poses differ by {d_pose:e}");
