@@ -114,21 +114,21 @@ pub struct RunArgs {
     /// Gyro full scale per axis (rad/s): a sample beyond it is rejected (a missing sample).
     /// Default just above 2000 deg/s, the largest common MEMS setting (docs/STREAMS.md,
     /// "Plausibility").
-    #[arg(long, value_name = "RAD_S", default_value_t = plausibility::DEFAULT_GYRO_RANGE, value_parser = sensor_range)]
+    #[arg(long, allow_negative_numbers = true, value_name = "RAD_S", default_value_t = plausibility::DEFAULT_GYRO_RANGE, value_parser = sensor_range)]
     pub gyro_range: f64,
     /// Accelerometer full scale per axis (m/s^2): beyond it a sample is rejected. Default
     /// 16.3 g, just above the common +-16 g setting.
-    #[arg(long, value_name = "M_S2", default_value_t = plausibility::DEFAULT_ACCEL_RANGE, value_parser = sensor_range)]
+    #[arg(long, allow_negative_numbers = true, value_name = "M_S2", default_value_t = plausibility::DEFAULT_ACCEL_RANGE, value_parser = sensor_range)]
     pub accel_range: f64,
     /// An IMU channel repeating exactly one value for more than N consecutive samples is stuck
     /// or saturated: its repeats are rejected. 0 switches the rule off (a channel that is
     /// constant on this hardware).
-    #[arg(long, value_name = "N", default_value_t = plausibility::DEFAULT_STUCK_SAMPLES,
+    #[arg(long, allow_negative_numbers = true, value_name = "N", default_value_t = plausibility::DEFAULT_STUCK_SAMPLES,
           value_parser = clap::value_parser!(u64).range(0..=100_000).map(|v| v as usize))]
     pub stuck_samples: usize,
     /// Largest speed (m/s) a GNSS fix may imply from the previous accepted fix (plus a noise
     /// margin); a faster fix is an outlier and rejected.
-    #[arg(long, value_name = "M_S", default_value_t = plausibility::DEFAULT_GNSS_MAX_SPEED, value_parser = speed_limit)]
+    #[arg(long, allow_negative_numbers = true, value_name = "M_S", default_value_t = plausibility::DEFAULT_GNSS_MAX_SPEED, value_parser = speed_limit)]
     pub gnss_max_speed: f64,
     /// Altitude range of a plausible GNSS fix (m), MIN MAX.
     #[arg(long, value_name = "M", num_args = 2, allow_negative_numbers = true,
@@ -136,7 +136,7 @@ pub struct RunArgs {
     pub gnss_altitude_range: Vec<f64>,
     /// GNSS fixes within this distance (m) of the first fix of their span count as not
     /// moving; while the IMU shows motion they are rejected as frozen. 0 switches it off.
-    #[arg(long, value_name = "M", default_value_t = plausibility::DEFAULT_GNSS_STATIC_RADIUS)]
+    #[arg(long, allow_negative_numbers = true, value_name = "M", default_value_t = plausibility::DEFAULT_GNSS_STATIC_RADIUS)]
     pub gnss_static_radius: f64,
     /// Write the final summary as JSON.
     #[arg(long, value_name = "SUMMARY.json")]
@@ -296,6 +296,11 @@ fn progress(total: Option<u64>, quiet: bool) -> ProgressBar {
 }
 
 pub fn run(args: &RunArgs) -> ExitCode {
+    // limits clap cannot check alone (a range's order, the still radius): bad arguments, exit 2
+    if let Err(e) = args.limits().validate() {
+        tell!("error: plausibility limits: {e}");
+        return ExitCode::from(2);
+    }
     match run_inner(args) {
         Ok(code) => code,
         Err(msg) => {
