@@ -142,3 +142,41 @@ def test_train_only_freezes_all_but_the_named_heads(tmp_path) -> None:
     assert trainable_prefixes(copy_config(cfg, **{"train.train_only": ["decoder.uncertainty"]})) == ("decoder.uncertainty",)
     with pytest.raises(ValueError, match="train_only"):
         trainable_prefixes(copy_config(cfg, **{"train.train_only": "decoder"}))
+
+
+def test_outage_sigma_and_the_plot(tmp_path) -> None:
+    rng = np.random.default_rng(4)
+    valid = np.ones(300, bool)
+    valid[100:160] = False
+    log_var = np.where(valid[:, None], -6.0, -1.0) + np.zeros((300, 6))
+    errors = rng.normal(0, 1, (300, 6)) * np.exp(0.5 * log_var)
+    s = uncertainty.outage_sigma(log_var, valid)
+    assert s["sigma_t_outage"] == pytest.approx(math.sqrt(3 * math.exp(-1.0)))
+    assert s["sigma_t_fix"] == pytest.approx(math.sqrt(3 * math.exp(-6.0)))
+    path = uncertainty.plot_uncertainty(tmp_path / "u.png", errors, log_var, valid, title="t")
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_the_evaluator_reports_calibration_for_a_covariance_model(tmp_path) -> None:
+    """dap.evaluate on a model with the head (the tiny_fuse fixture, random weights): per
+    sequence the calibration keys and the error / sigma plot; the log-variances it reads
+    are the forward's."""
+    from conftest import make_kitti_sequence
+    from dap.data.kitti import load_sequence
+    from dap.evaluate import evaluate_sequences, predict_sequence
+    from dap.export import load_exported
+    from dap.golden import FIXTURES_DIR
+
+    model, cfg = load_exported(FIXTURES_DIR / "model_tiny_fuse.safetensors")
+    assert cfg["decoder"]["covariance"] == "diagonal"
+    root = make_kitti_sequence(tmp_path / "data", "00", frames=30, height=cfg["image_height"], width=cfg["image_width"],
+                               seed=3, gnss_outages=[8, 9, 10])
+    seq = load_sequence(root, "00")
+    pred = predict_sequence(model.eval(), seq, cfg, progress=False)
+    assert pred["log_var"].shape == (29, 6) and np.isfinite(pred["log_var"]).all()
+    summary = evaluate_sequences(model, [seq], cfg, out_dir=tmp_path / "out", progress=False)
+    row = summary["sequences"]["00"]
+    for key in ("cov_coverage_1sigma", "cov_coverage_2sigma", "cov_spearman_t", "cov_sigma_t_outage"):
+        assert key in row and key.replace("cov_", "mean_cov_") in summary
+    assert 0.0 <= row["cov_coverage_1sigma"] <= row["cov_coverage_2sigma"] <= 1.0
+    assert (tmp_path / "out" / "00_uncertainty.png").exists()

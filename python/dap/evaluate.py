@@ -25,7 +25,7 @@ from tqdm import tqdm
 from dap import geometry, uncertainty
 from dap.baselines import BASELINE_LABELS, baseline_relative_poses, measure_imu_lag
 from dap.cli import UserError, add_debug_flag, command
-from dap.data.kitti import KittiSequence, load_sequence
+from dap.data.kitti import KittiSequence, gnss_enu, load_sequence
 from dap.data.windows import WindowDataset
 from dap.model.dta import _guard_valid, stream_context
 from dap.timing import IMU_RATE_HZ  # delays are counted in 10 ms IMU samples (docs/DESIGN.md section 2)
@@ -45,7 +45,8 @@ def pose_errors(gt: np.ndarray, est: np.ndarray) -> dict[str, float]:
 
 # The predicted covariance's calibration per sequence (dap.uncertainty.calibration), for
 # models with decoder.covariance.
-COVARIANCE_KEYS = ("cov_coverage_1sigma", "cov_coverage_2sigma", "cov_spearman_t", "cov_spearman_r", "cov_nll")
+COVARIANCE_KEYS = ("cov_coverage_1sigma", "cov_coverage_2sigma", "cov_spearman_t", "cov_spearman_r", "cov_nll",
+                   "cov_sigma_t_fix", "cov_sigma_t_outage")
 
 
 def mean_errors(per_seq: dict[str, dict[str, float]]) -> dict[str, float]:
@@ -351,6 +352,14 @@ def shift_metrics(shifts: np.ndarray, delay: int, times: np.ndarray, key: str) -
     return out
 
 
+def _pair_fixes(seq: KittiSequence) -> np.ndarray:
+    """(P,) whether both frames of each pair have a GNSS fix (all False without GNSS)."""
+    enu = gnss_enu(seq)
+    if enu is None:
+        return np.zeros(len(seq.poses) - 1, bool)
+    return np.isfinite(enu[1:] - enu[:-1]).all(axis=1)
+
+
 def evaluate_sequences(
     model: torch.nn.Module,
     sequences: list[KittiSequence],
@@ -378,6 +387,11 @@ def evaluate_sequences(
         if "log_var" in pred:
             errors = uncertainty.pair_errors(geometry.relative_poses(pred["poses"]), geometry.relative_poses(seq.poses))
             row.update({f"cov_{k}": v for k, v in uncertainty.calibration(errors, pred["log_var"]).items()})
+            gnss_valid = _pair_fixes(seq)
+            row.update({f"cov_{k}": v for k, v in uncertainty.outage_sigma(pred["log_var"], gnss_valid).items()})
+            if out_dir is not None:
+                uncertainty.plot_uncertainty(out_dir / f"{seq.name}{tag}_uncertainty.png", errors, pred["log_var"],
+                                             gnss_valid, title=f"seq {seq.name}{tag}: pair translation error and predicted sigma")
         lag = measure_imu_lag(seq) if model_uses_dta(model) else 0
         row["imu_lag"] = lag
         for key in ("shift_v", "shift_g"):
@@ -501,7 +515,9 @@ def format_summary(summary: dict[str, Any]) -> str:
         if "cov_coverage_1sigma" in row:
             lines.append(f"    covariance: {row['cov_coverage_1sigma'] * 100:.1f} % / {row['cov_coverage_2sigma'] * 100:.1f} %"
                          f" of pairs inside 1 / 2 sigma (68.3 / 95.4 when calibrated), Spearman(sigma, error)"
-                         f" t {row['cov_spearman_t']:.2f} r {row['cov_spearman_r']:.2f}")
+                         f" t {row['cov_spearman_t']:.2f} r {row['cov_spearman_r']:.2f}, median sigma_t"
+                         f" {row.get('cov_sigma_t_fix', math.nan):.3f} m with a fix,"
+                         f" {row.get('cov_sigma_t_outage', math.nan):.3f} m in outages")
     lines.append(f"  mean:   t_rel {summary['mean_t_rel']:7.3f} %  r_rel {summary['mean_r_rel']:7.3f} deg/100m"
                  f"{_rpe_text(summary, 'mean_')}")
     for key, label in (("untrained", "untrained model"), ("constant_velocity", "constant-velocity baseline")):

@@ -20,6 +20,7 @@ Ad((R, t)) = [[R, 0], [t^ R, R]] in (phi, rho) order, and Sigma_k in camera k's 
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 
@@ -110,3 +111,46 @@ def spearman(a: np.ndarray, b: np.ndarray) -> float:
     if len(a) < 2 or np.ptp(a) == 0 or np.ptp(b) == 0:
         return float("nan")
     return float(spearmanr(a, b).statistic)
+
+
+def outage_sigma(log_var: np.ndarray, gnss_valid: np.ndarray) -> dict[str, float]:
+    """Median predicted translation sigma (m) on pairs with and without a GNSS fix."""
+    sigma_t = np.sqrt(np.exp(np.asarray(log_var, dtype=np.float64)[:, 3:]).sum(1))
+    valid = np.asarray(gnss_valid, dtype=bool)[:len(sigma_t)]
+    out = {"sigma_t_fix": float(np.median(sigma_t[valid])) if valid.any() else math.nan,
+           "sigma_t_outage": float(np.median(sigma_t[~valid])) if (~valid).any() else math.nan}
+    return out
+
+
+def plot_uncertainty(path_png: str | Path, errors: np.ndarray, log_var: np.ndarray,
+                     gnss_valid: np.ndarray | None = None, title: str = "") -> Path:
+    """Translation error per pair and the predicted 1- and 2-sigma along the sequence
+    (log scale), GNSS outages shaded; saved as PNG (Agg canvas, headless)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    err_t = np.linalg.norm(np.asarray(errors)[:, 3:], axis=1)
+    sigma_t = np.sqrt(np.exp(np.asarray(log_var, dtype=np.float64)[:, 3:]).sum(1))
+    pairs = np.arange(len(err_t))
+    fig = Figure(figsize=(11, 4), dpi=100)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    if gnss_valid is not None:
+        outage = ~np.asarray(gnss_valid, dtype=bool)[:len(err_t)]
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], outage.astype(int), [0]])))
+        for k, (a, b) in enumerate(zip(edges[::2], edges[1::2])):
+            ax.axvspan(a, b, color="orange", alpha=0.25, lw=0, label="GNSS outage" if k == 0 else None)
+    ax.plot(pairs, err_t, ".", ms=2, color="k", alpha=0.5, label="|translation error| (m)")
+    ax.plot(pairs, sigma_t, "b-", lw=1, label="predicted sigma (m)")
+    ax.plot(pairs, 2 * sigma_t, "b:", lw=1, label="2 sigma")
+    ax.set_yscale("log")
+    ax.set_xlabel("pair")
+    ax.set_ylabel("m")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="upper right", fontsize=8)
+    if title:
+        ax.set_title(title)
+    path = Path(path_png)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, bbox_inches="tight")
+    return path
