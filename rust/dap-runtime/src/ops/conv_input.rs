@@ -1,5 +1,5 @@
 //! What a 2-D convolution reads: its geometry ([`ConvGeom`]) and the batch of images it
-//! is applied to ([`ConvInput`]). A leaf shared by the direct conv (`conv`) and the Winograd
+//! is applied to (`ConvInput`, crate-internal). A leaf shared by the direct conv (`conv`) and the Winograd
 //! conv (`winograd`), which `conv` dispatches to: neither needs the other's file for these.
 
 use crate::error::{Error, Result};

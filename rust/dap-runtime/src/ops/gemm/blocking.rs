@@ -1,6 +1,6 @@
-//! The blocked driver of [`gemm`]: task split, k-blocks, operand packing per block, the
+//! The blocked driver of [`gemm()`]: task split, k-blocks, operand packing per block, the
 //! micro-kernel sweep and the epilogue on the last k-block; its left operand [`Lhs`] (the
-//! fp32 or bf16 packed weights, or a plain matrix), and [`linear_into`], the dispatch of
+//! fp32 or bf16 packed weights, or a plain matrix), and `linear_into`, the dispatch of
 //! every `x @ W^T` between the backends. The top of `ops::gemm`: it uses the other parts.
 
 use rayon::prelude::*;
@@ -11,7 +11,7 @@ use super::{bf16, cpu_avx512, kc_target, nc_target, strip_rows, Backend, Epilogu
 use crate::error::{Error, Result};
 use crate::ops::activation::Activation;
 
-/// The left operand of [`gemm`].
+/// The left operand of [`gemm()`].
 #[derive(Clone, Copy)]
 pub enum Lhs<'a> {
     Packed(&'a PackedLhs),

@@ -18,10 +18,10 @@
 //!   (`tdpbf16ps`, inline asm: the AMX intrinsics are unstable) or AVX512-BF16
 //!   (`vdpbf16ps`), chosen at run time from the CPU, and [`Precision`], the fp32 / bf16
 //!   choice made when a model is loaded.
-//! - [`blocking`]: the driver [`gemm`] (its left operand [`Lhs`]): tasks of (row block,
+//! - [`blocking`]: the driver [`gemm()`] (its left operand [`Lhs`]): tasks of (row block,
 //!   column block) on rayon, each packing its B block (KC x NC, in L2) and sweeping its rows
 //!   over every NR strip (in L1); the last k-block applies the epilogue (bias per row or
-//!   column, activation) before the one store. Also [`linear_into`] (below).
+//!   column, activation) before the one store. Also `linear_into` (below).
 //!
 //! Dispatch: [`process_backend`] is decided once per process: [`Backend::Avx512`] on x86-64
 //! with AVX-512F unless `DAP_SGEMM=gemm` (A/B comparisons), else [`Backend::Portable`], the
@@ -29,7 +29,7 @@
 //! its closure (tests run both backends in one process). Every op asks [`backend`] once,
 //! when it is built, and keeps the answer: a conv in the form of its weight (packed or
 //! Winograd for AVX-512, dense for portable), a Linear / attention layer as a field passed
-//! to [`linear_into`], the entry of every `x @ W^T`.
+//! to `linear_into`, the entry of every `x @ W^T`.
 
 use std::cell::Cell;
 use std::sync::OnceLock;
