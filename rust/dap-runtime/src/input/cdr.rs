@@ -221,7 +221,7 @@ impl<'a> CdrReader<'a> {
         Ok(String::from_utf8_lossy(text).into_owned())
     }
 
-    /// sequence<uint8>: u32 count, then the bytes.
+    /// `sequence<uint8>`: u32 count, then the bytes.
     pub fn bytes(&mut self, field: &str) -> CdrResult<Vec<u8>> {
         let len = self.u32(field)? as usize;
         Ok(self.take(len, field)?.to_vec())

@@ -4,8 +4,8 @@
 //! Conv2d(bias=False) -> BatchNorm2d -> LeakyReLU(0.1) (BN folded into the conv at load,
 //! the activation fused; dropout is off in eval) -> flatten (c, y, x) -> `fc` -> (B*, D_V).
 //!
-//! Weight names: visual.conv1.conv.weight, visual.conv1.bn.{weight,bias,running_mean,
-//! running_var[,num_batches_tracked]}, ..., visual.fc.{weight,bias}.
+//! Weight names: `visual.conv1.conv.weight`, `visual.conv1.bn.{weight,bias,running_mean,
+//! running_var[,num_batches_tracked]}`, ..., `visual.fc.{weight,bias}`.
 
 use std::sync::Mutex;
 
