@@ -352,7 +352,9 @@ def test_shipped_trained_model(rt: Any) -> None:
     assert (cfg["dta"]["score"], cfg["dta"]["context"]) == ("rotation", "stream")
     assert cfg["prior"]["rotation"] == "gyro" and cfg["prior"]["translation"] == "gnss_step" and cfg["inertial"]["normalize"]
     # the learned fusion is on: camera-frame GNSS input, differenced translation corrections
-    assert cfg["gnss"]["frame"] == "camera" and cfg["prior"]["residual_form"] == "differenced"
+    # (held steps in outages), and the covariance head
+    assert cfg["gnss"]["frame"] == "camera" and cfg["prior"]["residual_form"] == "differenced_fixes"
+    assert cfg["decoder"]["covariance"] == "diagonal"
     assert cfg["prior"]["residual_scale"] == [0.0, 0.0, 0.0, 1.0, 1.0, 1.0]
     inputs = draw_inputs(model, 2, 0, MARGIN, require_mask_effect=False).inputs
     m = rt.Model(str(path))
