@@ -11,7 +11,7 @@ use std::time::Instant;
 use clap::builder::TypedValueParser as _;
 use clap::{Args, ValueEnum};
 use dap_runtime::input::{Event, KittiOptions, KittiSource, McapSource, Source, TopicOptions};
-use dap_runtime::stream::output::{frame_record, stamp_seconds};
+use dap_runtime::stream::output::{frame_record, stamp_seconds, CovarianceTopics, CovarianceWriter};
 use dap_runtime::stream::plausibility::{self, Guarded, Limits};
 use dap_runtime::stream::{
     EngineOptions, FrameOutput, LatencyStats, Lookahead, OffsetMode, PoseFormat, PoseMcapWriter, PoseWriter, Warning, WarningKind,
@@ -74,9 +74,24 @@ pub struct RunArgs {
     /// Topic of --pose-mcap.
     #[arg(long, default_value = "/dap/pose")]
     pub pose_topic: String,
-    /// header.frame_id of --pose-mcap.
+    /// header.frame_id of --pose-mcap (the parent frame: camera 0 of frame 0).
     #[arg(long, default_value = "map")]
     pub frame_id: String,
+    /// Odometry.child_frame_id of --pose-mcap (the camera; its twist's axes).
+    #[arg(long, default_value = "camera")]
+    pub child_frame_id: String,
+    /// --pose-mcap topic of geometry_msgs/msg/PoseWithCovarianceStamped (models with
+    /// decoder.covariance only).
+    #[arg(long, default_value = "/dap/pose_with_covariance")]
+    pub pose_covariance_topic: String,
+    /// --pose-mcap topic of nav_msgs/msg/Odometry (models with decoder.covariance only).
+    #[arg(long, default_value = "/dap/odometry")]
+    pub odometry_topic: String,
+    /// The absolute pose covariance per frame as text: frame, stamp, 36 values (row-major,
+    /// rx ry rz tx ty tz right perturbation in the camera's axes; docs/STREAMS.md). Needs a
+    /// model with decoder.covariance.
+    #[arg(long, value_name = "COVARIANCE.txt")]
+    pub covariance: Option<PathBuf>,
     /// Camera topic (MCAP; auto-detected when the file has exactly one).
     #[arg(long, value_name = "T")]
     pub image_topic: Option<String>,
@@ -205,6 +220,7 @@ struct Outputs {
     poses: PoseWriter<BufWriter<File>>,
     log: Option<BufWriter<File>>,
     mcap: Option<PoseMcapWriter<BufWriter<File>>>,
+    covariance: Option<CovarianceWriter<BufWriter<File>>>,
 }
 
 fn create(path: &Path, what: &str) -> Result<BufWriter<File>, String> {
@@ -221,7 +237,10 @@ impl Outputs {
             writeln!(log, "{}", frame_record(f)).map_err(|e| format!("writing the log: {e}"))?;
         }
         if let Some(m) = &mut self.mcap {
-            m.write(f.stamp_ns, &f.pose)?;
+            m.write_frame(f)?;
+        }
+        if let Some(c) = &mut self.covariance {
+            c.write(f).map_err(|e| format!("writing the covariance file: {e}"))?;
         }
         Ok(())
     }
@@ -235,8 +254,27 @@ impl Outputs {
         if let Some(m) = self.mcap {
             m.finish()?.flush().map_err(|e| format!("writing the pose MCAP: {e}"))?;
         }
+        if let Some(mut c) = self.covariance {
+            c.flush().map_err(|e| format!("writing the covariance file: {e}"))?;
+        }
         Ok(())
     }
+}
+
+/// The --pose-mcap writer: PoseStamped, and with the head the covariance topics.
+fn pose_mcap(out: BufWriter<File>, args: &RunArgs, head: bool) -> Result<PoseMcapWriter<BufWriter<File>>, String> {
+    let mut m = PoseMcapWriter::new(out, &args.pose_topic, &args.frame_id)?;
+    if head {
+        let topics = CovarianceTopics {
+            pose: args.pose_covariance_topic.clone(),
+            odometry: args.odometry_topic.clone(),
+            child_frame_id: args.child_frame_id.clone(),
+        };
+        m.add_covariance_topics(&topics)?;
+    } else if !args.quiet {
+        tell!("note: the model has no uncertainty head (decoder.covariance): --pose-mcap holds {} only", args.pose_topic);
+    }
+    Ok(m)
 }
 
 fn open_source(args: &RunArgs) -> Result<(Source, Option<u64>, bool), String> {
@@ -352,13 +390,19 @@ fn run_inner(args: &RunArgs) -> Result<ExitCode, String> {
         FormatArg::Kitti => PoseFormat::Kitti,
         FormatArg::Tum => PoseFormat::Tum,
     };
+    // the covariance outputs need the uncertainty head (docs/STREAMS.md, "Pose uncertainty outputs")
+    let head = cfg.decoder.covariance;
+    if args.covariance.is_some() && !head {
+        return Err(format!("--covariance: the model {} has no uncertainty head (decoder.covariance)", args.weights.display()));
+    }
     let mut outputs = Outputs {
         poses: PoseWriter::new(create(&args.output, "poses file")?, format),
         log: args.log.as_deref().map(|p| create(p, "log")).transpose()?,
         mcap: match &args.pose_mcap {
-            Some(p) => Some(PoseMcapWriter::new(create(p, "pose MCAP")?, &args.pose_topic, &args.frame_id)?),
+            Some(p) => Some(pose_mcap(create(p, "pose MCAP")?, args, head)?),
             None => None,
         },
+        covariance: args.covariance.as_deref().map(|p| create(p, "covariance file").map(CovarianceWriter::new)).transpose()?,
     };
     if model.has_gnss() && !has_gnss_input {
         tell!("warning: no GNSS input: the model's GNSS branch gets zeros (--allow-no-gnss)");
