@@ -11,7 +11,8 @@
 //! - [`offset`]: the running (median) offset estimate.
 //! - [`plausibility`]: sensor plausibility limits, the gate in front of the engine and
 //!   [`plausibility::Guarded`] (the engine behind the gate, with finite poses).
-//! - [`output`]: KITTI / TUM pose files, the JSON-lines log, the PoseStamped MCAP writer,
+//! - [`output`]: KITTI / TUM pose files, the JSON-lines log, the covariance text, the pose
+//!   MCAP writer (PoseStamped; PoseWithCovarianceStamped and Odometry with the head),
 //!   latency statistics.
 
 pub mod buffers;
