@@ -1,7 +1,7 @@
 """Pose uncertainty: the error convention of the predicted covariance, its propagation along
 a trajectory, and how well it is calibrated (docs/CONVENTIONS.md "Pose uncertainty").
 
-Convention (the same in Rust, rust/dap-runtime/src/pose/uncertainty.rs): the error of a
+Convention (the same in Rust, rust/dap-runtime/src/pose.rs, `propagate_covariance`): the error of a
 relative pose T = (R, t) of pair k is the right perturbation xi = (phi, rho) with
 T_true = T Exp(xi) to first order, i.e.
 

@@ -1332,6 +1332,8 @@ mod tests {
             window_start,
             times: Default::default(),
             ran_window: true,
+            log_var: None,
+            covariance: None,
         }
     }
 

@@ -241,6 +241,13 @@ pub struct FrameOutput {
     pub times: StageTimes,
     /// Whether this frame ran the window (the pose's latency is `times.total_ms()`).
     pub ran_window: bool,
+    /// decoder.covariance: the pair's predicted log-variances (rx ry rz tx ty tz, the right
+    /// perturbation of the relative pose: docs/CONVENTIONS.md "Pose uncertainty").
+    pub log_var: Option<[f32; 6]>,
+    /// decoder.covariance: the absolute pose's error covariance, first order from the pair
+    /// covariances (pose::propagate_covariance): 6x6 row-major, (phi, rho) order, in this
+    /// frame's camera axes; zeros at frame 0.
+    pub covariance: Option<[f64; 36]>,
 }
 
 /// Current lengths of the engine's buffers.
