@@ -155,8 +155,8 @@ IMU_CASES = {
                                                range(150, 250), "imu_out_of_range"),
     "one accel sample at -200 m/s^2": (lambda s: _edited(s, slice(120, 121), 1, -200.0), range(120, 121),
                                        "imu_out_of_range"),
-    # the run's first sample cannot be told from a valid one; its repeats are rejected
-    "gyro z saturated at 30 rad/s for one second": (lambda s: _edited(s, slice(150, 250), 5, 30.0), range(151, 250),
+    # the whole run, its first sample included (each sample waits for the next one)
+    "gyro z saturated at 30 rad/s for one second": (lambda s: _edited(s, slice(150, 250), 5, 30.0), range(150, 250),
                                                     "imu_stuck"),
 }
 
@@ -166,8 +166,7 @@ def test_implausible_imu_samples_are_missing_samples(binary, seq, clean, tmp_pat
     edit, missing, kind = IMU_CASES[case]
     bad = run(binary, write_stream(seq, tmp_path / "bad.mcap", imu=edit(seq)))
     gone = set(missing)
-    keep_imu = edit(seq)  # the kept samples as written (the saturated run's first one included)
-    ref = run(binary, write_stream(seq, tmp_path / "ref.mcap", imu=keep_imu, imu_keep=lambda i: i not in gone))
+    ref = run(binary, write_stream(seq, tmp_path / "ref.mcap", imu_keep=lambda i: i not in gone))
     assert bad.proc.returncode == 0, bad.proc.stderr
     np.testing.assert_array_equal(bad.poses, ref.poses)
     assert np.isfinite(bad.poses).all()
@@ -187,12 +186,10 @@ def test_a_dead_gyro_channel_rejects_every_sample(binary, seq, clean, tmp_path):
     assert bad.plausibility["imu_out_of_range"] == IMU_N and bad.warnings("imu_late") > 0
     assert np.isfinite(bad.poses).all() and len(bad.poses) == FRAMES
     assert "gyro_x = 1e30 rad/s is outside the sensor range +-35 rad/s" in bad.proc.stderr
-    # every axis at a constant 30 rad/s: only the first sample is kept
+    # every axis at a constant 30 rad/s: no sample is kept, the same stream as the dead channel's
     sat = run(binary, write_stream(seq, tmp_path / "sat.mcap", imu=_edited(seq, slice(None), slice(3, 6), 30.0)))
-    one = run(binary, write_stream(seq, tmp_path / "one.mcap", imu=_edited(seq, slice(None), slice(3, 6), 30.0),
-                                   imu_keep=lambda i: i == 0))
-    np.testing.assert_array_equal(sat.poses, one.poses)
-    assert sat.plausibility["imu_stuck"] == IMU_N - 1
+    np.testing.assert_array_equal(sat.poses, bad.poses)
+    assert sat.plausibility["imu_stuck"] == IMU_N
     assert "gyro_x has held exactly 3e1 for 21 samples" in sat.proc.stderr, sat.proc.stderr
 
 
@@ -302,7 +299,8 @@ def test_non_finite_model_output_is_contained_and_named(binary, seq, clean, tmp_
     assert np.isfinite(r.poses).all() and len(r.poses) == FRAMES
     assert r.plausibility["non_finite_poses_contained"] == FRAMES - 1 == r.summary["non_finite_poses"]
     assert "[non_finite_pose] frame 1 at" in r.proc.stderr
-    assert "IMU samples, |gyro| up to" in r.proc.stderr and "GNSS fixes" in r.proc.stderr
+    assert "|gyro| up to" in r.proc.stderr and "GNSS fix" in r.proc.stderr
+    assert "was finite and within the plausibility limits" in r.proc.stderr
     assert "poses are NaN or infinite" in r.proc.stderr and "check the weights" in r.proc.stderr
 
 

@@ -88,7 +88,7 @@ fn rejected_imu_samples_are_missing_samples() {
 }
 
 #[test]
-fn a_stuck_or_saturated_channel_loses_its_repeats() {
+fn a_stuck_or_saturated_channel_loses_its_run() {
     let model = fixture_model("tiny_vig");
     let s = turning(30, 4);
     let events = s.events(0, true);
@@ -97,18 +97,11 @@ fn a_stuck_or_saturated_channel_loses_its_repeats() {
         v[3] = 30.0; // gyro x saturated for 0.8 s
     }
     let (got, w) = run_guarded(&model, &bad.events(0, true), Limits::default());
-    // the run's first sample is used (it cannot be told from a valid one), its repeats are not
-    let without: Vec<Event> = events
-        .iter()
-        .filter(|e| !imu_index(e, &s).is_some_and(|n| (101..180).contains(&n)))
-        .map(|e| match imu_index(e, &s) {
-            Some(100) => bad.imu_event(100, 0),
-            _ => e.clone(),
-        })
-        .collect();
+    // the whole run is missing, its first sample included
+    let without: Vec<Event> = events.iter().filter(|e| !imu_index(e, &s).is_some_and(|n| (100..180).contains(&n))).cloned().collect();
     let (want, _) = run_engine(&model, &without, EngineOptions::default());
     assert_same(&got, &want, "stuck");
-    assert_eq!(count(&w, WarningKind::ImuStuck), 79);
+    assert_eq!(count(&w, WarningKind::ImuStuck), 80);
     // the rule switched off: the saturated samples are used
     let (raw, _) = run_engine(&model, &bad.events(0, true), EngineOptions::default());
     let (off, w) = run_guarded(&model, &bad.events(0, true), Limits { stuck_samples: 0, ..Limits::default() });

@@ -16,10 +16,12 @@
 //!   of its window), and the absolute poses are composed here from the steps, exactly as the
 //!   engine composes them, so one bad window does not make every later pose NaN.
 //!
-//! IMU samples that repeat a value are held back (at most `stuck_samples - 1` of them) until
-//! the run either ends (they are released, in order) or grows past `stuck_samples` (they are
-//! rejected): a stuck channel's repeats never reach the engine, and input without repeats
-//! passes with no delay and bit for bit.
+//! Each IMU sample waits for the next one (one sample period, 10 ms at 100 Hz: it may be the
+//! first of a run), and the samples of a run of identical values wait (at most
+//! `stuck_samples` of them) until the run either ends (they are released, in order) or grows
+//! past `stuck_samples` (they are all rejected, its first sample included): no sample of a
+//! stuck run reaches the engine, and input without runs reaches it unchanged, in order, one
+//! sample late. With `stuck_samples` 0 the rule is off and nothing waits.
 
 use std::collections::{BTreeMap, VecDeque};
 use std::fmt;
@@ -315,10 +317,10 @@ impl StuckTracker {
         (n > 0).then(|| (0..6).rev().filter(|&c| self.run[c] > n).max_by_key(|&c| self.run[c])).flatten()
     }
 
-    /// Smallest index that is a repeat inside a current run (start + 1 of runs of >= 2):
-    /// samples before it are not part of any run that may still become stuck.
-    pub fn first_repeat(&self) -> Option<u64> {
-        (0..6).filter(|&c| self.run[c] >= 2).map(|c| self.start[c] + 1).min()
+    /// Where the earliest current run of two or more equal values started: samples before
+    /// it are not part of any run that may still become stuck.
+    pub fn run_start(&self) -> Option<u64> {
+        (0..6).filter(|&c| self.run[c] >= 2).map(|c| self.start[c]).min()
     }
 }
 
@@ -474,9 +476,9 @@ impl Gate {
         let n = self.limits.stuck_samples;
         if let Some(c) = self.tracker.stuck(n) {
             let start = self.tracker.start[c];
-            // the run's repeats: those held and this one
+            // the run: its samples still held (its first one included) and this one
             let mut rejected = Vec::new();
-            while self.held.back().is_some_and(|(i, _)| *i > start) {
+            while self.held.back().is_some_and(|(i, _)| *i >= start) {
                 if let Some((_, e)) = self.held.pop_back() {
                     rejected.push(e.stamp_ns());
                 }
@@ -489,8 +491,8 @@ impl Gate {
                 let value = values[c];
                 let msg = format!(
                     "IMU {} has held exactly {value:e} for {run} samples (more than the {n} allowed): stuck or saturated; \
-                     its repeats are rejected until it changes (missing samples; a channel that is constant on this \
-                     hardware needs a larger stuck-samples limit, or 0 to switch the rule off)",
+                     the run's samples are rejected until it changes (missing samples; a channel that is constant on \
+                     this hardware needs a larger stuck-samples limit, or 0 to switch the rule off)",
                     IMU_CHANNELS[c]
                 );
                 self.warn(WarningKind::ImuStuck, rejected[0], msg);
@@ -502,17 +504,19 @@ impl Gate {
                     self.warn(WarningKind::ImuStuck, t, format!("IMU sample at {}: {} still stuck: rejected", secs(t), IMU_CHANNELS[c]));
                 }
             }
-            self.release_before(self.tracker.first_repeat(), released);
+            self.release_before(self.tracker.run_start(), released);
             return Verdict::Reject;
         }
-        let first_repeat = self.tracker.first_repeat();
-        self.release_before(first_repeat, released);
-        if n > 0 && first_repeat.is_some_and(|r| index >= r) {
-            self.held.push_back((index, event.clone()));
-            return Verdict::Hold;
+        if n == 0 {
+            self.accepted_imu(event);
+            return Verdict::Pass;
         }
-        self.accepted_imu(event);
-        Verdict::Pass
+        // every sample waits for the next one (it may start a run); a run's samples wait
+        // until it ends or is found stuck
+        self.held.push_back((index, event.clone()));
+        let limit = self.tracker.run_start().map_or(index, |r| r.min(index));
+        self.release_before(Some(limit), released);
+        Verdict::Hold
     }
 
     fn admit_gnss(&mut self, stamp: i64, lat: f64, lon: f64, alt: f64, status: i8, covariance: Option<&GnssCovariance>) -> Verdict {
@@ -629,6 +633,83 @@ pub fn contain_step(relative: &[f32; 6], last: &mut Option<[f32; 6]>) -> ([f32; 
     }
 }
 
+/// What a window of input held, for the report of a non-finite pose.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct WindowInput {
+    /// IMU samples the window read, and the largest |gyro| / |accel| axis value among them
+    /// (with the stamp of the gyro's, ns; None when the samples' stamps are not known).
+    pub imu_samples: usize,
+    pub max_gyro: f64,
+    pub max_gyro_stamp_ns: Option<i64>,
+    pub max_accel: f64,
+    /// GNSS fixes in the window (pairs with a fix when `pairs` is set).
+    pub gnss: usize,
+    /// Set when the numbers come from the window's cached pairs (their candidate IMU
+    /// windows), not from the samples themselves: how many pairs.
+    pub pairs: Option<usize>,
+    /// Stream time the window spans (ns).
+    pub span_ns: Option<(i64, i64)>,
+}
+
+impl WindowInput {
+    /// From the raw IMU windows the pairs cached ((J', L, 6) f32 each: ax ay az wx wy wz)
+    /// and the pairs' GNSS flags: what the engine can say about a window.
+    pub fn of_pairs<'a>(imu_windows: impl IntoIterator<Item = &'a [f32]>, gnss_valid: impl IntoIterator<Item = bool>) -> Self {
+        let mut w = WindowInput { pairs: Some(0), ..Default::default() };
+        for window in imu_windows {
+            w.pairs = w.pairs.map(|n| n + 1);
+            for v in window.chunks_exact(6) {
+                w.imu_samples += 1;
+                let g = v[3..].iter().fold(0.0f64, |a, x| a.max((*x as f64).abs()));
+                let a = v[..3].iter().fold(0.0f64, |a, x| a.max((*x as f64).abs()));
+                if g > w.max_gyro || !g.is_finite() {
+                    w.max_gyro = g;
+                }
+                w.max_accel = if a.is_finite() { w.max_accel.max(a) } else { a };
+            }
+        }
+        w.gnss = gnss_valid.into_iter().filter(|v| *v).count();
+        w
+    }
+}
+
+/// The `non_finite_pose` warning text: frame `frame` at `stamp_ns` came out `relative`
+/// (some component NaN or infinite), the pose holds the last finite step (`had_finite`) or
+/// zero motion, and what its window's input was (`window_start`: its first pair).
+pub fn non_finite_message(frame: usize, stamp_ns: i64, relative: &[f32; 6], had_finite: bool, window_start: usize, input: &WindowInput) -> String {
+    let what: Vec<&str> =
+        ["rx", "ry", "rz", "tx", "ty", "tz"].iter().zip(relative).filter(|(_, v)| !v.is_finite()).map(|(n, _)| *n).collect();
+    let finite_input = input.max_gyro.is_finite() && input.max_accel.is_finite();
+    let imu = if input.imu_samples == 0 {
+        "no IMU samples".to_string()
+    } else {
+        let at = input.max_gyro_stamp_ns.map(|t| format!(" (at {})", secs(t))).unwrap_or_default();
+        let what = match input.pairs {
+            Some(n) => format!("the IMU windows of its {n} pairs"),
+            None => format!("{} IMU samples", input.imu_samples),
+        };
+        format!("{what}, |gyro| up to {:.3} rad/s{at}, |accel| up to {:.2} m/s^2", input.max_gyro, input.max_accel)
+    };
+    let gnss = match input.pairs {
+        Some(_) => format!("{} pairs with a GNSS fix", input.gnss),
+        None => format!("{} GNSS fixes", input.gnss),
+    };
+    let span = input.span_ns.map(|(a, b)| format!(", {} .. {}", secs(a), secs(b))).unwrap_or_default();
+    let held = if had_finite { "the last finite step" } else { "zero motion (no finite step yet)" };
+    let verdict = if finite_input {
+        "was finite and within the plausibility limits: "
+    } else {
+        "held non-finite values: "
+    };
+    let tail = if finite_input { "; the model's arithmetic overflowed on it" } else { "" };
+    format!(
+        "frame {frame} at {}: the model's output is NaN or infinite ({}); the pose holds {held}. The input of its window \
+         (frames {window_start}..{frame}{span}) {verdict}{imu}, {gnss}{tail}",
+        secs(stamp_ns),
+        what.join(" "),
+    )
+}
+
 /// One IMU sample as the containment remembers it, for the report of a non-finite pose.
 #[derive(Clone, Copy, Debug)]
 struct ImuSeen {
@@ -734,30 +815,16 @@ impl Containment {
         let hi = f.stamp_ns + self.offsets.1 * IMU_PERIOD_NS;
         let in_span = || self.recent_imu.iter().filter(|s| s.stamp >= lo && s.stamp <= hi);
         let g = in_span().max_by(|a, b| a.gyro.total_cmp(&b.gyro));
-        let a = in_span().map(|s| s.accel).fold(0.0f64, f64::max);
-        let n_imu = in_span().count();
-        let n_gnss = self.recent_gnss.iter().filter(|&&t| t >= t_first && t <= f.stamp_ns).count();
-        let what: Vec<&str> =
-            ["rx", "ry", "rz", "tx", "ty", "tz"].iter().zip(rel).filter(|(_, v)| !v.is_finite()).map(|(n, _)| *n).collect();
-        let imu = match g {
-            Some(g) => {
-                format!("{n_imu} IMU samples, |gyro| up to {:.3} rad/s (at {}), |accel| up to {a:.2} m/s^2", g.gyro, secs(g.stamp))
-            }
-            None => "no IMU samples".to_string(),
+        let input = WindowInput {
+            imu_samples: in_span().count(),
+            max_gyro: g.map_or(0.0, |g| g.gyro),
+            max_gyro_stamp_ns: g.map(|g| g.stamp),
+            max_accel: in_span().map(|s| s.accel).fold(0.0f64, f64::max),
+            gnss: self.recent_gnss.iter().filter(|&&t| t >= t_first && t <= f.stamp_ns).count(),
+            pairs: None,
+            span_ns: Some((lo, hi)),
         };
-        let held = if self.last_step.is_some() { "the last finite step" } else { "zero motion (no finite step yet)" };
-        format!(
-            "frame {} at {}: the model's output is NaN or infinite ({}); the pose holds {held}. The input of its window \
-             (frames {}..{}, {} .. {}) was finite and within the plausibility limits: {imu}, {n_gnss} GNSS fixes; the \
-             model's arithmetic overflowed on it",
-            f.frame,
-            secs(f.stamp_ns),
-            what.join(" "),
-            f.window_start,
-            f.frame,
-            secs(lo),
-            secs(hi),
-        )
+        non_finite_message(f.frame, f.stamp_ns, rel, self.last_step.is_some(), f.window_start, &input)
     }
 }
 
@@ -801,14 +868,19 @@ impl<'m> Guarded<'m> {
         self.engine.model()
     }
 
-    /// Frames whose non-finite model output was replaced by the last finite step.
+    /// Frames whose non-finite model output was replaced by the last finite step (here, or
+    /// by the engine when it contains its own steps: its `non_finite_pose` warnings).
     pub fn contained_poses(&self) -> u64 {
-        self.containment.contained()
+        self.containment.contained() + self.engine_contained()
     }
 
     /// Frames after frame 0 whose model output was finite.
     pub fn finite_poses(&self) -> u64 {
-        self.containment.finite()
+        self.containment.finite().saturating_sub(self.engine_contained())
+    }
+
+    fn engine_contained(&self) -> u64 {
+        self.engine.warning_counts().get(&WarningKind::NonFinitePose).copied().unwrap_or(0)
     }
 
     /// The engine's counters, with the gate's rejections counted as input and as dropped.
@@ -1089,12 +1161,12 @@ mod tests {
         let mut t = StuckTracker::default();
         let a = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0];
         t.push(0, &a);
-        assert_eq!((t.run, t.first_repeat()), ([1; 6], None));
+        assert_eq!((t.run, t.run_start()), ([1; 6], None));
         let mut b = a;
         b[4] = 7.0;
         t.push(1, &b);
         assert_eq!(t.run, [2, 2, 2, 2, 1, 2]);
-        assert_eq!(t.first_repeat(), Some(1));
+        assert_eq!(t.run_start(), Some(0));
         for i in 2..5 {
             b[0] = i as f64;
             t.push(i, &b);
@@ -1145,11 +1217,14 @@ mod tests {
                 passed.push(e.stamp_ns() / MS);
             }
         }
-        assert_eq!(held_seen, 4);
+        let mut rel = Vec::new();
+        g.flush(&mut rel);
+        passed.extend(rel.iter().map(|e| e.stamp_ns() / MS));
+        assert_eq!(held_seen, 5, "the run (its first sample included) waits");
         assert_eq!(passed, (0..20).map(|n| n * 10).collect::<Vec<_>>(), "released in order, none lost");
         assert_eq!(g.count(WarningKind::ImuStuck), 0);
 
-        // a run of 12 equal values: the first passes, the 11 repeats are rejected
+        // a run of 12 equal values: all rejected
         let mut g = Gate::new(l.clone());
         let mut ev: Vec<Event> = (0..30).map(|n| imu(n * 10, moving(n))).collect();
         for (n, e) in ev.iter_mut().enumerate().take(17).skip(5) {
@@ -1158,19 +1233,20 @@ mod tests {
             *e = imu(n as i64 * 10, v);
         }
         let (passed, _) = through(&mut g, &ev);
-        let expect: Vec<i64> = (0..30).filter(|n| !(6..17).contains(n)).map(|n| n * 10).collect();
+        let expect: Vec<i64> = (0..30).filter(|n| !(5..17).contains(n)).map(|n| n * 10).collect();
         assert_eq!(passed, expect);
-        assert_eq!(g.count(WarningKind::ImuStuck), 11);
+        assert_eq!(g.count(WarningKind::ImuStuck), 12);
         let w = g.take_warnings();
         assert!(w[0].message.contains("gyro_z") && w[0].message.contains("stuck or saturated"), "{}", w[0].message);
-        assert_eq!(w.iter().map(|w| w.stamp_ns / MS).collect::<Vec<_>>(), (6..17).map(|n| n * 10).collect::<Vec<_>>());
+        assert_eq!(w.iter().map(|w| w.stamp_ns / MS).collect::<Vec<_>>(), (5..17).map(|n| n * 10).collect::<Vec<_>>());
 
-        // every sample stuck: only the first passes; with the rule off, all pass
+        // every sample stuck: none passes; with the rule off, all pass (and none waits)
         let all: Vec<Event> = (0..50).map(|n| imu(n * 10, { let mut v = moving(n); v[3] = 30.0; v })).collect();
         let (passed, _) = through(&mut Gate::new(l.clone()), &all);
-        assert_eq!(passed, vec![0]);
-        let (passed, _) = through(&mut Gate::new(Limits { stuck_samples: 0, ..l.clone() }), &all);
+        assert!(passed.is_empty());
+        let (passed, verdicts) = through(&mut Gate::new(Limits { stuck_samples: 0, ..l.clone() }), &all);
         assert_eq!(passed.len(), 50);
+        assert!(verdicts.iter().all(|v| *v == Verdict::Pass));
 
         // a run still short at the end of the stream is released by flush
         let tail: Vec<Event> = (0..8).map(|n| imu(n * 10, { let mut v = moving(n); if n >= 5 { v[0] = 1.0; } v })).collect();
@@ -1382,6 +1458,25 @@ mod tests {
         let w = c.apply(&mut out);
         assert!(w[0].message.contains("zero motion") && w[0].message.contains("no IMU samples"), "{}", w[0].message);
         assert_eq!(out[1].pose, Isometry3::identity());
+    }
+
+    #[test]
+    fn window_input_of_cached_pairs_names_the_extremes() {
+        let mut a = vec![0.0f32; 2 * 11 * 6];
+        a[6 * 3 + 4] = -20.0; // gyro y of a sample
+        a[6 * 5 + 2] = 9.9;
+        let b = vec![0.1f32; 11 * 6];
+        let w = WindowInput::of_pairs([a.as_slice(), b.as_slice()], [true, false, true]);
+        assert_eq!((w.imu_samples, w.gnss), (33, 2));
+        assert!((w.max_gyro - 20.0).abs() < 1e-6 && (w.max_accel - 9.9).abs() < 1e-6, "{w:?}");
+        let m = non_finite_message(7, 1_000_000_000, &[0.0, f32::NAN, 0.0, 0.0, 0.0, f32::INFINITY], true, 1, &w);
+        assert!(m.contains("frame 7 at 1.000 s") && m.contains("(ry tz)") && m.contains("|gyro| up to 20.000 rad/s"), "{m}");
+        assert!(m.contains("the IMU windows of its 2 pairs") && m.contains("2 pairs with a GNSS fix"), "{m}");
+        assert!(m.contains("within the plausibility limits"), "{m}");
+        let mut inf = b.clone();
+        inf[3] = f32::INFINITY;
+        let m = non_finite_message(7, 0, &[f32::NAN; 6], false, 1, &WindowInput::of_pairs([inf.as_slice()], []));
+        assert!(m.contains("held non-finite values") && m.contains("zero motion"), "{m}");
     }
 
     #[test]
