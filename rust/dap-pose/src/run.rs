@@ -136,8 +136,9 @@ pub struct RunArgs {
     #[arg(long, allow_negative_numbers = true, value_name = "M_S2", default_value_t = plausibility::DEFAULT_ACCEL_RANGE, value_parser = sensor_range)]
     pub accel_range: f64,
     /// An IMU channel repeating exactly one value for more than N consecutive samples is stuck
-    /// or saturated: its repeats are rejected. 0 switches the rule off (a channel that is
-    /// constant on this hardware).
+    /// or saturated: the whole run is rejected (each sample waits one sample period for the
+    /// next). 0 switches the rule and the wait off (a channel that is constant on this
+    /// hardware).
     #[arg(long, allow_negative_numbers = true, value_name = "N", default_value_t = plausibility::DEFAULT_STUCK_SAMPLES,
           value_parser = clap::value_parser!(u64).range(0..=100_000).map(|v| v as usize))]
     pub stuck_samples: usize,
