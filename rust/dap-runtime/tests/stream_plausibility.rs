@@ -148,3 +148,33 @@ fn implausible_fixes_are_missing_fixes() {
     assert_same(&got, &want, "standing still");
     assert_eq!(count(&w, WarningKind::GnssStatic), 0);
 }
+
+#[test]
+fn nan_duplicate_and_out_of_order_samples_end_as_in_the_engine() {
+    // the gate drops them itself while samples wait (as the engine would behind them)
+    let model = fixture_model("tiny_vig");
+    let s = turning(30, 6);
+    let mut events = Vec::new();
+    for (i, e) in s.events(0, true).into_iter().enumerate() {
+        let dup = e.clone();
+        let is_imu = matches!(e, Event::Imu { .. });
+        events.push(e);
+        if is_imu && i % 37 == 0 {
+            events.push(dup); // same stamp again
+        }
+        if is_imu && i % 53 == 0 {
+            if let Event::Imu { stamp_ns, accel, gyro } = &events[events.len() - 1] {
+                let (stamp_ns, accel, gyro) = (*stamp_ns, *accel, *gyro);
+                events.push(Event::Imu { stamp_ns: stamp_ns - 3_000_000, accel, gyro }); // older
+                events.push(Event::Imu { stamp_ns: stamp_ns + 1_000_000, accel: [f64::NAN; 3], gyro }); // NaN
+            }
+        }
+    }
+    let (a, wa) = run_engine(&model, &events, EngineOptions::default());
+    let (b, wb) = run_guarded(&model, &events, Limits::default());
+    assert_same(&a, &b, "stale and NaN samples");
+    for k in [WarningKind::ImuDuplicate, WarningKind::ImuOutOfOrder, WarningKind::ImuNonFinite] {
+        assert!(count(&wa, k) > 0, "{k}");
+        assert_eq!(count(&wa, k), count(&wb, k), "{k}");
+    }
+}

@@ -461,13 +461,23 @@ impl Gate {
             return Verdict::Reject;
         }
         let values = [accel[0], accel[1], accel[2], gyro[0], gyro[1], gyro[2]];
-        if !values.iter().all(|v| v.is_finite()) || self.newest_imu.is_some_and(|n| stamp <= n) {
-            // the engine drops it (imu_non_finite / imu_duplicate / imu_out_of_order); keep the order
+        let non_finite = !values.iter().all(|v| v.is_finite());
+        if non_finite || self.newest_imu.is_some_and(|n| stamp <= n) {
+            // the engine drops it (imu_non_finite / imu_duplicate / imu_out_of_order); with
+            // samples waiting it would drop it behind them, so it is dropped here, as it would be
             if self.held.is_empty() {
                 return Verdict::Pass;
             }
-            self.held.push_back((self.index.saturating_sub(1), event.clone()));
-            return Verdict::Hold;
+            let newest = self.newest_imu.unwrap_or(stamp);
+            let (kind, why) = if non_finite {
+                (WarningKind::ImuNonFinite, format!("has a NaN or infinite value {values:?}: dropped (a gap)"))
+            } else if stamp == newest {
+                (WarningKind::ImuDuplicate, "repeats the previous stamp: dropped".to_string())
+            } else {
+                (WarningKind::ImuOutOfOrder, format!("is {:.1} ms older than the newest one: dropped", (newest - stamp) as f64 * 1e-6))
+            };
+            self.warn(kind, stamp, format!("IMU sample at {} {why}", secs(stamp)));
+            return Verdict::Reject;
         }
         self.newest_imu = Some(stamp);
         let index = self.index;
@@ -887,7 +897,11 @@ impl<'m> Guarded<'m> {
     pub fn stats(&self) -> EngineStats {
         let mut s = self.engine.stats().clone();
         let g = &self.gate;
-        let imu = g.count(WarningKind::ImuOutOfRange) + g.count(WarningKind::ImuStuck);
+        let imu = g.count(WarningKind::ImuOutOfRange)
+            + g.count(WarningKind::ImuStuck)
+            + g.count(WarningKind::ImuNonFinite)
+            + g.count(WarningKind::ImuDuplicate)
+            + g.count(WarningKind::ImuOutOfOrder);
         let gnss = g.count(WarningKind::GnssOutOfRange) + g.count(WarningKind::GnssSpeedOutlier) + g.count(WarningKind::GnssStatic);
         s.imu_in += imu;
         s.imu_dropped += imu;
@@ -1255,14 +1269,24 @@ mod tests {
     }
 
     #[test]
-    fn stale_imu_stamps_keep_their_place_behind_the_hold() {
+    fn stale_or_nan_samples_behind_the_hold_are_dropped_as_the_engine_would() {
         let l = Limits { stuck_samples: 5, ..Default::default() };
         let mut g = Gate::new(l);
         let mut ev: Vec<Event> = (0..6).map(|n| imu(n * 10, { let mut v = moving(n); if n >= 3 { v[1] = 2.0; } v })).collect();
-        ev.push(imu(45, moving(9))); // older than the newest: the engine drops it, in order
+        ev.push(imu(45, moving(9))); // older than the newest
+        ev.push(imu(50, moving(10))); // the newest's stamp
+        ev.push(imu(55, [f64::NAN; 6]));
         ev.push(imu(60, moving(6)));
         let (passed, _) = through(&mut g, &ev);
-        assert_eq!(passed, vec![0, 10, 20, 30, 40, 50, 45, 60]);
+        assert_eq!(passed, vec![0, 10, 20, 30, 40, 50, 60]);
+        let kinds: Vec<WarningKind> = g.take_warnings().iter().map(|w| w.kind).collect();
+        assert_eq!(kinds, vec![WarningKind::ImuOutOfOrder, WarningKind::ImuDuplicate, WarningKind::ImuNonFinite]);
+        // with nothing waiting they go on to the engine; a flood of them holds nothing
+        let mut g = Gate::new(Limits::default());
+        let mut ev = vec![imu(0, moving(0)), imu(10, moving(1))];
+        ev.extend((0..10_000).map(|_| imu(10, moving(2))));
+        through(&mut g, &ev);
+        assert!(g.held() <= 1);
     }
 
     #[test]
