@@ -133,6 +133,9 @@ pub struct Engine<'m> {
     /// prior.residual_form "differenced": the correction emitted with the newest pair and
     /// that pair's Euler angles.
     carried_correction: Option<([f32; 3], [f32; 3])>,
+    /// The last finite relative pose composed (a non-finite one is replaced by it:
+    /// stream::plausibility::contain_step).
+    last_finite_step: Option<[f32; 6]>,
     warnings: VecDeque<Warning>,
     counts: BTreeMap<WarningKind, u64>,
     stats: EngineStats,
@@ -173,6 +176,7 @@ impl<'m> Engine<'m> {
             covariance: nalgebra::Matrix6::zeros(),
             emitted_window: false,
             carried_correction: None,
+            last_finite_step: None,
             warnings: VecDeque::new(),
             counts: BTreeMap::new(),
             stats: EngineStats::default(),
@@ -535,9 +539,14 @@ impl<'m> Engine<'m> {
             // the window context's choice needs the window: run_window makes it
             (Some(DtaContext::Window), _, _) => None,
             // the stream context's is known now: the pair's scores join the stream's sums
-            (Some(DtaContext::Stream { .. }), Some(ctx), Some(dta_v)) => {
+            (Some(DtaContext::Stream { memory_pairs }), Some(ctx), Some(dta_v)) => {
                 let guarded = guard_valid(&valid, jn);
-                let scores = ctx.push(&sim_v, &guarded)?;
+                let mut scores = ctx.push(&sim_v, &guarded)?;
+                if !scores.iter().all(|v| v.is_finite()) {
+                    // a non-finite score would stay in the decayed sums for good: start afresh
+                    *ctx = StreamContext::new(memory_pairs, jn);
+                    scores = vec![0.0; jn];
+                }
                 dta_v.select(&Tensor::new(scores, &[1, 1, jn])?, Some(&valid))?.first().copied()
             }
             _ => pair_alignment.and_then(|a| a.shift.first().copied()),
@@ -775,9 +784,22 @@ impl<'m> Engine<'m> {
         }
         let from = if first_window { 0 } else { n - 1 };
         let use_dta = model.use_dta();
+        let mut contained = Vec::new();
         for i in from..n {
             let Some(p) = self.pairs.get(i) else { continue };
-            let r = [rel[i * 6], rel[i * 6 + 1], rel[i * 6 + 2], rel[i * 6 + 3], rel[i * 6 + 4], rel[i * 6 + 5]];
+            let raw = [rel[i * 6], rel[i * 6 + 1], rel[i * 6 + 2], rel[i * 6 + 3], rel[i * 6 + 4], rel[i * 6 + 5]];
+            // a non-finite step is not composed: the last finite one stands in (warned below)
+            let had_finite = self.last_finite_step.is_some();
+            let (r, finite) = super::plausibility::contain_step(&raw, &mut self.last_finite_step);
+            if !finite {
+                let input = super::plausibility::WindowInput::of_pairs(
+                    self.pairs.iter().map(|q| q.imu.as_slice()),
+                    self.pairs.iter().map(|q| q.gnss_valid),
+                );
+                let stamp = self.origin.unwrap_or(0).saturating_add(p.stamp);
+                let msg = super::plausibility::non_finite_message(p.index + 1, stamp, &raw, had_finite, window_start, &input);
+                contained.push((p.stamp, msg));
+            }
             let step = pose::pose_from_output(&r);
             self.pose *= step;
             let log_var = decoded.log_var.as_ref().and_then(|lv| lv.data().get(i * 6..i * 6 + 6)).map(|v| {
@@ -785,7 +807,7 @@ impl<'m> Engine<'m> {
                 a.copy_from_slice(v);
                 a
             });
-            if let Some(lv) = &log_var {
+            if let Some(lv) = log_var.as_ref().filter(|lv| finite && lv.iter().all(|v| v.is_finite())) {
                 self.covariance = pose::propagate_covariance(&self.covariance, &step, lv);
             }
             let covariance = log_var.map(|_| {
@@ -824,6 +846,9 @@ impl<'m> Engine<'m> {
                 covariance,
             });
         }
+        for (t, msg) in contained {
+            self.warn(WarningKind::NonFinitePose, t, msg);
+        }
         self.emitted_window = true;
         self.stats.windows += 1;
         self.stats.poses_out += out.len() as u64;
@@ -858,7 +883,9 @@ impl<'m> Engine<'m> {
         }
         if let Some(&c) = correction.last() {
             let last = (n - 1) * 6;
-            self.carried_correction = Some((c, [rel[last], rel[last + 1], rel[last + 2]]));
+            let euler = [rel[last], rel[last + 1], rel[last + 2]];
+            // a non-finite correction is not carried: the next window stands on its own
+            self.carried_correction = c.iter().chain(&euler).all(|v| v.is_finite()).then_some((c, euler));
         }
     }
 }
