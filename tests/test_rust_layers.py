@@ -21,6 +21,8 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from conftest import find_cycle
+
 REPO = Path(__file__).resolve().parents[1]
 SRC = REPO / "rust" / "dap-runtime" / "src"
 ARCHITECTURE = REPO / "docs" / "ARCHITECTURE.md"
@@ -387,28 +389,6 @@ def entry_of(mpath: Path_, entries: list[Path_]) -> Path_ | None:
         if mpath[:len(e)] == e and (best is None or len(e) > len(best)):
             best = e
     return best
-
-
-def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
-    state: dict[str, int] = {}  # 1 = on the stack, 2 = done
-    stack: list[str] = []
-
-    def visit(node: str) -> list[str] | None:
-        state[node] = 1
-        stack.append(node)
-        for nxt in sorted(graph.get(node, ())):
-            if state.get(nxt) == 1:
-                return stack[stack.index(nxt):] + [nxt]
-            if nxt not in state and (cycle := visit(nxt)):
-                return cycle
-        stack.pop()
-        state[node] = 2
-        return None
-
-    for node in sorted(graph):
-        if node not in state and (cycle := visit(node)):
-            return cycle
-    return None
 
 
 def layer_violations(crate: Crate, layers: list[list[str]]) -> list[str]:

@@ -447,6 +447,11 @@ def plot_trajectory(path_png: str | Path, gt: Any, est: Any, title: str = "") ->
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(True, alpha=0.3)
     ax.legend(loc="best")
+    return save_figure(fig, ax, path_png, title)
+
+
+def save_figure(fig: Any, ax: Any, path_png: str | Path, title: str = "") -> Path:
+    """Title `ax` (when given) and write `fig` as PNG, making the folder."""
     if title:
         ax.set_title(title)
     path = Path(path_png)

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from dap import geometry
+from dap.metrics import save_figure
 
 # The probability mass within 1 and 2 sigma of a normal variable (68.27 %, 95.45 %) and the
 # 6-dof chi-square quantiles at them (7.04, 12.85): a calibrated 6-D Gaussian error falls
@@ -148,9 +149,4 @@ def plot_uncertainty(path_png: str | Path, errors: np.ndarray, log_var: np.ndarr
     ax.set_ylabel("m")
     ax.grid(True, alpha=0.3)
     ax.legend(loc="upper right", fontsize=8)
-    if title:
-        ax.set_title(title)
-    path = Path(path_png)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, bbox_inches="tight")
-    return path
+    return save_figure(fig, ax, path_png, title)

@@ -134,7 +134,7 @@ pub struct Engine<'m> {
     /// that pair's Euler angles.
     carried_correction: Option<([f32; 3], [f32; 3])>,
     /// The last finite relative pose composed (a non-finite one is replaced by it:
-    /// stream::plausibility::contain_step).
+    /// stream::containment::contain_step).
     last_finite_step: Option<[f32; 6]>,
     warnings: VecDeque<Warning>,
     counts: BTreeMap<WarningKind, u64>,
@@ -761,25 +761,11 @@ impl<'m> Engine<'m> {
         let mut out = Vec::new();
         let window_start = self.pairs.front().map_or(0, |p| p.index);
         if first_window {
+            let stamp = self.abs(self.frame0_stamp.unwrap_or(0));
             out.push(FrameOutput {
-                frame: 0,
-                stamp_ns: self.abs(self.frame0_stamp.unwrap_or(0)),
-                pose: Isometry3::identity(),
-                relative: None,
-                shift_v: None,
-                shift_g: None,
-                selected_v: None,
-                selected_g: None,
-                robust_v: None,
-                robust_g: None,
-                gnss_valid: false,
-                gnss_accuracy: [None, None],
-                valid_candidates: 0,
                 window_start,
-                times: StageTimes::default(),
-                ran_window: false,
-                log_var: None,
                 covariance: decoded.log_var.as_ref().map(|_| [0.0; 36]),
+                ..FrameOutput::bare(0, stamp, Isometry3::identity(), None)
             });
         }
         let from = if first_window { 0 } else { n - 1 };
@@ -790,14 +776,14 @@ impl<'m> Engine<'m> {
             let raw = [rel[i * 6], rel[i * 6 + 1], rel[i * 6 + 2], rel[i * 6 + 3], rel[i * 6 + 4], rel[i * 6 + 5]];
             // a non-finite step is not composed: the last finite one stands in (warned below)
             let had_finite = self.last_finite_step.is_some();
-            let (r, finite) = super::plausibility::contain_step(&raw, &mut self.last_finite_step);
+            let (r, finite) = super::containment::contain_step(&raw, &mut self.last_finite_step);
             if !finite {
-                let input = super::plausibility::WindowInput::of_pairs(
+                let input = super::containment::WindowInput::of_pairs(
                     self.pairs.iter().map(|q| q.imu.as_slice()),
                     self.pairs.iter().map(|q| q.gnss_valid),
                 );
                 let stamp = self.origin.unwrap_or(0).saturating_add(p.stamp);
-                let msg = super::plausibility::non_finite_message(p.index + 1, stamp, &raw, had_finite, window_start, &input);
+                let msg = super::containment::non_finite_message(p.index + 1, stamp, &raw, had_finite, window_start, &input);
                 contained.push((p.stamp, msg));
             }
             let step = pose::pose_from_output(&r);

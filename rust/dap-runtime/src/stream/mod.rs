@@ -9,6 +9,8 @@
 //!   and its resampling.
 //! - [`gnss`]: KITTI Mercator, GNSS fixes, positions at camera stamps, the pair input.
 //! - [`offset`]: the running (median) offset estimate.
+//! - [`containment`]: a non-finite model output replaced by the last finite step, and the
+//!   warning naming its window's input (used by the engine and by `Guarded`).
 //! - [`plausibility`]: sensor plausibility limits, the gate in front of the engine and
 //!   [`plausibility::Guarded`] (the engine behind the gate, with finite poses).
 //! - [`output`]: KITTI / TUM pose files, the JSON-lines log, the covariance text, the pose
@@ -16,6 +18,7 @@
 //!   latency statistics.
 
 pub mod buffers;
+pub mod containment;
 pub mod engine;
 pub mod gnss;
 pub mod offset;

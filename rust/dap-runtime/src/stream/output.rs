@@ -741,21 +741,7 @@ mod tests {
 
     fn frame_out(frame: usize, stamp_ns: i64, pose: Isometry3<f64>, relative: Option<[f32; 6]>, head: bool) -> FrameOutput {
         FrameOutput {
-            frame,
-            stamp_ns,
-            pose,
-            relative,
-            shift_v: None,
-            shift_g: None,
-            selected_v: None,
-            selected_g: None,
-            robust_v: None,
-            robust_g: None,
             gnss_valid: true,
-            gnss_accuracy: [None, None],
-            valid_candidates: 0,
-            window_start: 0,
-            times: Default::default(),
             ran_window: true,
             log_var: (head && relative.is_some()).then_some([-1.0, -2.0, -3.0, -4.0, -5.0, -6.0]),
             covariance: head.then(|| {
@@ -769,6 +755,7 @@ mod tests {
                 }
                 c
             }),
+            ..FrameOutput::bare(frame, stamp_ns, pose, relative)
         }
     }
 

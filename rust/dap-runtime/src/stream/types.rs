@@ -250,6 +250,34 @@ pub struct FrameOutput {
     pub covariance: Option<[f64; 36]>,
 }
 
+impl FrameOutput {
+    /// A frame with its index, stamp, pose and relative pose and nothing else known (no
+    /// shifts, no GNSS, no window, no covariance): frame 0 of a stream starts from it, and
+    /// tests fill in what they need.
+    pub fn bare(frame: usize, stamp_ns: i64, pose: Isometry3<f64>, relative: Option<[f32; 6]>) -> Self {
+        FrameOutput {
+            frame,
+            stamp_ns,
+            pose,
+            relative,
+            shift_v: None,
+            shift_g: None,
+            selected_v: None,
+            selected_g: None,
+            robust_v: None,
+            robust_g: None,
+            gnss_valid: false,
+            gnss_accuracy: [None, None],
+            valid_candidates: 0,
+            window_start: 0,
+            times: StageTimes::default(),
+            ran_window: false,
+            log_var: None,
+            covariance: None,
+        }
+    }
+}
+
 /// Current lengths of the engine's buffers.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct BufferLens {
