@@ -73,7 +73,8 @@ ALIGN_MODES = ("gumbel", "softmax", "hard")
 
 class Alignment(NamedTuple):
     aligned: torch.Tensor  # (B, N, D_I) selected / mixed inertial feature
-    sim: torch.Tensor      # (B, N, J) raw cosine similarity (unmasked; mask in the loss)
+    sim: torch.Tensor      # (B, N, J) pair scores, unmasked (mask in the loss): cosine similarities
+    #                        (dta.score 'cosine') or -|100 (g - v)|^2 ('rotation'); see the module doc for the context
     shift: torch.Tensor    # (B, N) int64 argmax of the masked logits (candidate index)
     weights: torch.Tensor  # (B, N, J) selection weights: one-hot (hard) or the soft P
 

@@ -40,7 +40,8 @@ pub const ROTATION_HEAD_SCALE: f32 = 100.0;
 pub struct Alignment {
     /// (B, N, D_I) the selected inertial features (golden `align_v` / `align_g`).
     pub aligned: Tensor,
-    /// (B, N, J) raw cosine similarities (unmasked), golden `dta_X.sim`.
+    /// (B, N, J) the pair scores, unmasked: cosine similarities (dta.score "cosine") or
+    /// -|100 (g - v)|^2 ("rotation"), golden `dta_X.sim`.
     pub sim: Tensor,
     /// (B * N) selected candidate indices (argmax of the masked logits), golden
     /// `dta_X.argmax` (python's forward: `shift_v` / `shift_g`).

@@ -1,10 +1,13 @@
 //! The stream engine: sensor [`Event`]s in, one pose per camera frame out, with the numbers
 //! of the offline stride-1 protocol (`python/dap/evaluate.py`) in `--offset-mode argmax`.
 //!
-//! The engine schedules, the model computes: every model step is a [`DapPose`] method
+//! The engine schedules, the model computes: the network's steps are [`DapPose`] methods
 //! (`encode_visual_pair`, `encode_imu_candidates`, `align_pair`, `align_gnss`, `select`,
-//! `fuse`, `decode`); the engine owns the buffering, the caching, the choice of candidate
-//! (argmax or robust) and the pose composition.
+//! `fuse`, `decode_parts`); the engine owns the buffering, the caching, the choice of
+//! candidate (argmax or robust) and what only a stream has: the DTA's stream context, the
+//! camera-frame GNSS steps (`GnssFrame`), the correction carried across windows, the pose
+//! composition with the containment of a non-finite step (`containment`), and the
+//! propagated covariance (`pose::propagate_covariance`).
 //!
 //! Per accepted camera frame f (index from 0, in arrival order):
 //! 1. on arrival: decode, INTER_AREA resize to the model input, encode the visual pair
