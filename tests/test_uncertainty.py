@@ -4,7 +4,9 @@ calibration measures, and that the NLL cannot move the pose."""
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -180,3 +182,49 @@ def test_the_evaluator_reports_calibration_for_a_covariance_model(tmp_path) -> N
         assert key in row and key.replace("cov_", "mean_cov_") in summary
     assert 0.0 <= row["cov_coverage_1sigma"] <= row["cov_coverage_2sigma"] <= 1.0
     assert (tmp_path / "out" / "00_uncertainty.png").exists()
+
+
+def test_calibrate_covariance_script_scales_the_validation_errors_to_one(tmp_path) -> None:
+    """scripts/calibrate_covariance.py: after it, the emitted pairs' mean e^2 / sigma^2 on
+    the validation frames it used is 1 per channel, and the pose is unchanged."""
+    import subprocess
+    import sys
+
+    from conftest import make_kitti_sequence
+    from dap.data.kitti import load_sequence
+    from dap.evaluate import predict_sequence
+    from dap.export import load_exported
+    from dap.golden import FIXTURES_DIR
+
+    script = Path(__file__).resolve().parents[1] / "scripts" / "calibrate_covariance.py"
+    weights = FIXTURES_DIR / "model_tiny_fuse.safetensors"
+    _, cfg = load_exported(weights)
+    root = make_kitti_sequence(tmp_path / "data", "00", frames=40, height=cfg["image_height"], width=cfg["image_width"],
+                               seed=5, gnss_outages=[30])
+    out = tmp_path / "cal.safetensors"
+    proc = subprocess.run([sys.executable, str(script), "--weights", str(weights), "--data", str(root), "--sequences", "00",
+                           "--val-fraction", "0.5", "--out", str(out)], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    seq = load_sequence(root, "00")
+    first = seq.num_frames - 20
+    import dataclasses
+    val = dataclasses.replace(seq, times=seq.times[first:], poses=seq.poses[first:], imu=seq.imu[first * cfg["imu_per_frame"]:],
+                              gnss_lla=seq.gnss_lla[first:], image_paths=seq.image_paths[first:],
+                              gnss_status=seq.gnss_status[first:], gnss_valid=seq.gnss_valid[first:],
+                              gnss_sigma=seq.gnss_sigma[first:])
+    before, _ = load_exported(weights)
+    after, _ = load_exported(out)
+    p0 = predict_sequence(before.eval(), val, cfg, progress=False)
+    p1 = predict_sequence(after.eval(), val, cfg, progress=False)
+    np.testing.assert_array_equal(p0["poses"], p1["poses"])
+    e = uncertainty.pair_errors(geometry.relative_poses(p1["poses"]), geometry.relative_poses(val.poses))
+    report = json.loads(proc.stdout[proc.stdout.index("{"):proc.stdout.rindex("}") + 1])
+    ratio = np.mean(e * e * np.exp(-p1["log_var"]), axis=0)
+    free = [c for c in range(6) if c not in report["clamped"]]
+    assert free, report  # the translation channels of this random model are not clamped
+    np.testing.assert_allclose(ratio[free], 1.0, rtol=1e-4)
+    # a channel pushed into the clamp is named, and stays below what it asked for
+    for c in report["clamped"]:
+        assert (p1["log_var"][:, c] <= LOG_VAR_MIN).any() or (p1["log_var"][:, c] >= LOG_VAR_MAX).any()
+        assert "reach the head's clamp" in proc.stderr
+    assert not np.allclose(p0["log_var"], p1["log_var"])
