@@ -14,7 +14,6 @@ is untouched and the runtimes need nothing new. Never run it on test sequences.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 import sys
@@ -34,18 +33,6 @@ from dap.model.decoder import LOG_VAR_MAX, LOG_VAR_MIN  # noqa: E402
 from dap.weights import save_weights  # noqa: E402
 
 TRAIN_SEQUENCES = ["00", "01", "02", "04", "06", "08", "09"]
-
-
-def tail(seq: KittiSequence, first: int, imu_per_frame: int) -> KittiSequence:
-    """Frames first..F-1 of a sequence as a sequence of its own."""
-    def cut(a: np.ndarray | None) -> np.ndarray | None:
-        return None if a is None else a[first:]
-
-    return dataclasses.replace(
-        seq, times=seq.times[first:], poses=seq.poses[first:],
-        imu=None if seq.imu is None else seq.imu[first * imu_per_frame:],
-        gnss_lla=cut(seq.gnss_lla), image_paths=seq.image_paths[first:], gnss_status=cut(seq.gnss_status),
-        gnss_valid=cut(seq.gnss_valid), gnss_sigma=cut(seq.gnss_sigma))
 
 
 def errors_and_log_vars(model: torch.nn.Module, seqs: list[KittiSequence], cfg: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -75,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
     for name in args.sequences:
         seq = load_sequence(args.data, name)
         (_, cut), _ = split_frame_range(seq.num_frames, args.val_fraction, min_frames=cfg["seq_len"])
-        vals.append(tail(seq, cut, cfg["imu_per_frame"]))
+        vals.append(seq.frames_from(cut, cfg["imu_per_frame"]))
         print(f"{name}: {len(vals[-1].poses)} validation frames", flush=True)
     e, lv = errors_and_log_vars(model, vals, cfg)
     before = uncertainty.calibration(e, lv)

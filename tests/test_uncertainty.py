@@ -206,12 +206,9 @@ def test_calibrate_covariance_script_scales_the_validation_errors_to_one(tmp_pat
                            "--val-fraction", "0.5", "--out", str(out)], capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
     seq = load_sequence(root, "00")
-    first = seq.num_frames - 20
-    import dataclasses
-    val = dataclasses.replace(seq, times=seq.times[first:], poses=seq.poses[first:], imu=seq.imu[first * cfg["imu_per_frame"]:],
-                              gnss_lla=seq.gnss_lla[first:], image_paths=seq.image_paths[first:],
-                              gnss_status=seq.gnss_status[first:], gnss_valid=seq.gnss_valid[first:],
-                              gnss_sigma=seq.gnss_sigma[first:])
+    val = seq.frames_from(seq.num_frames - 20, cfg["imu_per_frame"])
+    assert val.num_frames == 20 and len(val.imu) == 19 * cfg["imu_per_frame"] + 1
+    np.testing.assert_array_equal(val.poses, seq.poses[-20:])
     before, _ = load_exported(weights)
     after, _ = load_exported(out)
     p0 = predict_sequence(before.eval(), val, cfg, progress=False)

@@ -25,8 +25,8 @@ from tqdm import tqdm
 from dap import geometry, uncertainty
 from dap.baselines import BASELINE_LABELS, baseline_relative_poses, measure_imu_lag
 from dap.cli import UserError, add_debug_flag, command
-from dap.data.kitti import KittiSequence, gnss_enu, load_sequence
-from dap.data.windows import WindowDataset
+from dap.data.kitti import KittiSequence, load_sequence
+from dap.data.windows import WindowDataset, gnss_pairs
 from dap.model.dta import _guard_valid, stream_context
 from dap.timing import IMU_RATE_HZ  # delays are counted in 10 ms IMU samples (docs/DESIGN.md section 2)
 
@@ -104,10 +104,11 @@ def carry_corrections(pose_windows: np.ndarray, correction_windows: np.ndarray,
 
 def _finish(seq: KittiSequence, pose_windows: np.ndarray, shift_parts: dict[str, list[np.ndarray]],
             cfg: dict[str, Any], delay: int, correction_windows: np.ndarray | None = None,
-            gnss_valid: np.ndarray | None = None, both_fixes: bool = False) -> dict[str, np.ndarray]:
+            gnss_valid: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Per-window (W, N, 6) poses and (W, N) shifts -> the protocol's per-pair outputs."""
     # First window: all N pairs; every later window: only its newest pair.
     if correction_windows is not None:
+        both_fixes = (cfg.get("prior") or {}).get("residual_form") == "differenced_fixes"
         relative = carry_corrections(pose_windows, correction_windows, gnss_valid, both_fixes)
     else:
         relative = np.concatenate([pose_windows[0], pose_windows[1:, -1]])
@@ -231,8 +232,7 @@ def predict_sequence(
         bar.update(len(starts))
     bar.close()
     result = _finish(seq, np.concatenate(outputs), shift_parts, cfg, delay,
-                     np.concatenate(corrections) if differenced else None, segment.gnss[:, 3] > 0,
-                     model.prior.residual_form == "differenced_fixes")
+                     np.concatenate(corrections) if differenced else None, segment.gnss[:, 3] > 0)
     if log_vars:
         # each emitted pair's predicted log-variances (decoder.covariance), as its pose
         windows_lv = np.concatenate(log_vars)
@@ -321,8 +321,7 @@ def predict_sequence_windowed(
             if key in out:
                 shift_parts[key].append(out[key].cpu().numpy())
     return _finish(seq, np.concatenate(outputs), shift_parts, cfg, delay,
-                   np.concatenate(corrections) if corrections else None, dataset.segments[0].gnss[:, 3] > 0,
-                   bool(corrections) and model.prior.residual_form == "differenced_fixes")
+                   np.concatenate(corrections) if corrections else None, dataset.segments[0].gnss[:, 3] > 0)
 
 
 def model_uses_dta(model: torch.nn.Module) -> bool:
@@ -352,14 +351,6 @@ def shift_metrics(shifts: np.ndarray, delay: int, times: np.ndarray, key: str) -
     return out
 
 
-def _pair_fixes(seq: KittiSequence) -> np.ndarray:
-    """(P,) whether both frames of each pair have a GNSS fix (all False without GNSS)."""
-    enu = gnss_enu(seq)
-    if enu is None:
-        return np.zeros(len(seq.poses) - 1, bool)
-    return np.isfinite(enu[1:] - enu[:-1]).all(axis=1)
-
-
 def evaluate_sequences(
     model: torch.nn.Module,
     sequences: list[KittiSequence],
@@ -387,7 +378,7 @@ def evaluate_sequences(
         if "log_var" in pred:
             errors = uncertainty.pair_errors(geometry.relative_poses(pred["poses"]), geometry.relative_poses(seq.poses))
             row.update({f"cov_{k}": v for k, v in uncertainty.calibration(errors, pred["log_var"]).items()})
-            gnss_valid = _pair_fixes(seq)
+            _, gnss_valid = gnss_pairs(seq)
             row.update({f"cov_{k}": v for k, v in uncertainty.outage_sigma(pred["log_var"], gnss_valid).items()})
             if out_dir is not None:
                 uncertainty.plot_uncertainty(out_dir / f"{seq.name}{tag}_uncertainty.png", errors, pred["log_var"],

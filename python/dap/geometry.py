@@ -17,6 +17,7 @@ losses can reuse them under autograd).
 from __future__ import annotations
 
 import math
+from collections import deque
 from typing import Any
 
 import numpy as np
@@ -260,7 +261,7 @@ class GnssFrame:
         self.dot = 0.0
         self.last = np.zeros(3)
         self.hold_pairs = GNSS_HOLD_PAIRS if hold_pairs is None else int(hold_pairs)
-        self.recent: list[np.ndarray] = []
+        self.recent: deque[np.ndarray] = deque(maxlen=self.hold_pairs)
 
     def step(self, relative_rotation: np.ndarray, enu_step: np.ndarray, valid: bool) -> np.ndarray:
         """Pair k: its rotation (camera k -> k+1) and ENU step -> its camera-frame step (3,)."""
@@ -273,7 +274,7 @@ class GnssFrame:
             c, s = math.cos(psi), math.sin(psi)
             enu_from_world = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ WORLD_TO_ENU_LEVEL
             step = self.rotation.T @ (enu_from_world.T @ d)
-            self.recent = (self.recent + [step])[-self.hold_pairs:]
+            self.recent.append(step)
             total = np.zeros(3)
             for v in self.recent:  # oldest first, as the Rust twin sums
                 total = total + v

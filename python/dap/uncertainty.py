@@ -78,6 +78,13 @@ def diagonal_covariance(log_var: np.ndarray) -> np.ndarray:
     return np.einsum("pi,ij->pij", var, np.eye(6))
 
 
+def sigmas(log_var: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(P, 6) log-variances -> (P,) rotation and (P,) translation sigmas: the square roots
+    of the channels' variance sums (rad, m)."""
+    var = np.exp(np.asarray(log_var, dtype=np.float64))
+    return np.sqrt(var[:, :3].sum(1)), np.sqrt(var[:, 3:].sum(1))
+
+
 def calibration(errors: np.ndarray, log_var: np.ndarray) -> dict[str, float]:
     """How well predicted diagonal covariances describe actual errors (P, 6):
     the fractions of whitened squared errors inside the 6-dof chi-square 1- and 2-sigma
@@ -93,8 +100,7 @@ def calibration(errors: np.ndarray, log_var: np.ndarray) -> dict[str, float]:
     if len(e) == 0:
         return {"pairs": 0}
     whitened = (e * e * np.exp(-s)).sum(1)
-    sigma_t = np.sqrt(np.exp(s[:, 3:]).sum(1))
-    sigma_r = np.sqrt(np.exp(s[:, :3]).sum(1))
+    sigma_r, sigma_t = sigmas(s)
     return {
         "pairs": int(len(e)),
         "coverage_1sigma": float(np.mean(whitened <= chi2_6(SIGMA_PROBABILITY[1]))),
@@ -116,7 +122,7 @@ def spearman(a: np.ndarray, b: np.ndarray) -> float:
 
 def outage_sigma(log_var: np.ndarray, gnss_valid: np.ndarray) -> dict[str, float]:
     """Median predicted translation sigma (m) on pairs with and without a GNSS fix."""
-    sigma_t = np.sqrt(np.exp(np.asarray(log_var, dtype=np.float64)[:, 3:]).sum(1))
+    _, sigma_t = sigmas(log_var)
     valid = np.asarray(gnss_valid, dtype=bool)[:len(sigma_t)]
     out = {"sigma_t_fix": float(np.median(sigma_t[valid])) if valid.any() else math.nan,
            "sigma_t_outage": float(np.median(sigma_t[~valid])) if (~valid).any() else math.nan}
@@ -131,7 +137,7 @@ def plot_uncertainty(path_png: str | Path, errors: np.ndarray, log_var: np.ndarr
     from matplotlib.figure import Figure
 
     err_t = np.linalg.norm(np.asarray(errors)[:, 3:], axis=1)
-    sigma_t = np.sqrt(np.exp(np.asarray(log_var, dtype=np.float64)[:, 3:]).sum(1))
+    _, sigma_t = sigmas(log_var)
     pairs = np.arange(len(err_t))
     fig = Figure(figsize=(11, 4), dpi=100)
     FigureCanvasAgg(fig)

@@ -24,6 +24,8 @@ row of the first offending value, so a broken data set fails at load time, not m
 
 from __future__ import annotations
 
+import dataclasses
+
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -88,6 +90,18 @@ class KittiSequence:
     @property
     def num_frames(self) -> int:
         return int(self.times.shape[0])
+
+    def frames_from(self, first: int, imu_per_frame: int = 10) -> "KittiSequence":
+        """Frames first..F-1 as a sequence of its own (e.g. a validation tail); the IMU from
+        frame first's sample on (imu_per_frame samples per frame)."""
+        def cut(a: np.ndarray | None) -> np.ndarray | None:
+            return None if a is None else a[first:]
+
+        return dataclasses.replace(
+            self, times=self.times[first:], poses=self.poses[first:],
+            imu=None if self.imu is None else self.imu[first * imu_per_frame:],
+            gnss_lla=cut(self.gnss_lla), image_paths=self.image_paths[first:], gnss_status=cut(self.gnss_status),
+            gnss_valid=cut(self.gnss_valid), gnss_sigma=cut(self.gnss_sigma))
 
     @property
     def has_images(self) -> bool:

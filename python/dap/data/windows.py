@@ -117,7 +117,7 @@ def track_corrections(poses: np.ndarray, gnss_cam: np.ndarray,
     return np.einsum("fji,fj->fi", rot, d - slow)
 
 
-def _gnss_pairs(seq: KittiSequence) -> tuple[np.ndarray, np.ndarray]:
+def gnss_pairs(seq: KittiSequence) -> tuple[np.ndarray, np.ndarray]:
     """(F-1, 4) (dx, dy, dz, norm) of consecutive ENU fixes and (F-1,) validity."""
     pairs = seq.num_frames - 1
     enu = gnss_enu(seq)
@@ -278,7 +278,7 @@ class WindowDataset(Dataset):
             )
         imu = seq.imu[start * self.imu_per_frame : (stop - 1) * self.imu_per_frame + 1]
         rel = geometry.relative_poses(seq.poses)
-        gnss, gnss_valid = _gnss_pairs(seq)
+        gnss, gnss_valid = gnss_pairs(seq)
         return _Segment(
             seq=seq,
             start=start,

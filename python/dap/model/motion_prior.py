@@ -175,17 +175,16 @@ class MotionPrior(nn.Module):
         """The pose (B, N, 6) from the decoder's (scaled) residual and this prior
         (correction_start: see differenced_translation; gnss (B, N, 4) the pairs' GNSS rows,
         a row of norm 0 is an outage: read by "differenced_fixes" only, which needs it)."""
-        pose = residual + prior
-        if self.residual_form == "differenced":
-            pose = differenced_translation(pose, residual[..., 3:], correction_start)
-        elif self.residual_form == "differenced_fixes":
+        fixes = None
+        if self.residual_form == "differenced_fixes":
             if gnss is None:
                 raise ValueError('prior.residual_form "differenced_fixes" needs the GNSS rows')
             fixes = gnss[..., 3] > 0
             # an outage pair is the prior's held step alone (RESIDUAL_FORMS)
-            correction = residual[..., 3:] * fixes[..., None].to(residual.dtype)
-            pose = torch.cat([residual[..., :3], correction], -1) + prior
-            pose = differenced_translation(pose, correction, correction_start, fixes)
+            residual = torch.cat([residual[..., :3], residual[..., 3:] * fixes[..., None].to(residual.dtype)], -1)
+        pose = residual + prior
+        if self.differenced:
+            pose = differenced_translation(pose, residual[..., 3:], correction_start, fixes)
         return pose
 
     def forward(self, rotvecs: torch.Tensor | None, weights: torch.Tensor | None,

@@ -2,7 +2,8 @@
 //! last finite step instead and warns) and `plausibility::Guarded` (which does the same for
 //! engines it wraps): the step rule and the warning text naming the window's input.
 
-fn secs(stamp_ns: i64) -> String {
+/// A stream stamp in the warnings' form, "12.345 s".
+pub(crate) fn secs(stamp_ns: i64) -> String {
     format!("{:.3} s", stamp_ns as f64 * 1e-9)
 }
 

@@ -29,6 +29,7 @@ use std::fmt;
 use nalgebra::Isometry3;
 
 use super::engine::Engine;
+use super::containment::secs;
 pub use super::containment::{contain_step, non_finite_message, WindowInput};
 use super::gnss::Mercator;
 use super::types::{BufferLens, EngineOptions, EngineStats, FrameOutput, StreamResult, Warning, WarningKind};
@@ -629,9 +630,6 @@ impl Gate {
     }
 }
 
-fn secs(stamp_ns: i64) -> String {
-    format!("{:.3} s", stamp_ns as f64 * 1e-9)
-}
 
 
 /// One IMU sample as the containment remembers it, for the report of a non-finite pose.
