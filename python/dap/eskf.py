@@ -42,7 +42,7 @@ injected delay of d samples the IMU as streamed is the shift-0 candidate of ever
 from the ground truth), i.e. runs on the samples measured during each frame interval. It
 then uses samples stamped up to d + lag after a frame: causal with that latency.
 
-Noise constants: `TUNED`, tuned once on the training sequences (00 01 02 04 06 08 09) of
+Noise constants: `dap.ins.TUNED`, tuned once on the training sequences (00 01 02 04 06 08 09) of
 the semi-real data, never on 05/07/10, with `TUNE_COMMAND`.
 """
 
@@ -51,7 +51,7 @@ from __future__ import annotations
 import argparse
 import math
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -62,69 +62,12 @@ from dap.cli import add_debug_flag, command
 from dap.data.imu_lag import measure_imu_lag
 from dap.data.kitti import KittiSequence, gnss_enu
 from dap.data.windows import pair_candidate_imu
+from dap.ins import TUNED, Eskf, EskfParams
 from dap.timing import IMU_PER_FRAME
 
-STATE_DIM = 15
-P_, V_, TH_, BG_, BA_ = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15)
-
-
-@dataclass(frozen=True)
-class EskfParams:
-    """Noise model of the filter (one sigma each)."""
-
-    accel_noise: float = 0.02  # m/s^2/sqrt(Hz): accelerometer white noise (velocity random walk)
-    gyro_noise: float = 2e-4  # rad/s/sqrt(Hz): gyro white noise (angle random walk)
-    accel_bias_walk: float = 1e-3  # m/s^2/sqrt(s)
-    gyro_bias_walk: float = 2e-5  # rad/s/sqrt(s)
-    gnss_sigma_h: float = 0.6  # m per horizontal axis (white 0.3 + the unmodelled bias)
-    gnss_sigma_v: float = 1.2  # m vertical
-    # A fix that states its 1-sigma accuracy (6-column gnss/XX.txt) is weighted with that
-    # accuracy times these factors instead; tune() sets them to the tuned sigmas over the
-    # tuning data's stated ones, so the two agree there.
-    gnss_stated_scale_h: float = 1.029  # = gnss_sigma_h / 0.5831, the open-sky stated sigma
-    gnss_stated_scale_v: float = 1.029  # = gnss_sigma_v / 1.1662
-    nhc_sigma: float = 0.1  # m/s: lateral / vertical vehicle-frame velocity
-    init_accel_bias: float = 0.1  # m/s^2
-    init_gyro_bias: float = 1e-3  # rad/s
-    init_attitude_deg: float = 0.2  # deg per axis (the start pose is given)
-    init_velocity: float = 0.1  # m/s per axis (the start velocity is given)
-    init_position: float = 0.3  # m per axis (the start position is given; the fixes' bias is not)
-    vehicle_pitch_deg: float = 0.0  # the direction of travel, up from the camera's z axis
-    nhc_lever_m: float = 0.0  # camera ahead of the point with no lateral velocity (rear axle)
-
-    def to_dict(self) -> dict[str, float]:
-        return asdict(self)
-
-
-# Tuned once on the semi-real training sequences 00 01 02 04 06 08 09 (never 05/07/10) by
-# `tune` (TUNE_COMMAND: coordinate search from the EskfParams defaults, objective t_rel +
-# r_rel + 20 RPE(1), true offset, no delay; 1800 s on the shared 2-core VM). Means of the
-# 7 from 0.967 % / 0.374 deg/100m / 0.0397 m at the start to 0.740 / 0.281 / 0.0342.
-# The gyro-bias terms went to ~0: the OXTS output is already bias-compensated. Data:
-# `python -m dap.data.generate --from-kitti /work/shared/kitti --out data/semireal-64x128
-# --seed 0` (open-sky GNSS stating 0.5831 / 1.1662 m; the filter reads only its poses,
-# times, imus and gnss files; docs/RESULTS.md).
-TUNED = EskfParams(accel_noise=0.005, gyro_noise=0.0008, accel_bias_walk=0.00025, gyro_bias_walk=6.25e-07,
-                   gnss_sigma_h=0.851, gnss_sigma_v=2.4, gnss_stated_scale_h=1.46, gnss_stated_scale_v=2.06,
-                   nhc_sigma=0.2, init_accel_bias=0.0125, init_gyro_bias=3.92e-06, init_attitude_deg=0.2,
-                   init_velocity=0.1, init_position=0.212, vehicle_pitch_deg=1.12, nhc_lever_m=0.835)
+# The filter and its tuned noise constants live in dap.ins (one filter for this baseline
+# and the motion prior's "eskf" camera steps); TUNE_COMMAND wrote TUNED there.
 TUNE_COMMAND = "PYTHONPATH=python .venv/bin/python -m dap.eskf --tune --data data/semireal-64x128"
-
-
-# --------------------------------------------------------------------------------------
-# small SO(3) helpers (float64, no batching: the filter runs one sample at a time)
-
-
-def skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
-def so3_exp(phi: np.ndarray) -> np.ndarray:
-    theta = math.sqrt(float(phi @ phi))
-    k = skew(phi)
-    if theta < 1e-8:
-        return np.eye(3) + k + 0.5 * (k @ k)
-    return np.eye(3) + (math.sin(theta) / theta) * k + ((1.0 - math.cos(theta)) / (theta * theta)) * (k @ k)
 
 
 # --------------------------------------------------------------------------------------
@@ -189,17 +132,6 @@ def gravity_from_truth(seq: KittiSequence, rot_cam_imu: np.ndarray, imu_per_fram
     return (v1 - v0) / (t[-1] - t[0]) - specific
 
 
-def vehicle_constraint_rows(rot_cam_imu: np.ndarray, pitch_deg: float) -> np.ndarray:
-    """(2, 3) rows in the IMU frame orthogonal to the vehicle's forward axis (lateral,
-    vertical): the non-holonomic constraint says they see no velocity."""
-    a = math.radians(pitch_deg)
-    forward_cam = np.array([0.0, -math.sin(a), math.cos(a)])  # camera y is down: up = -y
-    u = rot_cam_imu.T @ forward_cam
-    lateral = np.cross(np.array([0.0, 0.0, 1.0]), u)  # IMU z is up
-    lateral /= np.linalg.norm(lateral)
-    return np.stack([lateral, np.cross(u, lateral)])
-
-
 # --------------------------------------------------------------------------------------
 # the filter
 
@@ -231,82 +163,19 @@ def run_eskf(
     if imu.shape[0] != (frames - 1) * imu_per_frame + 1:
         raise ValueError(f"{imu.shape[0]} IMU samples for {frames} frames")
     c = np.asarray(rot_cam_imu, dtype=np.float64)
-    rot = start_pose[:3, :3] @ c  # R_W_IMU
-    pos = start_pose[:3, 3].astype(np.float64).copy()
-    vel = np.asarray(start_velocity, dtype=np.float64).copy()
-    bg, ba = np.zeros(3), np.zeros(3)
-    g = np.asarray(gravity, dtype=np.float64)
-
-    cov = np.zeros((STATE_DIM, STATE_DIM))
-    cov[P_, P_] = np.eye(3) * params.init_position ** 2
-    cov[V_, V_] = np.eye(3) * params.init_velocity ** 2
-    cov[TH_, TH_] = np.eye(3) * math.radians(params.init_attitude_deg) ** 2
-    cov[BG_, BG_] = np.eye(3) * params.init_gyro_bias ** 2
-    cov[BA_, BA_] = np.eye(3) * params.init_accel_bias ** 2
-    nhc_rows = vehicle_constraint_rows(c, params.vehicle_pitch_deg)
-    nhc_cov = np.eye(2) * params.nhc_sigma ** 2
-    eye15 = np.eye(STATE_DIM)
-    h_gnss = np.zeros((3, STATE_DIM))
-    h_gnss[:, P_] = np.eye(3)
-    q_diag = np.zeros(STATE_DIM)
-
+    f = Eskf(start_pose[:3, :3] @ c, start_pose[:3, 3].astype(np.float64), start_velocity, gravity, c, params,
+             params.init_position, params.init_velocity, params.init_attitude_deg)
     poses = np.empty((frames, 4, 4))
     out_bg, out_ba, out_v = np.empty((frames, 3)), np.empty((frames, 3)), np.empty((frames, 3))
-
-    def update(h: np.ndarray, residual: np.ndarray, noise: np.ndarray) -> None:
-        nonlocal pos, vel, rot, bg, ba, cov
-        ph = cov @ h.T
-        gain = np.linalg.solve(h @ ph + noise, ph.T).T
-        dx = gain @ residual
-        ikh = eye15 - gain @ h
-        cov = ikh @ cov @ ikh.T + gain @ noise @ gain.T  # Joseph form: stays symmetric positive
-        pos = pos + dx[P_]
-        vel = vel + dx[V_]
-        rot = rot @ so3_exp(dx[TH_])
-        bg = bg + dx[BG_]
-        ba = ba + dx[BA_]
-
-    def record(k: int) -> None:
-        poses[k] = geometry.make_pose(rot @ c.T, pos)
-        out_bg[k], out_ba[k], out_v[k] = bg, ba, vel
-
     for k in range(frames):
         if k > 0:
-            for i in range((k - 1) * imu_per_frame, k * imu_per_frame):
-                h = float(dt[i])
-                w = 0.5 * (imu[i, 3:] + imu[i + 1, 3:]) - bg
-                a = 0.5 * (imu[i, :3] + imu[i + 1, :3]) - ba
-                step = so3_exp(w * h)
-                rot_mid = rot @ so3_exp(w * (0.5 * h))
-                acc = rot_mid @ a + g
-                pos = pos + vel * h + 0.5 * h * h * acc
-                vel = vel + acc * h
-                rot = rot @ step
-                # error-state transition F = I + A dt (Sola 2017, eq. 269)
-                f = eye15.copy()
-                f[P_, V_] = np.eye(3) * h
-                f[V_, TH_] = -rot_mid @ skew(a) * h
-                f[V_, BA_] = -rot_mid * h
-                f[TH_, TH_] = step.T
-                f[TH_, BG_] = -np.eye(3) * h
-                q_diag[V_] = params.accel_noise ** 2 * h
-                q_diag[TH_] = params.gyro_noise ** 2 * h
-                q_diag[BG_] = params.gyro_bias_walk ** 2 * h
-                q_diag[BA_] = params.accel_bias_walk ** 2 * h
-                cov = f @ cov @ f.T
-                cov[np.diag_indices(STATE_DIM)] += q_diag
-            # non-holonomic constraint: no vertical velocity in the vehicle frame, and a lateral
-            # one only from the yaw rate about the rear axle, nhc_lever_m behind the camera
-            v_body = rot.T @ vel
-            yaw_rate = float(imu[k * imu_per_frame, 5] - bg[2])
-            h_nhc = np.zeros((2, STATE_DIM))
-            h_nhc[:, V_] = nhc_rows @ rot.T
-            h_nhc[:, TH_] = nhc_rows @ skew(v_body)
-            expected = np.array([yaw_rate * params.nhc_lever_m, 0.0])
-            update(h_nhc, expected - nhc_rows @ v_body, nhc_cov)
+            lo, hi = (k - 1) * imu_per_frame, k * imu_per_frame
+            f.propagate(imu[lo:hi + 1], dt[lo:hi])
+            f.constrain(float(imu[hi, 5]))
         if np.isfinite(fixes[k]).all():
-            update(h_gnss, fixes[k] - pos, gnss_cov[k])
-        record(k)
+            f.fix(fixes[k], gnss_cov[k])
+        poses[k] = geometry.make_pose(f.camera_rotation(), f.pos)
+        out_bg[k], out_ba[k], out_v[k] = f.bg, f.ba, f.vel
     return {"poses": poses, "bias_gyro": out_bg, "bias_accel": out_ba, "velocity": out_v}
 
 

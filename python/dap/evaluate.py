@@ -25,8 +25,10 @@ from tqdm import tqdm
 from dap import geometry, uncertainty
 from dap.baselines import BASELINE_LABELS, baseline_relative_poses, measure_imu_lag
 from dap.cli import UserError, add_debug_flag, command
-from dap.data.kitti import KittiSequence, load_sequence
+from dap.data.kitti import KittiSequence, gnss_enu, load_sequence
 from dap.data.windows import WindowDataset, gnss_pairs
+from dap.ins import EskfFrame
+from dap.model.motion_prior import camera_step_source
 from dap.model.dta import _guard_valid, stream_context
 from dap.timing import IMU_RATE_HZ  # delays are counted in 10 ms IMU samples (docs/DESIGN.md section 2)
 
@@ -195,7 +197,7 @@ def predict_sequence(
     gnss_cam_all = None
     if model.prior.translation == "gnss_step":
         choice = pair_choices(model, sim_v_all, context_v_all, valid_all)
-        gnss_cam_all = torch.from_numpy(sequence_gnss_cam(seq, segment, rotvecs_all[0], choice)).to(device)
+        gnss_cam_all = torch.from_numpy(sequence_gnss_cam(seq, segment, rotvecs_all[0], choice, cfg, imu_np)).to(device)
 
     outputs: list[np.ndarray] = []
     differenced = model.prior.enabled and model.prior.differenced
@@ -272,16 +274,34 @@ def pair_choices(model: torch.nn.Module, sim_v_all: torch.Tensor | None, context
     return model.dta_v.choose(scores, valid_all)
 
 
-def sequence_gnss_cam(seq: KittiSequence, segment: Any, rotvecs: torch.Tensor, choice: torch.Tensor) -> np.ndarray:
-    """(P, 3) float32 camera-frame GNSS steps of a whole sequence (the "gnss_step" prior's
-    input): the stream's orientation is composed from each pair's chosen gyro rotation
-    (rotvecs (P, J, 3) float64), started at the sequence's first ground-truth pose as the
-    evaluated trajectory is (dap.geometry.GnssFrame)."""
+def sequence_gnss_cam(seq: KittiSequence, segment: Any, rotvecs: torch.Tensor, choice: torch.Tensor,
+                      cfg: dict[str, Any] | None = None, imu: np.ndarray | None = None) -> np.ndarray:
+    """(P, 3) float32 camera-frame steps of a whole sequence (the "gnss_step" prior's input):
+    the stream's orientation is composed from each pair's chosen gyro rotation (rotvecs
+    (P, J, 3) float64), started at the sequence's first ground-truth pose as the evaluated
+    trajectory is. prior.camera_step "gnss": the differenced fixes (dap.geometry.GnssFrame);
+    "eskf": the stream's own GNSS/INS filter fed each pair's chosen IMU candidate of `imu`
+    (P, J, L, 6) (dap.ins.EskfFrame)."""
     phi = rotvecs.gather(1, choice[:, None, None].expand(-1, 1, 3))[:, 0]
     rotations = geometry.so3_exp(phi.to(torch.float64)).cpu().numpy()
-    steps = segment.gnss[:len(rotations), :3].astype(np.float64)
-    cam = geometry.gnss_camera_steps(rotations, steps, segment.gnss_valid[:len(rotations)], seq.poses[0, :3, :3])
-    return cam.astype(np.float32)
+    pairs = len(rotations)
+    steps = segment.gnss[:pairs, :3].astype(np.float64)
+    valid = segment.gnss_valid[:pairs]
+    if camera_step_source(cfg) == "gnss":
+        return geometry.gnss_camera_steps(rotations, steps, valid, seq.poses[0, :3, :3]).astype(np.float32)
+    if imu is None:
+        raise ValueError('prior.camera_step "eskf" needs the pairs\' IMU candidates')
+    fixes = gnss_enu(seq)
+    if fixes is None:
+        raise ValueError(f'sequence {seq.name}: prior.camera_step "eskf" needs GNSS fixes')
+    stated = seq.gnss_sigma
+    frame = EskfFrame(seq.poses[0, :3, :3])
+    pick = choice.cpu().numpy()
+    out = np.empty((pairs, 3))
+    for k in range(pairs):
+        out[k] = frame.step(rotations[k], steps[k], bool(valid[k]), imu[k, pick[k]], float(segment.pair_dt[k]),
+                            fixes[k + 1], (float(stated[k + 1, 0]), float(stated[k + 1, 1])))
+    return out.astype(np.float32)
 
 
 @torch.inference_mode()

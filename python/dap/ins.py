@@ -1,0 +1,270 @@
+"""The strapdown error-state Kalman filter (15 states), one sample at a time.
+
+Two users run this one filter (Sola 2017, "Quaternion kinematics for the error-state
+Kalman filter"; Groves 2013, ch. 14):
+
+- the learning-free anchor `dap.eskf` (whole sequences, start state and frame alignment
+  given from the ground truth: the oracle baseline the evaluator prints);
+- `EskfFrame`, the "eskf" camera-step source of the motion prior (config
+  `prior.camera_step`): a stream's own filter, started from nothing but the stream, fed
+  each pair's DTA-selected IMU candidate, whose camera-frame steps replace GnssFrame's
+  differenced fixes. The Rust twin is rust/dap-runtime/src/model/ins.rs.
+
+Filter: nominal state p, v, R = R_N_IMU (N the navigation frame: the world of dap.eskf,
+ENU for EskfFrame), gyro bias b_g, accelerometer bias b_a; error state (15): dp, dv,
+dtheta (body frame, R_true = R Exp(dtheta)), db_g, db_a. Propagation at the IMU rate,
+midpoint rule: w = w_m - b_g, a = f_m - b_a, v += (R a + g) dt, p += v dt + (R a + g)
+dt^2 / 2, R = R Exp(w dt); F = I + A dt, white accelerometer / gyro noise and bias random
+walks. Updates: the land-vehicle non-holonomic constraint (no vertical velocity in the
+vehicle frame, a lateral one only from the yaw rate about the rear axle), then a GNSS
+position fix when there is one. Joseph-form covariance updates.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from dap import geometry
+
+STATE_DIM = 15
+P_, V_, TH_, BG_, BA_ = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15)
+
+
+@dataclass(frozen=True)
+class EskfParams:
+    """Noise model of the filter (one sigma each)."""
+
+    accel_noise: float = 0.02  # m/s^2/sqrt(Hz): accelerometer white noise (velocity random walk)
+    gyro_noise: float = 2e-4  # rad/s/sqrt(Hz): gyro white noise (angle random walk)
+    accel_bias_walk: float = 1e-3  # m/s^2/sqrt(s)
+    gyro_bias_walk: float = 2e-5  # rad/s/sqrt(s)
+    gnss_sigma_h: float = 0.6  # m per horizontal axis (white 0.3 + the unmodelled bias)
+    gnss_sigma_v: float = 1.2  # m vertical
+    # A fix that states its 1-sigma accuracy (6-column gnss/XX.txt) is weighted with that
+    # accuracy times these factors instead; tune() sets them to the tuned sigmas over the
+    # tuning data's stated ones, so the two agree there.
+    gnss_stated_scale_h: float = 1.029  # = gnss_sigma_h / 0.5831, the open-sky stated sigma
+    gnss_stated_scale_v: float = 1.029  # = gnss_sigma_v / 1.1662
+    nhc_sigma: float = 0.1  # m/s: lateral / vertical vehicle-frame velocity
+    init_accel_bias: float = 0.1  # m/s^2
+    init_gyro_bias: float = 1e-3  # rad/s
+    init_attitude_deg: float = 0.2  # deg per axis (the start pose is given)
+    init_velocity: float = 0.1  # m/s per axis (the start velocity is given)
+    init_position: float = 0.3  # m per axis (the start position is given; the fixes' bias is not)
+    vehicle_pitch_deg: float = 0.0  # the direction of travel, up from the camera's z axis
+    nhc_lever_m: float = 0.0  # camera ahead of the point with no lateral velocity (rear axle)
+
+    def to_dict(self) -> dict[str, float]:
+        return asdict(self)
+
+
+# Tuned once on the semi-real training sequences 00 01 02 04 06 08 09 (never 05/07/10) by
+# `python -m dap.eskf --tune` (dap.eskf.TUNE_COMMAND: coordinate search from the EskfParams
+# defaults, objective t_rel + r_rel + 20 RPE(1), true offset, no delay; 1800 s on the shared
+# 2-core VM). Means of the 7 from 0.967 % / 0.374 deg/100m / 0.0397 m at the start to
+# 0.740 / 0.281 / 0.0342. The gyro-bias terms went to ~0: the OXTS output is already
+# bias-compensated. Data: `python -m dap.data.generate --from-kitti /work/shared/kitti --out
+# data/semireal-64x128 --seed 0` (open-sky GNSS stating 0.5831 / 1.1662 m).
+TUNED = EskfParams(accel_noise=0.005, gyro_noise=0.0008, accel_bias_walk=0.00025, gyro_bias_walk=6.25e-07,
+                   gnss_sigma_h=0.851, gnss_sigma_v=2.4, gnss_stated_scale_h=1.46, gnss_stated_scale_v=2.06,
+                   nhc_sigma=0.2, init_accel_bias=0.0125, init_gyro_bias=3.92e-06, init_attitude_deg=0.2,
+                   init_velocity=0.1, init_position=0.212, vehicle_pitch_deg=1.12, nhc_lever_m=0.835)
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def so3_exp(phi: np.ndarray) -> np.ndarray:
+    theta = math.sqrt(float(phi @ phi))
+    k = skew(phi)
+    if theta < 1e-8:
+        return np.eye(3) + k + 0.5 * (k @ k)
+    return np.eye(3) + (math.sin(theta) / theta) * k + ((1.0 - math.cos(theta)) / (theta * theta)) * (k @ k)
+
+
+def vehicle_constraint_rows(rot_cam_imu: np.ndarray, pitch_deg: float) -> np.ndarray:
+    """(2, 3) rows in the IMU frame orthogonal to the vehicle's forward axis (lateral,
+    vertical): the non-holonomic constraint says they see no velocity."""
+    a = math.radians(pitch_deg)
+    forward_cam = np.array([0.0, -math.sin(a), math.cos(a)])  # camera y is down: up = -y
+    u = rot_cam_imu.T @ forward_cam
+    lateral = np.cross(np.array([0.0, 0.0, 1.0]), u)  # IMU z is up
+    lateral /= np.linalg.norm(lateral)
+    return np.stack([lateral, np.cross(u, lateral)])
+
+
+class Eskf:
+    """The filter's state and its three steps (module docstring). Everything float64, in
+    the navigation frame N whose gravity vector is given."""
+
+    def __init__(self, rotation_imu: np.ndarray, position: np.ndarray, velocity: np.ndarray,
+                 gravity: np.ndarray, rot_cam_imu: np.ndarray, params: EskfParams,
+                 sigma_position: float, sigma_velocity: float, sigma_attitude_deg: float) -> None:
+        self.params = params
+        self.c = np.asarray(rot_cam_imu, dtype=np.float64)
+        self.rot = np.asarray(rotation_imu, dtype=np.float64)  # R_N_IMU
+        self.pos = np.asarray(position, dtype=np.float64).copy()
+        self.vel = np.asarray(velocity, dtype=np.float64).copy()
+        self.bg, self.ba = np.zeros(3), np.zeros(3)
+        self.g = np.asarray(gravity, dtype=np.float64)
+        self.cov = np.zeros((STATE_DIM, STATE_DIM))
+        self.cov[P_, P_] = np.eye(3) * sigma_position ** 2
+        self.cov[V_, V_] = np.eye(3) * sigma_velocity ** 2
+        self.cov[TH_, TH_] = np.eye(3) * math.radians(sigma_attitude_deg) ** 2
+        self.cov[BG_, BG_] = np.eye(3) * params.init_gyro_bias ** 2
+        self.cov[BA_, BA_] = np.eye(3) * params.init_accel_bias ** 2
+        self.nhc_rows = vehicle_constraint_rows(self.c, params.vehicle_pitch_deg)
+        self.nhc_cov = np.eye(2) * params.nhc_sigma ** 2
+        self.eye = np.eye(STATE_DIM)
+        self.h_gnss = np.zeros((3, STATE_DIM))
+        self.h_gnss[:, P_] = np.eye(3)
+        self.q_diag = np.zeros(STATE_DIM)
+
+    def propagate(self, imu: np.ndarray, dt: np.ndarray) -> None:
+        """imu (n+1, 6) ax ay az wx wy wz samples bounding n intervals of lengths dt (n,)."""
+        p = self.params
+        for i in range(len(dt)):
+            h = float(dt[i])
+            w = 0.5 * (imu[i, 3:] + imu[i + 1, 3:]) - self.bg
+            a = 0.5 * (imu[i, :3] + imu[i + 1, :3]) - self.ba
+            step = so3_exp(w * h)
+            rot_mid = self.rot @ so3_exp(w * (0.5 * h))
+            acc = rot_mid @ a + self.g
+            self.pos = self.pos + self.vel * h + 0.5 * h * h * acc
+            self.vel = self.vel + acc * h
+            self.rot = self.rot @ step
+            # error-state transition F = I + A dt (Sola 2017, eq. 269)
+            f = self.eye.copy()
+            f[P_, V_] = np.eye(3) * h
+            f[V_, TH_] = -rot_mid @ skew(a) * h
+            f[V_, BA_] = -rot_mid * h
+            f[TH_, TH_] = step.T
+            f[TH_, BG_] = -np.eye(3) * h
+            self.q_diag[V_] = p.accel_noise ** 2 * h
+            self.q_diag[TH_] = p.gyro_noise ** 2 * h
+            self.q_diag[BG_] = p.gyro_bias_walk ** 2 * h
+            self.q_diag[BA_] = p.accel_bias_walk ** 2 * h
+            self.cov = f @ self.cov @ f.T
+            self.cov[np.diag_indices(STATE_DIM)] += self.q_diag
+
+    def update(self, h: np.ndarray, residual: np.ndarray, noise: np.ndarray) -> None:
+        ph = self.cov @ h.T
+        gain = np.linalg.solve(h @ ph + noise, ph.T).T
+        dx = gain @ residual
+        ikh = self.eye - gain @ h
+        self.cov = ikh @ self.cov @ ikh.T + gain @ noise @ gain.T  # Joseph form: stays symmetric positive
+        self.pos = self.pos + dx[P_]
+        self.vel = self.vel + dx[V_]
+        self.rot = self.rot @ so3_exp(dx[TH_])
+        self.bg = self.bg + dx[BG_]
+        self.ba = self.ba + dx[BA_]
+
+    def constrain(self, yaw_rate_measured: float) -> None:
+        """Non-holonomic constraint: no vertical velocity in the vehicle frame, and a lateral
+        one only from the yaw rate (the gyro's z, bias removed here) about the rear axle,
+        nhc_lever_m behind the camera."""
+        v_body = self.rot.T @ self.vel
+        yaw_rate = float(yaw_rate_measured - self.bg[2])
+        h_nhc = np.zeros((2, STATE_DIM))
+        h_nhc[:, V_] = self.nhc_rows @ self.rot.T
+        h_nhc[:, TH_] = self.nhc_rows @ skew(v_body)
+        expected = np.array([yaw_rate * self.params.nhc_lever_m, 0.0])
+        self.update(h_nhc, expected - self.nhc_rows @ v_body, self.nhc_cov)
+
+    def fix(self, position: np.ndarray, cov: np.ndarray) -> None:
+        self.update(self.h_gnss, position - self.pos, cov)
+
+    def camera_rotation(self) -> np.ndarray:
+        """R_N_cam = R_N_IMU C^T."""
+        return self.rot @ self.c.T
+
+
+# ---------------------------------------------------------------------------------------
+# the stream's own filter: the motion prior's "eskf" camera steps
+
+GRAVITY_ENU = np.array([0.0, 0.0, -9.81])
+# Horizontal distance (m) of a fix from the stream's first fix before the filter starts:
+# the heading GnssFrame fits from the camera's forward axes and the fixes is then good to a
+# few degrees with 1 m fixes (a path length of noisy steps grows while standing still).
+START_DISTANCE_M = 50.0
+# Pairs with a fix whose mean camera-frame step gives the start velocity (1 s at 10 Hz).
+START_VELOCITY_PAIRS = 10
+# Start uncertainty: the tilt is camera 0 taken as level (KITTI's is 1-3.5 degrees off),
+# the heading a fit of noisy steps, the velocity a 1 s mean of them.
+START_ATTITUDE_DEG = 5.0
+START_VELOCITY = 2.0  # m/s per axis
+
+
+class EskfFrame:
+    """Causal camera-frame steps of a stream from its own GNSS/INS filter.
+
+    Until a fix lies START_DISTANCE_M from the stream's first one, a pair's step is GnssFrame's (the
+    differenced fixes turned into the camera frame by the composed prior rotations and a
+    causally fitted heading). Then an `Eskf` starts in ENU from that orientation and
+    heading (tilt: camera 0 level), the newest fix and the mean of the last steps, and
+    every later pair k is: propagate over the pair's IMU window (the candidate its prior
+    rotation uses), the vehicle constraint, the fix of frame k+1 when there is one; the
+    step is the filter's position change in its camera-k frame, R_N_cam(k)^T (p(k+1) -
+    p(k)). In a GNSS outage the filter dead-reckons on the IMU and the constraint, where
+    GnssFrame could only hold a mean step.
+    """
+
+    def __init__(self, start_rotation: np.ndarray | None = None, params: EskfParams = TUNED,
+                 rot_cam_imu: np.ndarray | None = None) -> None:
+        self.gnss = geometry.GnssFrame(start_rotation)
+        self.params = params
+        self.c = geometry.R_CAM_IMU if rot_cam_imu is None else np.asarray(rot_cam_imu, dtype=np.float64)
+        self.filter: Eskf | None = None
+        self.first_fix: np.ndarray | None = None
+
+    def fix_covariance(self, stated: tuple[float, float] | None) -> np.ndarray:
+        """(3, 3) ENU covariance of a fix: its stated (horizontal, vertical) 1-sigma times
+        the tuned factors, or the tuned sigmas when it states none."""
+        p = self.params
+        if stated is None or not all(math.isfinite(s) for s in stated):
+            h, v = p.gnss_sigma_h, p.gnss_sigma_v
+        else:
+            h, v = stated[0] * p.gnss_stated_scale_h, stated[1] * p.gnss_stated_scale_v
+        return np.diag([h * h, h * h, v * v])
+
+    def step(self, relative_rotation: np.ndarray, enu_step: np.ndarray, valid: bool, imu: np.ndarray,
+             pair_dt: float, fix: np.ndarray | None, stated: tuple[float, float] | None = None) -> np.ndarray:
+        """Pair k: its prior rotation (camera k -> k+1), ENU step and whether both frames have
+        a fix (GnssFrame's inputs), its IMU window (imu_per_frame + 1, 6), its length (s), and
+        frame k+1's fix (ENU, None or NaN in an outage) with its stated accuracy -> (3,)."""
+        has_fix = fix is not None and bool(np.isfinite(fix).all())
+        if self.filter is None:
+            out = self.gnss.step(relative_rotation, enu_step, valid)
+            if has_fix:
+                fix = np.asarray(fix, dtype=np.float64)
+                if self.first_fix is None:
+                    self.first_fix = fix
+                elif math.hypot(*(fix - self.first_fix)[:2]) >= START_DISTANCE_M and len(self.gnss.recent):
+                    self._start(fix, stated, pair_dt)
+            return out
+        f = self.filter
+        rot_cam, before = f.camera_rotation(), f.pos
+        imu = np.asarray(imu, dtype=np.float64)
+        intervals = imu.shape[0] - 1
+        f.propagate(imu, np.full(intervals, pair_dt / intervals))
+        f.constrain(float(imu[-1, 5]))
+        if has_fix:
+            f.fix(np.asarray(fix, dtype=np.float64), self.fix_covariance(stated))
+        return rot_cam.T @ (f.pos - before)
+
+    def _start(self, fix: np.ndarray, stated: tuple[float, float] | None, pair_dt: float) -> None:
+        g = self.gnss
+        psi = math.atan2(g.cross, g.dot)
+        c, s = math.cos(psi), math.sin(psi)
+        enu_from_world = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ geometry.WORLD_TO_ENU_LEVEL
+        rot_cam = enu_from_world @ g.rotation  # R_ENU_cam of the newest frame
+        recent = list(g.recent)[-START_VELOCITY_PAIRS:]
+        velocity = rot_cam @ (np.sum(recent, axis=0) / len(recent)) / pair_dt
+        sigma_fix = math.sqrt(float(self.fix_covariance(stated)[0, 0]))
+        self.filter = Eskf(rot_cam @ self.c, fix, velocity, GRAVITY_ENU, self.c, self.params,
+                           sigma_position=sigma_fix, sigma_velocity=START_VELOCITY,
+                           sigma_attitude_deg=START_ATTITUDE_DEG)
