@@ -191,18 +191,26 @@ GRAVITY_ENU = np.array([0.0, 0.0, -9.81])
 # the heading GnssFrame fits from the camera's forward axes and the fixes is then good to a
 # few degrees with 1 m fixes (a path length of noisy steps grows while standing still).
 START_DISTANCE_M = 50.0
+# Pairs since the stream's start before the filter may start (3 s at 10 Hz): longer than any
+# window, so a window that is a stream of its own (DAPPose.window_gnss_cam) has GnssFrame's
+# steps under either camera-step source, exactly.
+START_MIN_PAIRS = 30
 # Pairs with a fix whose mean camera-frame step gives the start velocity (1 s at 10 Hz).
 START_VELOCITY_PAIRS = 10
 # Start uncertainty: the tilt is camera 0 taken as level (KITTI's is 1-3.5 degrees off),
 # the heading a fit of noisy steps, the velocity a 1 s mean of them.
 START_ATTITUDE_DEG = 5.0
 START_VELOCITY = 2.0  # m/s per axis
+# A fix this far (m, horizontal) from the filter's prediction means the filter is lost (an
+# urban 40 s outage dead-reckons to a few metres): it starts again as at the stream's start.
+LOST_INNOVATION_M = 50.0
 
 
 class EskfFrame:
     """Causal camera-frame steps of a stream from its own GNSS/INS filter.
 
-    Until a fix lies START_DISTANCE_M from the stream's first one, a pair's step is GnssFrame's (the
+    Until START_MIN_PAIRS pairs have passed and a fix lies START_DISTANCE_M from the
+    stream's first one, a pair's step is GnssFrame's (the
     differenced fixes turned into the camera frame by the composed prior rotations and a
     causally fitted heading). Then an `Eskf` starts in ENU from that orientation and
     heading (tilt: camera 0 level), the newest fix and the mean of the last steps, and
@@ -210,7 +218,8 @@ class EskfFrame:
     rotation uses), the vehicle constraint, the fix of frame k+1 when there is one; the
     step is the filter's position change in its camera-k frame, R_N_cam(k)^T (p(k+1) -
     p(k)). In a GNSS outage the filter dead-reckons on the IMU and the constraint, where
-    GnssFrame could only hold a mean step.
+    GnssFrame could only hold a mean step. A lost filter (LOST_INNOVATION_M, or non-finite
+    arithmetic from hostile input) starts again from GnssFrame's state (`restarts`).
     """
 
     def __init__(self, start_rotation: np.ndarray | None = None, params: EskfParams = TUNED,
@@ -220,6 +229,8 @@ class EskfFrame:
         self.c = geometry.R_CAM_IMU if rot_cam_imu is None else np.asarray(rot_cam_imu, dtype=np.float64)
         self.filter: Eskf | None = None
         self.first_fix: np.ndarray | None = None
+        self.pairs = 0
+        self.restarts = 0
 
     def fix_covariance(self, stated: tuple[float, float] | None) -> np.ndarray:
         """(3, 3) ENU covariance of a fix: its stated (horizontal, vertical) 1-sigma times
@@ -236,25 +247,47 @@ class EskfFrame:
         """Pair k: its prior rotation (camera k -> k+1), ENU step and whether both frames have
         a fix (GnssFrame's inputs), its IMU window (imu_per_frame + 1, 6), its length (s), and
         frame k+1's fix (ENU, None or NaN in an outage) with its stated accuracy -> (3,)."""
+        # GnssFrame runs all along: it holds the orientation and heading a (re)start needs
+        held = self.gnss.step(relative_rotation, enu_step, valid)
         has_fix = fix is not None and bool(np.isfinite(fix).all())
-        if self.filter is None:
-            out = self.gnss.step(relative_rotation, enu_step, valid)
-            if has_fix:
-                fix = np.asarray(fix, dtype=np.float64)
-                if self.first_fix is None:
-                    self.first_fix = fix
-                elif math.hypot(*(fix - self.first_fix)[:2]) >= START_DISTANCE_M and len(self.gnss.recent):
-                    self._start(fix, stated, pair_dt)
-            return out
+        if self.filter is not None:
+            out = self._filter_step(np.asarray(imu, dtype=np.float64), pair_dt, fix if has_fix else None, stated)
+            if out is not None:
+                return out
+            # lost (a fix far off its prediction, or arithmetic gone non-finite): start again
+            self.filter, self.first_fix, self.pairs = None, None, 0
+            self.restarts += 1
+            return held
+        self.pairs += 1
+        if has_fix:
+            fix = np.asarray(fix, dtype=np.float64)
+            if self.first_fix is None:
+                self.first_fix = fix
+            elif (self.pairs >= START_MIN_PAIRS and len(self.gnss.recent)
+                  and math.hypot(*(fix - self.first_fix)[:2]) >= START_DISTANCE_M):
+                self._start(fix, stated, pair_dt)
+        return held
+
+    def _filter_step(self, imu: np.ndarray, pair_dt: float, fix: np.ndarray | None,
+                     stated: tuple[float, float] | None) -> np.ndarray | None:
+        """One pair of the running filter -> its camera-frame step, None when it is lost."""
         f = self.filter
         rot_cam, before = f.camera_rotation(), f.pos
-        imu = np.asarray(imu, dtype=np.float64)
         intervals = imu.shape[0] - 1
-        f.propagate(imu, np.full(intervals, pair_dt / intervals))
-        f.constrain(float(imu[-1, 5]))
-        if has_fix:
-            f.fix(np.asarray(fix, dtype=np.float64), self.fix_covariance(stated))
-        return rot_cam.T @ (f.pos - before)
+        try:
+            f.propagate(imu, np.full(intervals, pair_dt / intervals))
+            f.constrain(float(imu[-1, 5]))
+            if fix is not None:
+                fix = np.asarray(fix, dtype=np.float64)
+                if math.hypot(*(fix - f.pos)[:2]) > LOST_INNOVATION_M:
+                    return None
+                f.fix(fix, self.fix_covariance(stated))
+        except np.linalg.LinAlgError:
+            return None
+        step = rot_cam.T @ (f.pos - before)
+        finite = np.isfinite(step).all() and np.isfinite(f.vel).all() and np.isfinite(f.rot).all() \
+            and np.isfinite(f.cov).all()
+        return step if finite else None
 
     def _start(self, fix: np.ndarray, stated: tuple[float, float] | None, pair_dt: float) -> None:
         g = self.gnss
