@@ -294,7 +294,7 @@ def sequence_gnss_cam(seq: KittiSequence, segment: Any, rotvecs: torch.Tensor, c
     fixes = gnss_enu(seq)
     if fixes is None:
         raise ValueError(f'sequence {seq.name}: prior.camera_step "eskf" needs GNSS fixes')
-    stated = seq.gnss_sigma
+    stated = seq.gnss_sigma * seq.gnss_sigma  # variances, as a NavSatFix states them
     frame = EskfFrame(seq.poses[0, :3, :3])
     pick = choice.cpu().numpy()
     out = np.empty((pairs, 3))

@@ -233,20 +233,22 @@ class EskfFrame:
         self.restarts = 0
 
     def fix_covariance(self, stated: tuple[float, float] | None) -> np.ndarray:
-        """(3, 3) ENU covariance of a fix: its stated (horizontal, vertical) 1-sigma times
-        the tuned factors, or the tuned sigmas when it states none."""
+        """(3, 3) ENU covariance of a fix from its stated (horizontal per axis, vertical)
+        variances (m^2; NavSatFix position_covariance[0] and [8]) times the tuned factors
+        squared, or the tuned sigmas squared when it states none (None or non-finite)."""
         p = self.params
         if stated is None or not all(math.isfinite(s) for s in stated):
-            h, v = p.gnss_sigma_h, p.gnss_sigma_v
+            h2, v2 = p.gnss_sigma_h * p.gnss_sigma_h, p.gnss_sigma_v * p.gnss_sigma_v
         else:
-            h, v = stated[0] * p.gnss_stated_scale_h, stated[1] * p.gnss_stated_scale_v
-        return np.diag([h * h, h * h, v * v])
+            h2 = stated[0] * (p.gnss_stated_scale_h * p.gnss_stated_scale_h)
+            v2 = stated[1] * (p.gnss_stated_scale_v * p.gnss_stated_scale_v)
+        return np.diag([h2, h2, v2])
 
     def step(self, relative_rotation: np.ndarray, enu_step: np.ndarray, valid: bool, imu: np.ndarray,
              pair_dt: float, fix: np.ndarray | None, stated: tuple[float, float] | None = None) -> np.ndarray:
         """Pair k: its prior rotation (camera k -> k+1), ENU step and whether both frames have
         a fix (GnssFrame's inputs), its IMU window (imu_per_frame + 1, 6), its length (s), and
-        frame k+1's fix (ENU, None or NaN in an outage) with its stated accuracy -> (3,)."""
+        frame k+1's fix (ENU, None or NaN in an outage) with its stated variances -> (3,)."""
         # GnssFrame runs all along: it holds the orientation and heading a (re)start needs
         held = self.gnss.step(relative_rotation, enu_step, valid)
         has_fix = fix is not None and bool(np.isfinite(fix).all())
