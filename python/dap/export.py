@@ -33,6 +33,7 @@ from torch import nn
 from .checkpoint import git_commit, load_checkpoint_model
 from .cli import UserError, add_debug_flag, command
 from .config import ConfigError, load_config, n_pairs
+from .model.motion_prior import CAMERA_STEP_SOURCES
 from .golden import (FIXTURES_DIR, draw_inputs, forward_reference, random_inputs, random_model,
                      reference_mode, write_fixtures, write_golden)
 from .model import DAPPose, needs_gnss_cam, needs_pair_dt
@@ -239,6 +240,9 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--write-test-fixtures", action="store_true",
                      help="regenerate tests/fixtures/{model,golden}_*.safetensors (or into --out)")
     p.add_argument("--seed", type=int, default=0, help="weights seed with --config (default 0)")
+    p.add_argument("--camera-step", choices=CAMERA_STEP_SOURCES, default=None,
+                   help="set the exported config's prior.camera_step (where the gnss_step prior's camera-frame "
+                        "steps come from; computed outside the network, so the weights and graph are unchanged)")
     p.add_argument("--out", type=Path, help="output folder (required unless --write-test-fixtures)")
     p.add_argument("--golden", action="store_true", help="also write golden.safetensors")
     p.add_argument("--golden-batch", type=int, default=1, help="batch size of the golden inputs (default 1)")
@@ -277,6 +281,11 @@ def main(argv: list[str] | None = None) -> int:
             raise ExportError(f"config {args.config!r}: {exc}") from exc
         model = random_model(cfg, args.seed)
         source = f"random-seed-{args.seed}"
+    if args.camera_step is not None:
+        if (model.config.get("prior") or {}).get("translation") != "gnss_step":
+            parser.error("--camera-step needs a model whose prior.translation is 'gnss_step'")
+        model.config["prior"]["camera_step"] = args.camera_step
+        source += f" (prior.camera_step {args.camera_step})"
     # errors of the input (checkpoint, weights, golden, ONNX check) end in one line (dap.cli)
     report = export_model(model, args.out, source, onnx=not args.no_onnx, golden=args.golden,
                           onnx_tolerance=args.onnx_tolerance, golden_batch=args.golden_batch,
