@@ -155,11 +155,13 @@ def test_learning_free_rows_carry_the_eskf_and_rpe_columns() -> None:
 
     seq = _sequence(frames=300, frame_dt=0.1, speed=10.0, yaw_rate=0.0, gnss_sigma=0.3, seed=2)
     rows = learning_free_errors([seq], CFG, delay=0)
-    assert set(rows) == {"gyro", "gyro_gnss", "eskf", "eskf_true_offset"}
+    assert set(rows) == {"gyro", "gyro_gnss", "eskf", "eskf_stream", "eskf_true_offset"}
     for row in rows.values():
         assert {"t_rel", "r_rel", *RPE_KEYS} <= set(row["sequences"]["00"])
         assert {f"mean_{k}" for k in ("t_rel", "r_rel", *RPE_KEYS)} <= set(row)
     assert rows["eskf"]["mean_rpe1_t"] < 0.1 * rows["gyro_gnss"]["mean_rpe1_t"]
     assert rows["eskf"]["mean_rpe1_t"] == pytest.approx(rows["eskf_true_offset"]["mean_rpe1_t"], rel=1e-9)
+    # the stream's own filter: raw GNSS steps until it starts (30 pairs, 50 m), then smooth
+    assert rows["eskf_stream"]["mean_rpe1_t"] < 0.5 * rows["gyro_gnss"]["mean_rpe1_t"]
     text = format_baselines(rows)
     assert "GNSS/INS ESKF" in text and "RPE(1)" in text and "RPE(10)" in text

@@ -20,6 +20,11 @@ pair's frame interval, edge-clamped like the windows), the frame times and the G
   states, IMU propagation at 100 Hz, GNSS position fixes, the non-holonomic constraint;
   start state and frame alignment from the ground truth, noise tuned on the training
   sequences) on the IMU as streamed, with no offset estimation.
+- `eskf_stream`: the same filter as a stream runs it with nothing but the stream
+  (dap.ins.EskfFrame: no ground truth but the start pose, its own start after 30 pairs and
+  50 m, heading fitted from the fixes, tilt from camera 0 taken as level), the gyro
+  rotation above and the filter's camera-frame steps, on the IMU as streamed: the shipped
+  model's motion prior without the DTA and without the network.
 - `eskf_true_offset` (labelled): the same filter given the IMU's true offset (the injected
   delay plus the data set's own lag, measured on the ground truth): not something a
   user has; it shows what the timing costs the filter.
@@ -35,6 +40,7 @@ from dap import eskf, geometry
 from dap.data.imu_lag import measure_imu_lag  # noqa: F401 - re-exported: train, evaluate, tests
 from dap.data.kitti import KittiSequence, gnss_enu
 from dap.data.windows import pair_candidate_imu
+from dap.ins import EskfFrame
 
 WORLD_TO_ENU_LEVEL = geometry.WORLD_TO_ENU_LEVEL
 
@@ -93,8 +99,8 @@ def gyro_gnss_translations(seq: KittiSequence, rotations: np.ndarray) -> np.ndar
 
 
 def baseline_relative_poses(seq: KittiSequence, cfg: dict[str, Any], delay: int) -> dict[str, np.ndarray]:
-    """{'gyro': (F-1, 4, 4)} and, when the sequence has GNSS, 'gyro_gnss', 'eskf' and
-    'eskf_true_offset' (F-1, 4, 4) relative poses (the ESKF's per-frame camera poses made
+    """{'gyro': (F-1, 4, 4)} and, when the sequence has GNSS, 'gyro_gnss', 'eskf',
+    'eskf_stream' and 'eskf_true_offset' (F-1, 4, 4) relative poses (the ESKF's per-frame camera poses made
     relative: the evaluator composes them again from the ground-truth start)."""
     rel_gt = geometry.relative_poses(seq.poses)
     rot = gyro_rotations(seq, cfg, delay)
@@ -106,13 +112,29 @@ def baseline_relative_poses(seq: KittiSequence, cfg: dict[str, Any], delay: int)
             poses = eskf.eskf_poses(seq, delay, true_offset=true_offset, imu_per_frame=cfg["imu_per_frame"],
                                     lag=measure_imu_lag(seq) if true_offset else None)
             out[name] = geometry.relative_poses(poses)
+        out["eskf_stream"] = geometry.make_pose(rot, eskf_stream_translations(seq, rot, stamped_imu_windows(seq, cfg, delay)))
     return out
+
+
+def eskf_stream_translations(seq: KittiSequence, rotations: np.ndarray, imu: np.ndarray) -> np.ndarray:
+    """(F-1, 3) camera-frame steps of dap.ins.EskfFrame started at the ground-truth pose of
+    frame 0 with the pairs' rotations (F-1, 3, 3) and IMU windows (F-1, L, 6)."""
+    enu = gnss_enu(seq)
+    steps = enu[1:] - enu[:-1]
+    valid = np.isfinite(steps).all(axis=1)
+    variance = seq.gnss_sigma * seq.gnss_sigma
+    frame = EskfFrame(seq.poses[0, :3, :3])
+    dt = np.diff(seq.times)
+    return np.stack([frame.step(rotations[k], np.where(valid[k], steps[k], 0.0), bool(valid[k]), imu[k], float(dt[k]),
+                                enu[k + 1], (float(variance[k + 1, 0]), float(variance[k + 1, 1])))
+                     for k in range(len(rotations))])
 
 
 BASELINE_LABELS = {
     "gyro": "gyro integration (rotation only; translation = ground truth)",
     "gyro_gnss": "gyro + GNSS steps (learning-free fusion)",
     "eskf": "GNSS/INS ESKF, IMU as streamed (learning-free; start state from ground truth)",
+    "eskf_stream": "GNSS/INS ESKF from the stream alone (no ground truth but the start pose), IMU as streamed",
     "eskf_true_offset": "GNSS/INS ESKF given the true IMU offset (labelled: delay + lag known)",
 }
 
