@@ -156,9 +156,7 @@ def test_fix_covariance_from_stated_variances_or_the_tuned_sigmas():
 
 @pytest.mark.parametrize("source", ["gnss", "eskf"])
 def test_camera_step_source_read_and_checked(source):
-    from dap.model.motion_prior import camera_step_source
-
-    assert camera_step_source({"prior": {"camera_step": source}}) == source
-    assert camera_step_source({"prior": {}}) == "gnss"
+    assert ins.camera_step_source({"prior": {"camera_step": source}}) == source
+    assert ins.camera_step_source({"prior": {}}) == "gnss"
     with pytest.raises(ValueError, match="camera_step"):
-        camera_step_source({"prior": {"camera_step": "kalman"}})
+        ins.camera_step_source({"prior": {"camera_step": "kalman"}})

@@ -27,8 +27,7 @@ from dap.baselines import BASELINE_LABELS, baseline_relative_poses, measure_imu_
 from dap.cli import UserError, add_debug_flag, command
 from dap.data.kitti import KittiSequence, gnss_enu, load_sequence
 from dap.data.windows import WindowDataset, gnss_pairs
-from dap.ins import EskfFrame
-from dap.model.motion_prior import camera_step_source
+from dap.ins import EskfFrame, camera_step_source
 from dap.model.dta import _guard_valid, stream_context
 from dap.timing import IMU_RATE_HZ  # delays are counted in 10 ms IMU samples (docs/DESIGN.md section 2)
 

@@ -33,7 +33,7 @@ from torch import nn
 from .checkpoint import git_commit, load_checkpoint_model
 from .cli import UserError, add_debug_flag, command
 from .config import ConfigError, load_config, n_pairs
-from .model.motion_prior import CAMERA_STEP_SOURCES
+from .ins import CAMERA_STEP_SOURCES
 from .golden import (FIXTURES_DIR, draw_inputs, forward_reference, random_inputs, random_model,
                      reference_mode, write_fixtures, write_golden)
 from .model import DAPPose, needs_gnss_cam, needs_pair_dt

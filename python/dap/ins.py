@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
 
@@ -185,6 +186,19 @@ class Eskf:
 
 # ---------------------------------------------------------------------------------------
 # the stream's own filter: the motion prior's "eskf" camera steps
+
+CAMERA_STEP_SOURCES = ("gnss", "eskf")
+
+
+def camera_step_source(cfg: dict[str, Any] | None) -> str:
+    """Where the "gnss_step" prior's camera-frame steps come from (prior.camera_step):
+    "gnss" the differenced fixes (dap.geometry.GnssFrame, the default), "eskf" the stream's
+    own GNSS/INS filter (EskfFrame below). Both are computed outside the network."""
+    source = str(((cfg or {}).get("prior") or {}).get("camera_step", "gnss"))
+    if source not in CAMERA_STEP_SOURCES:
+        raise ValueError(f"prior.camera_step must be one of {CAMERA_STEP_SOURCES}, got {source!r}")
+    return source
+
 
 GRAVITY_ENU = np.array([0.0, 0.0, -9.81])
 # Horizontal distance (m) of a fix from the stream's first fix before the filter starts:

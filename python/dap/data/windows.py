@@ -30,7 +30,9 @@ import torch
 from torch.utils.data import Dataset
 
 from dap import geometry
+from dap.data.imu_lag import measure_imu_lag
 from dap.data.kitti import KittiSequence, gnss_enu, load_image, load_sequence
+from dap.ins import CAMERA_STEP_SOURCES, EskfFrame, camera_step_source
 from dap.timing import IMU_PER_FRAME, index_of_shift, shift_of_index
 
 FrameRange = tuple[int, int | None]
@@ -194,7 +196,11 @@ class WindowDataset(Dataset):
         edge: str = "mask",
         cache_images: bool = True,
         frame_range: FrameRange | Mapping[str, FrameRange] | None = None,
+        camera_step: str = "gnss",
     ):
+        if camera_step not in CAMERA_STEP_SOURCES:
+            raise ValueError(f"camera_step must be one of {CAMERA_STEP_SOURCES}, got {camera_step!r}")
+        self.camera_step = camera_step
         self.sequences = _resolve_sequences(sequences, root, names)
         if offset_min > offset_max:
             raise ValueError(f"offset_min {offset_min} > offset_max {offset_max}")
@@ -250,6 +256,7 @@ class WindowDataset(Dataset):
             offset_max=cfg["offset_max"],
             height=cfg["image_height"],
             width=cfg["image_width"],
+            camera_step=camera_step_source(cfg),
             **kwargs,
         )
 
@@ -291,10 +298,31 @@ class WindowDataset(Dataset):
             rel_trans=rel[:, :3, 3].astype(np.float32),
             rel_rot=rel[:, :3, :3].astype(np.float32),
             pair_dt=np.diff(seq.times).astype(np.float32),
-            gnss_cam=(cam := geometry.gnss_camera_steps(rel[:, :3, :3], gnss[:, :3], gnss_valid,
-                                                        seq.poses[0, :3, :3]).astype(np.float32)),
+            gnss_cam=(cam := self._camera_steps(seq, rel[:, :3, :3], gnss, gnss_valid)),
             track_correction=track_corrections(seq.poses, cam).astype(np.float32),
         )
+
+    def _camera_steps(self, seq: KittiSequence, rotations: np.ndarray, gnss: np.ndarray,
+                      gnss_valid: np.ndarray) -> np.ndarray:
+        """(F-1, 3) float32 training input gnss_cam: the camera-frame steps of the whole
+        sequence oriented by the ground-truth rotations, from the config's
+        prior.camera_step source: GnssFrame's differenced fixes, or EskfFrame's filter fed
+        the IMU windows at the sequence's own lag (the candidate a trained DTA picks)."""
+        if self.camera_step == "gnss":
+            return geometry.gnss_camera_steps(rotations, gnss[:, :3], gnss_valid, seq.poses[0, :3, :3]).astype(np.float32)
+        fixes = gnss_enu(seq)
+        if fixes is None:
+            raise ValueError(f'sequence {seq.name}: prior.camera_step "eskf" needs GNSS fixes')
+        pairs = seq.num_frames - 1
+        windows, _ = pair_candidate_imu(seq.imu, pairs, np.array([measure_imu_lag(seq)]), self.imu_per_frame, 0)
+        variance = seq.gnss_sigma * seq.gnss_sigma
+        dt = np.diff(seq.times).astype(np.float32)
+        frame = EskfFrame(seq.poses[0, :3, :3])
+        steps = [frame.step(rotations[k].astype(np.float64), gnss[k, :3].astype(np.float64), bool(gnss_valid[k]),
+                            windows[k, 0], float(dt[k]), fixes[k + 1],
+                            (float(variance[k + 1, 0]), float(variance[k + 1, 1])))
+                 for k in range(pairs)]
+        return np.array(steps, dtype=np.float32).reshape(pairs, 3)
 
     def set_epoch(self, epoch: int) -> None:
         """Select the random delays of this epoch (random_delay=True)."""

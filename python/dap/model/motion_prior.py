@@ -56,19 +56,6 @@ def prior_options(cfg: dict[str, Any]) -> tuple[str, str]:
     return str(section.get("rotation", "none")), str(section.get("translation", "none"))
 
 
-CAMERA_STEP_SOURCES = ("gnss", "eskf")
-
-
-def camera_step_source(cfg: dict[str, Any] | None) -> str:
-    """Where the "gnss_step" prior's camera-frame steps come from (prior.camera_step):
-    "gnss" the differenced fixes (dap.geometry.GnssFrame, the default), "eskf" the stream's
-    own GNSS/INS filter (dap.ins.EskfFrame). Both are computed outside the network."""
-    source = str(((cfg or {}).get("prior") or {}).get("camera_step", "gnss"))
-    if source not in CAMERA_STEP_SOURCES:
-        raise ValueError(f"prior.camera_step must be one of {CAMERA_STEP_SOURCES}, got {source!r}")
-    return source
-
-
 def rotation_log(rot: torch.Tensor) -> torch.Tensor:
     """(..., 3, 3) float64 rotations -> (..., 3) float64 rotation vectors (angles < pi).
 
