@@ -11,8 +11,10 @@
 The motion prior (motion_prior.py; config section "prior", absent = off) is the
 learning-free pose from the gyro and GNSS; with it on, the decoder learns a residual.
 
-Output dict (CONVENTIONS.md "Model outputs"): pose always; sim_v/sim_g raw cosine
-similarities and shift_v/shift_g argmax candidate indices (int64) when use_dta is on and
+Output dict (CONVENTIONS.md "Model outputs"): pose always; sim_v/sim_g the DTA's candidate
+scores (cosine similarities with dta.score "cosine"; with "rotation", as shipped, negative
+squared gyro-vs-visual rotation errors, the stream context applied) and shift_v/shift_g
+argmax candidate indices (int64) when use_dta is on and
 the branch exists. sim_* are NOT masked: the alignment loss must ignore invalid
 candidates itself (imu_valid). shift_* are returned in training mode too (argmax of the
 masked logits, handy for metrics); in eval mode they are the selections actually used.
