@@ -44,15 +44,19 @@ impl GnssFrame {
 
     /// Pair k: its rotation (camera k -> k+1), ENU step and fix flag -> its camera-frame step.
     pub fn step(&mut self, relative_rotation: &Matrix3<f64>, enu_step: [f64; 3], valid: bool) -> [f32; 3] {
+        let c = self.step_f64(relative_rotation, enu_step, valid);
+        [c[0] as f32, c[1] as f32, c[2] as f32]
+    }
+
+    /// [`step`](Self::step) before its f32 rounding (python's float64 step; `EskfFrame`
+    /// returns it while its filter has not started).
+    pub fn step_f64(&mut self, relative_rotation: &Matrix3<f64>, enu_step: [f64; 3], valid: bool) -> [f64; 3] {
         if valid {
             let d = Vector3::new(enu_step[0], enu_step[1], enu_step[2]);
             let forward = world_to_enu_level() * self.rotation.column(2) * d.dot(&d).sqrt();
             self.cross += forward[0] * d[1] - forward[1] * d[0];
             self.dot += forward[0] * d[0] + forward[1] * d[1];
-            let psi = self.cross.atan2(self.dot);
-            let (s, c) = psi.sin_cos();
-            let enu_from_world = Matrix3::new(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0) * world_to_enu_level();
-            let step = self.rotation.transpose() * (enu_from_world.transpose() * d);
+            let step = self.rotation.transpose() * (self.enu_from_world().transpose() * d);
             if self.recent.len() == GNSS_HOLD_PAIRS {
                 self.recent.pop_front();
             }
@@ -63,11 +67,29 @@ impl GnssFrame {
             }
             self.last = total / self.recent.len() as f64;
             self.rotation *= relative_rotation;
-            return [step.x as f32, step.y as f32, step.z as f32];
+            return [step.x, step.y, step.z];
         }
-        let out = [self.last.x as f32, self.last.y as f32, self.last.z as f32];
+        let out = [self.last.x, self.last.y, self.last.z];
         self.rotation *= relative_rotation;
         out
+    }
+
+    /// A = Rz(psi) WORLD_TO_ENU_LEVEL with the heading psi fitted so far (python computes it
+    /// from `cross` and `dot` the same way in GnssFrame.step and EskfFrame._start).
+    pub fn enu_from_world(&self) -> Matrix3<f64> {
+        let psi = self.cross.atan2(self.dot);
+        let (s, c) = psi.sin_cos();
+        Matrix3::new(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0) * world_to_enu_level()
+    }
+
+    /// R_k: world (camera 0) from the newest frame's camera (every pair so far composed).
+    pub fn rotation(&self) -> &Matrix3<f64> {
+        &self.rotation
+    }
+
+    /// The camera-frame steps of the last GNSS_HOLD_PAIRS pairs with a fix, oldest first.
+    pub fn recent(&self) -> &VecDeque<Vector3<f64>> {
+        &self.recent
     }
 }
 

@@ -12,6 +12,8 @@ pub mod gnss;
 /// The camera-frame GNSS steps of the "gnss_step" prior (python: dap.geometry.GnssFrame).
 pub mod gnss_frame;
 pub mod inertial;
+/// The strapdown ESKF and the "eskf" camera steps of the "gnss_step" prior (python: dap.ins).
+pub mod ins;
 pub mod motion_prior;
 pub mod visual;
 
