@@ -32,6 +32,7 @@ import os
 from pathlib import Path
 from typing import Any
 
+from .ins import CAMERA_STEP_SOURCES, START_MIN_PAIRS
 from .timing import index_of_shift
 
 CONFIG_NAMES = ("paper", "small", "tiny", "tiny-nodta")
@@ -168,6 +169,18 @@ def validate_config(cfg: dict[str, Any]) -> dict[str, Any]:
             raise ConfigError("gnss.frame 'camera' needs prior.translation 'gnss_step'")
         if cfg["use_dta"] and cfg["dta"].get("score", "cosine") == "cosine" and cfg["modalities"] == "VIG":
             raise ConfigError("gnss.frame 'camera' needs dta.score 'rotation' (no GNSS-side DTA) or use_dta false")
+    camera_step = (cfg.get("prior") or {}).get("camera_step", "gnss")
+    if camera_step not in CAMERA_STEP_SOURCES:
+        raise ConfigError(f"prior.camera_step must be one of {', '.join(CAMERA_STEP_SOURCES)}, got {camera_step!r}")
+    if camera_step == "eskf":
+        # the filter's steps replace GnssFrame's differenced fixes in the gnss_step prior
+        if (cfg.get("prior") or {}).get("translation") != "gnss_step":
+            raise ConfigError("prior.camera_step 'eskf' needs prior.translation 'gnss_step'")
+        # a window that is its own stream (DAPPose.window_gnss_cam) keeps GnssFrame's steps:
+        # the filter never starts within START_MIN_PAIRS pairs
+        if cfg["seq_len"] - 1 >= START_MIN_PAIRS:
+            raise ConfigError(f"prior.camera_step 'eskf' needs seq_len - 1 < {START_MIN_PAIRS} (the filter's "
+                              f"START_MIN_PAIRS), got seq_len {cfg['seq_len']}")
     if cfg["dta"]["tau"] <= 0:
         raise ConfigError("dta.tau must be > 0")
     for section in ("visual", "inertial", "gnss", "dta", "bcf"):

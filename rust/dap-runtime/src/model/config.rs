@@ -13,7 +13,8 @@
 //! The FlowNetS layer table ([`VISUAL_LAYOUT`], the twin of `dap.config`'s) is here, not in
 //! visual.rs: the activation-size limits below walk it. The count of `visual.channels`
 //! against it is checked by `visual::check_config` when the model is built. Of the model
-//! modules this file uses only `motion_prior` (the prior kinds it parses), and below
+//! modules this file uses only `motion_prior` (the prior kinds it parses) and `ins` (the
+//! camera-step sources and the filter's start rule `prior.camera_step` is checked against), and below
 //! `model` only `error` and `ops::ConvGeom` (docs/ARCHITECTURE.md, "Rust layers").
 //!
 //! The shift vocabulary (one place for every conversion, the twin of python's `dap.timing`):
@@ -24,6 +25,7 @@
 use serde_json::{Map, Value};
 
 use crate::error::{Error, Result};
+use crate::model::ins::{CameraStepSource, START_MIN_PAIRS};
 use crate::model::motion_prior::{MotionPrior, ResidualForm, RotationPrior, TranslationPrior};
 use crate::ops::ConvGeom;
 
@@ -240,6 +242,8 @@ pub struct ModelConfig {
     pub residual_scale: [f32; 6],
     /// prior.residual_form: how the decoder's translation enters the pose.
     pub residual_form: ResidualForm,
+    /// prior.camera_step: where a stream's camera-frame steps (`gnss_cam`) come from.
+    pub camera_step: CameraStepSource,
     json: String,
 }
 
@@ -429,6 +433,7 @@ impl ModelConfig {
             DecoderConfig { channels: dc.positive_list("channels")?, kernel_size: dc.positive("kernel_size")?, covariance };
         // python checks prior.translation as written (before the VI variant turns it off)
         let mut gnss_step_written = false;
+        let mut camera_step = CameraStepSource::Gnss;
         let (prior, residual_scale, residual_form) = if top.has("prior") {
             let p = top.section("prior", "prior.")?;
             let rotation = RotationPrior::parse(if p.has("rotation") { p.string("rotation")? } else { "none" })?;
@@ -443,6 +448,9 @@ impl ModelConfig {
                 }
             }
             gnss_step_written = translation == TranslationPrior::GnssStep;
+            if p.has("camera_step") {
+                camera_step = CameraStepSource::parse(p.string("camera_step")?)?;
+            }
             // the VI variant has no GNSS: its translation prior is off (python MotionPrior)
             let translation = if modalities == Modalities::Vig { translation } else { TranslationPrior::None };
             if translation == TranslationPrior::GnssStep && rotation != RotationPrior::Gyro {
@@ -473,6 +481,7 @@ impl ModelConfig {
             prior,
             residual_scale,
             residual_form,
+            camera_step,
             json,
         };
         cfg.check_values()?;
@@ -484,6 +493,20 @@ impl ModelConfig {
             }
             if cfg.has_dta_g() {
                 return Err(err("gnss.frame 'camera' needs dta.score 'rotation' (no GNSS-side DTA) or use_dta false"));
+            }
+        }
+        if camera_step == CameraStepSource::Eskf {
+            // the filter's steps replace GnssFrame's differenced fixes in the gnss_step prior
+            if !gnss_step_written {
+                return Err(err("prior.camera_step 'eskf' needs prior.translation 'gnss_step'"));
+            }
+            // a window that is its own stream (DapPose::window_gnss_cam) keeps GnssFrame's
+            // steps: the filter never starts within START_MIN_PAIRS pairs
+            if cfg.n_pairs() >= START_MIN_PAIRS {
+                return Err(err(format!(
+                    "prior.camera_step 'eskf' needs seq_len - 1 < {START_MIN_PAIRS} (the filter's START_MIN_PAIRS), got seq_len {}",
+                    cfg.seq_len
+                )));
             }
         }
         if cfg.needs_gnss_cam() && cfg.use_dta && cfg.dta.context == DtaContext::Window {
@@ -735,6 +758,46 @@ mod tests {
         reject(|v| v["gnss"]["frame"] = serde_json::json!("body"), "gnss.frame must be one of enu, camera, got 'body'");
         assert!(ModelConfig::from_json("[1]").is_err());
         assert!(ModelConfig::from_json("{").unwrap_err().to_string().contains("not valid JSON"));
+    }
+
+    #[test]
+    fn camera_step_source_and_its_rules() {
+        // absent: "gnss", as in every shipped config
+        for name in ["tiny", "tiny-fusion"] {
+            assert_eq!(ModelConfig::from_file(models_dir().join(format!("{name}.json"))).unwrap().camera_step, CameraStepSource::Gnss);
+        }
+        let with = |source: &str| {
+            let mut v = tiny_value();
+            v["prior"]["camera_step"] = serde_json::json!(source);
+            v
+        };
+        assert_eq!(ModelConfig::from_json(&with("eskf").to_string()).unwrap().camera_step, CameraStepSource::Eskf);
+        assert_eq!(ModelConfig::from_json(&with("gnss").to_string()).unwrap().camera_step, CameraStepSource::Gnss);
+        reject(|v| v["prior"]["camera_step"] = serde_json::json!("ins"), "prior.camera_step must be one of gnss, eskf, got 'ins'");
+        reject(|v| v["prior"]["camera_step"] = serde_json::json!(1), "prior.camera_step: expected a string");
+        reject(
+            |v| {
+                v["prior"]["camera_step"] = serde_json::json!("eskf");
+                v["prior"]["translation"] = serde_json::json!("gnss_speed");
+            },
+            "prior.camera_step 'eskf' needs prior.translation 'gnss_step'",
+        );
+        reject(
+            |v| {
+                v["prior"]["camera_step"] = serde_json::json!("eskf");
+                v["seq_len"] = serde_json::json!(START_MIN_PAIRS + 1);
+            },
+            "prior.camera_step 'eskf' needs seq_len - 1 < 30",
+        );
+        // one pair less is allowed
+        let mut v = with("eskf");
+        v["seq_len"] = serde_json::json!(START_MIN_PAIRS);
+        assert!(ModelConfig::from_json(&v.to_string()).is_ok());
+        // "gnss" has neither rule
+        let mut v = with("gnss");
+        v["seq_len"] = serde_json::json!(START_MIN_PAIRS + 1);
+        v["prior"]["translation"] = serde_json::json!("gnss_speed");
+        assert!(ModelConfig::from_json(&v.to_string()).is_ok());
     }
 
     #[test]
