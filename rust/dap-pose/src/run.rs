@@ -571,6 +571,8 @@ fn summary_json(
         "gnss_outage_pairs": s.gnss_outage_pairs,
         "pairs_with_imu_gap": s.pairs_with_gap,
         "forced_completions": s.forced_completions,
+        // prior.camera_step "eskf": how often the stream's GNSS/INS filter was lost
+        "eskf_restarts": s.eskf_restarts,
         "latency_ms": {
             "frames": latency.count(),
             "mean": round3(latency.mean()),

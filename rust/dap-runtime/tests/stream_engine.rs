@@ -80,6 +80,55 @@ fn camera_frame_gnss_encoder() {
 }
 
 #[test]
+fn eskf_camera_steps() {
+    // prior.camera_step "eskf": the engine holds an EskfFrame fed the chosen candidate's IMU
+    // window and each frame's fix with its stated variances. Until its filter starts
+    // (START_MIN_PAIRS pairs and a fix 50 m from the first) the steps are GnssFrame's, so
+    // the outputs equal the "gnss" source's bit for bit; then they are the filter's.
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/model_tiny_fuse.safetensors");
+    let weights = dap_runtime::Weights::open(&path).expect("weights");
+    let text = weights.metadata().and_then(|m| m.get("config")).expect("config");
+    let model = |source: &str| {
+        let mut cfg: serde_json::Value = serde_json::from_str(text).expect("config json");
+        cfg["prior"]["camera_step"] = serde_json::json!(source);
+        let cfg = dap_runtime::model::config::ModelConfig::from_json(&cfg.to_string()).expect("config");
+        dap_runtime::DapPose::from_weights_with_config(&weights, cfg).expect("model") // 8x16, S = 5
+    };
+    let (gnss_model, eskf_model) = (model("gnss"), model("eskf"));
+    // 25 m/s north: 50 m from the first fix after 20 pairs, so the filter starts at pair 29
+    // (START_MIN_PAIRS) and steps from pair 30 on, which frame 31 is the first to emit
+    let mut s = Synth::new(60, 8, 16, 5, false, Signal::Smooth);
+    for (k, p) in s.lla.iter_mut().enumerate() {
+        *p = [49.0 + 2.25e-4 * (k as f64 * 0.1), 8.4, 110.0];
+    }
+    let mut events = s.events(0, true);
+    for (i, ev) in events.iter_mut().enumerate() {
+        if let Event::Gnss { covariance, .. } = ev {
+            // every other fix states its accuracy
+            *covariance = (i % 2 == 0).then(|| dap_runtime::input::GnssCovariance::diagonal(0.5, 1.0));
+        }
+    }
+    let run = |model: &dap_runtime::DapPose| {
+        let mut e = Engine::new(model, EngineOptions::default());
+        let mut out = Vec::new();
+        for ev in &events {
+            out.extend(e.push(ev).expect("push"));
+        }
+        out.extend(e.finish().expect("finish"));
+        (out, e.stats().eskf_restarts)
+    };
+    let (g, g_restarts) = run(&gnss_model);
+    let (e, e_restarts) = run(&eskf_model);
+    assert_eq!((g.len(), e.len()), (60, 60));
+    assert_eq!((g_restarts, e_restarts), (0, 0));
+    for f in 0..31 {
+        assert_eq!(g[f].relative, e[f].relative, "frame {f}: before the filter starts");
+    }
+    assert!((31..60).all(|f| g[f].relative != e[f].relative), "the filter's steps changed nothing");
+    assert!(e.iter().all(|f| f.relative.is_none_or(|r| r.iter().all(|x| x.is_finite()))));
+}
+
+#[test]
 fn jittered_frames_exact_lookahead() {
     // KITTI's camera is not exactly 10 Hz: the grid follows the frame stamps, and the exact
     // look-ahead waits for the frames that fix it, so the stream equals the windows.

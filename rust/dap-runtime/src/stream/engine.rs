@@ -5,7 +5,9 @@
 //! (`encode_visual_pair`, `encode_imu_candidates`, `align_pair`, `align_gnss`, `select`,
 //! `fuse`, `decode_parts`); the engine owns the buffering, the caching, the choice of
 //! candidate (argmax or robust) and what only a stream has: the DTA's stream context, the
-//! camera-frame GNSS steps (`GnssFrame`), the correction carried across windows, the pose
+//! camera-frame GNSS steps (`GnssFrame`, or with prior.camera_step "eskf" the stream's own
+//! GNSS/INS filter `EskfFrame`, fed the chosen candidate's IMU window and each frame's fix
+//! with its stated variances), the correction carried across windows, the pose
 //! composition with the containment of a non-finite step (`containment`), and the
 //! propagated covariance (`pose::propagate_covariance`).
 //!
@@ -48,11 +50,18 @@ use crate::model::config::DtaContext;
 use crate::model::dta::{guard_valid, StreamContext};
 use crate::model::motion_prior;
 use crate::model::gnss_frame::GnssFrame;
+use crate::model::ins::{CameraStepSource, EskfFrame};
 use crate::pose;
 use crate::tensor::Tensor;
 
 /// Nominal camera frame interval (docs/DESIGN.md section 2: ~10 Hz).
 pub const NOMINAL_FRAME_NS: i64 = 100_000_000;
+
+/// The source of the camera-frame GNSS steps (config prior.camera_step).
+enum CameraSteps {
+    Gnss(GnssFrame),
+    Eskf(Box<EskfFrame>),
+}
 
 
 struct PendingFrame {
@@ -125,8 +134,9 @@ pub struct Engine<'m> {
     history_g: RunningMedian,
     /// dta.context "stream": dta_v's decayed score sums over every pair so far.
     stream_v: Option<StreamContext>,
-    /// prior translation "gnss_step": the stream's orientation and heading fit.
-    gnss_frame: Option<GnssFrame>,
+    /// prior translation "gnss_step": the stream's orientation and heading fit (and with
+    /// prior.camera_step "eskf" its GNSS/INS filter).
+    gnss_frame: Option<CameraSteps>,
     /// The latest medians of history_v / history_g.
     robust_now: (Option<f64>, Option<f64>),
     pose: Isometry3<f64>,
@@ -173,7 +183,10 @@ impl<'m> Engine<'m> {
                 Some(DtaContext::Stream { memory_pairs }) => Some(StreamContext::new(memory_pairs, model.encoded_shifts().len())),
                 _ => None,
             },
-            gnss_frame: model.config.needs_gnss_cam().then(GnssFrame::default),
+            gnss_frame: model.config.needs_gnss_cam().then(|| match model.config.camera_step {
+                CameraStepSource::Gnss => CameraSteps::Gnss(GnssFrame::default()),
+                CameraStepSource::Eskf => CameraSteps::Eskf(Box::default()),
+            }),
             robust_now: (None, None),
             pose: Isometry3::identity(),
             covariance: nalgebra::Matrix6::zeros(),
@@ -611,17 +624,28 @@ impl<'m> Engine<'m> {
                 let robust = self.opts.offset_mode == OffsetMode::Robust;
                 let chosen = if robust { robust_sel_v.or(shift_v) } else { shift_v }.unwrap_or(0);
                 let outside = || StreamError::Model(Error::shape("stream", format!("candidate {chosen} outside the pair's windows")));
+                let l6 = self.model.config.imu_window() * 6;
+                let window = imu.data().get(chosen * l6..(chosen + 1) * l6).ok_or_else(outside)?;
                 // a rotation-scored DTA integrated every candidate already
                 let rotvec = match rotvecs.as_deref() {
                     Some(r) => *r.get(chosen).ok_or_else(outside)?,
-                    None => {
-                        let l6 = self.model.config.imu_window() * 6;
-                        let window = imu.data().get(chosen * l6..(chosen + 1) * l6).ok_or_else(outside)?;
-                        motion_prior::so3_log(&motion_prior::integrate_gyro(window, pair_dt, &motion_prior::r_cam_imu())?)
-                    }
+                    None => motion_prior::so3_log(&motion_prior::integrate_gyro(window, pair_dt, &motion_prior::r_cam_imu())?),
                 };
                 let rel = motion_prior::so3_exp(&rotvec);
-                frame.step(&rel, [gnss[0] as f64, gnss[1] as f64, gnss[2] as f64], gnss_valid)
+                let enu_step = [gnss[0] as f64, gnss[1] as f64, gnss[2] as f64];
+                match frame {
+                    CameraSteps::Gnss(frame) => frame.step(&rel, enu_step, gnss_valid),
+                    CameraSteps::Eskf(frame) => {
+                        // python's evaluator (sequence_gnss_cam): the chosen candidate's
+                        // window, the pair's interval, frame k+1's fix and its stated
+                        // horizontal / vertical variances
+                        let window: Vec<f64> = window.iter().map(|&x| x as f64).collect();
+                        let stated = cur_accuracy.map(|a| [a.covariance[0], a.covariance[8]]);
+                        let c = frame.step(&rel, enu_step, gnss_valid, &window, pair_dt as f64, cur, stated)?;
+                        self.stats.eskf_restarts = frame.restarts();
+                        [c[0] as f32, c[1] as f32, c[2] as f32]
+                    }
+                }
             }
             None => [0.0; 3],
         };

@@ -322,6 +322,9 @@ pub struct EngineStats {
     pub pairs_with_gap: u64,
     /// Frames completed by the input timeout or the pending cap rather than by look-ahead.
     pub forced_completions: u64,
+    /// prior.camera_step "eskf": how often the stream's GNSS/INS filter was lost and
+    /// started again (`EskfFrame::restarts`).
+    pub eskf_restarts: u64,
     /// Peak buffer lengths.
     pub peak: BufferLens,
 }
