@@ -17,9 +17,13 @@
 //! while the model runs. Every error (file, weights, config, input shape) is a ValueError
 //! carrying the runtime's message. `dap_runtime.set_num_threads(n)` (before the first
 //! forward) sizes the thread pool; default RAYON_NUM_THREADS, else one thread per CPU.
+//! `dap_runtime.eskf_frame_steps(...)` runs the stream's GNSS/INS camera steps
+//! (`model::ins::EskfFrame`, python `dap.ins.EskfFrame`) over given pairs, for the parity
+//! test (tests/test_ins.py).
 
 use std::path::PathBuf;
 
+use dap_runtime::model::ins::EskfFrame;
 use dap_runtime::model::{DapPose, NamedTensor};
 use dap_runtime::Tensor;
 use numpy::ndarray::{ArrayD, IxDyn};
@@ -49,6 +53,14 @@ fn to_tensor(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<Tensor> {
 fn to_flags(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<(Vec<bool>, Vec<usize>)> {
     let arr = contiguous(obj, "bool").map_err(|e| value_error(format!("{what}: not convertible to a bool array: {e}")))?;
     let arr = arr.cast::<PyArrayDyn<bool>>().map_err(|e| value_error(format!("{what}: {e}")))?;
+    let ro = arr.readonly();
+    let data = ro.as_slice().map_err(|e| value_error(format!("{what}: {e}")))?.to_vec();
+    Ok((data, ro.shape().to_vec()))
+}
+
+fn to_f64(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<(Vec<f64>, Vec<usize>)> {
+    let arr = contiguous(obj, "float64").map_err(|e| value_error(format!("{what}: not convertible to a float64 array: {e}")))?;
+    let arr = arr.cast::<PyArrayDyn<f64>>().map_err(|e| value_error(format!("{what}: {e}")))?;
     let ro = arr.readonly();
     let data = ro.as_slice().map_err(|e| value_error(format!("{what}: {e}")))?.to_vec();
     Ok((data, ro.shape().to_vec()))
@@ -228,12 +240,99 @@ fn num_threads() -> usize {
     rayon::current_num_threads()
 }
 
+/// eskf_frame_steps(rotations, enu_steps, valid, imu, pair_dt, fixes, stated, start_rotation=None)
+/// -> (steps (P, 3) float64, restarts): the camera-frame steps of a stream of P pairs from
+/// an EskfFrame started at `start_rotation` (3, 3) (None = identity), as python's
+/// `EskfFrame(start_rotation).step(...)` pair by pair. rotations (P, 3, 3) the pairs' prior
+/// rotations, enu_steps (P, 3), valid (P,) bool, imu (P, L, 6) each pair's IMU window
+/// (L >= 2), pair_dt (P,) seconds, fixes (P, 3) frame k+1's ENU fix (a row with a NaN: no
+/// fix), stated (P, 2) its stated horizontal / vertical variances (NaN: not stated).
+#[pyfunction]
+#[pyo3(signature = (rotations, enu_steps, valid, imu, pair_dt, fixes, stated, start_rotation=None))]
+#[allow(clippy::too_many_arguments)]
+fn eskf_frame_steps<'py>(
+    py: Python<'py>,
+    rotations: &Bound<'py, PyAny>,
+    enu_steps: &Bound<'py, PyAny>,
+    valid: &Bound<'py, PyAny>,
+    imu: &Bound<'py, PyAny>,
+    pair_dt: &Bound<'py, PyAny>,
+    fixes: &Bound<'py, PyAny>,
+    stated: &Bound<'py, PyAny>,
+    start_rotation: Option<&Bound<'py, PyAny>>,
+) -> PyResult<(Bound<'py, PyAny>, u64)> {
+    let (rot, rot_shape) = to_f64(rotations, "rotations")?;
+    let p = match rot_shape[..] {
+        [p, 3, 3] => p,
+        _ => return Err(value_error(format!("rotations {rot_shape:?}, expected (P, 3, 3)"))),
+    };
+    let (steps, shape) = to_f64(enu_steps, "enu_steps")?;
+    if shape != [p, 3] {
+        return Err(value_error(format!("enu_steps {shape:?}, expected (P, 3) = [{p}, 3]")));
+    }
+    let (flags, shape) = to_flags(valid, "valid")?;
+    if shape != [p] {
+        return Err(value_error(format!("valid {shape:?}, expected (P,) = [{p}]")));
+    }
+    let (windows, shape) = to_f64(imu, "imu")?;
+    let l = match shape[..] {
+        [q, l, 6] if q == p && l >= 2 => l,
+        _ => return Err(value_error(format!("imu {shape:?}, expected (P, L, 6) with P = {p}, L >= 2"))),
+    };
+    let (dts, shape) = to_f64(pair_dt, "pair_dt")?;
+    if shape != [p] {
+        return Err(value_error(format!("pair_dt {shape:?}, expected (P,) = [{p}]")));
+    }
+    let (fix, shape) = to_f64(fixes, "fixes")?;
+    if shape != [p, 3] {
+        return Err(value_error(format!("fixes {shape:?}, expected (P, 3) = [{p}, 3]")));
+    }
+    let (var, shape) = to_f64(stated, "stated")?;
+    if shape != [p, 2] {
+        return Err(value_error(format!("stated {shape:?}, expected (P, 2) = [{p}, 2]")));
+    }
+    let start = match start_rotation.filter(|r| !r.is_none()) {
+        Some(r) => {
+            let (m, shape) = to_f64(r, "start_rotation")?;
+            if shape != [3, 3] {
+                return Err(value_error(format!("start_rotation {shape:?}, expected (3, 3)")));
+            }
+            nalgebra::Matrix3::from_row_slice(&m)
+        }
+        None => nalgebra::Matrix3::identity(),
+    };
+    let (out, restarts) = py
+        .detach(|| {
+            let mut frame = EskfFrame::new(start);
+            let mut out = Vec::with_capacity(p * 3);
+            for k in 0..p {
+                let rel = nalgebra::Matrix3::from_row_slice(&rot[k * 9..k * 9 + 9]);
+                let row = |v: &[f64], w: usize| v[k * w..k * w + w].to_vec();
+                let (d, f, s) = (row(&steps, 3), row(&fix, 3), row(&var, 2));
+                let step = frame.step(
+                    &rel,
+                    [d[0], d[1], d[2]],
+                    flags[k],
+                    &windows[k * l * 6..(k + 1) * l * 6],
+                    dts[k],
+                    Some([f[0], f[1], f[2]]),
+                    Some([s[0], s[1]]),
+                )?;
+                out.extend_from_slice(&step);
+            }
+            Ok::<_, dap_runtime::Error>((out, frame.restarts()))
+        })
+        .map_err(value_error)?;
+    Ok((to_numpy(py, out, &[p, 3])?, restarts))
+}
+
 /// DAP-Pose Rust runtime (eval-mode forward pass of a dap.export model).
 #[pymodule(name = "dap_runtime")]
 fn dap_runtime_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Model>()?;
     m.add_function(wrap_pyfunction!(set_num_threads, m)?)?;
     m.add_function(wrap_pyfunction!(num_threads, m)?)?;
+    m.add_function(wrap_pyfunction!(eskf_frame_steps, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }
