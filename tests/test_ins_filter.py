@@ -137,7 +137,9 @@ def test_outage_while_accelerating_is_bridged_by_the_imu():
 def test_lost_filter_restarts_and_never_raises():
     d = drive(400, 8.0, lambda t: 0.01, lambda t: 0.0, noise=0.5)
     d["fixes"][250:] += np.array([300.0, 0.0, 0.0])  # the fixes jump 300 m (spoofed, or a new datum)
-    d["imu"][PER_FRAME * 320 + 3] = math.nan  # and one non-finite IMU sample later on
+    d["imu"][PER_FRAME * 320 + 3] = math.nan  # and non-finite or absurd IMU samples later on
+    d["imu"][PER_FRAME * 380 + 5, 5] = math.inf
+    d["imu"][PER_FRAME * 390 + 2, 3] = 1e300
     frame = ins.EskfFrame(params=PARAMS)
     steps = run(d, frame, variance=0.25)
     assert frame.restarts >= 1

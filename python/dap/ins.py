@@ -298,7 +298,8 @@ class EskfFrame:
                 if math.hypot(*(fix - f.pos)[:2]) > LOST_INNOVATION_M:
                     return None
                 f.fix(fix, self.fix_covariance(stated))
-        except np.linalg.LinAlgError:
+        except (np.linalg.LinAlgError, ValueError, OverflowError):
+            # a singular solve, or math.sin of an infinite angle (an inf or 1e300 sample)
             return None
         step = rot_cam.T @ (f.pos - before)
         finite = np.isfinite(step).all() and np.isfinite(f.vel).all() and np.isfinite(f.rot).all() \
