@@ -762,9 +762,9 @@ mod tests {
 
     #[test]
     fn camera_step_source_and_its_rules() {
-        // absent: "gnss", as in every shipped config
-        for name in ["tiny", "tiny-fusion"] {
-            assert_eq!(ModelConfig::from_file(models_dir().join(format!("{name}.json"))).unwrap().camera_step, CameraStepSource::Gnss);
+        // absent: "gnss" (tiny); the shipped tiny-fusion takes the filter's steps
+        for (name, source) in [("tiny", CameraStepSource::Gnss), ("tiny-fusion", CameraStepSource::Eskf)] {
+            assert_eq!(ModelConfig::from_file(models_dir().join(format!("{name}.json"))).unwrap().camera_step, source);
         }
         let with = |source: &str| {
             let mut v = tiny_value();
