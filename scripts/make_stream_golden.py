@@ -43,10 +43,15 @@ from dap.data.kitti import load_sequence  # noqa: E402
 from dap.evaluate import predict_sequence  # noqa: E402
 from dap.export import load_exported  # noqa: E402
 
-# tiny_fuse: the camera-frame GNSS input and the differenced corrections carried across windows
-NAMES = ("tiny_rot", "tiny_fuse")
+# tiny_fuse: the camera-frame GNSS input and the differenced corrections carried across windows;
+# tiny_eskf: tiny_fuse's weights with prior.camera_step "eskf" (written here as
+# model_tiny_eskf.safetensors), on a sequence long enough for the stream's filter to start
+# (dap.ins: 30 pairs and 50 m; ~8 m/s)
+NAMES = ("tiny_rot", "tiny_fuse", "tiny_eskf")
 NAME = NAMES[0]
 FRAMES = 24
+FRAMES_OF = {"tiny_eskf": 100}
+DERIVED = {"tiny_eskf": ("tiny_fuse", {"camera_step": "eskf"})}
 SEED = 7
 OUTAGES = [6, 15]
 FIXTURES = REPO / "tests" / "fixtures"
@@ -84,14 +89,27 @@ def evaluator_outputs(root: Path, name: str = NAME) -> dict[str, np.ndarray]:
     return tensors
 
 
+def write_derived_model(name: str) -> None:
+    """model_{name}.safetensors: a committed fixture model's weights with prior keys set."""
+    from dap.weights import save_weights
+
+    base, prior = DERIVED[name]
+    model, _ = load_exported(FIXTURES / f"model_{base}.safetensors")
+    model.config["prior"].update(prior)
+    save_weights(model, FIXTURES / f"model_{name}.safetensors", f"model_{base}.safetensors with prior {prior}")
+
+
 def write(name: str) -> None:
+    if name in DERIVED:
+        write_derived_model(name)
     _, cfg = load_exported(FIXTURES / f"model_{name}.safetensors")
+    frames = FRAMES_OF.get(name, FRAMES)
     out_dir = FIXTURES / f"stream_{name}"
     shutil.rmtree(out_dir, ignore_errors=True)
-    root = make_kitti_sequence(out_dir, "00", frames=FRAMES, height=cfg["image_height"], width=cfg["image_width"],
+    root = make_kitti_sequence(out_dir, "00", frames=frames, height=cfg["image_height"], width=cfg["image_width"],
                                seed=SEED, gnss_outages=OUTAGES)
     tensors = evaluator_outputs(root, name)
-    meta = {"model": f"model_{name}.safetensors", "sequence": "00", "frames": str(FRAMES), "seed": str(SEED),
+    meta = {"model": f"model_{name}.safetensors", "sequence": "00", "frames": str(frames), "seed": str(SEED),
             "gnss_outages": ",".join(map(str, OUTAGES)), "delay": "0", "made_by": "scripts/make_stream_golden.py"}
     path = FIXTURES / f"stream_{name}.safetensors"
     save_file(tensors, str(path), metadata=meta)

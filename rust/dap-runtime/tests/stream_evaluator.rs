@@ -31,8 +31,9 @@ fn fixtures() -> PathBuf {
 
 /// The fixture models with an evaluator stream fixture (scripts/make_stream_golden.py NAMES):
 /// tiny_fuse adds the camera-frame GNSS input and the differenced corrections the engine
-/// carries from window to window.
-const NAMES: [&str; 2] = ["tiny_rot", "tiny_fuse"];
+/// carries from window to window; tiny_eskf its weights with prior.camera_step "eskf" on a
+/// 100-frame sequence whose stream filter starts at pair 61 (model::ins::EskfFrame).
+const NAMES: [&str; 3] = ["tiny_rot", "tiny_fuse", "tiny_eskf"];
 
 /// The engine's outputs on the fixture sequence of `name`, the model loaded on `backend`.
 fn run_engine(name: &str, backend: Backend) -> Vec<FrameOutput> {
