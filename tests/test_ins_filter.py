@@ -162,3 +162,18 @@ def test_camera_step_source_read_and_checked(source):
     assert ins.camera_step_source({"prior": {}}) == "gnss"
     with pytest.raises(ValueError, match="camera_step"):
         ins.camera_step_source({"prior": {"camera_step": "kalman"}})
+
+
+def test_training_refuses_the_fix_noise_augmentation_on_filter_steps():
+    from dap.cli import UserError
+    from dap.config import load_config
+    from dap.train import refuse_filter_step_augmentation
+
+    cfg = load_config("tiny-fusion")  # the shipped config: eskf steps, augmentation off
+    refuse_filter_step_augmentation(cfg)
+    for key in ("gnss_noise_prob", "gnss_dropout"):
+        bad = {**cfg, "train": {**cfg["train"], key: 0.5}}
+        with pytest.raises(UserError, match="camera_step 'eskf'"):
+            refuse_filter_step_augmentation(bad)
+    gnss = {**cfg, "prior": {**cfg["prior"], "camera_step": "gnss"}, "train": {**cfg["train"], "gnss_dropout": 0.5}}
+    refuse_filter_step_augmentation(gnss)

@@ -38,6 +38,7 @@ from dap.baselines import measure_imu_lag
 from dap.cli import UserError, add_debug_flag, command
 from dap.config import load_config
 from dap.data.kitti import KittiSequence, list_sequences, load_sequence
+from dap.ins import camera_step_source
 from dap.data.windows import WindowDataset, add_gnss_noise, drop_gnss, imu_channel_statistics, split_frame_range
 from dap.losses import total_loss
 from dap.model import DAPPose, count_parameters
@@ -155,6 +156,20 @@ def augment_gnss(batch: dict[str, Any], cfg: dict[str, Any], generator: torch.Ge
     if dropout > 0:
         batch = drop_gnss(batch, dropout, generator)
     return batch
+
+
+def refuse_filter_step_augmentation(cfg: dict[str, Any]) -> None:
+    """The batch GNSS augmentation moves each camera-frame step as differenced noisy fixes
+    would (add_gnss_noise) and holds a mean step in simulated outages (drop_gnss). With
+    prior.camera_step "eskf" the steps are the stream filter's, which neither describes, so
+    training it that way teaches the network (and its covariance head) errors the
+    runtime never sees: refused."""
+    train = cfg["train"]
+    if camera_step_source(cfg) == "eskf" and (float(train.get("gnss_noise_prob", 0.0)) > 0
+                                              or float(train.get("gnss_dropout", 0.0)) > 0):
+        raise UserError("prior.camera_step 'eskf' with train.gnss_noise_prob or train.gnss_dropout > 0: "
+                         "the batch GNSS augmentation perturbs steps as differenced fixes would, not the filter's; "
+                         "set both to 0 (models/tiny-fusion.json)")
 
 
 # Validation windows get the training's GNSS augmentation, drawn the same way every epoch
@@ -319,6 +334,7 @@ def prepare_run(args: argparse.Namespace, argv: list[str] | None) -> Run:
             raise SystemExit(f"error: --resume: {exc}") from None
         return Run(state["config"], state["run"], args.resume, state)
     cfg = load_config(args.config or DEFAULT_CONFIG)
+    refuse_filter_step_augmentation(cfg)
     for key, value in (("epochs", args.epochs), ("batch_size", args.batch_size), ("lr", args.lr)):
         if value is not None:
             cfg["train"][key] = value
