@@ -151,7 +151,7 @@ def test_fix_covariance_from_stated_variances_or_the_tuned_sigmas():
     p = ins.TUNED
     np.testing.assert_allclose(np.diag(frame.fix_covariance((0.25, 1.0))),
                                [0.25 * p.gnss_stated_scale_h ** 2] * 2 + [1.0 * p.gnss_stated_scale_v ** 2])
-    for unknown in (None, (math.nan, math.nan)):
+    for unknown in (None, (math.nan, math.nan), (0.0, 1.0), (0.25, -1.0)):
         np.testing.assert_allclose(np.diag(frame.fix_covariance(unknown)),
                                    [p.gnss_sigma_h ** 2] * 2 + [p.gnss_sigma_v ** 2])
 

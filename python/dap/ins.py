@@ -249,9 +249,11 @@ class EskfFrame:
     def fix_covariance(self, stated: tuple[float, float] | None) -> np.ndarray:
         """(3, 3) ENU covariance of a fix from its stated (horizontal per axis, vertical)
         variances (m^2; NavSatFix position_covariance[0] and [8]) times the tuned factors
-        squared, or the tuned sigmas squared when it states none (None or non-finite)."""
+        squared, or the tuned sigmas squared when it states none (None, non-finite, or not
+        positive: a zero or negative variance would make the update overconfident or
+        undefined)."""
         p = self.params
-        if stated is None or not all(math.isfinite(s) for s in stated):
+        if stated is None or not all(math.isfinite(s) and s > 0.0 for s in stated):
             h2, v2 = p.gnss_sigma_h * p.gnss_sigma_h, p.gnss_sigma_v * p.gnss_sigma_v
         else:
             h2 = stated[0] * (p.gnss_stated_scale_h * p.gnss_stated_scale_h)

@@ -377,7 +377,8 @@ impl EskfFrame {
     pub fn fix_covariance(&self, stated: Option<[f64; 2]>) -> Matrix3<f64> {
         let p = &self.params;
         let (h2, v2) = match stated {
-            Some([h, v]) if h.is_finite() && v.is_finite() => {
+            // not positive (or not finite) states nothing usable: the tuned sigmas (python: the same)
+            Some([h, v]) if h.is_finite() && v.is_finite() && h > 0.0 && v > 0.0 => {
                 (h * (p.gnss_stated_scale_h * p.gnss_stated_scale_h), v * (p.gnss_stated_scale_v * p.gnss_stated_scale_v))
             }
             _ => (p.gnss_sigma_h * p.gnss_sigma_h, p.gnss_sigma_v * p.gnss_sigma_v),
@@ -643,8 +644,11 @@ mod tests {
         let step = [b[0] - a[0], b[1] - a[1], 0.0];
         frame.step(&d.rel(), step, true, &d.imu(), DT, Some([f64::NAN, 0.0, 0.0]), Some([f64::INFINITY, 1.0])).expect("step");
         assert!(frame.running() && frame.restarts() == 0);
-        let tuned = frame.fix_covariance(Some([f64::NAN, 1.0]));
-        assert_eq!(tuned[(0, 0)], TUNED.gnss_sigma_h * TUNED.gnss_sigma_h);
+        for unusable in [[f64::NAN, 1.0], [0.0, 1.0], [0.25, -1.0]] {
+            let tuned = frame.fix_covariance(Some(unusable));
+            assert_eq!(tuned[(0, 0)], TUNED.gnss_sigma_h * TUNED.gnss_sigma_h);
+            assert_eq!(tuned[(2, 2)], TUNED.gnss_sigma_v * TUNED.gnss_sigma_v);
+        }
         assert_eq!(frame.fix_covariance(Some([0.25, 1.0]))[(2, 2)], 2.06 * 2.06);
         // a window that is not samples of 6 channels is an error, before anything steps
         assert!(frame.step(&d.rel(), step, true, &[0.0; 7], DT, None, None).is_err());
