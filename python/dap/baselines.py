@@ -40,7 +40,7 @@ from dap import eskf, geometry
 from dap.data.imu_lag import measure_imu_lag  # noqa: F401 - re-exported: train, evaluate, tests
 from dap.data.kitti import KittiSequence, gnss_enu
 from dap.data.windows import pair_candidate_imu
-from dap.ins import EskfFrame
+from dap.ins import eskf_camera_steps
 
 WORLD_TO_ENU_LEVEL = geometry.WORLD_TO_ENU_LEVEL
 
@@ -121,13 +121,8 @@ def eskf_stream_translations(seq: KittiSequence, rotations: np.ndarray, imu: np.
     frame 0 with the pairs' rotations (F-1, 3, 3) and IMU windows (F-1, L, 6)."""
     enu = gnss_enu(seq)
     steps = enu[1:] - enu[:-1]
-    valid = np.isfinite(steps).all(axis=1)
-    variance = seq.gnss_sigma * seq.gnss_sigma
-    frame = EskfFrame(seq.poses[0, :3, :3])
-    dt = np.diff(seq.times)
-    return np.stack([frame.step(rotations[k], np.where(valid[k], steps[k], 0.0), bool(valid[k]), imu[k], float(dt[k]),
-                                enu[k + 1], (float(variance[k + 1, 0]), float(variance[k + 1, 1])))
-                     for k in range(len(rotations))])
+    return eskf_camera_steps(rotations, steps, np.isfinite(steps).all(axis=1), imu, np.diff(seq.times), enu,
+                             seq.gnss_sigma * seq.gnss_sigma, seq.poses[0, :3, :3])
 
 
 BASELINE_LABELS = {

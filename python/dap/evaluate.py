@@ -27,7 +27,7 @@ from dap.baselines import BASELINE_LABELS, baseline_relative_poses, measure_imu_
 from dap.cli import UserError, add_debug_flag, command
 from dap.data.kitti import KittiSequence, gnss_enu, load_sequence
 from dap.data.windows import WindowDataset, gnss_pairs
-from dap.ins import EskfFrame, camera_step_source
+from dap.ins import camera_step_source, eskf_camera_steps
 from dap.model.dta import _guard_valid, stream_context
 from dap.timing import IMU_RATE_HZ  # delays are counted in 10 ms IMU samples (docs/DESIGN.md section 2)
 
@@ -293,13 +293,11 @@ def sequence_gnss_cam(seq: KittiSequence, segment: Any, rotvecs: torch.Tensor, c
     fixes = gnss_enu(seq)
     if fixes is None:
         raise ValueError(f'sequence {seq.name}: prior.camera_step "eskf" needs GNSS fixes')
-    stated = seq.gnss_sigma * seq.gnss_sigma  # variances, as a NavSatFix states them
-    frame = EskfFrame(seq.poses[0, :3, :3])
     pick = choice.cpu().numpy()
-    out = np.empty((pairs, 3))
-    for k in range(pairs):
-        out[k] = frame.step(rotations[k], steps[k], bool(valid[k]), imu[k, pick[k]], float(segment.pair_dt[k]),
-                            fixes[k + 1], (float(stated[k + 1, 0]), float(stated[k + 1, 1])))
+    chosen = imu[np.arange(pairs), pick]  # (P, L, 6): the candidate each pair's prior uses
+    # stated variances, as a NavSatFix states them
+    out = eskf_camera_steps(rotations, steps, valid, chosen, segment.pair_dt[:pairs], fixes,
+                            seq.gnss_sigma * seq.gnss_sigma, seq.poses[0, :3, :3])
     return out.astype(np.float32)
 
 

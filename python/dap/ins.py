@@ -320,3 +320,23 @@ class EskfFrame:
         self.filter = Eskf(rot_cam @ self.c, fix, velocity, GRAVITY_ENU, self.c, self.params,
                            sigma_position=sigma_fix, sigma_velocity=START_VELOCITY,
                            sigma_attitude_deg=START_ATTITUDE_DEG)
+
+
+def eskf_camera_steps(rotations: np.ndarray, enu_steps: np.ndarray, valid: np.ndarray, imu: np.ndarray,
+                      pair_dt: np.ndarray, fixes: np.ndarray, stated_variance: np.ndarray,
+                      start_rotation: np.ndarray | None = None) -> np.ndarray:
+    """(P, 3) float64 camera-frame steps of an EskfFrame run over a whole stream (the "eskf"
+    twin of dap.geometry.gnss_camera_steps): per pair k its rotation (P, 3, 3), ENU step (P,
+    3, anything where not valid), both-fixes flag (P,), IMU window (P, L, 6), interval (P,)
+    s; per frame the fixes (P+1, 3) ENU with NaN rows in outages and their stated
+    (horizontal, vertical) variances (P+1, 2), NaN where not stated."""
+    frame = EskfFrame(start_rotation)
+    pairs = len(rotations)
+    out = np.empty((pairs, 3))
+    for k in range(pairs):
+        v = bool(valid[k])
+        out[k] = frame.step(np.asarray(rotations[k], dtype=np.float64),
+                            np.asarray(enu_steps[k], dtype=np.float64) if v else np.zeros(3), v, imu[k],
+                            float(pair_dt[k]), fixes[k + 1],
+                            (float(stated_variance[k + 1, 0]), float(stated_variance[k + 1, 1])))
+    return out

@@ -32,7 +32,7 @@ from torch.utils.data import Dataset
 from dap import geometry
 from dap.data.imu_lag import measure_imu_lag
 from dap.data.kitti import KittiSequence, gnss_enu, load_image, load_sequence
-from dap.ins import CAMERA_STEP_SOURCES, EskfFrame, camera_step_source
+from dap.ins import CAMERA_STEP_SOURCES, camera_step_source, eskf_camera_steps
 from dap.timing import IMU_PER_FRAME, index_of_shift, shift_of_index
 
 FrameRange = tuple[int, int | None]
@@ -315,14 +315,9 @@ class WindowDataset(Dataset):
             raise ValueError(f'sequence {seq.name}: prior.camera_step "eskf" needs GNSS fixes')
         pairs = seq.num_frames - 1
         windows, _ = pair_candidate_imu(seq.imu, pairs, np.array([measure_imu_lag(seq)]), self.imu_per_frame, 0)
-        variance = seq.gnss_sigma * seq.gnss_sigma
-        dt = np.diff(seq.times).astype(np.float32)
-        frame = EskfFrame(seq.poses[0, :3, :3])
-        steps = [frame.step(rotations[k].astype(np.float64), gnss[k, :3].astype(np.float64), bool(gnss_valid[k]),
-                            windows[k, 0], float(dt[k]), fixes[k + 1],
-                            (float(variance[k + 1, 0]), float(variance[k + 1, 1])))
-                 for k in range(pairs)]
-        return np.array(steps, dtype=np.float32).reshape(pairs, 3)
+        steps = eskf_camera_steps(rotations, gnss[:, :3], gnss_valid, windows[:, 0], np.diff(seq.times).astype(np.float32),
+                                  fixes, seq.gnss_sigma * seq.gnss_sigma, seq.poses[0, :3, :3])
+        return steps.astype(np.float32).reshape(pairs, 3)
 
     def set_epoch(self, epoch: int) -> None:
         """Select the random delays of this epoch (random_delay=True)."""
