@@ -25,7 +25,7 @@ use nalgebra::{Const, DimMin, Matrix2, Matrix3, SMatrix, SVector, Vector2, Vecto
 
 use crate::error::{Error, Result};
 use crate::model::gnss_frame::GnssFrame;
-use crate::model::motion_prior::r_cam_imu;
+use crate::model::motion_prior::{hat, r_cam_imu};
 
 pub const STATE_DIM: usize = 15;
 /// Offsets of the error state's blocks: dp, dv, dtheta, db_g, db_a (python P_, V_, ...).
@@ -148,15 +148,11 @@ impl CameraStepSource {
     }
 }
 
-pub fn skew(v: &Vector3<f64>) -> Matrix3<f64> {
-    Matrix3::new(0.0, -v.z, v.y, v.z, 0.0, -v.x, -v.y, v.x, 0.0)
-}
-
 /// python `dap.ins.so3_exp` (its own small-angle branch below 1e-8 rad, not the motion
 /// prior's).
 pub fn so3_exp(phi: &Vector3<f64>) -> Matrix3<f64> {
     let theta = phi.dot(phi).sqrt();
-    let k = skew(phi);
+    let k = hat(phi);
     if theta < 1e-8 {
         return Matrix3::identity() + k + (k * k) * 0.5;
     }
@@ -251,7 +247,7 @@ impl Eskf {
             // error-state transition F = I + A dt (Sola 2017, eq. 269)
             let mut f = Mat15::identity();
             f.fixed_view_mut::<3, 3>(P, V).copy_from(&(eye3 * h));
-            f.fixed_view_mut::<3, 3>(V, TH).copy_from(&((-rot_mid) * skew(&a) * h));
+            f.fixed_view_mut::<3, 3>(V, TH).copy_from(&((-rot_mid) * hat(&a) * h));
             f.fixed_view_mut::<3, 3>(V, BA).copy_from(&((-rot_mid) * h));
             f.fixed_view_mut::<3, 3>(TH, TH).copy_from(&step.transpose());
             f.fixed_view_mut::<3, 3>(TH, BG).copy_from(&((-eye3) * h));
@@ -306,7 +302,7 @@ impl Eskf {
         let yaw_rate = yaw_rate_measured - self.bg[2];
         let mut h = SMatrix::<f64, 2, STATE_DIM>::zeros();
         h.fixed_view_mut::<2, 3>(0, V).copy_from(&(self.nhc_rows * self.rot.transpose()));
-        h.fixed_view_mut::<2, 3>(0, TH).copy_from(&(self.nhc_rows * skew(&v_body)));
+        h.fixed_view_mut::<2, 3>(0, TH).copy_from(&(self.nhc_rows * hat(&v_body)));
         let expected = Vector2::new(yaw_rate * self.params.nhc_lever_m, 0.0);
         let residual = expected - self.nhc_rows * v_body;
         let noise = self.nhc_cov;

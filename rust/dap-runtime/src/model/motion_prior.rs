@@ -116,8 +116,8 @@ impl TranslationPrior {
     }
 }
 
-/// Skew-symmetric matrix of phi (K with K v = phi x v).
-fn hat(phi: &Vector3<f64>) -> Matrix3<f64> {
+/// Skew-symmetric matrix of phi (K with K v = phi x v); model::ins's filter uses it too.
+pub fn hat(phi: &Vector3<f64>) -> Matrix3<f64> {
     Matrix3::new(0.0, -phi.z, phi.y, phi.z, 0.0, -phi.x, -phi.y, phi.x, 0.0)
 }
 
