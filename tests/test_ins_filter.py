@@ -177,3 +177,13 @@ def test_training_refuses_the_fix_noise_augmentation_on_filter_steps():
             refuse_filter_step_augmentation(bad)
     gnss = {**cfg, "prior": {**cfg["prior"], "camera_step": "gnss"}, "train": {**cfg["train"], "gnss_dropout": 0.5}}
     refuse_filter_step_augmentation(gnss)
+
+
+def test_export_camera_step_is_checked_by_the_config_rules(tmp_path):
+    from dap.export import main
+
+    # tiny-nodta's prior is the GNSS-speed chord: an eskf source needs gnss_step
+    with pytest.raises(SystemExit) as exc:
+        main(["--config", "tiny-nodta", "--camera-step", "eskf", "--out", str(tmp_path), "--no-onnx"])
+    assert exc.value.code == 2
+    assert not (tmp_path / "model.safetensors").exists()

@@ -32,7 +32,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from .ins import CAMERA_STEP_SOURCES, START_MIN_PAIRS
+from .ins import START_MIN_PAIRS, camera_step_source
 from .timing import index_of_shift
 
 CONFIG_NAMES = ("paper", "small", "tiny", "tiny-nodta")
@@ -169,9 +169,10 @@ def validate_config(cfg: dict[str, Any]) -> dict[str, Any]:
             raise ConfigError("gnss.frame 'camera' needs prior.translation 'gnss_step'")
         if cfg["use_dta"] and cfg["dta"].get("score", "cosine") == "cosine" and cfg["modalities"] == "VIG":
             raise ConfigError("gnss.frame 'camera' needs dta.score 'rotation' (no GNSS-side DTA) or use_dta false")
-    camera_step = (cfg.get("prior") or {}).get("camera_step", "gnss")
-    if camera_step not in CAMERA_STEP_SOURCES:
-        raise ConfigError(f"prior.camera_step must be one of {', '.join(CAMERA_STEP_SOURCES)}, got {camera_step!r}")
+    try:
+        camera_step = camera_step_source(cfg)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
     if camera_step == "eskf":
         # the filter's steps replace GnssFrame's differenced fixes in the gnss_step prior
         if (cfg.get("prior") or {}).get("translation") != "gnss_step":

@@ -32,7 +32,7 @@ from torch import nn
 
 from .checkpoint import git_commit, load_checkpoint_model
 from .cli import UserError, add_debug_flag, command
-from .config import ConfigError, load_config, n_pairs
+from .config import ConfigError, load_config, n_pairs, validate_config
 from .ins import CAMERA_STEP_SOURCES
 from .golden import (FIXTURES_DIR, draw_inputs, forward_reference, random_inputs, random_model,
                      reference_mode, write_fixtures, write_golden)
@@ -282,9 +282,11 @@ def main(argv: list[str] | None = None) -> int:
         model = random_model(cfg, args.seed)
         source = f"random-seed-{args.seed}"
     if args.camera_step is not None:
-        if (model.config.get("prior") or {}).get("translation") != "gnss_step":
-            parser.error("--camera-step needs a model whose prior.translation is 'gnss_step'")
-        model.config["prior"]["camera_step"] = args.camera_step
+        model.config.setdefault("prior", {})["camera_step"] = args.camera_step
+        try:
+            validate_config(model.config)  # the rules of an eskf source (dap.config)
+        except ConfigError as exc:
+            parser.error(f"--camera-step {args.camera_step}: {exc}")
         source += f" (prior.camera_step {args.camera_step})"
     # errors of the input (checkpoint, weights, golden, ONNX check) end in one line (dap.cli)
     report = export_model(model, args.out, source, onnx=not args.no_onnx, golden=args.golden,

@@ -196,7 +196,7 @@ def camera_step_source(cfg: dict[str, Any] | None) -> str:
     own GNSS/INS filter (EskfFrame below). Both are computed outside the network."""
     source = str(((cfg or {}).get("prior") or {}).get("camera_step", "gnss"))
     if source not in CAMERA_STEP_SOURCES:
-        raise ValueError(f"prior.camera_step must be one of {CAMERA_STEP_SOURCES}, got {source!r}")
+        raise ValueError(f"prior.camera_step must be one of {', '.join(CAMERA_STEP_SOURCES)}, got {source!r}")
     return source
 
 
