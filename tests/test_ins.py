@@ -124,10 +124,14 @@ def test_rust_eskf_frame_equals_python(rt: Any, tilt_deg: float) -> None:
     assert np.isfinite(want).all()
     diff = np.abs(got - want).max()
     assert diff < 1e-9, f"max |rust - python| = {diff:.3g} m"
+    print(f"max |rust - python| = {diff:.3g} m")
     # the filter's steps are not GnssFrame's (the outage is dead-reckoned, not held)
     held = geometry.gnss_camera_steps(s["rotations"], s["enu_steps"], s["valid"], start)
     assert np.abs(want - held)[OUTAGE[0]:OUTAGE[1]].max() > 1e-3
-    assert np.array_equal(want[:START_MIN_PAIRS], held[:START_MIN_PAIRS])
+    # before the start they are GnssFrame's on FixSmoother's fixes: the raw difference on the
+    # first pair only (the smoother has no change yet), smoothed ones after it
+    assert np.array_equal(want[:1], held[:1])
+    assert np.abs(want - held)[1:START_MIN_PAIRS].max() > 1e-3
 
 
 def test_rust_eskf_frame_default_start_and_bad_shapes(rt: Any) -> None:

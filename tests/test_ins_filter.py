@@ -97,22 +97,64 @@ def test_straight_drive_steps_far_below_the_fix_noise():
     assert err < 0.05, err
 
 
-def test_start_waits_for_pairs_and_distance_and_until_then_is_gnss_frame():
+def smoothed_gnss_frame(d: dict[str, np.ndarray], stated: tuple[float, float]) -> np.ndarray:
+    """What EskfFrame's steps are before its filter starts: GnssFrame fed FixSmoother's
+    position changes (the raw difference on the first pair, where it has none yet)."""
+    smoother, gnss = ins.FixSmoother(), geometry.GnssFrame()
+    cov = ins.EskfFrame(params=PARAMS).fix_covariance(stated)
+    out = []
+    for k in range(len(d["rel"])):
+        a, b = d["fixes"][k], d["fixes"][k + 1]
+        smoothed = smoother.step(b, cov, DT_FRAME)
+        out.append(gnss.step(d["rel"][k], b - a if smoothed is None else smoothed, True))
+    return np.array(out)
+
+
+def test_start_waits_for_pairs_and_distance_and_until_then_is_the_smoothed_gnss_frame():
     d = drive(200, 8.0, lambda t: 0.02, lambda t: 0.0, noise=0.5)
     frame = ins.EskfFrame(params=PARAMS)
-    gnss = run(d, geometry.GnssFrame(), None)
+    before_start = smoothed_gnss_frame(d, (0.25, 1.0))
+    raw = run(d, geometry.GnssFrame(), None)
     started = None
     for k in range(len(d["rel"])):
         a, b = d["fixes"][k], d["fixes"][k + 1]
         out = frame.step(d["rel"][k], b - a, True, d["imu"][PER_FRAME * k:PER_FRAME * (k + 1) + 1], DT_FRAME, b,
                          (0.25, 1.0))
         if frame.filter is None or started is None:
-            np.testing.assert_array_equal(out, gnss[k])
+            np.testing.assert_array_equal(out, before_start[k])
         if frame.filter is not None and started is None:
             started = k
     # 8 m/s: 50 m from the first fix (frame 1) after ~63 pairs, later than the 30-pair minimum
     assert started is not None and 60 <= started <= 68, started
     assert ins.START_MIN_PAIRS > 10  # longer than any window (DAPPose.window_gnss_cam)
+    # the smoothed steps before the start: far below the differenced 0.5 m fixes' 0.7 m
+    early = slice(10, started)
+    rms = lambda s: float(np.sqrt(np.mean(np.sum((s[early] - d["true_steps"][early]) ** 2, axis=1))))  # noqa: E731
+    assert rms(raw) > 0.6, rms(raw)
+    assert rms(before_start) < 0.25, rms(before_start)
+
+
+def test_fix_smoother_starts_restarts_and_survives_hostile_input():
+    cov = np.eye(3) * 0.25
+    s = ins.FixSmoother()
+    assert s.step(None, cov, 0.1) is None  # no fix yet
+    assert s.step(np.zeros(3), cov, 0.1) is None  # its first fix: no change yet
+    for k in range(1, 50):
+        change = s.step(np.array([0.8 * k, 0.0, 0.0]), cov, 0.1)
+    assert change is not None and abs(change[0] - 0.8) < 0.05 and abs(change[1]) < 0.05
+    coast = s.step(None, cov, 0.1)  # an outage: it predicts on its velocity
+    assert coast is not None and abs(coast[0] - 0.8) < 0.05
+    # a fix 300 m off its prediction: it starts again there (no change) instead of a 100 m step
+    assert s.step(np.array([340.0, 0.0, 0.0]), cov, 0.1) is None
+    assert s.step(np.array([340.8, 0.0, 0.0]), cov, 0.1) is not None
+    for dt in (math.nan, math.inf, 1e300):
+        # non-finite arithmetic: no change, then it starts again at a fix and goes on
+        assert s.step(np.array([341.0, 0.0, 0.0]), cov, dt) is None
+        after = [s.step(np.array([341.0, 0.0, 0.0]), cov, 0.1) for _ in range(2)]
+        assert after[1] is not None and np.abs(after[1]).max() < 1.0, after
+    assert s.step(np.array([1e300, 0.0, 0.0]), cov, 0.1) is None  # an absurd fix: starts there
+    change = s.step(np.array([1e300, 0.0, 0.0]), cov, 0.1)
+    assert change is None or np.isfinite(change).all()
 
 
 def test_outage_while_accelerating_is_bridged_by_the_imu():

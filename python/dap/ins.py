@@ -218,15 +218,76 @@ START_VELOCITY = 2.0  # m/s per axis
 # A fix this far (m, horizontal) from the filter's prediction means the filter is lost (an
 # urban 40 s outage dead-reckons to a few metres): it starts again as at the stream's start.
 LOST_INNOVATION_M = 50.0
+# White acceleration (m/s^2 per axis: east, north, up) of FixSmoother's constant-velocity
+# model: a car's longitudinal and lateral accelerations, little vertical motion. Not tuned:
+# on the training sequences steps from 0.5 to 2 m/s^2 differ by under 3 mm rms.
+SMOOTHER_ACCEL = (1.0, 1.0, 0.3)
+# FixSmoother's velocity uncertainty at its first fix (m/s per axis): it knows nothing of it.
+SMOOTHER_START_VELOCITY = 10.0
+
+
+class FixSmoother:
+    """A constant-velocity Kalman filter on the fixes alone (state ENU position and
+    velocity): what EskfFrame gives GnssFrame instead of the raw differenced fixes, so the
+    steps before the strapdown filter starts (and after a restart) are smoothed ones. On the
+    semi-real training sequences, GT rotations, those pairs' error fell from 0.87-1.10 m rms
+    to 0.15-0.36 m (open-sky). It starts at its first fix with zero velocity, and starts again
+    at a fix LOST_INNOVATION_M off its prediction or when its arithmetic goes non-finite."""
+
+    def __init__(self) -> None:
+        self.state: np.ndarray | None = None  # (6,) p, v
+        self.cov = np.zeros((6, 6))
+        self.accel_var = np.square(np.asarray(SMOOTHER_ACCEL, dtype=np.float64))
+        self.h = np.hstack([np.eye(3), np.zeros((3, 3))])
+
+    def _start(self, fix: np.ndarray, fix_cov: np.ndarray) -> None:
+        self.state = np.concatenate([fix, np.zeros(3)])
+        self.cov = np.zeros((6, 6))
+        self.cov[:3, :3] = fix_cov
+        self.cov[3:, 3:] = np.eye(3) * SMOOTHER_START_VELOCITY ** 2
+
+    def step(self, fix: np.ndarray | None, fix_cov: np.ndarray, dt: float) -> np.ndarray | None:
+        """Predict over dt (s), update with the fix (ENU, None in an outage) -> the smoothed
+        position change (3,), or None when there is none (before its first fix, at a
+        restart)."""
+        if self.state is None:
+            if fix is not None:
+                self._start(fix, fix_cov)
+            return None
+        f = np.eye(6)
+        f[:3, 3:] = np.eye(3) * dt
+        g = np.vstack([np.eye(3) * (0.5 * dt * dt), np.eye(3) * dt])
+        before = self.state[:3].copy()
+        state = f @ self.state
+        cov = f @ self.cov @ f.T + (g * self.accel_var) @ g.T
+        if fix is not None:
+            innovation = fix - state[:3]
+            if not math.hypot(innovation[0], innovation[1]) <= LOST_INNOVATION_M:
+                self._start(fix, fix_cov)
+                return None
+            try:
+                gain = np.linalg.solve(cov[:3, :3] + fix_cov, cov[:3, :]).T  # (6, 3): P H^T S^-1
+            except np.linalg.LinAlgError:
+                self.state = None
+                return None
+            state = state + gain @ innovation
+            ikh = np.eye(6) - gain @ self.h
+            cov = ikh @ cov @ ikh.T + gain @ fix_cov @ gain.T  # Joseph form
+        if not (np.isfinite(state).all() and np.isfinite(cov).all()):
+            self.state = None
+            return None
+        self.state, self.cov = state, cov
+        return state[:3] - before
 
 
 class EskfFrame:
     """Causal camera-frame steps of a stream from its own GNSS/INS filter.
 
     Until START_MIN_PAIRS pairs have passed and a fix lies START_DISTANCE_M from the
-    stream's first one, a pair's step is GnssFrame's (the
-    differenced fixes turned into the camera frame by the composed prior rotations and a
-    causally fitted heading). Then an `Eskf` starts in ENU from that orientation and
+    stream's first one, a pair's step is GnssFrame's, fed FixSmoother's position changes
+    where both frames have a fix (the smoothed fixes turned into the camera frame by the
+    composed prior rotations and a causally fitted heading; the raw difference on the
+    stream's first pair). Then an `Eskf` starts in ENU from that orientation and
     heading (tilt: camera 0 level), the newest fix and the mean of the last steps, and
     every later pair k is: propagate over the pair's IMU window (the candidate its prior
     rotation uses), the vehicle constraint, the fix of frame k+1 when there is one; the
@@ -239,6 +300,7 @@ class EskfFrame:
     def __init__(self, start_rotation: np.ndarray | None = None, params: EskfParams = TUNED,
                  rot_cam_imu: np.ndarray | None = None) -> None:
         self.gnss = geometry.GnssFrame(start_rotation)
+        self.smoother = FixSmoother()
         self.params = params
         self.c = geometry.R_CAM_IMU if rot_cam_imu is None else np.asarray(rot_cam_imu, dtype=np.float64)
         self.filter: Eskf | None = None
@@ -265,9 +327,14 @@ class EskfFrame:
         """Pair k: its prior rotation (camera k -> k+1), ENU step and whether both frames have
         a fix (GnssFrame's inputs), its IMU window (imu_per_frame + 1, 6), its length (s), and
         frame k+1's fix (ENU, None or NaN in an outage) with its stated variances -> (3,)."""
-        # GnssFrame runs all along: it holds the orientation and heading a (re)start needs
-        held = self.gnss.step(relative_rotation, enu_step, valid)
         has_fix = fix is not None and bool(np.isfinite(fix).all())
+        smoothed = self.smoother.step(np.asarray(fix, dtype=np.float64) if has_fix else None,
+                                      self.fix_covariance(stated), float(pair_dt))
+        if valid and smoothed is not None:
+            enu_step = smoothed
+        # GnssFrame runs all along, on the smoothed steps: it holds the orientation and
+        # heading a (re)start needs, and its steps are the pair's until the filter runs
+        held = self.gnss.step(relative_rotation, enu_step, valid)
         if self.filter is not None:
             out = self._filter_step(np.asarray(imu, dtype=np.float64), pair_dt, fix if has_fix else None, stated)
             if out is not None:

@@ -14,7 +14,7 @@
 //!
 //! `EskfFrame`: until [`START_MIN_PAIRS`] pairs have passed and a fix lies
 //! [`START_DISTANCE_M`] from the stream's first one, a pair's step is `GnssFrame`'s (which
-//! steps on every pair all along); then the filter starts from GnssFrame's orientation and
+//! steps on every pair all along, fed [`FixSmoother`]'s smoothed fixes); then the filter starts from GnssFrame's orientation and
 //! heading, the newest fix and the mean of the last steps, and each later pair propagates
 //! over its IMU window, applies the constraint and frame k+1's fix; the step is the
 //! filter's position change in camera k's frame. A lost filter (a fix [`LOST_INNOVATION_M`]
@@ -119,6 +119,80 @@ pub const START_ATTITUDE_DEG: f64 = 5.0;
 pub const START_VELOCITY: f64 = 2.0;
 /// A fix this far (m, horizontal) from the filter's prediction means the filter is lost.
 pub const LOST_INNOVATION_M: f64 = 50.0;
+/// White acceleration (m/s^2 per axis: east, north, up) of [`FixSmoother`]'s
+/// constant-velocity model (python `SMOOTHER_ACCEL`).
+pub const SMOOTHER_ACCEL: [f64; 3] = [1.0, 1.0, 0.3];
+/// [`FixSmoother`]'s velocity sigma at its first fix (m/s per axis).
+pub const SMOOTHER_START_VELOCITY: f64 = 10.0;
+
+type Mat6 = SMatrix<f64, 6, 6>;
+
+/// A constant-velocity Kalman filter on the fixes alone (state ENU position and velocity):
+/// what `EskfFrame` gives GnssFrame instead of the raw differenced fixes (python
+/// `dap.ins.FixSmoother`, whose docstring says why). It starts at its first fix with zero
+/// velocity, and starts again at a fix [`LOST_INNOVATION_M`] off its prediction or when its
+/// arithmetic goes non-finite.
+#[derive(Clone, Debug, Default)]
+pub struct FixSmoother {
+    state: Option<(SVector<f64, 6>, Mat6)>,
+}
+
+impl FixSmoother {
+    fn started(fix: &Vector3<f64>, fix_cov: &Matrix3<f64>) -> (SVector<f64, 6>, Mat6) {
+        let mut state = SVector::<f64, 6>::zeros();
+        state.fixed_rows_mut::<3>(0).copy_from(fix);
+        let mut cov = Mat6::zeros();
+        cov.fixed_view_mut::<3, 3>(0, 0).copy_from(fix_cov);
+        for i in 3..6 {
+            cov[(i, i)] = SMOOTHER_START_VELOCITY * SMOOTHER_START_VELOCITY;
+        }
+        (state, cov)
+    }
+
+    /// Predict over dt (s), update with the fix (ENU, None in an outage) -> the smoothed
+    /// position change, None when there is none (before its first fix, at a restart).
+    pub fn step(&mut self, fix: Option<&Vector3<f64>>, fix_cov: &Matrix3<f64>, dt: f64) -> Option<[f64; 3]> {
+        let Some((x, p)) = self.state.as_ref() else {
+            self.state = fix.map(|f| Self::started(f, fix_cov));
+            return None;
+        };
+        let mut f = Mat6::identity();
+        let mut g = SMatrix::<f64, 6, 3>::zeros();
+        for i in 0..3 {
+            f[(i, i + 3)] = dt;
+            g[(i, i)] = 0.5 * dt * dt;
+            g[(i + 3, i)] = dt;
+        }
+        let before = x.fixed_rows::<3>(0).into_owned();
+        let mut state = f * x;
+        let q = Matrix3::from_diagonal(&Vector3::from(SMOOTHER_ACCEL.map(|a| a * a)));
+        let mut cov = f * p * f.transpose() + (g * q) * g.transpose();
+        if let Some(fix) = fix {
+            let innovation = fix - state.fixed_rows::<3>(0);
+            if !(innovation[0].hypot(innovation[1]) <= LOST_INNOVATION_M) {
+                self.state = Some(Self::started(fix, fix_cov));
+                return None;
+            }
+            let s = cov.fixed_view::<3, 3>(0, 0) + fix_cov;
+            let Some(solved) = s.lu().solve(&cov.fixed_view::<3, 6>(0, 0).into_owned()) else {
+                self.state = None;
+                return None;
+            };
+            let gain = solved.transpose(); // (6, 3): P H^T S^-1
+            state += gain * innovation;
+            let mut ikh = Mat6::identity();
+            ikh.fixed_view_mut::<6, 3>(0, 0).copy_from(&(Matrix3::identity().insert_rows(3, 3, 0.0) - gain));
+            cov = ikh * cov * ikh.transpose() + gain * fix_cov * gain.transpose();
+        }
+        if !(state.iter().all(|v| v.is_finite()) && cov.iter().all(|v| v.is_finite())) {
+            self.state = None;
+            return None;
+        }
+        let change = state.fixed_rows::<3>(0) - before;
+        self.state = Some((state, cov));
+        Some([change.x, change.y, change.z])
+    }
+}
 
 /// Where the "gnss_step" prior's camera-frame steps come from (config `prior.camera_step`;
 /// python `dap.model.motion_prior.camera_step_source`).
@@ -327,6 +401,7 @@ impl Eskf {
 #[derive(Clone, Debug)]
 pub struct EskfFrame {
     gnss: GnssFrame,
+    smoother: FixSmoother,
     params: EskfParams,
     c: Matrix3<f64>,
     filter: Option<Box<Eskf>>,
@@ -349,7 +424,7 @@ impl EskfFrame {
     }
 
     pub fn with_params(start_rotation: Matrix3<f64>, params: EskfParams, rot_cam_imu: Matrix3<f64>) -> Self {
-        Self { gnss: GnssFrame::new(start_rotation), params, c: rot_cam_imu, filter: None, first_fix: None, pairs: 0, restarts: 0 }
+        Self { gnss: GnssFrame::new(start_rotation), smoother: FixSmoother::default(), params, c: rot_cam_imu, filter: None, first_fix: None, pairs: 0, restarts: 0 }
     }
 
     /// How often the filter was lost and started again.
@@ -401,9 +476,15 @@ impl EskfFrame {
         if imu.len() < 12 || !imu.len().is_multiple_of(6) {
             return Err(Error::shape("ins", format!("an IMU window needs >= 2 samples of 6 channels, got {} values", imu.len())));
         }
-        // GnssFrame runs all along: it holds the orientation and heading a (re)start needs
-        let held = self.gnss.step_f64(relative_rotation, enu_step, valid);
         let fix = fix.filter(|f| f.iter().all(|x| x.is_finite())).map(Vector3::from);
+        let smoothed = self.smoother.step(fix.as_ref(), &self.fix_covariance(stated), pair_dt);
+        let enu_step = match smoothed {
+            Some(d) if valid => d,
+            _ => enu_step,
+        };
+        // GnssFrame runs all along, on the smoothed steps: it holds the orientation and
+        // heading a (re)start needs, and its steps are the pair's until the filter runs
+        let held = self.gnss.step_f64(relative_rotation, enu_step, valid);
         if self.filter.is_some() {
             if let Some(out) = self.filter_step(imu, pair_dt, fix.as_ref(), stated) {
                 return Ok(out);
@@ -554,12 +635,16 @@ mod tests {
         let fast = Drive { speed: 20.0, omega: 0.0, psi0: 0.4 };
         let mut frame = EskfFrame::default();
         let mut gnss = GnssFrame::default();
+        let mut smoother = FixSmoother::default();
+        let cov = frame.fix_covariance(None);
         for k in 0..START_MIN_PAIRS - 1 {
             let step = fast.pair(&mut frame, k, true);
             assert!(!frame.running(), "started at pair {k}");
             let (a, b) = (fast.position(k as f64 * DT), fast.position((k + 1) as f64 * DT));
-            let held = gnss.step_f64(&fast.rel(), [b[0] - a[0], b[1] - a[1], 0.0], true);
-            assert_eq!(step, held, "before the start a step is GnssFrame's");
+            let smoothed = smoother.step(Some(&Vector3::from(b)), &cov, DT);
+            assert_eq!(smoothed.is_none(), k == 0, "the smoother's first change is on pair 1");
+            let held = gnss.step_f64(&fast.rel(), smoothed.unwrap_or([b[0] - a[0], b[1] - a[1], b[2] - a[2]]), true);
+            assert_eq!(step, held, "before the start a step is GnssFrame's on the smoothed fixes");
         }
         fast.pair(&mut frame, START_MIN_PAIRS - 1, true);
         assert!(frame.running(), "started at START_MIN_PAIRS");
@@ -576,6 +661,35 @@ mod tests {
             fast.pair(&mut frame, k, false);
         }
         assert!(!frame.running());
+    }
+
+    #[test]
+    fn the_fix_smoother_follows_coasts_restarts_and_survives_hostile_input() {
+        let cov = Matrix3::identity() * 0.25;
+        let mut s = FixSmoother::default();
+        assert_eq!(s.step(None, &cov, DT), None, "no fix yet");
+        assert_eq!(s.step(Some(&Vector3::zeros()), &cov, DT), None, "its first fix: no change yet");
+        let mut change = None;
+        for k in 1..50 {
+            change = s.step(Some(&Vector3::new(0.8 * k as f64, 0.0, 0.0)), &cov, DT);
+        }
+        let c = change.expect("a change");
+        assert!((c[0] - 0.8).abs() < 0.05 && c[1].abs() < 0.05, "{c:?}");
+        let coast = s.step(None, &cov, DT).expect("an outage predicts on the velocity");
+        assert!((coast[0] - 0.8).abs() < 0.05, "{coast:?}");
+        assert_eq!(s.step(Some(&Vector3::new(340.0, 0.0, 0.0)), &cov, DT), None, "300 m off: starts again there");
+        assert!(s.step(Some(&Vector3::new(340.8, 0.0, 0.0)), &cov, DT).is_some());
+        let fix = Vector3::new(341.0, 0.0, 0.0);
+        for dt in [f64::NAN, f64::INFINITY, 1e300] {
+            assert_eq!(s.step(Some(&fix), &cov, dt), None, "{dt}");
+            s.step(Some(&fix), &cov, DT);
+            let after = s.step(Some(&fix), &cov, DT).expect("going on");
+            assert!(after.iter().all(|x| x.abs() < 1.0), "{dt}: {after:?}");
+        }
+        assert_eq!(s.step(Some(&Vector3::new(1e300, 0.0, 0.0)), &cov, DT), None);
+        if let Some(c) = s.step(Some(&Vector3::new(1e300, 0.0, 0.0)), &cov, DT) {
+            assert!(c.iter().all(|x| x.is_finite()));
+        }
     }
 
     #[test]
