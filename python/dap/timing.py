@@ -35,6 +35,12 @@ def seconds_of_shift(shift: T) -> T:
     return shift / IMU_RATE_HZ  # type: ignore[operator, return-value]
 
 
+def nominal_pair_dt(imu_per_frame: int) -> float:
+    """The frame interval (s) of imu_per_frame IMU samples, where no stamps give one (Rust:
+    ModelConfig::nominal_pair_dt, which rounds this double once to f32, as torch does)."""
+    return imu_per_frame / IMU_RATE_HZ
+
+
 def shift_of_seconds(seconds: float) -> int:
     """A delay in seconds as the nearest whole number of IMU samples."""
     return int(round(seconds * IMU_RATE_HZ))

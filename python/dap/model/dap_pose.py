@@ -48,6 +48,7 @@ from torch import nn
 from dap import geometry
 
 from ..config import load_config, n_candidates, validate_config, zero_shift_index
+from ..timing import nominal_pair_dt
 from .bcf import BiLevelCrossModalFusion
 from .decoder import PoseDecoder
 from .dta import Alignment, DeepTemporalAlignment
@@ -205,8 +206,8 @@ class DAPPose(nn.Module):
         return out, log_var
 
     def default_pair_dt(self, b: int, n: int, device: torch.device | str = "cpu") -> torch.Tensor:
-        """Nominal frame intervals (B, N): imu_per_frame samples of 10 ms."""
-        return torch.full((b, n), self.config["imu_per_frame"] * 0.01, dtype=torch.float32, device=device)
+        """Nominal frame intervals (B, N): imu_per_frame IMU samples (dap.timing.nominal_pair_dt)."""
+        return torch.full((b, n), nominal_pair_dt(self.config["imu_per_frame"]), dtype=torch.float32, device=device)
 
     @property
     def needs_rotvecs(self) -> bool:

@@ -631,6 +631,13 @@ impl ModelConfig {
         self.imu_per_frame + 1
     }
 
+    /// The frame interval (s) of imu_per_frame IMU samples, where no stamps give one: python's
+    /// `dap.timing.nominal_pair_dt` double rounded once to f32, as torch rounds it (an f32
+    /// product `n as f32 * 0.01` rounds twice: 0.099999994 for 10 samples, not 0.1).
+    pub fn nominal_pair_dt(&self) -> f32 {
+        (self.imu_per_frame as f64 / IMU_RATE_HZ) as f32
+    }
+
     /// Candidate index of shift 0 (the window used when `use_dta` is off).
     pub fn zero_shift_index(&self) -> usize {
         // the range contains 0 (checked at parse)
@@ -728,6 +735,9 @@ mod tests {
             assert_eq!(ModelConfig::seconds_of_shift(s as f64).to_bits(), (s as f64 * 0.01).to_bits());
         }
         assert!((ModelConfig::seconds_of_shift(2.5) - 0.025).abs() < 1e-15);
+        // python's torch.full(.., 10 / 100.0, dtype=float32), bit for bit
+        assert_eq!(cfg.nominal_pair_dt().to_bits(), 0.1f32.to_bits());
+        assert_ne!((10.0f32 * 0.01f32).to_bits(), 0.1f32.to_bits(), "the double rounding it replaced");
         let empty = CandidateShifts { min: 1, max: 0 };
         assert!(empty.is_empty());
         assert_eq!(empty.index(0), None);

@@ -332,9 +332,9 @@ impl DapPose {
         Ok(Some(out))
     }
 
-    /// B*N frame intervals: the given ones (finite, > 0) or the nominal imu_per_frame x 10 ms.
+    /// B*N frame intervals: the given ones (finite, > 0) or the nominal one (ModelConfig::nominal_pair_dt).
     fn checked_pair_dt(&self, pair_dt: Option<&[f32]>, b: usize, n: usize, stage: &'static str) -> Result<Vec<f32>> {
-        let nominal = self.config.imu_per_frame as f32 * 0.01;
+        let nominal = self.config.nominal_pair_dt();
         match pair_dt {
             None => Ok(vec![nominal; b * n]),
             Some(dt) if dt.len() != b * n => Err(Error::shape(stage, format!("{} pair intervals for ({b}, {n}) pairs", dt.len()))),

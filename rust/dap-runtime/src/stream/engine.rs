@@ -538,7 +538,7 @@ impl<'m> Engine<'m> {
         let t_prev_frame = self.grid.stamp(k).or(if k == 0 { self.frame0_stamp } else { None });
         let pair_dt = match t_prev_frame {
             Some(t0) if frame.stamp > t0 => ((frame.stamp - t0) as f64 * 1e-9) as f32,
-            _ => self.model.config.imu_per_frame as f32 * 0.01,
+            _ => self.model.config.nominal_pair_dt(),
         };
 
         // dta_v: its target is the pair's own visual feature, so it runs once per pair
