@@ -177,7 +177,7 @@ def validate_config(cfg: dict[str, Any]) -> dict[str, Any]:
         # the filter's steps replace GnssFrame's differenced fixes in the gnss_step prior
         if (cfg.get("prior") or {}).get("translation") != "gnss_step":
             raise ConfigError("prior.camera_step 'eskf' needs prior.translation 'gnss_step'")
-        # a window that is its own stream (DAPPose.window_gnss_cam) keeps GnssFrame's steps:
+        # a window that is its own stream (DAPPose.window_gnss_cam) takes GnssFrame's steps:
         # the filter never starts within START_MIN_PAIRS pairs
         if cfg["seq_len"] - 1 >= START_MIN_PAIRS:
             raise ConfigError(f"prior.camera_step 'eskf' needs seq_len - 1 < {START_MIN_PAIRS} (the filter's "

@@ -206,8 +206,10 @@ GRAVITY_ENU = np.array([0.0, 0.0, -9.81])
 # few degrees with 1 m fixes (a path length of noisy steps grows while standing still).
 START_DISTANCE_M = 50.0
 # Pairs since the stream's start before the filter may start (3 s at 10 Hz): longer than any
-# window, so a window that is a stream of its own (DAPPose.window_gnss_cam) has GnssFrame's
-# steps under either camera-step source, exactly.
+# window, so the filter never runs in a window that is a stream of its own
+# (DAPPose.window_gnss_cam). Such a window takes GnssFrame's raw steps under either
+# camera-step source: its inputs hold the fixes' differences, not their stated variances,
+# which FixSmoother would need.
 START_MIN_PAIRS = 30
 # Pairs with a fix whose mean camera-frame step gives the start velocity (1 s at 10 Hz).
 START_VELOCITY_PAIRS = 10

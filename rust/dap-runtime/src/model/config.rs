@@ -500,7 +500,7 @@ impl ModelConfig {
             if !gnss_step_written {
                 return Err(err("prior.camera_step 'eskf' needs prior.translation 'gnss_step'"));
             }
-            // a window that is its own stream (DapPose::window_gnss_cam) keeps GnssFrame's
+            // a window that is its own stream (DapPose::window_gnss_cam) takes GnssFrame's
             // steps: the filter never starts within START_MIN_PAIRS pairs
             if cfg.n_pairs() >= START_MIN_PAIRS {
                 return Err(err(format!(

@@ -729,8 +729,9 @@ impl DapPose {
     /// window `imu` (B, N, L, 6) over `pair_dt` (B*N seconds, None = nominal); a GNSS row
     /// (B, N, 4) with norm 0 is an outage. The input of the "gnss_step" prior and, with
     /// gnss.frame "camera", of the GNSS encoder when a window is run without `gnss_cam`.
-    /// GnssFrame under either prior.camera_step: an `EskfFrame` would give the same steps, as
-    /// its filter cannot start within a window (config.rs: seq_len - 1 < ins::START_MIN_PAIRS).
+    /// GnssFrame's raw steps under either prior.camera_step: an `EskfFrame`'s filter cannot
+    /// start within a window (config.rs: seq_len - 1 < ins::START_MIN_PAIRS), and its
+    /// `FixSmoother` needs the fixes' stated variances, which a window's inputs do not hold.
     pub fn window_gnss_cam(&self, imu: &Tensor, pair_dt: Option<&[f32]>, gnss: &Tensor) -> Result<Vec<f32>> {
         let (b, n) = match *gnss.shape() {
             [b, n, 4] => (b, n),

@@ -108,8 +108,9 @@ pub const GRAVITY_ENU: [f64; 3] = [0.0, 0.0, -9.81];
 /// Horizontal distance (m) of a fix from the stream's first fix before the filter starts.
 pub const START_DISTANCE_M: f64 = 50.0;
 /// Pairs since the stream's start (or restart) before the filter may start: longer than
-/// any window, so a window that is a stream of its own (`DapPose::window_gnss_cam`) has
-/// GnssFrame's steps under either camera-step source (config.rs checks seq_len - 1 < it).
+/// any window (config.rs checks seq_len - 1 < it), so the filter never runs in a window
+/// that is a stream of its own (`DapPose::window_gnss_cam`, which takes GnssFrame's raw
+/// steps: a window's inputs carry no stated variances for [`FixSmoother`]).
 pub const START_MIN_PAIRS: usize = 30;
 /// Pairs with a fix whose mean camera-frame step gives the start velocity.
 pub const START_VELOCITY_PAIRS: usize = 10;
