@@ -25,9 +25,9 @@ from tqdm import tqdm
 from dap import geometry, uncertainty
 from dap.baselines import BASELINE_LABELS, baseline_relative_poses, measure_imu_lag
 from dap.cli import UserError, add_debug_flag, command
-from dap.data.kitti import KittiSequence, gnss_enu, load_sequence
-from dap.data.windows import WindowDataset, gnss_pairs
-from dap.ins import camera_step_source, eskf_camera_steps
+from dap.data.kitti import KittiSequence, load_sequence
+from dap.data.windows import WindowDataset, gnss_pairs, sequence_camera_steps
+from dap.ins import camera_step_source
 from dap.model.dta import _guard_valid, stream_context
 from dap.timing import IMU_RATE_HZ  # delays are counted in 10 ms IMU samples (docs/DESIGN.md section 2)
 
@@ -284,21 +284,13 @@ def sequence_gnss_cam(seq: KittiSequence, segment: Any, rotvecs: torch.Tensor, c
     phi = rotvecs.gather(1, choice[:, None, None].expand(-1, 1, 3))[:, 0]
     rotations = geometry.so3_exp(phi.to(torch.float64)).cpu().numpy()
     pairs = len(rotations)
-    steps = segment.gnss[:pairs, :3].astype(np.float64)
-    valid = segment.gnss_valid[:pairs]
-    if camera_step_source(cfg) == "gnss":
-        return geometry.gnss_camera_steps(rotations, steps, valid, seq.poses[0, :3, :3]).astype(np.float32)
-    if imu is None:
-        raise ValueError('prior.camera_step "eskf" needs the pairs\' IMU candidates')
-    fixes = gnss_enu(seq)
-    if fixes is None:
-        raise ValueError(f'sequence {seq.name}: prior.camera_step "eskf" needs GNSS fixes')
-    pick = choice.cpu().numpy()
-    chosen = imu[np.arange(pairs), pick]  # (P, L, 6): the candidate each pair's prior uses
-    # stated variances, as a NavSatFix states them
-    out = eskf_camera_steps(rotations, steps, valid, chosen, segment.pair_dt[:pairs], fixes,
-                            seq.gnss_sigma * seq.gnss_sigma, seq.poses[0, :3, :3])
-    return out.astype(np.float32)
+    chosen = None
+    if camera_step_source(cfg) == "eskf":
+        if imu is None:
+            raise ValueError('prior.camera_step "eskf" needs the pairs\' IMU candidates')
+        chosen = imu[np.arange(pairs), choice.cpu().numpy()]  # (P, L, 6): the candidate each pair's prior uses
+    return sequence_camera_steps(seq, camera_step_source(cfg), rotations, segment.gnss[:pairs, :3].astype(np.float64),
+                                 segment.gnss_valid[:pairs], chosen, segment.pair_dt[:pairs])
 
 
 @torch.inference_mode()

@@ -72,6 +72,29 @@ def split_frame_range(
     return (0, cut), (cut, num_frames)
 
 
+def sequence_camera_steps(seq: KittiSequence, source: str, rotations: np.ndarray, enu_steps: np.ndarray,
+                          valid: np.ndarray, imu: np.ndarray | None, pair_dt: np.ndarray) -> np.ndarray:
+    """(P, 3) float32 camera-frame steps of a whole sequence (the "gnss_step" prior's input)
+    from the prior.camera_step `source`, started at the sequence's first ground-truth pose:
+    "gnss" GnssFrame's differenced fixes (dap.geometry.gnss_camera_steps), "eskf" the
+    stream's own filter (dap.ins.eskf_camera_steps) fed `imu` (P, L, 6), each pair's IMU
+    window, with the fixes' stated variances as a NavSatFix states them. rotations (P, 3,
+    3) orient the stream; enu_steps (P, 3) and valid (P,) are the GNSS pairs; pair_dt (P,) s.
+    The evaluator (its chosen candidates) and the training windows (the ground truth and the
+    lag) both call this."""
+    start = seq.poses[0, :3, :3]
+    pairs = len(rotations)
+    if source == "gnss":
+        return geometry.gnss_camera_steps(rotations, enu_steps, valid, start).astype(np.float32)
+    if imu is None:
+        raise ValueError('prior.camera_step "eskf" needs the pairs\' IMU windows')
+    fixes = gnss_enu(seq)
+    if fixes is None:
+        raise ValueError(f'sequence {seq.name}: prior.camera_step "eskf" needs GNSS fixes')
+    steps = eskf_camera_steps(rotations, enu_steps, valid, imu, pair_dt, fixes, seq.gnss_sigma * seq.gnss_sigma, start)
+    return steps.astype(np.float32).reshape(pairs, 3)
+
+
 @dataclass(frozen=True)
 class _Segment:
     """Precomputed per-(sequence, frame range) arrays; frame indices are the sequence's."""
@@ -305,19 +328,16 @@ class WindowDataset(Dataset):
     def _camera_steps(self, seq: KittiSequence, rotations: np.ndarray, gnss: np.ndarray,
                       gnss_valid: np.ndarray) -> np.ndarray:
         """(F-1, 3) float32 training input gnss_cam: the camera-frame steps of the whole
-        sequence oriented by the ground-truth rotations, from the config's
-        prior.camera_step source: GnssFrame's differenced fixes, or EskfFrame's filter fed
-        the IMU windows at the sequence's own lag (the candidate a trained DTA picks)."""
-        if self.camera_step == "gnss":
-            return geometry.gnss_camera_steps(rotations, gnss[:, :3], gnss_valid, seq.poses[0, :3, :3]).astype(np.float32)
-        fixes = gnss_enu(seq)
-        if fixes is None:
-            raise ValueError(f'sequence {seq.name}: prior.camera_step "eskf" needs GNSS fixes')
-        pairs = seq.num_frames - 1
-        windows, _ = pair_candidate_imu(seq.imu, pairs, np.array([measure_imu_lag(seq)]), self.imu_per_frame, 0)
-        steps = eskf_camera_steps(rotations, gnss[:, :3], gnss_valid, windows[:, 0], np.diff(seq.times).astype(np.float32),
-                                  fixes, seq.gnss_sigma * seq.gnss_sigma, seq.poses[0, :3, :3])
-        return steps.astype(np.float32).reshape(pairs, 3)
+        sequence oriented by the ground-truth rotations (sequence_camera_steps), the eskf
+        source's filter fed the IMU windows at the sequence's own lag (the candidate a
+        trained DTA picks)."""
+        imu = None
+        if self.camera_step == "eskf":
+            windows, _ = pair_candidate_imu(seq.imu, seq.num_frames - 1, np.array([measure_imu_lag(seq)]),
+                                            self.imu_per_frame, 0)
+            imu = windows[:, 0]
+        return sequence_camera_steps(seq, self.camera_step, rotations, gnss[:, :3], gnss_valid, imu,
+                                     np.diff(seq.times).astype(np.float32))
 
     def set_epoch(self, epoch: int) -> None:
         """Select the random delays of this epoch (random_delay=True)."""
