@@ -83,8 +83,11 @@ fn camera_frame_gnss_encoder() {
 fn eskf_camera_steps() {
     // prior.camera_step "eskf": the engine holds an EskfFrame fed the chosen candidate's IMU
     // window and each frame's fix with its stated variances. Until its filter starts
-    // (START_MIN_PAIRS pairs and a fix 50 m from the first) the steps are GnssFrame's, so
-    // the outputs equal the "gnss" source's bit for bit; then they are the filter's.
+    // (START_MIN_PAIRS pairs and a fix 50 m from the first) the steps are GnssFrame's on
+    // FixSmoother's fixes: the "gnss" source's raw step on the stream's first pair (the
+    // smoother has no change yet, and the decoder is causal, so frame 1 is bit for bit the
+    // same), smoothed ones after it; then they are the filter's. tests/test_ins.py checks
+    // the steps themselves against python, stream_evaluator.rs the outputs.
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/model_tiny_fuse.safetensors");
     let weights = dap_runtime::Weights::open(&path).expect("weights");
     let text = weights.metadata().and_then(|m| m.get("config")).expect("config");
@@ -121,9 +124,10 @@ fn eskf_camera_steps() {
     let (e, e_restarts) = run(&eskf_model);
     assert_eq!((g.len(), e.len()), (60, 60));
     assert_eq!((g_restarts, e_restarts), (0, 0));
-    for f in 0..31 {
-        assert_eq!(g[f].relative, e[f].relative, "frame {f}: before the filter starts");
+    for f in 0..2 {
+        assert_eq!(g[f].relative, e[f].relative, "frame {f}: the first pair's step is the raw one");
     }
+    assert!((2..31).all(|f| g[f].relative != e[f].relative), "the smoothed fixes changed nothing");
     assert!((31..60).all(|f| g[f].relative != e[f].relative), "the filter's steps changed nothing");
     assert!(e.iter().all(|f| f.relative.is_none_or(|r| r.iter().all(|x| x.is_finite()))));
 }
