@@ -102,6 +102,24 @@ struct PairState {
     times: StageTimes,
 }
 
+/// A window's inputs gathered from the cached pairs (`StreamEngine::gather_window`).
+struct WindowInputs {
+    f_v: Tensor,
+    f_i: Tensor,
+    imu: Tensor,
+    gnss: Tensor,
+    valid: Vec<bool>,
+    pair_dt: Vec<f32>,
+    gnss_cam: Vec<f32>,
+}
+
+/// The candidates a window's pairs use: dta_g's argmax (if any) and each branch's selection.
+struct Selected<'s> {
+    shift_g: Option<&'s [usize]>,
+    sel_v: &'s [usize],
+    sel_g: Option<&'s [usize]>,
+}
+
 fn ms(since: Instant) -> f64 {
     since.elapsed().as_secs_f64() * 1e3
 }
@@ -686,13 +704,19 @@ impl<'m> Engine<'m> {
         }
     }
 
-    fn run_window(&mut self) -> StreamResult<Vec<FrameOutput>> {
+    /// The pairs whose outputs this window emits from: all of the first window's, the
+    /// newest one of every later window.
+    fn first_new_pair(&self, first_window: bool) -> usize {
+        if first_window { 0 } else { self.pairs.len().saturating_sub(1) }
+    }
+
+    /// The cached pairs gathered into the window's tensors.
+    fn gather_window(&self) -> StreamResult<WindowInputs> {
         let model = self.model;
         let n = self.pairs.len();
         let (jn, l) = (self.shifts.len(), model.config.imu_window());
         // the cached features' widths (the model checks them in its steps)
         let (dv, di) = self.pairs.front().map_or((0, 0), |p| (p.visual.len(), p.inertial.len() / jn.max(1)));
-        let first_window = !self.emitted_window;
         let mut f_v = Vec::with_capacity(n * dv);
         let mut f_i = Vec::with_capacity(n * jn * di);
         let mut imu = Vec::with_capacity(n * jn * l * 6);
@@ -705,12 +729,61 @@ impl<'m> Engine<'m> {
             valid.extend_from_slice(&p.valid);
             gnss.extend_from_slice(&p.gnss);
         }
-        let f_v = Tensor::new(f_v, &[1, n, dv])?;
-        let f_i = Tensor::new(f_i, &[1, n, jn, di])?;
-        let imu = Tensor::new(imu, &[1, n, jn, l, 6])?;
-        let gnss = Tensor::new(gnss, &[1, n, 4])?;
-        let pair_dt: Vec<f32> = self.pairs.iter().map(|p| p.pair_dt).collect();
-        let gnss_cam: Vec<f32> = self.pairs.iter().flat_map(|p| p.gnss_cam).collect();
+        Ok(WindowInputs {
+            f_v: Tensor::new(f_v, &[1, n, dv])?,
+            f_i: Tensor::new(f_i, &[1, n, jn, di])?,
+            imu: Tensor::new(imu, &[1, n, jn, l, 6])?,
+            gnss: Tensor::new(gnss, &[1, n, 4])?,
+            valid,
+            pair_dt: self.pairs.iter().map(|p| p.pair_dt).collect(),
+            gnss_cam: self.pairs.iter().flat_map(|p| p.gnss_cam).collect(),
+        })
+    }
+
+    /// dta_g's choices of the window's new pairs into the running median (robust offsets).
+    fn record_gnss_shifts(&mut self, shift_g: &[usize], first_window: bool) {
+        let from = self.first_new_pair(first_window);
+        for (i, &a) in shift_g.iter().enumerate().skip(from) {
+            let med = self.history_g.push(self.shifts.shift(a));
+            self.robust_now.1 = Some(med);
+            if let Some(p) = self.pairs.get_mut(i) {
+                p.robust_g = Some(med);
+                p.robust_sel_g = Some(nearest_candidate(med, self.shifts, &p.valid));
+            }
+        }
+    }
+
+    /// dta.context "window": pair i's choice is the argmax of the running mean of the cached
+    /// pair similarities 0..=i of this window (python dta.window_context); the new pairs'
+    /// choices go into the running median.
+    fn window_context_choices(&mut self, valid: &[bool], first_window: bool) -> StreamResult<()> {
+        let model = self.model;
+        let Some(dta_v) = model.dta_v.as_ref().filter(|d| d.context == DtaContext::Window) else {
+            return Ok(());
+        };
+        let (n, jn) = (self.pairs.len(), self.shifts.len());
+        let sims: Vec<f32> = self.pairs.iter().flat_map(|p| p.sim_v.iter().copied()).collect();
+        let ctx = crate::model::dta::window_context(&Tensor::new(sims, &[1, n, jn])?, Some(valid))?;
+        let chosen = dta_v.select(&ctx, Some(valid))?;
+        let from = self.first_new_pair(first_window);
+        for (i, &c) in chosen.iter().enumerate() {
+            let Some(p) = self.pairs.get_mut(i) else { continue };
+            p.shift_v = Some(c);
+            if i >= from {
+                let med = self.history_v.push(self.shifts.shift(c));
+                self.robust_now.0 = Some(med);
+                p.robust_v = Some(med);
+                p.robust_sel_v = Some(nearest_candidate(med, self.shifts, &p.valid));
+            }
+        }
+        Ok(())
+    }
+
+    fn run_window(&mut self) -> StreamResult<Vec<FrameOutput>> {
+        let model = self.model;
+        let n = self.pairs.len();
+        let first_window = !self.emitted_window;
+        let WindowInputs { f_v, f_i, imu, gnss, valid, pair_dt, gnss_cam } = self.gather_window()?;
 
         // GNSS features and dta_g: per window; with gnss.frame "camera" the encoder reads
         // the pairs' camera-frame steps (zeros where a pair has no fix), not the ENU rows
@@ -720,35 +793,9 @@ impl<'m> Engine<'m> {
         let gnss_ms = ms(start);
         let shift_g = branch.alignment.as_ref().map(|a| a.shift.as_slice());
         if let Some(am) = shift_g {
-            let from = if first_window { 0 } else { n - 1 };
-            for (i, &a) in am.iter().enumerate().skip(from) {
-                let med = self.history_g.push(self.shifts.shift(a));
-                self.robust_now.1 = Some(med);
-                if let Some(p) = self.pairs.get_mut(i) {
-                    p.robust_g = Some(med);
-                    p.robust_sel_g = Some(nearest_candidate(med, self.shifts, &p.valid));
-                }
-            }
+            self.record_gnss_shifts(am, first_window);
         }
-
-        // dta.context "window": pair i's choice is the argmax of the running mean of the
-        // cached pair similarities 0..=i of this window (python dta.window_context)
-        if let Some(dta_v) = model.dta_v.as_ref().filter(|d| d.context == DtaContext::Window) {
-            let sims: Vec<f32> = self.pairs.iter().flat_map(|p| p.sim_v.iter().copied()).collect();
-            let ctx = crate::model::dta::window_context(&Tensor::new(sims, &[1, n, jn])?, Some(&valid))?;
-            let chosen = dta_v.select(&ctx, Some(&valid))?;
-            let from = if first_window { 0 } else { n - 1 };
-            for (i, &c) in chosen.iter().enumerate() {
-                let Some(p) = self.pairs.get_mut(i) else { continue };
-                p.shift_v = Some(c);
-                if i >= from {
-                    let med = self.history_v.push(self.shifts.shift(c));
-                    self.robust_now.0 = Some(med);
-                    p.robust_v = Some(med);
-                    p.robust_sel_v = Some(nearest_candidate(med, self.shifts, &p.valid));
-                }
-            }
-        }
+        self.window_context_choices(&valid, first_window)?;
 
         // the candidate each branch uses: the model's argmax, or the running median's
         let robust = self.opts.offset_mode == OffsetMode::Robust;
@@ -784,18 +831,37 @@ impl<'m> Engine<'m> {
             let both_fixes = model.config.residual_form == ResidualForm::DifferencedFixes;
             self.carry_correction(&mut rel, &decoded.correction, first_window, both_fixes);
         }
+        let selected = Selected { shift_g, sel_v: &sel_v, sel_g: sel_g.as_deref() };
+        let out = self.emit_window(&rel, decoded.log_var.as_ref(), &selected, first_window, [gnss_ms, bcf_ms, decoder_ms]);
+        self.emitted_window = true;
+        self.stats.windows += 1;
+        self.stats.poses_out += out.len() as u64;
+        Ok(out)
+    }
 
+    /// The window's new pairs composed onto the stream's pose and covariance, as outputs
+    /// (frame 0 too in the first window); `times_ms` (GNSS, BCF, decoder) go to the newest.
+    fn emit_window(
+        &mut self,
+        rel: &[f32],
+        log_vars: Option<&Tensor>,
+        selected: &Selected<'_>,
+        first_window: bool,
+        times_ms: [f64; 3],
+    ) -> Vec<FrameOutput> {
+        let model = self.model;
+        let n = self.pairs.len();
         let mut out = Vec::new();
         let window_start = self.pairs.front().map_or(0, |p| p.index);
         if first_window {
             let stamp = self.abs(self.frame0_stamp.unwrap_or(0));
             out.push(FrameOutput {
                 window_start,
-                covariance: decoded.log_var.as_ref().map(|_| [0.0; 36]),
+                covariance: log_vars.map(|_| [0.0; 36]),
                 ..FrameOutput::bare(0, stamp, Isometry3::identity(), None)
             });
         }
-        let from = if first_window { 0 } else { n - 1 };
+        let from = self.first_new_pair(first_window);
         let use_dta = model.use_dta();
         let mut contained = Vec::new();
         for i in from..n {
@@ -815,7 +881,7 @@ impl<'m> Engine<'m> {
             }
             let step = pose::pose_from_output(&r);
             self.pose *= step;
-            let log_var = decoded.log_var.as_ref().and_then(|lv| lv.data().get(i * 6..i * 6 + 6)).map(|v| {
+            let log_var = log_vars.and_then(|lv| lv.data().get(i * 6..i * 6 + 6)).map(|v| {
                 let mut a = [0.0f32; 6];
                 a.copy_from_slice(v);
                 a
@@ -833,9 +899,7 @@ impl<'m> Engine<'m> {
             let mut times = p.times;
             let last = i == n - 1;
             if last {
-                times.gnss_ms = gnss_ms;
-                times.bcf_ms = bcf_ms;
-                times.decoder_ms = decoder_ms;
+                [times.gnss_ms, times.bcf_ms, times.decoder_ms] = times_ms;
             }
             let shift = |idx: usize| self.shifts.shift(idx);
             out.push(FrameOutput {
@@ -844,9 +908,9 @@ impl<'m> Engine<'m> {
                 pose: self.pose,
                 relative: Some(r),
                 shift_v: p.shift_v.map(shift),
-                shift_g: shift_g.map(|am| shift(am[i])),
-                selected_v: use_dta.then(|| shift(sel_v[i])),
-                selected_g: sel_g.as_ref().map(|sg| shift(sg[i])),
+                shift_g: selected.shift_g.map(|am| shift(am[i])),
+                selected_v: use_dta.then(|| shift(selected.sel_v[i])),
+                selected_g: selected.sel_g.map(|sg| shift(sg[i])),
                 robust_v: p.robust_v,
                 robust_g: p.robust_g,
                 gnss_valid: p.gnss_valid,
@@ -862,10 +926,7 @@ impl<'m> Engine<'m> {
         for (t, msg) in contained {
             self.warn(WarningKind::NonFinitePose, t, msg);
         }
-        self.emitted_window = true;
-        self.stats.windows += 1;
-        self.stats.poses_out += out.len() as u64;
-        Ok(out)
+        out
     }
 
     /// prior.residual_form "differenced": the newest pair of a later window takes back the
