@@ -229,3 +229,27 @@ def test_export_camera_step_is_checked_by_the_config_rules(tmp_path):
         main(["--config", "tiny-nodta", "--camera-step", "eskf", "--out", str(tmp_path), "--no-onnx"])
     assert exc.value.code == 2
     assert not (tmp_path / "model.safetensors").exists()
+
+
+def test_the_stated_step_log_var_follows_the_filter_state():
+    """EskfFrame.step_log_var: log(dt^2 trace(P_vv)) of the smoother before the start (wide:
+    1 m fixes), of the ESKF while it runs (narrow), growing through an outage; the constant
+    NO_FIX_STEP_LOG_VAR before the first fix."""
+    d = drive(560, 8.0, lambda t: 0.03, lambda t: 0.0, noise=0.5, outage=(301, 500))
+    frame = ins.EskfFrame(params=PARAMS)
+    assert frame.step_log_var == ins.NO_FIX_STEP_LOG_VAR
+    log_var, running = [], []
+    for k in range(len(d["rel"])):
+        a, b = d["fixes"][k], d["fixes"][k + 1]
+        valid = bool(np.isfinite(a).all() and np.isfinite(b).all())
+        frame.step(d["rel"][k], b - a if valid else np.zeros(3), valid,
+                   d["imu"][PER_FRAME * k:PER_FRAME * (k + 1) + 1], DT_FRAME, b, (0.25, 1.0))
+        log_var.append(frame.step_log_var)
+        running.append(frame.filter is not None)
+    log_var, running = np.array(log_var), np.array(running)
+    start = int(np.argmax(running))
+    sigma = np.exp(0.5 * log_var)
+    assert np.isfinite(log_var).all()
+    assert np.median(sigma[5:start]) > 3 * np.median(sigma[start + 50:300])  # smoother >> running filter
+    assert sigma[499] > 1.5 * sigma[300]  # the 20 s outage: dead reckoning widens it (0.009 -> 0.016 m)
+    assert sigma[540] < sigma[499]  # the fixes are back

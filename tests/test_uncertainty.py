@@ -225,3 +225,52 @@ def test_calibrate_covariance_script_scales_the_validation_errors_to_one(tmp_pat
         assert (p1["log_var"][:, c] <= LOG_VAR_MIN).any() or (p1["log_var"][:, c] >= LOG_VAR_MAX).any()
         assert "reach the head's clamp" in proc.stderr
     assert not np.allclose(p0["log_var"], p1["log_var"])
+
+
+def _step_head_model(seed: int = 0) -> tuple[DAPPose, dict]:
+    cfg = copy_config(load_config("tiny-fusion"))
+    cfg["decoder"]["covariance_input"] = "features+step_log_var"
+    torch.manual_seed(seed)
+    return DAPPose(cfg).eval(), cfg
+
+
+def test_the_step_log_var_input_starts_as_the_head_without_it_then_adds_per_channel() -> None:
+    """decoder.covariance_input "features+step_log_var": a zero-initialised Conv1d(1 -> 6)
+    of the stated step log-variance is added before the clamp; the pose never reads it."""
+    model, cfg = _step_head_model()
+    plain_cfg = copy_config(cfg)
+    plain_cfg["decoder"]["covariance_input"] = "features"
+    plain = DAPPose(plain_cfg).eval()
+    plain.load_state_dict({k: v for k, v in model.state_dict().items() if "uncertainty_step" not in k})
+    assert tuple(model.decoder.uncertainty_step.weight.shape) == (6, 1, 1)
+    fused = torch.randn(2, 10, model.bcf.fused_dim)
+    step = torch.linspace(-9.0, 0.0, 20).reshape(2, 10)
+    with torch.no_grad():
+        pose, log_var = model.decode_parts(fused, step)
+        want_pose, want = plain.decode_parts(fused)
+        assert torch.equal(pose, want_pose) and torch.equal(log_var, want)
+        w = torch.tensor([0.5, 0.0, -1.0, 1.0, 2.0, 0.25])
+        model.decoder.uncertainty_step.weight.copy_(w.reshape(6, 1, 1))
+        model.decoder.uncertainty_step.bias.fill_(0.1)
+        pose, log_var = model.decode_parts(fused, step)
+    assert torch.equal(pose, want_pose)
+    expected = (want + w * step.unsqueeze(-1) + 0.1).clamp(LOG_VAR_MIN, LOG_VAR_MAX)
+    torch.testing.assert_close(log_var, expected, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="gnss_cam_log_var"):
+        model.decode_parts(fused)
+    with pytest.raises(ValueError, match="gnss_cam_log_var"):
+        model.decode_parts(fused, step[:, :5])
+    assert torch.equal(model.decode(fused), want_pose)  # the pose alone needs no step input
+
+
+def test_the_step_log_var_input_needs_the_head_and_the_eskf_source() -> None:
+    from dap.config import ConfigError, validate_config
+
+    _, cfg = _step_head_model()
+    for key, value, match in (("covariance", "none", "decoder.covariance 'diagonal'"),
+                              ("camera_step", "gnss", "prior.camera_step 'eskf'"),
+                              ("covariance_input", "features+anything", "must be 'features' or")):
+        bad = copy_config(cfg)
+        (bad["prior"] if key == "camera_step" else bad["decoder"])[key] = value
+        with pytest.raises(ConfigError, match=match):
+            validate_config(bad)

@@ -72,6 +72,7 @@ def test_item_keys_shapes_dtypes(seq):
         "rel_rot": (torch.float32, (N, 3, 3)),
         "pair_dt": (torch.float32, (N,)),
         "gnss_cam": (torch.float32, (N, 3)),
+        "gnss_cam_log_var": (torch.float32, (N,)),
         "correction_start": (torch.float32, (3,)),
         "shift_index": (torch.int64, (N,)),
         "delay": (torch.int64, ()),

@@ -122,7 +122,7 @@ def eskf_stream_translations(seq: KittiSequence, rotations: np.ndarray, imu: np.
     enu = gnss_enu(seq)
     steps = enu[1:] - enu[:-1]
     return eskf_camera_steps(rotations, steps, np.isfinite(steps).all(axis=1), imu, np.diff(seq.times), enu,
-                             seq.gnss_sigma * seq.gnss_sigma, seq.poses[0, :3, :3])
+                             seq.gnss_sigma * seq.gnss_sigma, seq.poses[0, :3, :3])[0]
 
 
 BASELINE_LABELS = {

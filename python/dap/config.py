@@ -15,7 +15,8 @@ Top-level keys (see models/paper.json for values and docs/CONVENTIONS.md for mea
     gnss     {feature_dim, layers, heads, ff_dim, dropout}
     dta      {latent_dim, layers, heads, ff_dim, dropout, tau}
     bcf      {d_model, heads, ff_dim, fused_dim, dropout}
-    decoder  {channels[], kernel_size, covariance: none|diagonal (optional)}
+    decoder  {channels[], kernel_size, covariance: none|diagonal (optional),
+              covariance_input: features|features+step_log_var (optional)}
     loss     {lambda1, lambda2, alpha, margin, rpmg_tau, rpmg_lambda}
     train    {lr, epochs, batch_size, weight_decay, restart_period, ...}
 
@@ -173,6 +174,16 @@ def validate_config(cfg: dict[str, Any]) -> dict[str, Any]:
         camera_step = camera_step_source(cfg)
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
+    covariance_input = cfg["decoder"].get("covariance_input", "features")
+    if covariance_input not in ("features", "features+step_log_var"):
+        raise ConfigError("decoder.covariance_input must be 'features' or 'features+step_log_var', "
+                          f"got {covariance_input!r}")
+    if covariance_input != "features":
+        if cfg["decoder"].get("covariance", "none") != "diagonal":
+            raise ConfigError("decoder.covariance_input 'features+step_log_var' needs decoder.covariance 'diagonal'")
+        if camera_step != "eskf":
+            raise ConfigError("decoder.covariance_input 'features+step_log_var' needs prior.camera_step 'eskf' "
+                              "(the stream filter states the steps' variances)")
     if camera_step == "eskf":
         # the filter's steps replace GnssFrame's differenced fixes in the gnss_step prior
         if (cfg.get("prior") or {}).get("translation") != "gnss_step":

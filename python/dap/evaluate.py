@@ -28,6 +28,7 @@ from dap.cli import UserError, add_debug_flag, command
 from dap.data.kitti import KittiSequence, load_sequence
 from dap.data.windows import WindowDataset, gnss_pairs, sequence_camera_steps
 from dap.ins import camera_step_source
+from dap.model import needs_gnss_cam_log_var
 from dap.model.dta import _guard_valid, stream_context
 from dap.timing import IMU_RATE_HZ  # delays are counted in 10 ms IMU samples (docs/DESIGN.md section 2)
 
@@ -193,10 +194,12 @@ def predict_sequence(
             # the stream's scores run over the whole sequence, not restarted per window
             context_v_all = stream_context(sim_v_all[None], valid_all[None], model.dta_v.memory_pairs)[0][0]
 
-    gnss_cam_all = None
+    gnss_cam_all = gnss_cam_log_var_all = None
     if model.prior.translation == "gnss_step":
         choice = pair_choices(model, sim_v_all, context_v_all, valid_all)
-        gnss_cam_all = torch.from_numpy(sequence_gnss_cam(seq, segment, rotvecs_all[0], choice, cfg, imu_np)).to(device)
+        cam, cam_log_var = sequence_gnss_cam(seq, segment, rotvecs_all[0], choice, cfg, imu_np)
+        gnss_cam_all = torch.from_numpy(cam).to(device)
+        gnss_cam_log_var_all = torch.from_numpy(cam_log_var).to(device)
 
     outputs: list[np.ndarray] = []
     differenced = model.prior.enabled and model.prior.differenced
@@ -214,7 +217,8 @@ def predict_sequence(
         al = model.align(f_v_w, f_i_w, f_g, valid_all[idx] if model.use_dta else None,
                          pair_sim_v=None if sim_v_all is None else sim_v_all[idx],
                          context_sim_v=None if context_v_all is None else context_v_all[idx])
-        pose, log_var = model.decode_parts(model.fuse(f_v_w, al["align_v"], al["align_g"], f_g))
+        cam_log_var_w = None if gnss_cam_log_var_all is None else gnss_cam_log_var_all[idx]
+        pose, log_var = model.decode_parts(model.fuse(f_v_w, al["align_v"], al["align_g"], f_g), cam_log_var_w)
         if log_var is not None:
             log_vars.append(log_var.float().cpu().numpy())
         if differenced:
@@ -274,8 +278,10 @@ def pair_choices(model: torch.nn.Module, sim_v_all: torch.Tensor | None, context
 
 
 def sequence_gnss_cam(seq: KittiSequence, segment: Any, rotvecs: torch.Tensor, choice: torch.Tensor,
-                      cfg: dict[str, Any] | None = None, imu: np.ndarray | None = None) -> np.ndarray:
-    """(P, 3) float32 camera-frame steps of a whole sequence (the "gnss_step" prior's input):
+                      cfg: dict[str, Any] | None = None,
+                      imu: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(P, 3) float32 camera-frame steps of a whole sequence (the "gnss_step" prior's input),
+    and (P,) float32 the log-variances their source states (NaN for "gnss"):
     the stream's orientation is composed from each pair's chosen gyro rotation (rotvecs
     (P, J, 3) float64), started at the sequence's first ground-truth pose as the evaluated
     trajectory is. prior.camera_step "gnss": the differenced fixes (dap.geometry.GnssFrame);
@@ -321,8 +327,10 @@ def predict_sequence_windowed(
         if gnss_cam is not None:
             idx = batch["frame_index"][:, None] + torch.arange(n)[None]
             cam = torch.from_numpy(gnss_cam)[idx]
+        extra = {"gnss_cam_log_var": batch["gnss_cam_log_var"].to(device)} if needs_gnss_cam_log_var(cfg) else {}
         out = model(batch["images"].to(device), batch["imu"].to(device), batch["gnss"].to(device),
-                    imu_valid=batch["imu_valid"].to(device), pair_dt=batch["pair_dt"].to(device), gnss_cam=cam.to(device))
+                    imu_valid=batch["imu_valid"].to(device), pair_dt=batch["pair_dt"].to(device), gnss_cam=cam.to(device),
+                    **extra)
         outputs.append(out["pose"].float().cpu().numpy())
         if "correction" in out:
             corrections.append(out["correction"].float().cpu().numpy())

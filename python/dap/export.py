@@ -36,7 +36,7 @@ from .config import ConfigError, load_config, n_pairs, validate_config
 from .ins import CAMERA_STEP_SOURCES
 from .golden import (FIXTURES_DIR, draw_inputs, forward_reference, random_inputs, random_model,
                      reference_mode, write_fixtures, write_golden)
-from .model import DAPPose, needs_gnss_cam, needs_pair_dt
+from .model import DAPPose, needs_gnss_cam, needs_gnss_cam_log_var, needs_pair_dt
 from .weights import WeightsError, load_weights_into, read_weights, save_weights, weights_metadata
 
 ONNX_OPSET = 17
@@ -85,6 +85,7 @@ def onnx_io_names(cfg: dict[str, Any]) -> tuple[list[str], list[str]]:
     inputs = ["images", "imu"] + (["gnss"] if vig else []) + (["imu_valid"] if use_dta else [])
     inputs += ["pair_dt"] if needs_pair_dt(cfg) else []
     inputs += ["gnss_cam"] if needs_gnss_cam(cfg) else []
+    inputs += ["gnss_cam_log_var"] if needs_gnss_cam_log_var(cfg) else []
     outputs = ["pose"] + (["shift_v"] if use_dta else []) + (["shift_g"] if use_dta and vig and not rotation_dta else [])
     outputs += ["log_var"] if cfg["decoder"].get("covariance", "none") == "diagonal" else []
     return inputs, outputs
@@ -101,7 +102,8 @@ class InferenceGraph(nn.Module):
     def forward(self, *args: torch.Tensor) -> tuple[torch.Tensor, ...]:
         named = dict(zip(self.input_names, args))
         out = self.model(named["images"], named["imu"], named.get("gnss"), named.get("imu_valid"), align_mode="hard",
-                         pair_dt=named.get("pair_dt"), gnss_cam=named.get("gnss_cam"))
+                         pair_dt=named.get("pair_dt"), gnss_cam=named.get("gnss_cam"),
+                         gnss_cam_log_var=named.get("gnss_cam_log_var"))
         return tuple(out[k] for k in self.output_names)
 
 

@@ -23,7 +23,7 @@ from torch import nn
 
 from . import geometry
 from .config import config_to_json, copy_config, load_config, n_candidates, n_pairs
-from .model import DAPPose, needs_gnss_cam, needs_pair_dt
+from .model import DAPPose, needs_gnss_cam, needs_gnss_cam_log_var, needs_pair_dt
 from .weights import FORMAT_VERSION, check_format, read_safetensors, save_weights, write_safetensors
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -139,6 +139,9 @@ def random_inputs(cfg: dict[str, Any], batch: int, generator: torch.Generator) -
     if needs_gnss_cam(cfg):
         # camera-frame GNSS steps: about a metre forward
         out["gnss_cam"] = torch.randn(batch, n, 3, generator=generator) * 0.2 + torch.tensor([0.0, 0.0, 1.0])
+    if needs_gnss_cam_log_var(cfg):
+        # stated step log-variances: from a running filter's (~1 cm) to a smoother's (~1 m)
+        out["gnss_cam_log_var"] = -9.0 + 9.0 * torch.rand(batch, n, generator=generator)
     return out
 
 
@@ -163,7 +166,7 @@ def argmax_margin(sim: torch.Tensor, valid: torch.Tensor) -> float:
 def forward_reference(model: DAPPose, inputs: dict[str, torch.Tensor], intermediates: bool = False) -> dict[str, torch.Tensor]:
     return model(inputs["images"], inputs["imu"], inputs.get("gnss"), inputs["imu_valid"],
                  align_mode="hard", return_intermediates=intermediates, pair_dt=inputs.get("pair_dt"),
-                 gnss_cam=inputs.get("gnss_cam"))
+                 gnss_cam=inputs.get("gnss_cam"), gnss_cam_log_var=inputs.get("gnss_cam_log_var"))
 
 
 @contextlib.contextmanager
@@ -271,6 +274,8 @@ def golden_tensors(model: DAPPose, inputs: dict[str, torch.Tensor]) -> dict[str,
         g["input.pair_dt"] = inputs["pair_dt"]
     if "gnss_cam" in inputs:
         g["input.gnss_cam"] = inputs["gnss_cam"]
+    if "gnss_cam_log_var" in inputs:
+        g["input.gnss_cam_log_var"] = inputs["gnss_cam_log_var"]
     g["visual"] = out["visual"]
     g["inertial"] = out["inertial"]
     if "gnss" in out:
@@ -341,6 +346,8 @@ def golden_inputs(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         out["pair_dt"] = tensors["input.pair_dt"]
     if "input.gnss_cam" in tensors:
         out["gnss_cam"] = tensors["input.gnss_cam"]
+    if "input.gnss_cam_log_var" in tensors:
+        out["gnss_cam_log_var"] = tensors["input.gnss_cam_log_var"]
     return out
 
 

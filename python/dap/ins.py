@@ -226,6 +226,9 @@ LOST_INNOVATION_M = 50.0
 SMOOTHER_ACCEL = (1.0, 1.0, 0.3)
 # FixSmoother's velocity uncertainty at its first fix (m/s per axis): it knows nothing of it.
 SMOOTHER_START_VELOCITY = 10.0
+# The step log-variance EskfFrame states before its smoother has a fix: the start velocity
+# uncertainty of all three axes over a 0.1 s pair, log((10^2 * 3) * 0.1^2) = log 3.
+NO_FIX_STEP_LOG_VAR = math.log(3.0 * SMOOTHER_START_VELOCITY ** 2 * 0.01)
 
 
 class FixSmoother:
@@ -309,6 +312,7 @@ class EskfFrame:
         self.first_fix: np.ndarray | None = None
         self.pairs = 0
         self.restarts = 0
+        self.step_log_var = NO_FIX_STEP_LOG_VAR
 
     def fix_covariance(self, stated: tuple[float, float] | None) -> np.ndarray:
         """(3, 3) ENU covariance of a fix from its stated (horizontal per axis, vertical)
@@ -328,7 +332,30 @@ class EskfFrame:
              pair_dt: float, fix: np.ndarray | None, stated: tuple[float, float] | None = None) -> np.ndarray:
         """Pair k: its prior rotation (camera k -> k+1), ENU step and whether both frames have
         a fix (GnssFrame's inputs), its IMU window (imu_per_frame + 1, 6), its length (s), and
-        frame k+1's fix (ENU, None or NaN in an outage) with its stated variances -> (3,)."""
+        frame k+1's fix (ENU, None or NaN in an outage) with its stated variances -> (3,).
+        Sets `step_log_var` (see _state_step_log_var)."""
+        out = self._step(relative_rotation, enu_step, valid, imu, pair_dt, fix, stated)
+        self.step_log_var = self._state_step_log_var(float(pair_dt))
+        return out
+
+    def _state_step_log_var(self, pair_dt: float) -> float:
+        """The log-variance (m^2) the filter states for the step it just gave: the pair
+        interval squared times the trace of the velocity covariance of the running ESKF, or of
+        FixSmoother before the start; NO_FIX_STEP_LOG_VAR before the smoother has a fix. The
+        position errors at the pair's two frames are mostly common, so their difference is the
+        velocity error over the pair. A non-finite or non-positive value (hostile input) is
+        stated as NO_FIX_STEP_LOG_VAR."""
+        if self.filter is not None:
+            velocity_cov = self.filter.cov[V_, V_]
+        elif self.smoother.state is not None:
+            velocity_cov = self.smoother.cov[3:6, 3:6]
+        else:
+            return NO_FIX_STEP_LOG_VAR
+        var = float(np.trace(velocity_cov)) * pair_dt * pair_dt
+        return math.log(var) if math.isfinite(var) and var > 0.0 else NO_FIX_STEP_LOG_VAR
+
+    def _step(self, relative_rotation: np.ndarray, enu_step: np.ndarray, valid: bool, imu: np.ndarray,
+              pair_dt: float, fix: np.ndarray | None, stated: tuple[float, float] | None) -> np.ndarray:
         has_fix = fix is not None and bool(np.isfinite(fix).all())
         smoothed = self.smoother.step(np.asarray(fix, dtype=np.float64) if has_fix else None,
                                       self.fix_covariance(stated), float(pair_dt))
@@ -393,19 +420,22 @@ class EskfFrame:
 
 def eskf_camera_steps(rotations: np.ndarray, enu_steps: np.ndarray, valid: np.ndarray, imu: np.ndarray,
                       pair_dt: np.ndarray, fixes: np.ndarray, stated_variance: np.ndarray,
-                      start_rotation: np.ndarray | None = None) -> np.ndarray:
+                      start_rotation: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(P, 3) float64 camera-frame steps of an EskfFrame run over a whole stream (the "eskf"
     twin of dap.geometry.gnss_camera_steps): per pair k its rotation (P, 3, 3), ENU step (P,
     3, anything where not valid), both-fixes flag (P,), IMU window (P, L, 6), interval (P,)
     s; per frame the fixes (P+1, 3) ENU with NaN rows in outages and their stated
-    (horizontal, vertical) variances (P+1, 2), NaN where not stated."""
+    (horizontal, vertical) variances (P+1, 2), NaN where not stated. Also returns (P,) float64
+    each step's stated log-variance (EskfFrame.step_log_var)."""
     frame = EskfFrame(start_rotation)
     pairs = len(rotations)
     out = np.empty((pairs, 3))
+    log_var = np.empty(pairs)
     for k in range(pairs):
         v = bool(valid[k])
         out[k] = frame.step(np.asarray(rotations[k], dtype=np.float64),
                             np.asarray(enu_steps[k], dtype=np.float64) if v else np.zeros(3), v, imu[k],
                             float(pair_dt[k]), fixes[k + 1],
                             (float(stated_variance[k + 1, 0]), float(stated_variance[k + 1, 1])))
-    return out
+        log_var[k] = frame.step_log_var
+    return out, log_var

@@ -140,7 +140,8 @@ def to_device(batch: dict[str, Any], device: str) -> dict[str, Any]:
 
 def forward_loss(model: torch.nn.Module, batch: dict[str, Any], cfg: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
     out = model(batch["images"], batch["imu"], batch["gnss"], imu_valid=batch["imu_valid"], pair_dt=batch.get("pair_dt"),
-                gnss_cam=batch.get("gnss_cam"), correction_start=batch.get("correction_start"))
+                gnss_cam=batch.get("gnss_cam"), correction_start=batch.get("correction_start"),
+                gnss_cam_log_var=batch.get("gnss_cam_log_var"))
     loss, parts = total_loss(out, batch, cfg["loss"])
     return loss, {k: float(v) for k, v in parts.items()}
 

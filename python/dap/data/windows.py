@@ -73,8 +73,11 @@ def split_frame_range(
 
 
 def sequence_camera_steps(seq: KittiSequence, source: str, rotations: np.ndarray, enu_steps: np.ndarray,
-                          valid: np.ndarray, imu: np.ndarray | None, pair_dt: np.ndarray) -> np.ndarray:
+                          valid: np.ndarray, imu: np.ndarray | None,
+                          pair_dt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(P, 3) float32 camera-frame steps of a whole sequence (the "gnss_step" prior's input)
+    and (P,) float32 the log-variance (m^2) the source states for each (eskf: EskfFrame's
+    step_log_var; gnss: NaN, it states none)
     from the prior.camera_step `source`, started at the sequence's first ground-truth pose:
     "gnss" GnssFrame's differenced fixes (dap.geometry.gnss_camera_steps), "eskf" the
     stream's own filter (dap.ins.eskf_camera_steps) fed `imu` (P, L, 6), each pair's IMU
@@ -85,14 +88,16 @@ def sequence_camera_steps(seq: KittiSequence, source: str, rotations: np.ndarray
     start = seq.poses[0, :3, :3]
     pairs = len(rotations)
     if source == "gnss":
-        return geometry.gnss_camera_steps(rotations, enu_steps, valid, start).astype(np.float32)
+        return (geometry.gnss_camera_steps(rotations, enu_steps, valid, start).astype(np.float32),
+                np.full(pairs, np.nan, dtype=np.float32))
     if imu is None:
         raise ValueError('prior.camera_step "eskf" needs the pairs\' IMU windows')
     fixes = gnss_enu(seq)
     if fixes is None:
         raise ValueError(f'sequence {seq.name}: prior.camera_step "eskf" needs GNSS fixes')
-    steps = eskf_camera_steps(rotations, enu_steps, valid, imu, pair_dt, fixes, seq.gnss_sigma * seq.gnss_sigma, start)
-    return steps.astype(np.float32).reshape(pairs, 3)
+    steps, log_var = eskf_camera_steps(rotations, enu_steps, valid, imu, pair_dt, fixes,
+                                       seq.gnss_sigma * seq.gnss_sigma, start)
+    return steps.astype(np.float32).reshape(pairs, 3), log_var.astype(np.float32)
 
 
 @dataclass(frozen=True)
@@ -113,6 +118,9 @@ class _Segment:
     # (F-1, 3) float32 GNSS steps in each pair's first camera frame, oriented with the
     # ground-truth rotations (training input of the "gnss_step" prior; dap.geometry.GnssFrame)
     gnss_cam: np.ndarray
+    # (F-1,) float32 the log-variance (m^2) the camera-step source states for each step
+    # (prior.camera_step "eskf": EskfFrame.step_log_var; "gnss": NaN)
+    gnss_cam_log_var: np.ndarray
     # (F, 3) float32 per frame f: the fast part of what moves the prior's track onto the
     # truth, in camera f's frame (track_corrections): the correction a stream has carried
     # into a window that starts at f (training input `correction_start`, "differenced")
@@ -309,6 +317,7 @@ class WindowDataset(Dataset):
         imu = seq.imu[start * self.imu_per_frame : (stop - 1) * self.imu_per_frame + 1]
         rel = geometry.relative_poses(seq.poses)
         gnss, gnss_valid = gnss_pairs(seq)
+        cam, cam_log_var = self._camera_steps(seq, rel[:, :3, :3], gnss, gnss_valid)
         return _Segment(
             seq=seq,
             start=start,
@@ -321,13 +330,15 @@ class WindowDataset(Dataset):
             rel_trans=rel[:, :3, 3].astype(np.float32),
             rel_rot=rel[:, :3, :3].astype(np.float32),
             pair_dt=np.diff(seq.times).astype(np.float32),
-            gnss_cam=(cam := self._camera_steps(seq, rel[:, :3, :3], gnss, gnss_valid)),
+            gnss_cam=cam,
+            gnss_cam_log_var=cam_log_var,
             track_correction=track_corrections(seq.poses, cam).astype(np.float32),
         )
 
     def _camera_steps(self, seq: KittiSequence, rotations: np.ndarray, gnss: np.ndarray,
-                      gnss_valid: np.ndarray) -> np.ndarray:
-        """(F-1, 3) float32 training input gnss_cam: the camera-frame steps of the whole
+                      gnss_valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(F-1, 3) float32 training input gnss_cam and its (F-1,) stated log-variances
+        gnss_cam_log_var: the camera-frame steps of the whole
         sequence oriented by the ground-truth rotations (sequence_camera_steps), the eskf
         source's filter fed the IMU windows at the sequence's own lag (the candidate a
         trained DTA picks)."""
@@ -416,6 +427,7 @@ class WindowDataset(Dataset):
             "rel_rot": torch.from_numpy(seg.rel_rot[pairs].copy()),
             "pair_dt": torch.from_numpy(seg.pair_dt[pairs].copy()),
             "gnss_cam": torch.from_numpy(seg.gnss_cam[pairs].copy()),
+            "gnss_cam_log_var": torch.from_numpy(seg.gnss_cam_log_var[pairs].copy()),
             "correction_start": torch.from_numpy(seg.track_correction[f].copy()),
             "shift_index": torch.full(
                 (self.seq_len - 1,),

@@ -11,7 +11,7 @@
 """
 
 from .bcf import BiLevelCrossModalFusion
-from .dap_pose import DAPPose, count_parameters, needs_gnss_cam, needs_pair_dt
+from .dap_pose import DAPPose, count_parameters, needs_gnss_cam, needs_gnss_cam_log_var, needs_pair_dt
 from .decoder import PoseDecoder
 from .dta import Alignment, DeepTemporalAlignment, cosine_similarity
 from .gnss import GnssEncoder
@@ -33,6 +33,7 @@ __all__ = [
     "cosine_similarity",
     "count_parameters",
     "needs_gnss_cam",
+    "needs_gnss_cam_log_var",
     "needs_pair_dt",
     "sinusoidal_position_encoding",
     "visual_feature_map_size",

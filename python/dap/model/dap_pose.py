@@ -195,15 +195,21 @@ class DAPPose(nn.Module):
     def decode(self, fused: torch.Tensor) -> torch.Tensor:
         """(B, N, fused_dim) -> (B, N, 6); with the prior on, the residual (scaled per
         channel by prior.residual_scale)."""
-        return self.decode_parts(fused)[0]
+        return self._residual_scaled(self.decoder(fused))
 
-    def decode_parts(self, fused: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """decode's output and the decoder's log-variances (B, N, 6) of the final pose's
-        error (decoder.covariance "diagonal"; else None)."""
-        out, log_var = self.decoder.forward_parts(fused)
+    def _residual_scaled(self, out: torch.Tensor) -> torch.Tensor:
         if self.prior.enabled and self.prior.residual_scale != (1.0,) * 6:
             out = out * torch.tensor(self.prior.residual_scale, dtype=out.dtype, device=out.device)
-        return out, log_var
+        return out
+
+    def decode_parts(self, fused: torch.Tensor,
+                     gnss_cam_log_var: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """decode's output and the decoder's log-variances (B, N, 6) of the final pose's
+        error (decoder.covariance "diagonal"; else None). gnss_cam_log_var (B, N): the camera
+        steps' stated log-variances, which decoder.covariance_input "features+step_log_var"
+        reads."""
+        out, log_var = self.decoder.forward_parts(fused, gnss_cam_log_var)
+        return self._residual_scaled(out), log_var
 
     def default_pair_dt(self, b: int, n: int, device: torch.device | str = "cpu") -> torch.Tensor:
         """Nominal frame intervals (B, N): imu_per_frame IMU samples (dap.timing.nominal_pair_dt)."""
@@ -255,12 +261,15 @@ class DAPPose(nn.Module):
                 imu_valid: torch.Tensor | None = None, align_mode: str | None = None,
                 return_intermediates: bool = False, pair_dt: torch.Tensor | None = None,
                 gnss_cam: torch.Tensor | None = None,
-                correction_start: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+                correction_start: torch.Tensor | None = None,
+                gnss_cam_log_var: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """images (B, S, 3, H, W), imu (B, N, J, 11, 6), gnss (B, N, 4), imu_valid (B, N, J) bool,
         pair_dt (B, N) frame intervals in seconds (default imu_per_frame x 10 ms; used by the prior),
         gnss_cam (B, N, 3) the GNSS steps in the pairs' camera frames (prior translation "gnss_step").
         correction_start (B, 3): the differenced prior.residual_forms only, the correction the
         window's first frame already carries (training feeds the ground truth's; default 0).
+        gnss_cam_log_var (B, N): the log-variances the stream filter states for gnss_cam
+        (decoder.covariance_input "features+step_log_var" only, where it is required).
 
         align_mode: None = gumbel when training, hard argmax in eval; or "gumbel" |
         "softmax" | "hard" explicitly.
@@ -295,7 +304,7 @@ class DAPPose(nn.Module):
             # no GNSS-side DTA here (config check), so the alignment did not need f_g
             f_g = self.encode_gnss(self.gnss_encoder_input(gnss, gnss_cam))
         fused = self.fuse(f_v, al["align_v"], al["align_g"], f_g)
-        pose, log_var = self.decode_parts(fused)
+        pose, log_var = self.decode_parts(fused, gnss_cam_log_var)
         prior = None
         if self.prior.enabled:
             prior = self.prior_from_rotvecs(rotvecs, al.get("weights_v"), gnss, gnss_cam)
@@ -339,6 +348,13 @@ def needs_pair_dt(cfg: dict[str, Any]) -> bool:
     rotation-scored DTA integrates the gyro over them."""
     rotation_dta = bool(cfg["use_dta"]) and cfg["dta"].get("score", "cosine") == "rotation"
     return MotionPrior(cfg).enabled or rotation_dta
+
+
+def needs_gnss_cam_log_var(cfg: dict[str, Any]) -> bool:
+    """The model reads the camera steps' stated log-variances (input `gnss_cam_log_var`):
+    decoder.covariance_input "features+step_log_var"."""
+    return (cfg["decoder"].get("covariance", "none") == "diagonal"
+            and cfg["decoder"].get("covariance_input", "features") == "features+step_log_var")
 
 
 def needs_gnss_cam(cfg: dict[str, Any]) -> bool:

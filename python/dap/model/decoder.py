@@ -8,10 +8,14 @@ radians, R = Rz Ry Rx; translation in metres, camera frame).
     uncertainty (decoder.covariance "diagonal"): Conv1d(kernel 1) on the same features,
              detached -> 6 log-variances of the pose's error per channel, clamped to
              [LOG_VAR_MIN, LOG_VAR_MAX]
+    uncertainty_step (decoder.covariance_input "features+step_log_var"): Conv1d(1 -> 6,
+             kernel 1) on the log-variance the camera-step source states for each pair's
+             step (dap.ins.EskfFrame.step_log_var), added before the clamp; zero at
+             initialisation, so it starts as the head without it
 
 Left padding only, so the output of pair k depends on pairs <= k (a stream runtime and
 an offline run agree). Weight names: decoder.conv1.*, decoder.conv2.*, ..., decoder.head.*,
-decoder.uncertainty.*. The uncertainty head reads detached features, so its loss (the
+decoder.uncertainty.*, decoder.uncertainty_step.*. The uncertainty head reads detached features, so its loss (the
 Gaussian NLL, dap.losses.pose_nll_loss) never moves the pose: adding it cannot make the
 pose worse.
 """
@@ -28,6 +32,9 @@ from .layers import LEAKY_SLOPE
 
 POSE_DIM = 6
 COVARIANCES = ("none", "diagonal")
+# What the covariance head reads: the fused features, or those and the camera-step source's
+# own stated log-variance per pair (model input gnss_cam_log_var, prior.camera_step "eskf").
+COVARIANCE_INPUTS = ("features", "features+step_log_var")
 # log-variance range (both runtimes clamp): sigma from 1.2e-4 (rad or m) to 55 m.
 LOG_VAR_MIN, LOG_VAR_MAX = -18.0, 8.0
 
@@ -47,20 +54,39 @@ class PoseDecoder(nn.Module):
         self.act = nn.LeakyReLU(LEAKY_SLOPE)
         self.head = nn.Conv1d(c_in, POSE_DIM, 1)
         self.covariance = str(dcfg.get("covariance", "none"))
+        self.reads_step_log_var = dcfg.get("covariance_input", "features") == "features+step_log_var"
         if self.covariance == "diagonal":
             self.uncertainty = nn.Conv1d(c_in, POSE_DIM, 1)
+            if self.reads_step_log_var:
+                self.uncertainty_step = nn.Conv1d(1, POSE_DIM, 1)
+                nn.init.zeros_(self.uncertainty_step.weight)
+                nn.init.zeros_(self.uncertainty_step.bias)
 
-    def forward_parts(self, fused: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """(B, N, C) -> the pose (B, N, 6) and, with a covariance head, its log-variances
-        (B, N, 6) (else None)."""
+    def features(self, fused: torch.Tensor) -> torch.Tensor:
+        """(B, N, C) -> (B, C_last, N): the causal convolutions' output both heads read."""
         x = fused.transpose(1, 2)  # (B, C, N)
         for i in range(1, self.num_convs + 1):
             x = self.act(getattr(self, f"conv{i}")(F.pad(x, (self.kernel_size - 1, 0))))
+        return x
+
+    def forward_parts(self, fused: torch.Tensor,
+                      step_log_var: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(B, N, C) -> the pose (B, N, 6) and, with a covariance head, its log-variances
+        (B, N, 6) (else None). step_log_var (B, N): the camera steps' stated log-variances
+        (covariance_input "features+step_log_var" only, where it is required)."""
+        x = self.features(fused)
         pose = self.head(x).transpose(1, 2)
         if self.covariance != "diagonal":
             return pose, None
-        log_var = self.uncertainty(x.detach()).transpose(1, 2)
-        return pose, log_var.clamp(LOG_VAR_MIN, LOG_VAR_MAX)
+        log_var = self.uncertainty(x.detach())
+        if self.reads_step_log_var:
+            if step_log_var is None or step_log_var.shape != fused.shape[:2]:
+                got = None if step_log_var is None else tuple(step_log_var.shape)
+                raise ValueError(f"decoder.covariance_input 'features+step_log_var' needs gnss_cam_log_var "
+                                 f"{tuple(fused.shape[:2])}, got {got}")
+            log_var = log_var + self.uncertainty_step(step_log_var.to(x.dtype).unsqueeze(1))
+        return pose, log_var.transpose(1, 2).clamp(LOG_VAR_MIN, LOG_VAR_MAX)
 
     def forward(self, fused: torch.Tensor) -> torch.Tensor:
-        return self.forward_parts(fused)[0]
+        """The pose alone (the covariance head and its inputs are not needed)."""
+        return self.head(self.features(fused)).transpose(1, 2)
