@@ -44,14 +44,20 @@ from dap.evaluate import predict_sequence  # noqa: E402
 from dap.export import load_exported  # noqa: E402
 
 # tiny_fuse: the camera-frame GNSS input and the differenced corrections carried across windows;
-# tiny_eskf: tiny_fuse's weights with prior.camera_step "eskf" (written here as
+# tiny_eskf: tiny_fuse's weights with prior.camera_step "eskf" and a covariance head that
+# also reads the filter's stated step log-variance (decoder.covariance_input, its new
+# decoder.uncertainty_step weights set to fixed values; written here as
 # model_tiny_eskf.safetensors), on a sequence long enough for the stream's filter to start
 # (dap.ins: 30 pairs and 50 m; ~8 m/s)
 NAMES = ("tiny_rot", "tiny_fuse", "tiny_eskf")
 NAME = NAMES[0]
 FRAMES = 24
 FRAMES_OF = {"tiny_eskf": 100}
-DERIVED = {"tiny_eskf": ("tiny_fuse", {"camera_step": "eskf"})}
+DERIVED = {"tiny_eskf": ("tiny_fuse", {"prior": {"camera_step": "eskf"},
+                                      "decoder": {"covariance_input": "features+step_log_var"}})}
+# the weights a derived model has and its base has not: fixed, non-zero values
+DERIVED_NEW_WEIGHTS = {"decoder.uncertainty_step.weight": torch.linspace(-0.5, 0.5, 6).reshape(6, 1, 1),
+                       "decoder.uncertainty_step.bias": torch.full((6,), 0.1)}
 SEED = 7
 OUTAGES = [6, 15]
 FIXTURES = REPO / "tests" / "fixtures"
@@ -90,13 +96,22 @@ def evaluator_outputs(root: Path, name: str = NAME) -> dict[str, np.ndarray]:
 
 
 def write_derived_model(name: str) -> None:
-    """model_{name}.safetensors: a committed fixture model's weights with prior keys set."""
+    """model_{name}.safetensors: a committed fixture model's weights with config keys set
+    (and DERIVED_NEW_WEIGHTS for the tensors the changed config adds)."""
+    import copy
+
+    from dap.model import DAPPose
     from dap.weights import save_weights
 
-    base, prior = DERIVED[name]
-    model, _ = load_exported(FIXTURES / f"model_{base}.safetensors")
-    model.config["prior"].update(prior)
-    save_weights(model, FIXTURES / f"model_{name}.safetensors", f"model_{base}.safetensors with prior {prior}")
+    base, patch = DERIVED[name]
+    base_model, _ = load_exported(FIXTURES / f"model_{base}.safetensors")
+    cfg = copy.deepcopy(base_model.config)
+    for section, values in patch.items():
+        cfg[section].update(values)
+    model = DAPPose(cfg).eval()
+    state = {**base_model.state_dict(), **DERIVED_NEW_WEIGHTS}
+    model.load_state_dict({k: state[k] for k in model.state_dict()})
+    save_weights(model, FIXTURES / f"model_{name}.safetensors", f"model_{base}.safetensors with {patch}")
 
 
 def write(name: str) -> None:

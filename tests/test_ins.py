@@ -94,16 +94,17 @@ def synthetic_stream(seed: int = 0) -> dict[str, np.ndarray]:
             "fixes": fixes[1:], "stated": stated[1:]}
 
 
-def python_steps(s: dict[str, np.ndarray], start: np.ndarray | None) -> tuple[np.ndarray, int, list[bool]]:
+def python_steps(s: dict[str, np.ndarray], start: np.ndarray | None) -> tuple[np.ndarray, int, list[bool], np.ndarray]:
     """dap.ins.EskfFrame over the stream as the evaluator runs it (sequence_gnss_cam):
     steps, restarts and per pair whether the filter ran."""
     frame = EskfFrame(start)
-    out, running = np.empty((PAIRS, 3)), []
+    out, running, log_var = np.empty((PAIRS, 3)), [], np.empty(PAIRS)
     for k in range(PAIRS):
         running.append(frame.filter is not None)
         out[k] = frame.step(s["rotations"][k], s["enu_steps"][k], bool(s["valid"][k]), s["imu"][k],
                             float(s["pair_dt"][k]), s["fixes"][k], (float(s["stated"][k, 0]), float(s["stated"][k, 1])))
-    return out, frame.restarts, running
+        log_var[k] = frame.step_log_var
+    return out, frame.restarts, running, log_var
 
 
 @pytest.mark.parametrize("tilt_deg", [0.0, 1.5])
@@ -112,9 +113,13 @@ def test_rust_eskf_frame_equals_python(rt: Any, tilt_deg: float) -> None:
     # the start rotation (world from camera 0): identity, or camera 0 pitched
     a = math.radians(tilt_deg)
     start = np.array([[1.0, 0.0, 0.0], [0.0, math.cos(a), -math.sin(a)], [0.0, math.sin(a), math.cos(a)]])
-    want, restarts, running = python_steps(s, start)
-    got, rust_restarts = rt.eskf_frame_steps(s["rotations"], s["enu_steps"], s["valid"], s["imu"], s["pair_dt"],
-                                            s["fixes"], s["stated"], start)
+    want, restarts, running, want_log_var = python_steps(s, start)
+    got, rust_restarts, got_log_var = rt.eskf_frame_steps(s["rotations"], s["enu_steps"], s["valid"], s["imu"],
+                                                          s["pair_dt"], s["fixes"], s["stated"], start)
+    # the stated step log-variances too: the smoother's, then the filter's, both restarts
+    assert got_log_var.shape == (PAIRS,) and np.isfinite(want_log_var).all()
+    assert np.abs(got_log_var - want_log_var).max() < 1e-9
+    assert want_log_var[~np.array(running)].mean() > want_log_var[np.array(running)].mean() + 2.0
     assert got.shape == (PAIRS, 3) and got.dtype == np.float64
     # the stream exercises every path: the glitch and the NaN sample each lose the filter,
     # which runs through most of the stream, the outage included
@@ -136,8 +141,8 @@ def test_rust_eskf_frame_equals_python(rt: Any, tilt_deg: float) -> None:
 
 def test_rust_eskf_frame_default_start_and_bad_shapes(rt: Any) -> None:
     s = synthetic_stream(seed=1)
-    want, restarts, _ = python_steps(s, None)
-    got, rust_restarts = rt.eskf_frame_steps(s["rotations"], s["enu_steps"], s["valid"], s["imu"], s["pair_dt"],
+    want, restarts, _, _ = python_steps(s, None)
+    got, rust_restarts, _ = rt.eskf_frame_steps(s["rotations"], s["enu_steps"], s["valid"], s["imu"], s["pair_dt"],
                                             s["fixes"], s["stated"])
     assert rust_restarts == restarts and np.abs(got - want).max() < 1e-9
     args = [s["rotations"], s["enu_steps"], s["valid"], s["imu"], s["pair_dt"], s["fixes"], s["stated"]]

@@ -130,10 +130,13 @@ impl Model {
         self.model.config.offset_max
     }
 
-    /// forward(images, imu, gnss=None, imu_valid=None, pair_dt=None, gnss_cam=None) -> dict[str, numpy.ndarray]
-    /// (pair_dt: (B, N) frame intervals in seconds for the motion prior; None = nominal;
-    /// gnss_cam: (B, N, 3) GNSS steps in the pairs' camera frames, prior translation "gnss_step")
-    #[pyo3(signature = (images, imu, gnss=None, imu_valid=None, pair_dt=None, gnss_cam=None))]
+    /// forward(images, imu, gnss=None, imu_valid=None, pair_dt=None, gnss_cam=None, gnss_cam_log_var=None)
+    /// -> dict[str, numpy.ndarray] (pair_dt: (B, N) frame intervals in seconds for the motion
+    /// prior; None = nominal; gnss_cam: (B, N, 3) GNSS steps in the pairs' camera frames, prior
+    /// translation "gnss_step"; gnss_cam_log_var: (B, N) their stated log-variances,
+    /// decoder.covariance_input "features+step_log_var")
+    #[pyo3(signature = (images, imu, gnss=None, imu_valid=None, pair_dt=None, gnss_cam=None, gnss_cam_log_var=None))]
+    #[allow(clippy::too_many_arguments)]
     fn forward<'py>(
         &self,
         py: Python<'py>,
@@ -143,7 +146,10 @@ impl Model {
         imu_valid: Option<&Bound<'py, PyAny>>,
         pair_dt: Option<&Bound<'py, PyAny>>,
         gnss_cam: Option<&Bound<'py, PyAny>>,
+        gnss_cam_log_var: Option<&Bound<'py, PyAny>>,
     ) -> PyResult<Bound<'py, PyDict>> {
+        let gnss_cam_log_var =
+            gnss_cam_log_var.filter(|d| !d.is_none()).map(|d| to_tensor(d, "gnss_cam_log_var")).transpose()?;
         let pair_dt = pair_dt.filter(|d| !d.is_none()).map(|d| to_tensor(d, "pair_dt")).transpose()?;
         let gnss_cam = gnss_cam.filter(|d| !d.is_none()).map(|d| to_tensor(d, "gnss_cam")).transpose()?;
         let images = to_tensor(images, "images")?;
@@ -172,6 +178,7 @@ impl Model {
                     valid.as_deref(),
                     pair_dt.as_ref().map(|t| t.data()),
                     gnss_cam.as_ref().map(|t| t.data()),
+                    gnss_cam_log_var.as_ref().map(|t| t.data()),
                 )
             })
             .map_err(value_error)?;
@@ -241,7 +248,8 @@ fn num_threads() -> usize {
 }
 
 /// eskf_frame_steps(rotations, enu_steps, valid, imu, pair_dt, fixes, stated, start_rotation=None)
-/// -> (steps (P, 3) float64, restarts): the camera-frame steps of a stream of P pairs from
+/// -> (steps (P, 3) float64, restarts, step_log_var (P,) float64): the camera-frame steps of
+/// a stream of P pairs and the log-variance stated for each (`EskfFrame::step_log_var`) from
 /// an EskfFrame started at `start_rotation` (3, 3) (None = identity), as python's
 /// `EskfFrame(start_rotation).step(...)` pair by pair. rotations (P, 3, 3) the pairs' prior
 /// rotations, enu_steps (P, 3), valid (P,) bool, imu (P, L, 6) each pair's IMU window
@@ -260,7 +268,7 @@ fn eskf_frame_steps<'py>(
     fixes: &Bound<'py, PyAny>,
     stated: &Bound<'py, PyAny>,
     start_rotation: Option<&Bound<'py, PyAny>>,
-) -> PyResult<(Bound<'py, PyAny>, u64)> {
+) -> PyResult<(Bound<'py, PyAny>, u64, Bound<'py, PyAny>)> {
     let (rot, rot_shape) = to_f64(rotations, "rotations")?;
     let p = match rot_shape[..] {
         [p, 3, 3] => p,
@@ -301,10 +309,11 @@ fn eskf_frame_steps<'py>(
         }
         None => nalgebra::Matrix3::identity(),
     };
-    let (out, restarts) = py
+    let (out, restarts, log_var) = py
         .detach(|| {
             let mut frame = EskfFrame::new(start);
             let mut out = Vec::with_capacity(p * 3);
+            let mut log_var = Vec::with_capacity(p);
             for k in 0..p {
                 let rel = nalgebra::Matrix3::from_row_slice(&rot[k * 9..k * 9 + 9]);
                 let row = |v: &[f64], w: usize| v[k * w..k * w + w].to_vec();
@@ -319,11 +328,12 @@ fn eskf_frame_steps<'py>(
                     Some([s[0], s[1]]),
                 )?;
                 out.extend_from_slice(&step);
+                log_var.push(frame.step_log_var());
             }
-            Ok::<_, dap_runtime::Error>((out, frame.restarts()))
+            Ok::<_, dap_runtime::Error>((out, frame.restarts(), log_var))
         })
         .map_err(value_error)?;
-    Ok((to_numpy(py, out, &[p, 3])?, restarts))
+    Ok((to_numpy(py, out, &[p, 3])?, restarts, to_numpy(py, log_var, &[p])?))
 }
 
 /// DAP-Pose Rust runtime (eval-mode forward pass of a dap.export model).

@@ -131,7 +131,7 @@ impl Bench {
 
     fn window_inputs<'a>(&'a self, f_v: &'a Tensor, align_v: &'a Tensor, align_g: &'a Tensor, f_g: Option<&'a Tensor>) -> Window<'a> {
         let gnss = if self.model.has_gnss() { self.inp.gnss.as_ref() } else { None };
-        Window { visual: f_v, gnss_features: f_g, align_v, align_g, imu: &self.cache.imu_sel, gnss, pair_dt: None, gnss_cam: None }
+        Window { visual: f_v, gnss_features: f_g, align_v, align_g, imu: &self.cache.imu_sel, gnss, pair_dt: None, gnss_cam: None, gnss_cam_log_var: None }
     }
 
     fn run(&self, task: &str) {

@@ -85,8 +85,9 @@ fn run_fixture(name: &str, backend: Backend) -> Vec<(String, f64)> {
     let (valid, _) = g.weights.get_bool("input.imu_valid").unwrap_or_else(|e| panic!("{e}"));
     let pair_dt = g.has("input.pair_dt").then(|| g.f32("input.pair_dt").into_data());
     let gnss_cam = g.has("input.gnss_cam").then(|| g.f32("input.gnss_cam").into_data());
+    let gnss_cam_log_var = g.has("input.gnss_cam_log_var").then(|| g.f32("input.gnss_cam_log_var").into_data());
     let out = model
-        .forward_full(&images, &imu, gnss.as_ref(), Some(&valid), pair_dt.as_deref(), gnss_cam.as_deref())
+        .forward_full(&images, &imu, gnss.as_ref(), Some(&valid), pair_dt.as_deref(), gnss_cam.as_deref(), gnss_cam_log_var.as_deref())
         .unwrap_or_else(|e| panic!("{name}: forward: {e}"));
     let named: HashMap<String, NamedTensor> = out.named().into_iter().collect();
 
@@ -251,6 +252,7 @@ fn stages_equal_forward() {
         gnss: Some(&gnss),
         pair_dt: Some(&pair_dt),
         gnss_cam: None,
+        gnss_cam_log_var: None,
     };
     let bcf = model.fuse(&window).unwrap();
     assert_eq!(bcf.fused.max_abs_diff(&full.bcf.fused).unwrap(), 0.0);
@@ -353,13 +355,13 @@ fn camera_frame_gnss_input() {
     let (images, imu) = (g.f32("input.images"), g.f32("input.imu"));
     let (valid, _) = g.weights.get_bool("input.imu_valid").unwrap();
     let pair_dt = g.f32("input.pair_dt").into_data();
-    let out = model.forward_full(&images, &imu, Some(&gnss), Some(&valid), Some(&pair_dt), None).unwrap();
+    let out = model.forward_full(&images, &imu, Some(&gnss), Some(&valid), Some(&pair_dt), None, None).unwrap();
     let sel = model.select(&out.inertial, &imu, out.shift_v().unwrap(), None).unwrap();
     let own = model.window_gnss_cam(&sel.imu, Some(&pair_dt), &gnss).unwrap();
     assert_eq!(own.len(), n * 3);
     let own_rows = model.gnss_encoder_input(&gnss, Some(&own)).unwrap();
     assert_eq!(out.gnss.as_ref().unwrap().max_abs_diff(&model.encode_gnss(&own_rows).unwrap()).unwrap(), 0.0);
-    let given = model.forward_full(&images, &imu, Some(&gnss), Some(&valid), Some(&pair_dt), Some(&own)).unwrap();
+    let given = model.forward_full(&images, &imu, Some(&gnss), Some(&valid), Some(&pair_dt), Some(&own), None).unwrap();
     assert_eq!(given.pose.max_abs_diff(&out.pose).unwrap(), 0.0, "the window's own steps are what the forward used");
     assert!(given.gnss.as_ref().unwrap().max_abs_diff(&want).unwrap() > 1e-3, "the golden's gnss_cam differs from the window's own");
 }

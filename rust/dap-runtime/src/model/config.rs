@@ -216,6 +216,9 @@ pub struct DecoderConfig {
     pub kernel_size: usize,
     /// decoder.covariance "diagonal": the uncertainty head (6 log-variances per pair).
     pub covariance: bool,
+    /// decoder.covariance_input "features+step_log_var": the head also reads the camera
+    /// step's log-variance the stream filter states (model input `gnss_cam_log_var`).
+    pub step_log_var: bool,
 }
 
 /// A validated model config.
@@ -429,8 +432,21 @@ impl ModelConfig {
             "diagonal" => true,
             other => return Err(Error::Config(format!("decoder.covariance must be 'none' or 'diagonal', got '{other}'"))),
         };
-        let decoder =
-            DecoderConfig { channels: dc.positive_list("channels")?, kernel_size: dc.positive("kernel_size")?, covariance };
+        let step_log_var = match if dc.has("covariance_input") { dc.string("covariance_input")? } else { "features" } {
+            "features" => false,
+            "features+step_log_var" => true,
+            other => {
+                return Err(Error::Config(format!(
+                    "decoder.covariance_input must be 'features' or 'features+step_log_var', got '{other}'"
+                )))
+            }
+        };
+        let decoder = DecoderConfig {
+            channels: dc.positive_list("channels")?,
+            kernel_size: dc.positive("kernel_size")?,
+            covariance,
+            step_log_var,
+        };
         // python checks prior.translation as written (before the VI variant turns it off)
         let mut gnss_step_written = false;
         let mut camera_step = CameraStepSource::Gnss;
@@ -493,6 +509,16 @@ impl ModelConfig {
             }
             if cfg.has_dta_g() {
                 return Err(err("gnss.frame 'camera' needs dta.score 'rotation' (no GNSS-side DTA) or use_dta false"));
+            }
+        }
+        if cfg.decoder.step_log_var {
+            if !cfg.decoder.covariance {
+                return Err(err("decoder.covariance_input 'features+step_log_var' needs decoder.covariance 'diagonal'"));
+            }
+            if camera_step != CameraStepSource::Eskf {
+                return Err(err(
+                    "decoder.covariance_input 'features+step_log_var' needs prior.camera_step 'eskf' (the stream filter states the steps' variances)",
+                ));
             }
         }
         if camera_step == CameraStepSource::Eskf {
@@ -684,6 +710,12 @@ impl ModelConfig {
         self.prior.translation == TranslationPrior::GnssStep
     }
 
+    /// The model reads the camera steps' stated log-variances (python
+    /// `needs_gnss_cam_log_var`): decoder.covariance_input "features+step_log_var".
+    pub fn needs_gnss_cam_log_var(&self) -> bool {
+        self.decoder.covariance && self.decoder.step_log_var
+    }
+
     /// The model reads the pairs' frame intervals (python `needs_pair_dt`): its prior or a
     /// rotation-scored DTA integrates the gyro over them.
     pub fn needs_pair_dt(&self) -> bool {
@@ -808,6 +840,42 @@ mod tests {
         v["seq_len"] = serde_json::json!(START_MIN_PAIRS + 1);
         v["prior"]["translation"] = serde_json::json!("gnss_speed");
         assert!(ModelConfig::from_json(&v.to_string()).is_ok());
+    }
+
+    #[test]
+    fn covariance_input_and_its_rules() {
+        // the twin of tests/test_uncertainty.py's config test
+        let step = |v: &mut serde_json::Value| {
+            v["prior"]["camera_step"] = serde_json::json!("eskf");
+            v["decoder"]["covariance"] = serde_json::json!("diagonal");
+            v["decoder"]["covariance_input"] = serde_json::json!("features+step_log_var");
+        };
+        let mut v = tiny_value();
+        step(&mut v);
+        let cfg = ModelConfig::from_json(&v.to_string()).unwrap();
+        assert!(cfg.decoder.step_log_var && cfg.needs_gnss_cam_log_var());
+        assert!(!ModelConfig::from_file(models_dir().join("tiny-fusion.json")).unwrap().needs_gnss_cam_log_var());
+        reject(
+            |v| {
+                step(v);
+                v["decoder"]["covariance_input"] = serde_json::json!("features+anything");
+            },
+            "decoder.covariance_input must be 'features' or 'features+step_log_var', got 'features+anything'",
+        );
+        reject(
+            |v| {
+                step(v);
+                v["decoder"]["covariance"] = serde_json::json!("none");
+            },
+            "decoder.covariance_input 'features+step_log_var' needs decoder.covariance 'diagonal'",
+        );
+        reject(
+            |v| {
+                step(v);
+                v["prior"]["camera_step"] = serde_json::json!("gnss");
+            },
+            "decoder.covariance_input 'features+step_log_var' needs prior.camera_step 'eskf'",
+        );
     }
 
     #[test]

@@ -132,6 +132,9 @@ pub struct Window<'a> {
     pub pair_dt: Option<&'a [f32]>,
     /// B*N*3 GNSS steps in the pairs' camera frames (prior translation "gnss_step").
     pub gnss_cam: Option<&'a [f32]>,
+    /// B*N log-variances the stream filter states for those steps (decoder.covariance_input
+    /// "features+step_log_var", where they are required).
+    pub gnss_cam_log_var: Option<&'a [f32]>,
 }
 
 /// A tensor of the golden naming scheme (docs/EXPORT.md), in its golden dtype.
@@ -611,7 +614,7 @@ impl DapPose {
             None if self.has_gnss() => return Err(Error::invalid("decode", "gnss rows are required for modalities 'VIG'")),
             _ => {}
         }
-        let (residual, log_var) = self.decoder.forward_parts(fused)?;
+        let (residual, log_var) = self.decoder.forward_parts(fused, window.gnss_cam_log_var)?;
         if !self.config.prior.enabled() {
             return Ok(Decoded { pose: residual, prior: None, correction: Vec::new(), log_var });
         }
@@ -806,13 +809,16 @@ impl DapPose {
         imu_valid: Option<&[bool]>,
         pair_dt: Option<&[f32]>,
     ) -> Result<Output> {
-        self.forward_full(images, imu, gnss, imu_valid, pair_dt, None)
+        self.forward_full(images, imu, gnss, imu_valid, pair_dt, None, None)
     }
 
     /// [`DapPose::forward_timed`] with the camera-frame GNSS steps (B*N*3, prior
     /// translation "gnss_step"; python's `gnss_cam`). Without them a "gnss_step" model
     /// computes the window's own ([`DapPose::window_gnss_cam`]) after the alignment; with
     /// gnss.frame "camera" the GNSS encoder reads them too ([`DapPose::gnss_encoder_input`]).
+    /// `gnss_cam_log_var` (B*N): their stated log-variances, which a
+    /// "features+step_log_var" covariance head requires (python's `gnss_cam_log_var`).
+    #[allow(clippy::too_many_arguments)]
     pub fn forward_full(
         &self,
         images: &Tensor,
@@ -821,6 +827,7 @@ impl DapPose {
         imu_valid: Option<&[bool]>,
         pair_dt: Option<&[f32]>,
         gnss_cam: Option<&[f32]>,
+        gnss_cam_log_var: Option<&[f32]>,
     ) -> Result<Output> {
         let (b, n) = match *images.shape() {
             [b, s, 3, _, _] if s >= 2 => (b, s - 1),
@@ -904,6 +911,7 @@ impl DapPose {
             gnss,
             pair_dt,
             gnss_cam,
+            gnss_cam_log_var,
         };
         let bcf = self.fuse(&window)?;
         let Decoded { pose, prior, log_var, .. } = self.decode_parts(&window, &bcf.fused)?;

@@ -5,10 +5,13 @@
 //! head:    Conv1d(kernel 1) -> 6 = (rx, ry, rz, tx, ty, tz)
 //! uncertainty (decoder.covariance "diagonal"): Conv1d(kernel 1) on the same features
 //!          -> 6 log-variances of the pose's error, clamped to [LOG_VAR_MIN, LOG_VAR_MAX]
+//! uncertainty_step (decoder.covariance_input "features+step_log_var"): Conv1d(1 -> 6,
+//!          kernel 1) on each pair's stated step log-variance, added before the clamp
 //! ```
 //!
 //! Left padding only, so pair k's pose depends on pairs <= k. Weight names:
-//! decoder.conv{i}.{weight,bias}, decoder.head.{weight,bias}, decoder.uncertainty.{weight,bias}.
+//! decoder.conv{i}.{weight,bias}, decoder.head.{weight,bias}, decoder.uncertainty.{weight,bias},
+//! decoder.uncertainty_step.{weight,bias}.
 
 use crate::error::{Error, Result};
 use crate::model::config::ModelConfig;
@@ -29,6 +32,8 @@ pub struct PoseDecoder {
     pub head: Conv1d,
     /// decoder.covariance "diagonal" only.
     pub uncertainty: Option<Conv1d>,
+    /// decoder.covariance_input "features+step_log_var" only.
+    pub uncertainty_step: Option<Conv1d>,
     kernel_size: usize,
     in_dim: usize,
 }
@@ -65,7 +70,12 @@ impl PoseDecoder {
         let head = Conv1d::load(&scope.pp("head"), cin, POSE_DIM, 1, 1, 0, true)?;
         let uncertainty =
             if cfg.decoder.covariance { Some(Conv1d::load(&scope.pp("uncertainty"), cin, POSE_DIM, 1, 1, 0, true)?) } else { None };
-        Ok(Self { convs, head, uncertainty, kernel_size: k, in_dim })
+        let uncertainty_step = if cfg.needs_gnss_cam_log_var() {
+            Some(Conv1d::load(&scope.pp("uncertainty_step"), 1, POSE_DIM, 1, 1, 0, true)?)
+        } else {
+            None
+        };
+        Ok(Self { convs, head, uncertainty, uncertainty_step, kernel_size: k, in_dim })
     }
 
     /// (B, N, C) fused features -> (B, N, 6).
@@ -74,13 +84,34 @@ impl PoseDecoder {
         self.head.forward(&x)?.transpose(1, 2)
     }
 
-    /// The pose (B, N, 6) and, with the uncertainty head, its log-variances (B, N, 6).
-    pub fn forward_parts(&self, fused: &Tensor) -> Result<(Tensor, Option<Tensor>)> {
+    /// The pose (B, N, 6) and, with the uncertainty head, its log-variances (B, N, 6);
+    /// `step_log_var` (B*N, the camera steps' stated log-variances) is required by the
+    /// "features+step_log_var" head and ignored otherwise.
+    pub fn forward_parts(&self, fused: &Tensor, step_log_var: Option<&[f32]>) -> Result<(Tensor, Option<Tensor>)> {
         let x = self.features(fused)?;
         let pose = self.head.forward(&x)?.transpose(1, 2)?;
         let log_var = match &self.uncertainty {
             Some(head) => {
-                let t = head.forward(&x)?.transpose(1, 2)?;
+                let mut t = head.forward(&x)?;
+                if let Some(step_head) = &self.uncertainty_step {
+                    let (b, n) = (x.shape()[0], x.shape()[2]);
+                    let steps = match step_log_var {
+                        Some(s) if s.len() == b * n => s,
+                        got => {
+                            return Err(Error::shape(
+                                "decoder",
+                                format!(
+                                    "decoder.covariance_input 'features+step_log_var' needs gnss_cam_log_var ({b}, {n}), got {:?} values",
+                                    got.map(|s| s.len())
+                                ),
+                            ))
+                        }
+                    };
+                    let added = step_head.forward(&Tensor::new(steps.to_vec(), &[b, 1, n])?)?;
+                    let sum: Vec<f32> = t.data().iter().zip(added.data()).map(|(a, c)| a + c).collect();
+                    t = Tensor::new(sum, t.shape())?;
+                }
+                let t = t.transpose(1, 2)?;
                 let shape = t.shape().to_vec();
                 // clamp as python's Tensor.clamp (a NaN stays NaN)
                 let data = t.into_data().into_iter().map(|v| if v.is_nan() { v } else { v.clamp(LOG_VAR_MIN, LOG_VAR_MAX) }).collect();

@@ -125,6 +125,9 @@ pub const LOST_INNOVATION_M: f64 = 50.0;
 pub const SMOOTHER_ACCEL: [f64; 3] = [1.0, 1.0, 0.3];
 /// [`FixSmoother`]'s velocity sigma at its first fix (m/s per axis).
 pub const SMOOTHER_START_VELOCITY: f64 = 10.0;
+/// The step log-variance [`EskfFrame`] states before its smoother has a fix (python
+/// `NO_FIX_STEP_LOG_VAR`): log(3 * 10^2 * 0.1^2) = log 3.
+pub const NO_FIX_STEP_LOG_VAR: f64 = 1.0986122886681098;
 
 type Mat6 = SMatrix<f64, 6, 6>;
 
@@ -139,6 +142,11 @@ pub struct FixSmoother {
 }
 
 impl FixSmoother {
+    /// The trace of its velocity covariance (None before its first fix).
+    pub fn velocity_cov_trace(&self) -> Option<f64> {
+        self.state.as_ref().map(|(_, p)| p[(3, 3)] + p[(4, 4)] + p[(5, 5)])
+    }
+
     fn started(fix: &Vector3<f64>, fix_cov: &Matrix3<f64>) -> (SVector<f64, 6>, Mat6) {
         let mut state = SVector::<f64, 6>::zeros();
         state.fixed_rows_mut::<3>(0).copy_from(fix);
@@ -409,6 +417,7 @@ pub struct EskfFrame {
     first_fix: Option<Vector3<f64>>,
     pairs: usize,
     restarts: u64,
+    step_log_var: f64,
 }
 
 impl Default for EskfFrame {
@@ -425,12 +434,33 @@ impl EskfFrame {
     }
 
     pub fn with_params(start_rotation: Matrix3<f64>, params: EskfParams, rot_cam_imu: Matrix3<f64>) -> Self {
-        Self { gnss: GnssFrame::new(start_rotation), smoother: FixSmoother::default(), params, c: rot_cam_imu, filter: None, first_fix: None, pairs: 0, restarts: 0 }
+        Self { gnss: GnssFrame::new(start_rotation), smoother: FixSmoother::default(), step_log_var: NO_FIX_STEP_LOG_VAR, params, c: rot_cam_imu, filter: None, first_fix: None, pairs: 0, restarts: 0 }
     }
 
     /// How often the filter was lost and started again.
     pub fn restarts(&self) -> u64 {
         self.restarts
+    }
+
+    /// The log-variance (m^2) the frame states for the step it gave last (python
+    /// `EskfFrame.step_log_var`): the pair interval squared times the trace of the velocity
+    /// covariance of the running ESKF, or of the smoother before the start;
+    /// [`NO_FIX_STEP_LOG_VAR`] before the smoother has a fix or where the value is not a
+    /// finite positive variance.
+    pub fn step_log_var(&self) -> f64 {
+        self.step_log_var
+    }
+
+    fn state_step_log_var(&self, pair_dt: f64) -> f64 {
+        let trace = match self.filter.as_deref() {
+            Some(f) => f.cov[(V, V)] + f.cov[(V + 1, V + 1)] + f.cov[(V + 2, V + 2)],
+            None => match self.smoother.velocity_cov_trace() {
+                Some(t) => t,
+                None => return NO_FIX_STEP_LOG_VAR,
+            },
+        };
+        let var = trace * pair_dt * pair_dt;
+        if var.is_finite() && var > 0.0 { var.ln() } else { NO_FIX_STEP_LOG_VAR }
     }
 
     /// Whether the filter runs (false: the steps are GnssFrame's).
@@ -465,6 +495,22 @@ impl EskfFrame {
     /// window that is not >= 2 samples of 6 channels (nothing has stepped then).
     #[allow(clippy::too_many_arguments)]
     pub fn step(
+        &mut self,
+        relative_rotation: &Matrix3<f64>,
+        enu_step: [f64; 3],
+        valid: bool,
+        imu: &[f64],
+        pair_dt: f64,
+        fix: Option<[f64; 3]>,
+        stated: Option<[f64; 2]>,
+    ) -> Result<[f64; 3]> {
+        let out = self.step_inner(relative_rotation, enu_step, valid, imu, pair_dt, fix, stated)?;
+        self.step_log_var = self.state_step_log_var(pair_dt);
+        Ok(out)
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn step_inner(
         &mut self,
         relative_rotation: &Matrix3<f64>,
         enu_step: [f64; 3],

@@ -99,6 +99,8 @@ struct PairState {
     gnss_accuracy: [Option<GnssCovariance>; 2],
     /// The GNSS step in camera k's frame (prior translation "gnss_step"; else zeros).
     gnss_cam: [f32; 3],
+    /// The log-variance its source states (prior.camera_step "eskf": EskfFrame; else NaN).
+    gnss_cam_log_var: f32,
     times: StageTimes,
 }
 
@@ -111,6 +113,7 @@ struct WindowInputs {
     valid: Vec<bool>,
     pair_dt: Vec<f32>,
     gnss_cam: Vec<f32>,
+    gnss_cam_log_var: Vec<f32>,
 }
 
 /// The candidates a window's pairs use: dta_g's argmax (if any) and each branch's selection.
@@ -637,7 +640,7 @@ impl<'m> Engine<'m> {
         }
         // the camera-frame GNSS step: the orientation so far turns it; then this pair's prior
         // rotation (the candidate its prior will use) joins the orientation
-        let gnss_cam = match self.gnss_frame.as_mut() {
+        let (gnss_cam, gnss_cam_log_var) = match self.gnss_frame.as_mut() {
             Some(frame) => {
                 let robust = self.opts.offset_mode == OffsetMode::Robust;
                 let chosen = if robust { robust_sel_v.or(shift_v) } else { shift_v }.unwrap_or(0);
@@ -652,7 +655,7 @@ impl<'m> Engine<'m> {
                 let rel = motion_prior::so3_exp(&rotvec);
                 let enu_step = [gnss[0] as f64, gnss[1] as f64, gnss[2] as f64];
                 match frame {
-                    CameraSteps::Gnss(frame) => frame.step(&rel, enu_step, gnss_valid),
+                    CameraSteps::Gnss(frame) => (frame.step(&rel, enu_step, gnss_valid), f32::NAN),
                     CameraSteps::Eskf(frame) => {
                         // python's evaluator (sequence_gnss_cam): the chosen candidate's
                         // window, the pair's interval, frame k+1's fix and its stated
@@ -661,11 +664,11 @@ impl<'m> Engine<'m> {
                         let stated = cur_accuracy.map(|a| [a.covariance[0], a.covariance[8]]);
                         let c = frame.step(&rel, enu_step, gnss_valid, &window, pair_dt as f64, cur, stated)?;
                         self.stats.eskf_restarts = frame.restarts();
-                        [c[0] as f32, c[1] as f32, c[2] as f32]
+                        ([c[0] as f32, c[1] as f32, c[2] as f32], frame.step_log_var() as f32)
                     }
                 }
             }
-            None => [0.0; 3],
+            None => ([0.0; 3], f32::NAN),
         };
 
         self.pairs.push(PairState {
@@ -686,6 +689,7 @@ impl<'m> Engine<'m> {
             gnss_valid,
             gnss_accuracy: [prev_accuracy, cur_accuracy],
             gnss_cam,
+            gnss_cam_log_var,
             times,
         });
         self.stats.pairs += 1;
@@ -737,6 +741,7 @@ impl<'m> Engine<'m> {
             valid,
             pair_dt: self.pairs.iter().map(|p| p.pair_dt).collect(),
             gnss_cam: self.pairs.iter().flat_map(|p| p.gnss_cam).collect(),
+            gnss_cam_log_var: self.pairs.iter().map(|p| p.gnss_cam_log_var).collect(),
         })
     }
 
@@ -783,7 +788,7 @@ impl<'m> Engine<'m> {
         let model = self.model;
         let n = self.pairs.len();
         let first_window = !self.emitted_window;
-        let WindowInputs { f_v, f_i, imu, gnss, valid, pair_dt, gnss_cam } = self.gather_window()?;
+        let WindowInputs { f_v, f_i, imu, gnss, valid, pair_dt, gnss_cam, gnss_cam_log_var } = self.gather_window()?;
 
         // GNSS features and dta_g: per window; with gnss.frame "camera" the encoder reads
         // the pairs' camera-frame steps (zeros where a pair has no fix), not the ENU rows
@@ -817,6 +822,7 @@ impl<'m> Engine<'m> {
             gnss: model.has_gnss().then_some(&gnss),
             pair_dt: Some(&pair_dt),
             gnss_cam: model.config.needs_gnss_cam().then_some(gnss_cam.as_slice()),
+            gnss_cam_log_var: model.config.needs_gnss_cam_log_var().then_some(gnss_cam_log_var.as_slice()),
         };
         let bcf = model.fuse(&window)?;
         let bcf_ms = ms(start);

@@ -257,7 +257,7 @@ pub fn reference(model: &DapPose, s: &Synth, opts: &RefOptions) -> Reference {
         let zeros = vec![0.0f32; n * 3];
         let mut o = model
             .forward_full(&images, &imu, model.has_gnss().then_some(&gnss), Some(&valid), Some(&pair_dt),
-                model.config.needs_gnss_cam().then_some(zeros.as_slice()))
+                model.config.needs_gnss_cam().then_some(zeros.as_slice()), None)
             .expect("forward");
         if let (Some(ctx), Some(dta_v)) = (stream.as_mut(), model.dta_v.as_ref()) {
             // the stream's choices: each new pair's raw scores join the stream's sums
@@ -296,6 +296,7 @@ pub fn reference(model: &DapPose, s: &Synth, opts: &RefOptions) -> Reference {
                 gnss: model.has_gnss().then_some(&gnss),
                 pair_dt: Some(&pair_dt),
                 gnss_cam: model.config.needs_gnss_cam().then_some(cam.as_slice()),
+                gnss_cam_log_var: None,
             };
             let bcf = model.fuse(&window).expect("fuse");
             o.pose = model.decode(&window, &bcf.fused).expect("decode");
