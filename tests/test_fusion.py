@@ -132,10 +132,11 @@ def test_the_encoder_input_changes_the_pose() -> None:
     gnss = _batch(b=b)["gnss"]
     cam = _batch(b=b)["gnss_cam"]
     with torch.no_grad():
-        a = model(images, imu, gnss, gnss_cam=cam, align_mode="hard")["pose"]
+        steps = torch.zeros(b, n)  # the stated step log-variances (the covariance head's; not the pose's)
+        a = model(images, imu, gnss, gnss_cam=cam, align_mode="hard", gnss_cam_log_var=steps)["pose"]
         cam2 = cam.clone()
         cam2[0, 3] += 1.0
-        c = model(images, imu, gnss, gnss_cam=cam2, align_mode="hard")["pose"]
+        c = model(images, imu, gnss, gnss_cam=cam2, align_mode="hard", gnss_cam_log_var=steps)["pose"]
     # the prior moves pair 3 by exactly the change; the learned part moves pairs 3.. too
     learned = (c - a)[..., 3:] - torch.nn.functional.one_hot(torch.tensor(3), n)[None, :, None] * torch.tensor([1.0, 0, 0])
     assert learned[0, 3:].abs().max() > 1e-4 and learned[0, :3].abs().max() < 1e-6  # causal

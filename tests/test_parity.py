@@ -74,7 +74,8 @@ def rust_forward(m: Any, inputs: dict[str, torch.Tensor]) -> dict[str, np.ndarra
                      inputs["gnss"].numpy() if "gnss" in inputs else None,
                      inputs["imu_valid"].numpy(),
                      inputs["pair_dt"].numpy() if "pair_dt" in inputs else None,
-                     inputs["gnss_cam"].numpy() if "gnss_cam" in inputs else None)
+                     inputs["gnss_cam"].numpy() if "gnss_cam" in inputs else None,
+                     inputs["gnss_cam_log_var"].numpy() if "gnss_cam_log_var" in inputs else None)
 
 
 def compare(ref: dict[str, np.ndarray], got: dict[str, np.ndarray], label: str) -> dict[str, float]:
@@ -141,6 +142,7 @@ def test_gnss_step_prior(rt: Any, tmp_path: Path) -> None:
     # without gnss_cam a window is a stream of its own in both runtimes
     inputs = draw_inputs(model, 2, 171).inputs
     inputs.pop("gnss_cam")
+    inputs.pop("gnss_cam_log_var", None)  # with its steps, a window's own stated variance
     m = rt.Model(str(export(model, tmp_path)))
     compare(torch_reference(model, inputs), rust_forward(m, inputs), "tiny-gnss_step-window")
 
@@ -156,6 +158,7 @@ def test_gnss_camera_frame(rt: Any, tmp_path: Path) -> None:
     inputs = draw_inputs(model, 2, 176).inputs
     assert float(inputs["gnss"][0, 2, 3]) == 0.0  # the outage pair of element 0
     inputs.pop("gnss_cam")
+    inputs.pop("gnss_cam_log_var", None)  # with its steps, a window's own stated variance
     m = rt.Model(str(export(model, tmp_path)))
     compare(torch_reference(model, inputs), rust_forward(m, inputs), "tiny-fusion-window")
 
@@ -355,6 +358,7 @@ def test_shipped_trained_model(rt: Any) -> None:
     # (held steps in outages), and the covariance head
     assert cfg["gnss"]["frame"] == "camera" and cfg["prior"]["residual_form"] == "differenced_fixes"
     assert cfg["decoder"]["covariance"] == "diagonal"
+    assert cfg["decoder"]["covariance_input"] == "features+step_log_var"  # the head reads the filter's step variance
     assert cfg["prior"]["residual_scale"] == [0.0, 0.0, 0.0, 1.0, 1.0, 1.0]
     inputs = draw_inputs(model, 2, 0, MARGIN, require_mask_effect=False).inputs
     m = rt.Model(str(path))

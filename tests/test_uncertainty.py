@@ -106,7 +106,7 @@ def test_the_nll_never_moves_the_pose() -> None:
     model = DAPPose(cfg).eval()
     b, n = 2, cfg["seq_len"] - 1
     fused = torch.randn(b, n, cfg["bcf"]["fused_dim"], requires_grad=True)
-    pose, log_var = model.decoder.forward_parts(fused)
+    pose, log_var = model.decoder.forward_parts(fused, torch.randn(b, n))  # the stated step log-variances
     assert log_var.shape == (b, n, 6)
     assert float(log_var.detach().min()) >= LOG_VAR_MIN and float(log_var.detach().max()) <= LOG_VAR_MAX
     gt_rot = geometry.so3_exp(torch.randn(b, n, 3, dtype=torch.float64) * 0.01).float()
@@ -119,7 +119,7 @@ def test_the_nll_never_moves_the_pose() -> None:
     for name, param in model.decoder.named_parameters():
         touched = param.grad is not None and float(param.grad.abs().max()) > 0
         assert touched == name.startswith("uncertainty"), name
-    plain = DAPPose(copy_config(cfg, **{"decoder.covariance": "none"})).eval()
+    plain = DAPPose(copy_config(cfg, **{"decoder.covariance": "none", "decoder.covariance_input": "features"})).eval()
     state = {k: v for k, v in model.state_dict().items() if "uncertainty" not in k}
     plain.load_state_dict(state)
     with torch.no_grad():
@@ -133,7 +133,7 @@ def test_train_only_freezes_all_but_the_named_heads(tmp_path) -> None:
     from dap.weights import save_weights
 
     cfg = load_config("tiny-fusion")
-    old = DAPPose(copy_config(cfg, **{"decoder.covariance": "none"})).eval()
+    old = DAPPose(copy_config(cfg, **{"decoder.covariance": "none", "decoder.covariance_input": "features"})).eval()
     path = save_weights(old, tmp_path / "old.safetensors", "test")
     new = DAPPose(cfg)
     with pytest.raises(SystemExit, match="not this architecture"):

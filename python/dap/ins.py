@@ -226,6 +226,10 @@ LOST_INNOVATION_M = 50.0
 SMOOTHER_ACCEL = (1.0, 1.0, 0.3)
 # FixSmoother's velocity uncertainty at its first fix (m/s per axis): it knows nothing of it.
 SMOOTHER_START_VELOCITY = 10.0
+# The step log-variance stated for a window that is a stream of its own (its steps are
+# GnssFrame's raw differenced fixes, DAPPose.window_gnss_cam): the trace of two fixes'
+# covariances at the tuned sigmas, log(2 (2 sigma_h^2 + sigma_v^2)).
+WINDOW_STEP_LOG_VAR = math.log(2.0 * (2.0 * TUNED.gnss_sigma_h * TUNED.gnss_sigma_h + TUNED.gnss_sigma_v * TUNED.gnss_sigma_v))
 # The step log-variance EskfFrame states before its smoother has a fix: the start velocity
 # uncertainty of all three axes over a 0.1 s pair, log((10^2 * 3) * 0.1^2) = log 3.
 NO_FIX_STEP_LOG_VAR = math.log(3.0 * SMOOTHER_START_VELOCITY ** 2 * 0.01)

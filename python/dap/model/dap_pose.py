@@ -48,6 +48,7 @@ from torch import nn
 from dap import geometry
 
 from ..config import load_config, n_candidates, validate_config, zero_shift_index
+from ..ins import WINDOW_STEP_LOG_VAR
 from ..timing import nominal_pair_dt
 from .bcf import BiLevelCrossModalFusion
 from .decoder import PoseDecoder
@@ -269,7 +270,8 @@ class DAPPose(nn.Module):
         correction_start (B, 3): the differenced prior.residual_forms only, the correction the
         window's first frame already carries (training feeds the ground truth's; default 0).
         gnss_cam_log_var (B, N): the log-variances the stream filter states for gnss_cam
-        (decoder.covariance_input "features+step_log_var" only, where it is required).
+        (decoder.covariance_input "features+step_log_var" only, where it is required with a
+        given gnss_cam; without both, dap.ins.WINDOW_STEP_LOG_VAR for the window's own steps).
 
         align_mode: None = gumbel when training, hard argmax in eval; or "gumbel" |
         "softmax" | "hard" explicitly.
@@ -298,6 +300,12 @@ class DAPPose(nn.Module):
             pair_dt = self.default_pair_dt(b, n, imu.device)
         rotvecs = self.prior_rotvecs(imu, pair_dt)
         al = self.align(f_v, f_i, f_g, imu_valid if self.use_dta else None, align_mode, rotvecs=rotvecs)
+        if self.decoder.reads_step_log_var and gnss_cam_log_var is None:
+            if gnss_cam is not None:
+                raise ValueError("decoder.covariance_input 'features+step_log_var' needs gnss_cam_log_var "
+                                 "with the given gnss_cam")
+            # a window that is a stream of its own: GnssFrame's raw differenced fixes below
+            gnss_cam_log_var = torch.full((b, n), WINDOW_STEP_LOG_VAR, dtype=torch.float32, device=imu.device)
         if self.prior.enabled and gnss_cam is None and self.prior.translation == "gnss_step":
             gnss_cam = self.window_gnss_cam(rotvecs, al.get("weights_v"), gnss)
         if self.gnss_in_camera_frame:

@@ -854,7 +854,7 @@ mod tests {
         step(&mut v);
         let cfg = ModelConfig::from_json(&v.to_string()).unwrap();
         assert!(cfg.decoder.step_log_var && cfg.needs_gnss_cam_log_var());
-        assert!(!ModelConfig::from_file(models_dir().join("tiny-fusion.json")).unwrap().needs_gnss_cam_log_var());
+        assert!(ModelConfig::from_file(models_dir().join("tiny-fusion.json")).unwrap().needs_gnss_cam_log_var());
         reject(
             |v| {
                 step(v);

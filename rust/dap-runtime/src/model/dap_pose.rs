@@ -887,6 +887,22 @@ impl DapPose {
             }
         };
         let imu_sel = gather_candidates(imu_enc, index_v)?;
+        // a step-reading covariance head: the given steps' stated log-variances, or for a
+        // window that is a stream of its own (raw differenced fixes) python's WINDOW_STEP_LOG_VAR
+        let own_log_var;
+        let gnss_cam_log_var = match (gnss_cam_log_var, gnss_cam) {
+            (None, None) if self.config.needs_gnss_cam_log_var() => {
+                own_log_var = vec![crate::model::ins::window_step_log_var() as f32; b * n];
+                Some(own_log_var.as_slice())
+            }
+            (None, Some(_)) if self.config.needs_gnss_cam_log_var() => {
+                return Err(Error::invalid(
+                    "forward",
+                    "decoder.covariance_input 'features+step_log_var' needs gnss_cam_log_var with the given gnss_cam",
+                ))
+            }
+            (given, _) => given,
+        };
         // without gnss_cam a window is a stream of its own: its steps from the selected
         // candidates' gyro, for the prior and (gnss.frame "camera") the encoder
         let own_cam;

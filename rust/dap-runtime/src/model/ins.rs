@@ -125,6 +125,13 @@ pub const LOST_INNOVATION_M: f64 = 50.0;
 pub const SMOOTHER_ACCEL: [f64; 3] = [1.0, 1.0, 0.3];
 /// [`FixSmoother`]'s velocity sigma at its first fix (m/s per axis).
 pub const SMOOTHER_START_VELOCITY: f64 = 10.0;
+/// The step log-variance stated for a window that is a stream of its own (python
+/// `WINDOW_STEP_LOG_VAR`; its steps are GnssFrame's raw differenced fixes): the trace of two
+/// fixes' covariances at the tuned sigmas, log(2 (2 sigma_h^2 + sigma_v^2)).
+pub fn window_step_log_var() -> f64 {
+    (2.0 * (2.0 * TUNED.gnss_sigma_h * TUNED.gnss_sigma_h + TUNED.gnss_sigma_v * TUNED.gnss_sigma_v)).ln()
+}
+
 /// The step log-variance [`EskfFrame`] states before its smoother has a fix (python
 /// `NO_FIX_STEP_LOG_VAR`): log(3 * 10^2 * 0.1^2) = log 3.
 pub const NO_FIX_STEP_LOG_VAR: f64 = 1.0986122886681098;
