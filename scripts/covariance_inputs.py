@@ -10,8 +10,9 @@ interval times the root of the trace of its velocity covariance. That is the ESK
 runs, FixSmoother's before the start. The filter is fed the ground-truth rotations and the
 IMU at the sequence's lag, as the training windows are. The fit is then scored on the test
 sequences: coverage of the 1- and 2-sigma chi-square regions and Spearman(sigma_t, error),
-without the step term (a, d alone: temperature scaling) and with it. It only measures the
-runtimes' missing input: neither runtime computes the term.
+without the step term (a, d alone: temperature scaling) and with it. A post-hoc refit on
+validation tails (which hold no pre-start pairs): the evidence behind the learned input
+decoder.covariance_input "features+step_log_var" that the runtimes now compute.
 
     python scripts/covariance_inputs.py --weights models/tiny-semireal.safetensors \
         --train-data data/semireal-64x128-mix \

@@ -511,22 +511,6 @@ impl EskfFrame {
         fix: Option<[f64; 3]>,
         stated: Option<[f64; 2]>,
     ) -> Result<[f64; 3]> {
-        let out = self.step_inner(relative_rotation, enu_step, valid, imu, pair_dt, fix, stated)?;
-        self.step_log_var = self.state_step_log_var(pair_dt);
-        Ok(out)
-    }
-
-    #[allow(clippy::too_many_arguments)]
-    fn step_inner(
-        &mut self,
-        relative_rotation: &Matrix3<f64>,
-        enu_step: [f64; 3],
-        valid: bool,
-        imu: &[f64],
-        pair_dt: f64,
-        fix: Option<[f64; 3]>,
-        stated: Option<[f64; 2]>,
-    ) -> Result<[f64; 3]> {
         if imu.len() < 12 || !imu.len().is_multiple_of(6) {
             return Err(Error::shape("ins", format!("an IMU window needs >= 2 samples of 6 channels, got {} values", imu.len())));
         }
@@ -539,17 +523,32 @@ impl EskfFrame {
         // GnssFrame runs all along, on the smoothed steps: it holds the orientation and
         // heading a (re)start needs, and its steps are the pair's until the filter runs
         let held = self.gnss.step_f64(relative_rotation, enu_step, valid);
-        if self.filter.is_some() {
-            if let Some(out) = self.filter_step(imu, pair_dt, fix.as_ref(), stated) {
-                return Ok(out);
-            }
-            // lost (a fix far off its prediction, or arithmetic gone non-finite): start again
-            self.filter = None;
-            self.first_fix = None;
-            self.pairs = 0;
-            self.restarts += 1;
-            return Ok(held);
+        let out = if self.filter.is_some() {
+            self.running_pair(held, imu, pair_dt, fix.as_ref(), stated)
+        } else {
+            self.waiting_pair(held, fix, stated, pair_dt)
+        };
+        self.step_log_var = self.state_step_log_var(pair_dt);
+        Ok(out)
+    }
+
+    /// A pair of the running filter: its step, or when it is lost GnssFrame's `held` (and
+    /// the start conditions count again from zero).
+    fn running_pair(&mut self, held: [f64; 3], imu: &[f64], pair_dt: f64, fix: Option<&Vector3<f64>>, stated: Option<[f64; 2]>) -> [f64; 3] {
+        if let Some(out) = self.filter_step(imu, pair_dt, fix, stated) {
+            return out;
         }
+        // lost (a fix far off its prediction, or arithmetic gone non-finite): start again
+        self.filter = None;
+        self.first_fix = None;
+        self.pairs = 0;
+        self.restarts += 1;
+        held
+    }
+
+    /// A pair before the filter runs: GnssFrame's `held` step; the filter starts once the
+    /// start rules hold.
+    fn waiting_pair(&mut self, held: [f64; 3], fix: Option<Vector3<f64>>, stated: Option<[f64; 2]>, pair_dt: f64) -> [f64; 3] {
         self.pairs += 1;
         if let Some(fix) = fix {
             match self.first_fix {
@@ -562,7 +561,7 @@ impl EskfFrame {
                 }
             }
         }
-        Ok(held)
+        held
     }
 
     /// One pair of the running filter -> its camera-frame step, None when it is lost.
