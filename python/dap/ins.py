@@ -338,9 +338,45 @@ class EskfFrame:
         a fix (GnssFrame's inputs), its IMU window (imu_per_frame + 1, 6), its length (s), and
         frame k+1's fix (ENU, None or NaN in an outage) with its stated variances -> (3,).
         Sets `step_log_var` (see _state_step_log_var)."""
-        out = self._step(relative_rotation, enu_step, valid, imu, pair_dt, fix, stated)
+        has_fix = fix is not None and bool(np.isfinite(fix).all())
+        fix = np.asarray(fix, dtype=np.float64) if has_fix else None
+        smoothed = self.smoother.step(fix, self.fix_covariance(stated), float(pair_dt))
+        if valid and smoothed is not None:
+            enu_step = smoothed
+        # GnssFrame runs all along, on the smoothed steps: it holds the orientation and
+        # heading a (re)start needs, and its steps are the pair's until the filter runs
+        held = self.gnss.step(relative_rotation, enu_step, valid)
+        if self.filter is not None:
+            out = self._running_pair(held, np.asarray(imu, dtype=np.float64), pair_dt, fix, stated)
+        else:
+            out = self._waiting_pair(held, fix, stated, pair_dt)
         self.step_log_var = self._state_step_log_var(float(pair_dt))
         return out
+
+    def _running_pair(self, held: np.ndarray, imu: np.ndarray, pair_dt: float, fix: np.ndarray | None,
+                      stated: tuple[float, float] | None) -> np.ndarray:
+        """A pair of the running filter: its step, or when it is lost GnssFrame's `held` (and
+        the start conditions count again from zero)."""
+        out = self._filter_step(imu, pair_dt, fix, stated)
+        if out is not None:
+            return out
+        # lost (a fix far off its prediction, or arithmetic gone non-finite): start again
+        self.filter, self.first_fix, self.pairs = None, None, 0
+        self.restarts += 1
+        return held
+
+    def _waiting_pair(self, held: np.ndarray, fix: np.ndarray | None, stated: tuple[float, float] | None,
+                      pair_dt: float) -> np.ndarray:
+        """A pair before the filter runs: GnssFrame's `held` step; the filter starts once the
+        start rules hold."""
+        self.pairs += 1
+        if fix is not None:
+            if self.first_fix is None:
+                self.first_fix = fix
+            elif (self.pairs >= START_MIN_PAIRS and len(self.gnss.recent)
+                  and math.hypot(*(fix - self.first_fix)[:2]) >= START_DISTANCE_M):
+                self._start(fix, stated, pair_dt)
+        return held
 
     def _state_step_log_var(self, pair_dt: float) -> float:
         """The log-variance (m^2) the filter states for the step it just gave: the pair
@@ -357,34 +393,6 @@ class EskfFrame:
             return NO_FIX_STEP_LOG_VAR
         var = float(np.trace(velocity_cov)) * pair_dt * pair_dt
         return math.log(var) if math.isfinite(var) and var > 0.0 else NO_FIX_STEP_LOG_VAR
-
-    def _step(self, relative_rotation: np.ndarray, enu_step: np.ndarray, valid: bool, imu: np.ndarray,
-              pair_dt: float, fix: np.ndarray | None, stated: tuple[float, float] | None) -> np.ndarray:
-        has_fix = fix is not None and bool(np.isfinite(fix).all())
-        smoothed = self.smoother.step(np.asarray(fix, dtype=np.float64) if has_fix else None,
-                                      self.fix_covariance(stated), float(pair_dt))
-        if valid and smoothed is not None:
-            enu_step = smoothed
-        # GnssFrame runs all along, on the smoothed steps: it holds the orientation and
-        # heading a (re)start needs, and its steps are the pair's until the filter runs
-        held = self.gnss.step(relative_rotation, enu_step, valid)
-        if self.filter is not None:
-            out = self._filter_step(np.asarray(imu, dtype=np.float64), pair_dt, fix if has_fix else None, stated)
-            if out is not None:
-                return out
-            # lost (a fix far off its prediction, or arithmetic gone non-finite): start again
-            self.filter, self.first_fix, self.pairs = None, None, 0
-            self.restarts += 1
-            return held
-        self.pairs += 1
-        if has_fix:
-            fix = np.asarray(fix, dtype=np.float64)
-            if self.first_fix is None:
-                self.first_fix = fix
-            elif (self.pairs >= START_MIN_PAIRS and len(self.gnss.recent)
-                  and math.hypot(*(fix - self.first_fix)[:2]) >= START_DISTANCE_M):
-                self._start(fix, stated, pair_dt)
-        return held
 
     def _filter_step(self, imu: np.ndarray, pair_dt: float, fix: np.ndarray | None,
                      stated: tuple[float, float] | None) -> np.ndarray | None:
