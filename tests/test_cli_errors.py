@@ -44,7 +44,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "python" / "dap"
 FIXTURE_WEIGHTS = ROOT / "tests" / "fixtures" / "model_tiny_vig.safetensors"
 COMMANDS = ("dap.train", "dap.evaluate", "dap.export", "dap.experiments", "dap.eskf", "dap.metrics",
-            "dap.data.generate", "dap.data.to_mcap", "dap.data.import_kitti")
+            "dap.data.generate", "dap.data.to_mcap", "dap.data.import_kitti", "dap.data.combine")
 SETTINGS = settings(max_examples=25, deadline=None, derandomize=True,
                     suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 
@@ -162,6 +162,7 @@ MISSING_CASES = {
     "dap.data.to_mcap": (["--sequence", "{nope}", "00", "--out", "{tmp}/x.mcap"], "{nope}/sequences/00/times.txt"),
     "dap.data.import_kitti": (["--odometry", "{nope}", "--raw", "{nope}", "--out", "{tmp}/k"],
                               "no poses/XX.txt for sequences 00-10 under {nope}"),
+    "dap.data.combine": (["--out", "{tmp}/c", "{nope}"], "{nope}/sequences: no sequences directory"),
 }
 
 
