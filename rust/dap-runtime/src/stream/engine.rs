@@ -570,48 +570,11 @@ impl<'m> Engine<'m> {
             None
         };
         let pair_alignment = self.model.align_pair(&frame.visual, &inertial, &valid, rotvecs.as_deref())?;
-        let context = self.model.dta_v.as_ref().map(|d| d.context);
         let sim_v = pair_alignment.as_ref().map(|a| a.sim.data().to_vec()).unwrap_or_default();
-        let shift_v = match (context, self.stream_v.as_mut(), self.model.dta_v.as_ref()) {
-            // the window context's choice needs the window: run_window makes it
-            (Some(DtaContext::Window), _, _) => None,
-            // the stream context's is known now: the pair's scores join the stream's sums
-            (Some(DtaContext::Stream { memory_pairs }), Some(ctx), Some(dta_v)) => {
-                let guarded = guard_valid(&valid, jn);
-                let mut scores = ctx.push(&sim_v, &guarded)?;
-                if !scores.iter().all(|v| v.is_finite()) {
-                    // a non-finite score would stay in the decayed sums for good: start afresh
-                    *ctx = StreamContext::new(memory_pairs, jn);
-                    scores = vec![0.0; jn];
-                }
-                dta_v.select(&Tensor::new(scores, &[1, 1, jn])?, Some(&valid))?.first().copied()
-            }
-            _ => pair_alignment.and_then(|a| a.shift.first().copied()),
-        };
+        let own_choice = pair_alignment.and_then(|a| a.shift.first().copied());
+        let shift_v = self.choose_v(&sim_v, &valid, own_choice)?;
         times.dta_v_ms = ms(start);
-
-        // candidates the IMU could not supply
-        if in_gap.iter().any(|&g| g) {
-            self.stats.pairs_with_gap += 1;
-            let expected = self.robust_now.0.or(self.robust_now.1).unwrap_or(0.0);
-            let ei = nearest_candidate(expected, self.shifts, &vec![true; jn]);
-            if in_gap[ei] {
-                let msg = format!(
-                    "pair {k} (frame {}): a large IMU gap covers the expected candidate (shift {}); the pose uses the {n_valid} \
-                     valid candidate(s)",
-                    frame.index,
-                    self.shifts.shift(ei)
-                );
-                self.warn(WarningKind::CandidateInGap, frame.stamp, msg);
-            }
-        }
-        if n_valid == 0 && self.model.use_dta() {
-            let msg = format!(
-                "pair {k} (frame {}): no valid IMU candidate; DTA chooses among all of them (as the model does)",
-                frame.index
-            );
-            self.warn(WarningKind::NoValidCandidate, frame.stamp, msg);
-        }
+        self.warn_missing_candidates(k, &frame, &in_gap, n_valid);
 
         let (robust_v, robust_sel_v) = match shift_v {
             Some(a) => {
@@ -622,54 +585,11 @@ impl<'m> Engine<'m> {
             None => (None, None),
         };
 
-        // GNSS input of the pair: positions at both frame stamps
-        let (prev, prev_accuracy) = match self.last_position {
-            Some((i, p, a)) if i == k => (p, a),
-            _ => {
-                let t_prev = self.grid.stamp(k).or(if k == 0 { self.frame0_stamp } else { None });
-                let p = t_prev.and_then(|t| self.position(t));
-                (p, t_prev.and_then(|t| p.and(self.gnss.accuracy_at(t))))
-            }
-        };
-        let cur = self.position(frame.stamp);
-        let cur_accuracy = cur.and(self.gnss.accuracy_at(frame.stamp));
-        self.last_position = Some((frame.index, cur, cur_accuracy));
-        let (gnss, gnss_valid) = pair_feature(prev, cur);
-        if !gnss_valid {
-            self.stats.gnss_outage_pairs += 1;
-        }
-        // the camera-frame GNSS step: the orientation so far turns it; then this pair's prior
-        // rotation (the candidate its prior will use) joins the orientation
-        let (gnss_cam, gnss_cam_log_var) = match self.gnss_frame.as_mut() {
-            Some(frame) => {
-                let robust = self.opts.offset_mode == OffsetMode::Robust;
-                let chosen = if robust { robust_sel_v.or(shift_v) } else { shift_v }.unwrap_or(0);
-                let outside = || StreamError::Model(Error::shape("stream", format!("candidate {chosen} outside the pair's windows")));
-                let l6 = self.model.config.imu_window() * 6;
-                let window = imu.data().get(chosen * l6..(chosen + 1) * l6).ok_or_else(outside)?;
-                // a rotation-scored DTA integrated every candidate already
-                let rotvec = match rotvecs.as_deref() {
-                    Some(r) => *r.get(chosen).ok_or_else(outside)?,
-                    None => motion_prior::so3_log(&motion_prior::integrate_gyro(window, pair_dt, &motion_prior::r_cam_imu())?),
-                };
-                let rel = motion_prior::so3_exp(&rotvec);
-                let enu_step = [gnss[0] as f64, gnss[1] as f64, gnss[2] as f64];
-                match frame {
-                    CameraSteps::Gnss(frame) => (frame.step(&rel, enu_step, gnss_valid), f32::NAN),
-                    CameraSteps::Eskf(frame) => {
-                        // python's evaluator (sequence_gnss_cam): the chosen candidate's
-                        // window, the pair's interval, frame k+1's fix and its stated
-                        // horizontal / vertical variances
-                        let window: Vec<f64> = window.iter().map(|&x| x as f64).collect();
-                        let stated = cur_accuracy.map(|a| [a.covariance[0], a.covariance[8]]);
-                        let c = frame.step(&rel, enu_step, gnss_valid, &window, pair_dt as f64, cur, stated)?;
-                        self.stats.eskf_restarts = frame.restarts();
-                        ([c[0] as f32, c[1] as f32, c[2] as f32], frame.step_log_var() as f32)
-                    }
-                }
-            }
-            None => ([0.0; 3], f32::NAN),
-        };
+        let (gnss, gnss_valid, prev_accuracy, cur, cur_accuracy) = self.pair_gnss(k, &frame);
+        let robust = self.opts.offset_mode == OffsetMode::Robust;
+        let chosen = if robust { robust_sel_v.or(shift_v) } else { shift_v }.unwrap_or(0);
+        let (gnss_cam, gnss_cam_log_var) =
+            self.camera_step(&imu, rotvecs.as_deref(), chosen, pair_dt, &gnss, gnss_valid, cur, cur_accuracy)?;
 
         self.pairs.push(PairState {
             index: k,
@@ -706,6 +626,123 @@ impl<'m> Engine<'m> {
         } else {
             Ok(Vec::new())
         }
+    }
+
+    /// dta_v's choice of a pair as soon as it is known: None with the window context (the
+    /// window makes it, run_window), the stream context's argmax once the pair's scores
+    /// joined the stream's sums, else the pair's own (`own_choice`).
+    fn choose_v(&mut self, sim_v: &[f32], valid: &[bool], own_choice: Option<usize>) -> StreamResult<Option<usize>> {
+        let jn = valid.len();
+        let context = self.model.dta_v.as_ref().map(|d| d.context);
+        Ok(match (context, self.stream_v.as_mut(), self.model.dta_v.as_ref()) {
+            (Some(DtaContext::Window), _, _) => None,
+            (Some(DtaContext::Stream { memory_pairs }), Some(ctx), Some(dta_v)) => {
+                let guarded = guard_valid(valid, jn);
+                let mut scores = ctx.push(sim_v, &guarded)?;
+                if !scores.iter().all(|v| v.is_finite()) {
+                    // a non-finite score would stay in the decayed sums for good: start afresh
+                    *ctx = StreamContext::new(memory_pairs, jn);
+                    scores = vec![0.0; jn];
+                }
+                dta_v.select(&Tensor::new(scores, &[1, 1, jn])?, Some(valid))?.first().copied()
+            }
+            _ => own_choice,
+        })
+    }
+
+    /// Warnings for the candidates the IMU could not supply: a large gap over the expected
+    /// one, or no valid candidate at all.
+    fn warn_missing_candidates(&mut self, k: usize, frame: &PendingFrame, in_gap: &[bool], n_valid: usize) {
+        let jn = in_gap.len();
+        if in_gap.iter().any(|&g| g) {
+            self.stats.pairs_with_gap += 1;
+            let expected = self.robust_now.0.or(self.robust_now.1).unwrap_or(0.0);
+            let ei = nearest_candidate(expected, self.shifts, &vec![true; jn]);
+            if in_gap[ei] {
+                let msg = format!(
+                    "pair {k} (frame {}): a large IMU gap covers the expected candidate (shift {}); the pose uses the {n_valid} \
+                     valid candidate(s)",
+                    frame.index,
+                    self.shifts.shift(ei)
+                );
+                self.warn(WarningKind::CandidateInGap, frame.stamp, msg);
+            }
+        }
+        if n_valid == 0 && self.model.use_dta() {
+            let msg = format!(
+                "pair {k} (frame {}): no valid IMU candidate; DTA chooses among all of them (as the model does)",
+                frame.index
+            );
+            self.warn(WarningKind::NoValidCandidate, frame.stamp, msg);
+        }
+    }
+
+    /// The GNSS input of pair k: its row and validity from the positions at both frame
+    /// stamps, their stated accuracies, and frame k+1's position.
+    #[allow(clippy::type_complexity)]
+    fn pair_gnss(
+        &mut self,
+        k: usize,
+        frame: &PendingFrame,
+    ) -> ([f32; 4], bool, Option<GnssCovariance>, Option<[f64; 3]>, Option<GnssCovariance>) {
+        let (prev, prev_accuracy) = match self.last_position {
+            Some((i, p, a)) if i == k => (p, a),
+            _ => {
+                let t_prev = self.grid.stamp(k).or(if k == 0 { self.frame0_stamp } else { None });
+                let p = t_prev.and_then(|t| self.position(t));
+                (p, t_prev.and_then(|t| p.and(self.gnss.accuracy_at(t))))
+            }
+        };
+        let cur = self.position(frame.stamp);
+        let cur_accuracy = cur.and(self.gnss.accuracy_at(frame.stamp));
+        self.last_position = Some((frame.index, cur, cur_accuracy));
+        let (gnss, gnss_valid) = pair_feature(prev, cur);
+        if !gnss_valid {
+            self.stats.gnss_outage_pairs += 1;
+        }
+        (gnss, gnss_valid, prev_accuracy, cur, cur_accuracy)
+    }
+
+    /// The pair's camera-frame GNSS step and the log-variance its source states (zeros and
+    /// NaN without a "gnss_step" prior): the orientation so far turns it; then the pair's
+    /// prior rotation (candidate `chosen`, the one its prior will use) joins the orientation.
+    #[allow(clippy::too_many_arguments)]
+    fn camera_step(
+        &mut self,
+        imu: &Tensor,
+        rotvecs: Option<&[nalgebra::Vector3<f64>]>,
+        chosen: usize,
+        pair_dt: f32,
+        gnss: &[f32; 4],
+        gnss_valid: bool,
+        cur: Option<[f64; 3]>,
+        cur_accuracy: Option<GnssCovariance>,
+    ) -> StreamResult<([f32; 3], f32)> {
+        let l6 = self.model.config.imu_window() * 6;
+        let Some(frame) = self.gnss_frame.as_mut() else {
+            return Ok(([0.0; 3], f32::NAN));
+        };
+        let outside = || StreamError::Model(Error::shape("stream", format!("candidate {chosen} outside the pair's windows")));
+        let window = imu.data().get(chosen * l6..(chosen + 1) * l6).ok_or_else(outside)?;
+        // a rotation-scored DTA integrated every candidate already
+        let rotvec = match rotvecs {
+            Some(r) => *r.get(chosen).ok_or_else(outside)?,
+            None => motion_prior::so3_log(&motion_prior::integrate_gyro(window, pair_dt, &motion_prior::r_cam_imu())?),
+        };
+        let rel = motion_prior::so3_exp(&rotvec);
+        let enu_step = [gnss[0] as f64, gnss[1] as f64, gnss[2] as f64];
+        Ok(match frame {
+            CameraSteps::Gnss(frame) => (frame.step(&rel, enu_step, gnss_valid), f32::NAN),
+            CameraSteps::Eskf(frame) => {
+                // python's evaluator (sequence_gnss_cam): the chosen candidate's window, the
+                // pair's interval, frame k+1's fix and its stated horizontal / vertical variances
+                let window: Vec<f64> = window.iter().map(|&x| x as f64).collect();
+                let stated = cur_accuracy.map(|a| [a.covariance[0], a.covariance[8]]);
+                let c = frame.step(&rel, enu_step, gnss_valid, &window, pair_dt as f64, cur, stated)?;
+                self.stats.eskf_restarts = frame.restarts();
+                ([c[0] as f32, c[1] as f32, c[2] as f32], frame.step_log_var() as f32)
+            }
+        })
     }
 
     /// The pairs whose outputs this window emits from: all of the first window's, the
