@@ -37,6 +37,11 @@ from .ins import START_MIN_PAIRS, camera_step_source
 from .timing import index_of_shift
 
 CONFIG_NAMES = ("paper", "small", "tiny", "tiny-nodta")
+# What the covariance head reads (decoder.covariance_input): the fused features, or those and
+# the log-variance the camera-step source states for each pair's step (model input
+# gnss_cam_log_var; prior.camera_step "eskf").
+STEP_LOG_VAR_INPUT = "features+step_log_var"
+COVARIANCE_INPUTS = ("features", STEP_LOG_VAR_INPUT)
 
 # (key, type or tuple of types) per section; bool is checked before int because
 # isinstance(True, int) is True in Python.
@@ -175,8 +180,8 @@ def validate_config(cfg: dict[str, Any]) -> dict[str, Any]:
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
     covariance_input = cfg["decoder"].get("covariance_input", "features")
-    if covariance_input not in ("features", "features+step_log_var"):
-        raise ConfigError("decoder.covariance_input must be 'features' or 'features+step_log_var', "
+    if covariance_input not in COVARIANCE_INPUTS:
+        raise ConfigError(f"decoder.covariance_input must be {' or '.join(repr(c) for c in COVARIANCE_INPUTS)}, "
                           f"got {covariance_input!r}")
     if covariance_input != "features":
         if cfg["decoder"].get("covariance", "none") != "diagonal":

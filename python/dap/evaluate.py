@@ -290,12 +290,13 @@ def sequence_gnss_cam(seq: KittiSequence, segment: Any, rotvecs: torch.Tensor, c
     phi = rotvecs.gather(1, choice[:, None, None].expand(-1, 1, 3))[:, 0]
     rotations = geometry.so3_exp(phi.to(torch.float64)).cpu().numpy()
     pairs = len(rotations)
+    source = camera_step_source(cfg)
     chosen = None
-    if camera_step_source(cfg) == "eskf":
+    if source == "eskf":
         if imu is None:
             raise ValueError('prior.camera_step "eskf" needs the pairs\' IMU candidates')
         chosen = imu[np.arange(pairs), choice.cpu().numpy()]  # (P, L, 6): the candidate each pair's prior uses
-    return sequence_camera_steps(seq, camera_step_source(cfg), rotations, segment.gnss[:pairs, :3].astype(np.float64),
+    return sequence_camera_steps(seq, source, rotations, segment.gnss[:pairs, :3].astype(np.float64),
                                  segment.gnss_valid[:pairs], chosen, segment.pair_dt[:pairs])
 
 

@@ -47,7 +47,7 @@ from torch import nn
 
 from dap import geometry
 
-from ..config import load_config, n_candidates, validate_config, zero_shift_index
+from ..config import STEP_LOG_VAR_INPUT, load_config, n_candidates, validate_config, zero_shift_index
 from ..ins import WINDOW_STEP_LOG_VAR
 from ..timing import nominal_pair_dt
 from .bcf import BiLevelCrossModalFusion
@@ -362,7 +362,7 @@ def needs_gnss_cam_log_var(cfg: dict[str, Any]) -> bool:
     """The model reads the camera steps' stated log-variances (input `gnss_cam_log_var`):
     decoder.covariance_input "features+step_log_var"."""
     return (cfg["decoder"].get("covariance", "none") == "diagonal"
-            and cfg["decoder"].get("covariance_input", "features") == "features+step_log_var")
+            and cfg["decoder"].get("covariance_input", "features") == STEP_LOG_VAR_INPUT)
 
 
 def needs_gnss_cam(cfg: dict[str, Any]) -> bool:

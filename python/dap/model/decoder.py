@@ -28,13 +28,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..config import STEP_LOG_VAR_INPUT
 from .layers import LEAKY_SLOPE
 
 POSE_DIM = 6
 COVARIANCES = ("none", "diagonal")
-# What the covariance head reads: the fused features, or those and the camera-step source's
-# own stated log-variance per pair (model input gnss_cam_log_var, prior.camera_step "eskf").
-COVARIANCE_INPUTS = ("features", "features+step_log_var")
 # log-variance range (both runtimes clamp): sigma from 1.2e-4 (rad or m) to 55 m.
 LOG_VAR_MIN, LOG_VAR_MAX = -18.0, 8.0
 
@@ -54,7 +52,7 @@ class PoseDecoder(nn.Module):
         self.act = nn.LeakyReLU(LEAKY_SLOPE)
         self.head = nn.Conv1d(c_in, POSE_DIM, 1)
         self.covariance = str(dcfg.get("covariance", "none"))
-        self.reads_step_log_var = dcfg.get("covariance_input", "features") == "features+step_log_var"
+        self.reads_step_log_var = dcfg.get("covariance_input", "features") == STEP_LOG_VAR_INPUT
         if self.covariance == "diagonal":
             self.uncertainty = nn.Conv1d(c_in, POSE_DIM, 1)
             if self.reads_step_log_var:
