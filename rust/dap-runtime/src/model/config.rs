@@ -855,27 +855,19 @@ mod tests {
         let cfg = ModelConfig::from_json(&v.to_string()).unwrap();
         assert!(cfg.decoder.step_log_var && cfg.needs_gnss_cam_log_var());
         assert!(ModelConfig::from_file(models_dir().join("tiny-fusion.json")).unwrap().needs_gnss_cam_log_var());
-        reject(
-            |v| {
-                step(v);
-                v["decoder"]["covariance_input"] = serde_json::json!("features+anything");
-            },
-            "decoder.covariance_input must be 'features' or 'features+step_log_var', got 'features+anything'",
-        );
-        reject(
-            |v| {
-                step(v);
-                v["decoder"]["covariance"] = serde_json::json!("none");
-            },
-            "decoder.covariance_input 'features+step_log_var' needs decoder.covariance 'diagonal'",
-        );
-        reject(
-            |v| {
-                step(v);
-                v["prior"]["camera_step"] = serde_json::json!("gnss");
-            },
-            "decoder.covariance_input 'features+step_log_var' needs prior.camera_step 'eskf'",
-        );
+        for (section, key, value, message) in [
+            ("decoder", "covariance_input", "features+anything", "decoder.covariance_input must be 'features' or 'features+step_log_var', got 'features+anything'"),
+            ("decoder", "covariance", "none", "decoder.covariance_input 'features+step_log_var' needs decoder.covariance 'diagonal'"),
+            ("prior", "camera_step", "gnss", "decoder.covariance_input 'features+step_log_var' needs prior.camera_step 'eskf'"),
+        ] {
+            reject(
+                |v| {
+                    step(v);
+                    v[section][key] = serde_json::json!(value);
+                },
+                message,
+            );
+        }
     }
 
     #[test]
