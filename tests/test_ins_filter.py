@@ -237,7 +237,7 @@ def test_the_stated_step_log_var_follows_the_filter_state():
     NO_FIX_STEP_LOG_VAR before the first fix."""
     d = drive(560, 8.0, lambda t: 0.03, lambda t: 0.0, noise=0.5, outage=(301, 500))
     frame = ins.EskfFrame(params=PARAMS)
-    assert frame.step_log_var == ins.NO_FIX_STEP_LOG_VAR
+    assert frame.step_log_var == ins.NO_FIX_STEP_LOG_VAR == math.log(3.0)  # Rust's literal (ins.rs tests)
     log_var, running = [], []
     for k in range(len(d["rel"])):
         a, b = d["fixes"][k], d["fixes"][k + 1]

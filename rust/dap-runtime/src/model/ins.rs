@@ -717,6 +717,15 @@ mod tests {
     }
 
     #[test]
+    fn the_stated_constants_are_python_s() {
+        // python: math.log(3.0 * SMOOTHER_START_VELOCITY ** 2 * 0.01), the same double as log 3
+        let no_fix = (3.0 * SMOOTHER_START_VELOCITY * SMOOTHER_START_VELOCITY * 0.01f64).ln();
+        assert_eq!(NO_FIX_STEP_LOG_VAR.to_bits(), no_fix.to_bits());
+        assert_eq!(NO_FIX_STEP_LOG_VAR.to_bits(), 3.0f64.ln().to_bits());
+        assert!((window_step_log_var() - (2.0f64 * (2.0 * 0.851 * 0.851 + 2.4 * 2.4)).ln()).abs() < 1e-15);
+    }
+
+    #[test]
     fn the_fix_smoother_follows_coasts_restarts_and_survives_hostile_input() {
         let cov = Matrix3::identity() * 0.25;
         let mut s = FixSmoother::default();
